@@ -57,10 +57,12 @@ from poseinit.silhouette.initializer import SilhouetteInitializer  # noqa: E402
 from poseinit.silhouette.shape_context import (  # noqa: E402
     chi2_cost,
     match_shape_contexts,
+    nearest_neighbour_distance,
     rotate_points,
     shape_context,
 )
 
+EDGE_TURN_RAD = 1e-5
 PEER = Path(__file__).resolve().parent / "_sc_contrib_peer.py"
 REF = {"success": 35.0, "et_cm": 14.0, "er_deg": 5.7}
 TARGET = {"success": 75.0, "et_cm": 5.0, "er_deg": 2.0, "time_s": 0.3, "build_s": 60.0,
@@ -103,11 +105,28 @@ def contrib_python(venv: Path) -> tuple[Path | None, str]:
 
 def our_distance_timed(a: np.ndarray, b_hist: np.ndarray, params) -> tuple[float, float]:
     """Our shape-context distance of samples ``a`` to a view (its stored histograms), and
-    the seconds it took (descriptors of ``a``, chi-square costs, assignment)."""
+    the seconds it took (descriptors of ``a``, chi-square costs, the distance and the
+    Hungarian assignment that gives the correspondences)."""
     t0 = time.perf_counter()
     h = shape_context(a, params)
     d = match_shape_contexts(h, b_hist, cost=chi2_cost(h, b_hist)).distance
     return d, time.perf_counter() - t0
+
+
+def mean_distance(P: np.ndarray) -> float:
+    """Mean of all N^2 pairwise distances of points (N, 2), pixels."""
+    P = np.asarray(P, dtype=float)
+    return float(np.linalg.norm(P[:, None] - P[None], axis=-1).mean())
+
+
+def to_mean_distance(b: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``b`` scaled about its centroid to the mean pairwise distance of ``a``.
+
+    OpenCV normalises both shapes by the FIRST one's mean distance (ours each by its own):
+    handing it the view at the measured silhouette's scale makes the two normalisations
+    the same, as a user of OpenCV would for a scale-free comparison."""
+    c = np.asarray(b, dtype=float).mean(axis=0)
+    return (np.asarray(b, dtype=float) - c) * (mean_distance(a) / mean_distance(b)) + c
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -158,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     ok = np.zeros(n, dtype=bool)
     found = np.zeros(n, dtype=bool)
     reasons: collections.Counter = collections.Counter()
-    pairs_a, pairs_b, pair_frame, ours_d, ours_t = [], [], [], [], []
+    pairs_a, pairs_b, pair_frame, pair_view, ours_d, ours_t = [], [], [], [], [], []
+    turn_change: list[float] = []
     params = db.options.shape_context
     H_db = db.shape_contexts()
     for k in range(n):
@@ -184,9 +204,22 @@ def main(argv: list[str] | None = None) -> int:
             for m in matches:
                 a = rotate_points(desc.samples, -m.roll_rad, desc.moments.centroid)
                 d, dt = our_distance_timed(a, H_db[m.view], params)
-                pairs_a.append(a.astype(np.float32))
-                pairs_b.append(db.samples_uv[m.view])
+                # OpenCV's angular bins miss the angle-0 edge (atan2 + pi lands on 2 pi +
+                # eps, past its last bin): it drops the pairs exactly to the right, ~2 % of
+                # a pixel contour's. Both shapes are turned by EDGE_TURN_RAD, which moves
+                # them off that edge and leaves our histograms as they were (checked)
+                # (centred, so that float32 keeps the small turn: shape contexts ignore
+                # translation)
+                b = to_mean_distance(db.samples_uv[m.view], a)
+                a_t = rotate_points(a - a.mean(axis=0), EDGE_TURN_RAD, (0.0, 0.0))
+                b_t = rotate_points(b - b.mean(axis=0), EDGE_TURN_RAD, (0.0, 0.0))
+                d_t = nearest_neighbour_distance(chi2_cost(shape_context(a_t, params),
+                                                           shape_context(b_t, params)))
+                turn_change.append(abs(d_t - d))
+                pairs_a.append(a_t.astype(np.float32))
+                pairs_b.append(b_t.astype(np.float32))
                 pair_frame.append(k)
+                pair_view.append(m.view)
                 ours_d.append(d)
                 ours_t.append(dt)
         if (k + 1) % 50 == 0:
@@ -238,17 +271,21 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     peer = json.loads(r.stdout)
     frames = np.array(pair_frame)
+    views = np.array(pair_view)
     ours = np.array(ours_d)
     t_ours = float(np.median(ours_t))
     print(f"shape-context distance vs OpenCV {peer['opencv']} ShapeContextDistanceExtractor "
           f"(5 x 12 bins, radii 1/8..2), {len(pairs_a)} (measured, view) pairs from "
           f"{len(np.unique(frames))} frames (each frame's shape-context candidates):")
     print(f"{'  ours':28s}{1e3 * t_ours:10.2f} ms per comparison (descriptors, chi-square "
-          "costs, Hungarian assignment)")
+          "costs, distance, Hungarian assignment)")
+    print(f"  (inputs turned by {EDGE_TURN_RAD:g} rad off OpenCV's degenerate angle edge; our "
+          f"distances change by at most {max(turn_change):.1e} with it)")
     for name in ("default", "aligned"):
         cfg = peer[name]
         cvd = np.array(cfg["distances"])
-        same = [sel[np.argmin(ours[sel])] == sel[np.argmin(cvd[sel])]
+        # a frame's candidates can hold one view at two rolls: the VIEW chosen is compared
+        same = [views[sel[np.argmin(ours[sel])]] == views[sel[np.argmin(cvd[sel])]]
                 for sel in (np.nonzero(frames == k)[0] for k in np.unique(frames))]
         t_cv = float(cfg["seconds_per_comparison"])
         rho = float(np.corrcoef(ours, cvd)[0, 1]) if len(ours) > 2 else float("nan")

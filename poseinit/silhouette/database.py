@@ -61,7 +61,7 @@ __all__ = [
 ]
 
 #: bump when the content or the layout of the database changes (invalidates caches)
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: shape contexts binned as Belongie's sc_compute.m / OpenCV
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,10 @@ search based on silhouette similarity ... computing the shape context"):
    every in-plane rotation (:mod:`poseinit.silhouette.signature`): each view gets its best
    roll hypotheses, and the ``n_sc_candidates`` best (view, roll) pairs go on.
 3. **Shape context.** The measured samples, rotated back by the roll hypothesis, are
-   described by shape contexts and matched to the view's samples by the optimal assignment
-   of chi-square costs; pairs are ranked by the mean cost (the shape distance).
+   described by shape contexts and compared with the view's by their chi-square costs;
+   pairs are ranked by the shape-context distance (the symmetric nearest-neighbour cost,
+   :func:`~poseinit.silhouette.shape_context.nearest_neighbour_distance`), and the
+   optimal assignment of the costs gives each pair's sample correspondences.
 
 Each :class:`ViewMatch` carries its assignment: measured sample ``rows[k]`` corresponds to
 view sample ``cols[k]``, whose 3D model point is known: the 2D-3D correspondences of the
@@ -85,7 +87,8 @@ class ViewMatch:
     scale : ratio of the measured silhouette's linear size to the view's (sqrt of areas).
     implied_range_m : the view's range divided by ``scale``.
     signature_score : polar-signature correlation at ``roll_rad`` (1 is identical).
-    distance : shape-context distance (mean chi-square cost of the assignment), in [0, 1].
+    distance : shape-context distance (symmetric nearest-neighbour chi-square cost), in
+        [0, 1].
     rows, cols : assigned measured-sample and view-sample indices.
     costs : chi-square cost of each assigned pair.
     """

@@ -9,6 +9,7 @@ from poseinit.silhouette.shape_context import (
     ShapeContextParams,
     chi2_cost,
     match_shape_contexts,
+    nearest_neighbour_distance,
     rotate_points,
     shape_context,
     shape_context_distance,
@@ -31,21 +32,38 @@ def test_histograms_are_normalised_and_binned_5_by_12(rng):
 
 
 def test_bins_by_hand():
-    # three points on a line: from p0, p1 is at distance 1 (angle 0), p2 at 2 (angle 0)
+    # three points on a line: mean over all 9 pairs (diagonal included) = 8/9
     P = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
     p = ShapeContextParams(n_radial=5, n_angular=12, r_inner=0.125, r_outer=2.0)
     c = shape_context(P, p, counts=True).astype(int)
-    mean = (1 + 2 + 1) * 2 / 6  # mean pairwise distance 4/3
-    edges = np.logspace(np.log10(0.125), np.log10(2.0), 6)
-    rb = lambda d: int(np.searchsorted(edges, d / mean, side="right") - 1)  # noqa: E731
-    assert c[0, rb(1.0) * 12 + 0] == 1 and c[0, rb(2.0) * 12 + 0] == 1
-    assert c[2, rb(1.0) * 12 + 6] == 1  # p1 seen from p2: angle pi, bin 6
-    assert c.sum() == 6 - (rb(2.0) >= 5) * 2
+    # edges 1/8, 1/4, 1/2, 1, 2: distance 1 -> 1.125 (outermost bin, 4); 2 -> 2.25 (none)
+    assert c[0, 4 * 12 + 0] == 1 and c[0].sum() == 1
+    assert c[1, 4 * 12 + 6] == 1 and c[1, 4 * 12 + 0] == 1  # p0 at angle pi, p2 at 0
+    assert c[2, 4 * 12 + 6] == 1 and c.sum() == 4
+
+
+def test_a_close_neighbour_falls_in_the_innermost_bin():
+    # as in Belongie's sc_compute.m and OpenCV's SCD: below r_inner is bin 0, not dropped
+    P = np.array([[0.0, 0.0], [0.01, 0.0], [10.0, 0.0], [20.0, 0.0], [10.0, 10.0]])
+    c = shape_context(P, counts=True).astype(int)
+    assert c[0, 0 * 12 + 0] == 1 and c[1, 0 * 12 + 6] == 1
+
+
+def test_distance_is_the_larger_nearest_neighbour_mean():
+    C = np.array([[0.1, 0.5, 0.9], [0.4, 0.2, 0.8]], dtype=np.float32)
+    # rows: (0.1 + 0.2) / 2 = 0.15; columns: (0.1 + 0.2 + 0.8) / 3 = 0.3667
+    assert nearest_neighbour_distance(C) == pytest.approx(1.1 / 3, abs=1e-6)
+    m = match_shape_contexts(np.eye(2, 3), np.eye(3), cost=C)
+    assert m.distance == pytest.approx(1.1 / 3, abs=1e-6)
+    assert m.assignment_cost == pytest.approx(0.15, abs=1e-6)
+    with pytest.raises(ValueError):
+        nearest_neighbour_distance(np.zeros((0, 3)))
 
 
 def test_chi2_matches_the_definition(rng):
     a = shape_context(_shape(rng))[:7]
     b = shape_context(_shape(rng))[:5]
+    b[0] = 0.0  # an empty histogram (every other point out of range)
     num = (a[:, None, :] - b[None, :, :]) ** 2
     den = a[:, None, :] + b[None, :, :]
     ref = 0.5 * np.where(den > 0, num / np.where(den > 0, den, 1), 0).sum(axis=2)
@@ -86,3 +104,5 @@ def test_bad_inputs():
         shape_context(np.full((5, 2), np.nan))
     with pytest.raises(ValueError):
         ShapeContextParams(r_inner=2.0, r_outer=1.0)
+    with pytest.raises(ValueError):
+        ShapeContextParams(n_radial=1)
