@@ -252,6 +252,15 @@ class ViewDatabase:
             self._cache["sc"] = h
         return h
 
+    def signature_spectra(self) -> NDArray[np.complex128]:
+        """(V, R, A // 2 + 1) conjugate spectra of the polar signatures along the angle, for
+        :func:`poseinit.silhouette.signature.roll_correlation` (computed once)."""
+        f = self._cache.get("sig_fft")
+        if f is None:
+            f = np.conj(np.fft.rfft(self.signature.astype(np.float64), axis=-1))
+            self._cache["sig_fft"] = f
+        return f
+
     def features(self) -> NDArray[np.float64]:
         """(V, 3) rotation-invariant moment features (see ``ShapeMoments.features``)."""
         f = self._cache.get("features")

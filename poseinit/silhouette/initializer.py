@@ -112,6 +112,9 @@ class SilhouetteOptions:
         directional chamfer of its contour against the image edges over shifts of
         ``+-edge_rank_shift_px``; the best go on (a silhouette merged with clutter misleads
         the shape context, the image edges still hold the target's outline).
+    n_edge_silhouettes : candidate silhouettes (best first) whose views, rolls and centroids
+        feed the edge ranking (one that is clutter misplaces them all; on the simulated
+        sweep more than one finds a few more targets but lets in more false positives).
     n_refined : hypotheses aligned by LM after the search (the best-scoring ones), at least.
     n_refined_max, good_chamfer_px : more are aligned, up to ``n_refined_max``, while none
         reaches an oriented chamfer distance of ``good_chamfer_px`` (effort where needed).
@@ -142,6 +145,7 @@ class SilhouetteOptions:
     pnp_range_tolerance: float = 0.1
     n_pose_hypotheses: int = 2
     n_edge_hypotheses: int = 14
+    n_edge_silhouettes: int = 1
     edge_rank_peaks: int = 4
     edge_rank_shift_px: int = 20
     n_refined: int = 2
@@ -226,6 +230,9 @@ class _Stages:
     description: object = None
     matches: list = field(default_factory=list)
     quality: dict = field(default_factory=dict)
+    descriptions: list = field(default_factory=list)
+    pairs: list = field(default_factory=list)
+    match_options: MatchOptions | None = None
 
 
 class SilhouetteInitializer:
@@ -328,11 +335,13 @@ class SilhouetteInitializer:
         return ""
 
     def _choose_silhouette(self, sil: Silhouette, expected_area: float | None):
-        """The candidate silhouette most like a view of the target (polar-signature
-        correlation with the database at the best roll, and area plausibility)."""
+        """The candidate silhouettes ranked by how much they look like a view of the target
+        (polar-signature correlation with the database at the best roll, and area
+        plausibility): ``(best silhouette, its description, its score, [descriptions of
+        all, best first])``."""
         db = self.database
         o = self.options
-        best = None
+        ranked = []
         for i in range(min(len(sil.candidates), int(o.max_silhouette_candidates))):
             s_i = sil.select(i) if i else sil
             if len(s_i.contour) < 8:
@@ -345,11 +354,13 @@ class SilhouetteInitializer:
             score = 1.0 - float(corr)
             if expected_area:
                 score += o.area_weight * abs(math.log(desc.moments.area / expected_area))
-            if best is None or score < best[2]:
-                best = (s_i, desc, score)
-        if best is None:
-            return sil, describe_contour(sil.contour, db.options), float("nan")
-        return best
+            ranked.append((score, i, s_i, desc))
+        if not ranked:
+            desc = describe_contour(sil.contour, db.options)
+            return sil, desc, float("nan"), [desc]
+        ranked.sort(key=lambda r: (r[0], r[1]))
+        score, _, best, desc = ranked[0]
+        return best, desc, score, [r[3] for r in ranked]
 
     def _hypothesis(self, match: ViewMatch, meas_uv: NDArray, centroid: NDArray,
                     area: float, rng: np.random.Generator,
@@ -381,58 +392,93 @@ class SilhouetteInitializer:
                            rms_px=float(pnp.rms_px) if ok else float("nan"),
                            inlier_mask=pnp.inliers if ok else np.zeros(len(X), dtype=bool))
 
-    def _edge_ranked(self, desc, dc: DirectionalChamfer,
-                     range_m: float | None) -> list[_Hypothesis]:
+    def _edge_ranked(self, descs: list, dc: DirectionalChamfer, range_m: float | None,
+                     mopts: MatchOptions, first_pairs: list | None = None
+                     ) -> list[_Hypothesis]:
         """Hypotheses from the views whose contour, placed by the roll and the range, lies
-        best on the image edges (see ``SilhouetteOptions.n_edge_hypotheses``)."""
+        best on the image edges (see ``SilhouetteOptions.n_edge_hypotheses``).
+
+        ``descs`` are the descriptions of the candidate silhouettes: each proposes its
+        views and rolls, placed at its centroid, and the best placements of all compete (a
+        silhouette that is clutter, or merged with it, still leaves the target's outline
+        on the image edges near another candidate). ``first_pairs`` are the roll
+        hypotheses of ``descs[0]`` if already computed.
+
+        Two passes: every (view, roll) at coarse shifts with a sparse sampling of its
+        contour, then the best of them with a denser one and a finer shift."""
         o = self.options
         db = self.database
         if int(o.n_edge_hypotheses) < 1:
             return []
-        pairs = roll_hypotheses(desc, db, o.matching, range_m, peaks=int(o.edge_rank_peaks))
-        if not pairs:
+        V_, R_, S_, C_, A_ = [], [], [], [], []
+        for i, desc in enumerate(descs):
+            pairs = first_pairs if (i == 0 and first_pairs is not None) else roll_hypotheses(
+                desc, db, mopts, range_m, peaks=int(o.edge_rank_peaks))
+            V_ += [p[1] for p in pairs]
+            R_ += [p[2] for p in pairs]
+            S_ += [p[0] for p in pairs]
+            C_ += [desc.moments.centroid] * len(pairs)
+            A_ += [float(desc.moments.area)] * len(pairs)
+        if not V_:
             return []
-        V = np.array([p[1] for p in pairs])
-        R = np.array([p[2] for p in pairs])
+        V, R, sig = np.array(V_), np.array(R_), np.array(S_)
+        centre = np.array(C_, dtype=float)
         full = db.samples_uv[V].astype(float)  # (M, n, 2), ordered along the contour
         t = np.roll(full, -1, axis=1) - np.roll(full, 1, axis=1)
         nrm = np.stack([t[..., 1], -t[..., 0]], axis=-1)
         nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
-        q, nrm = full[:, ::3], nrm[:, ::3]
         if range_m and math.isfinite(range_m):
             scale = db.params[V, 0] / float(range_m)
         else:
-            scale = np.sqrt(desc.moments.area / db.area[V])
+            scale = np.sqrt(np.array(A_) / db.area[V])
         c, s_ = np.cos(R)[:, None], np.sin(R)[:, None]
-        d = (q - db.centroid[V][:, None]) * scale[:, None, None]
-        pts = np.stack([c * d[..., 0] - s_ * d[..., 1], s_ * d[..., 0] + c * d[..., 1]], -1)
-        pts += desc.moments.centroid
-        nn = np.stack([c * nrm[..., 0] - s_ * nrm[..., 1], s_ * nrm[..., 0] + c * nrm[..., 1]],
-                      -1)
-        bins = dc.bins(nn)[:, None]  # (M, 1, P)
-        # coarse shifts over the whole range, then a finer step around each view's best
+
+        def placed(sel: NDArray, every: int) -> tuple[NDArray, NDArray, NDArray]:
+            """Contour samples of templates ``sel`` placed in the image, normals, bins."""
+            q, nr = full[sel, ::every], nrm[sel, ::every]
+            d = (q - db.centroid[V[sel]][:, None]) * scale[sel, None, None]
+            cc, ss = c[sel], s_[sel]
+            pts = np.stack([cc * d[..., 0] - ss * d[..., 1], ss * d[..., 0] + cc * d[..., 1]],
+                           -1) + centre[sel][:, None]
+            nn = np.stack([cc * nr[..., 0] - ss * nr[..., 1], ss * nr[..., 0] + cc * nr[..., 1]],
+                          -1)
+            return pts, nn, dc.bins(nn)[:, None]
+
         coarse = 10
         sh = np.arange(-int(o.edge_rank_shift_px), int(o.edge_rank_shift_px) + 1, coarse,
                        dtype=float)
         grid = np.stack(np.meshgrid(sh, sh), axis=-1).reshape(-1, 2)
+        # pass 1: every template, coarse shifts, a sixth of its samples
+        everyone = np.arange(len(V))
+        keep = max(8 * int(o.n_edge_hypotheses), 64)
+        if len(V) > keep:
+            pts, nn, bins = placed(everyone, 6)
+            sc = dc.score(pts[:, None] + grid[None, :, None], nn[:, None], bins).mean(axis=-1)
+            sel = np.argsort(sc.min(axis=1), kind="stable")[:keep]
+        else:
+            sel = everyone
+        # pass 2: the best, a third of the samples, coarse then finer shifts around the best
+        pts, nn, bins = placed(sel, 3)
         sc = dc.score(pts[:, None] + grid[None, :, None], nn[:, None], bins).mean(axis=-1)
-        g0 = grid[np.argmin(sc, axis=1)]  # (M, 2)
+        g0 = grid[np.argmin(sc, axis=1)]  # (K, 2)
         f = np.arange(-coarse // 2, coarse // 2 + 1, coarse // 2, dtype=float)
         fine = np.stack(np.meshgrid(f, f), axis=-1).reshape(-1, 2)
-        offs = g0[:, None] + fine[None]  # (M, 9, 2)
+        offs = g0[:, None] + fine[None]  # (K, 9, 2)
         sc = dc.score(pts[:, None] + offs[:, :, None], nn[:, None], bins).mean(axis=-1)
         gi = np.argmin(sc, axis=1)
-        best = sc[np.arange(len(V)), gi]
-        shift = offs[np.arange(len(V)), gi]
+        best = np.full(len(V), np.inf)
+        best[sel] = sc[np.arange(len(sel)), gi]
+        shift = np.zeros((len(V), 2))
+        shift[sel] = offs[np.arange(len(sel)), gi]
         out = []
         for m in np.argsort(best)[: int(o.n_edge_hypotheses)]:
             v = int(V[m])
             mt = ViewMatch(view=v, roll_rad=float(R[m]), scale=float(scale[m]),
                            implied_range_m=float(db.params[v, 0] / scale[m]),
-                           signature_score=float(pairs[m][0]), distance=float("nan"),
+                           signature_score=float(sig[m]), distance=float("nan"),
                            rows=np.zeros(0, np.intp), cols=np.zeros(0, np.intp),
                            costs=np.zeros(0, np.float32))
-            T = similarity_pose(db, mt, desc.moments.centroid + shift[m], self.pinhole,
+            T = similarity_pose(db, mt, centre[m] + shift[m], self.pinhole,
                                 float(db.params[v, 0] / scale[m]))
             out.append(_Hypothesis(match=mt, T=T, pnp_ok=False, inliers=0, inlier_ratio=0.0,
                                    rms_px=float("nan"), inlier_mask=np.zeros(0, bool)))
@@ -500,11 +546,14 @@ class SilhouetteInitializer:
         if not sil.ok:
             return _Stages(reason=sil.reason, roi=roi, box=box, crop=crop, silhouette=sil)
         t0 = time.perf_counter()
-        sil, desc, cand_score = self._choose_silhouette(sil, exp_area)
+        sil, desc, cand_score, descs = self._choose_silhouette(sil, exp_area)
         mopts = o.matching
         if range_prior_m is None:
             mopts = replace(mopts, range_tolerance=o.roi_range_tolerance)
-        matches = match_views(desc, db, mopts, rng_ref)
+        # one roll search serves the shape-context matching and the edge ranking
+        pairs = roll_hypotheses(desc, db, mopts, rng_ref,
+                                peaks=max(int(mopts.roll_peaks), int(o.edge_rank_peaks)))
+        matches = match_views(desc, db, mopts, rng_ref, pairs=pairs)
         timings["match"] = time.perf_counter() - t0
         quality: dict[str, float] = {"silhouette_area_px": float(desc.moments.area),
                                      "range_roi_m": float(roi.range_m or float("nan")),
@@ -513,7 +562,8 @@ class SilhouetteInitializer:
         reason = "" if matches else ("no database view is compatible with the silhouette's "
                                      "size and range")
         return _Stages(reason=reason, roi=roi, box=box, crop=crop, silhouette=sil,
-                       description=desc, matches=matches, quality=quality)
+                       description=desc, matches=matches, quality=quality,
+                       descriptions=descs, pairs=pairs, match_options=mopts)
 
     def match(self, image: NDArray, range_prior_m: float | None = None
               ) -> tuple[object, list[ViewMatch], str]:
@@ -601,7 +651,11 @@ class SilhouetteInitializer:
                              contour=sil.edges)
         if o.refine_enabled and len(ie) >= 20:
             dc = DirectionalChamfer(meas, cap_px=o.body_fit.cap_px + 2.0)
-            hyps += self._edge_ranked(desc, dc, range_prior_m or st.quality.get("range_roi_m"))
+            rng = range_prior_m or st.quality.get("range_roi_m")
+            if rng is not None and not math.isfinite(rng):
+                rng = None
+            hyps += self._edge_ranked(st.descriptions[: max(1, int(o.n_edge_silhouettes))], dc,
+                                      rng, st.match_options or o.matching, st.pairs)
             best = self._verify(hyps, meas, dc)
         else:
             best = hyps[0]

@@ -57,13 +57,17 @@ class MatchOptions:
     ----------
     range_tolerance : relative disagreement between a view's implied range and the range
         prior above which the view is dropped (only when a prior is given).
-    n_moment_candidates : views kept by the moment pre-selection.
+    n_moment_candidates : views kept by the moment pre-selection. The default keeps every
+        direction of the default grid (252): a silhouette merged with clutter has moments
+        far from its view's, and a tighter cut lost the true view on the simulated sweep
+        (69 % success with 120, 76 % with all); the moments still order the views, and cut
+        on denser grids.
     roll_peaks : roll hypotheses per view (a nearly symmetric silhouette has two).
     n_sc_candidates : (view, roll) pairs matched by shape context.
     """
 
     range_tolerance: float = 0.3
-    n_moment_candidates: int = 120
+    n_moment_candidates: int = 256
     roll_peaks: int = 2
     n_sc_candidates: int = 10
 
@@ -145,7 +149,7 @@ def roll_hypotheses(measured: ContourDescription, db: ViewDatabase,
     cand = select_candidates(measured, db, o, range_prior_m)
     if len(cand) == 0:
         return []
-    corr = roll_correlation(measured.signature, db.signature[cand])
+    corr = roll_correlation(measured.signature, spectra=db.signature_spectra()[cand])
     rolls, scores = best_rolls(corr, db.options.signature.bin_rad,
                                peaks=int(peaks or o.roll_peaks))
     pairs = [(float(scores[i, k]), int(cand[i]), float(rolls[i, k]))
@@ -157,7 +161,8 @@ def roll_hypotheses(measured: ContourDescription, db: ViewDatabase,
 
 def match_views(measured: ContourDescription, db: ViewDatabase,
                 options: MatchOptions | None = None,
-                range_prior_m: float | None = None) -> list[ViewMatch]:
+                range_prior_m: float | None = None,
+                pairs: list[tuple[float, int, float]] | None = None) -> list[ViewMatch]:
     """The best (view, roll) hypotheses for a measured silhouette, best first.
 
     Parameters
@@ -167,6 +172,7 @@ def match_views(measured: ContourDescription, db: ViewDatabase,
     db : the view database.
     options : :class:`MatchOptions`.
     range_prior_m : a coarse range prior (metres), or None.
+    pairs : the :func:`roll_hypotheses` of ``measured`` if already computed (best first).
 
     Returns
     -------
@@ -176,7 +182,9 @@ def match_views(measured: ContourDescription, db: ViewDatabase,
     if measured.signature.shape != db.signature.shape[1:]:
         raise ValueError("the measured silhouette was described with other options than the "
                          "database: use the database's DatabaseOptions")
-    pairs = roll_hypotheses(measured, db, o, range_prior_m)[: int(o.n_sc_candidates)]
+    if pairs is None:
+        pairs = roll_hypotheses(measured, db, o, range_prior_m)
+    pairs = pairs[: int(o.n_sc_candidates)]
     if not pairs:
         return []
     S = measured.samples

@@ -119,22 +119,31 @@ def polar_signature(contour: ArrayLike, centroid: ArrayLike, area: float,
     return np.sqrt(H).astype(np.float32)
 
 
-def roll_correlation(measured: ArrayLike, views: ArrayLike) -> NDArray[np.float64]:
+def roll_correlation(measured: ArrayLike, views: ArrayLike | None = None,
+                     spectra: ArrayLike | None = None) -> NDArray[np.float64]:
     """Correlation (V, n_angular) of a measured signature with views at every roll shift.
 
     ``C[v, s] = sum_{r, a} M[r, a + s] * S_v[r, a]``: the measured silhouette matches view
     ``v`` rotated by ``s`` angular bins. Signatures have unit L2 norm, so the Hellinger
-    distance at shift ``s`` is ``sqrt(2 - 2 C)``.
+    distance at shift ``s`` is ``sqrt(2 - 2 C)``. ``spectra`` may replace ``views`` by
+    their precomputed conjugate spectra (:meth:`ViewDatabase.signature_spectra`).
     """
     M = np.asarray(measured, dtype=np.float64)
-    S = np.asarray(views, dtype=np.float64)
-    if S.ndim == 2:
-        S = S[None]
-    if M.shape != S.shape[1:]:
-        raise ValueError(f"signature shapes differ: {M.shape} vs views {S.shape[1:]}")
+    if spectra is not None:
+        FSc = np.asarray(spectra)
+        if FSc.ndim == 2:
+            FSc = FSc[None]
+        if FSc.shape[1:] != (M.shape[0], M.shape[-1] // 2 + 1):
+            raise ValueError(f"spectra shape {FSc.shape[1:]} does not fit signature {M.shape}")
+    else:
+        S = np.asarray(views, dtype=np.float64)
+        if S.ndim == 2:
+            S = S[None]
+        if M.shape != S.shape[1:]:
+            raise ValueError(f"signature shapes differ: {M.shape} vs views {S.shape[1:]}")
+        FSc = np.conj(np.fft.rfft(S, axis=-1))
     FM = np.fft.rfft(M, axis=-1)
-    FS = np.fft.rfft(S, axis=-1)
-    return np.fft.irfft((FM[None] * np.conj(FS)).sum(axis=1), n=M.shape[-1], axis=-1)
+    return np.fft.irfft(np.einsum("ra,vra->va", FM, FSc), n=M.shape[-1], axis=-1)
 
 
 def best_rolls(corr: ArrayLike, bin_rad: float, peaks: int = 2,

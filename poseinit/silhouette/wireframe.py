@@ -26,6 +26,7 @@ Chiodini et al., Sec. III, eq. (1) (LM on the reprojection error).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -62,10 +63,19 @@ class Wireframe:
         """(P,) which samples lie on a segment with a face towards the camera at T."""
         R, t = T[:3, :3], T[:3, 3]
         P = self.points @ R.T + t
-        n = self.normals @ R.T  # (P, 2, 3)
-        has = np.linalg.norm(self.normals, axis=2) > 0.5
-        facing = np.einsum("pkj,pj->pk", n, P) < 0
-        return ((facing & has).any(axis=1) | ~has.any(axis=1)) & (P[:, 2] > 0)
+        has, always = self._has_normals()
+        # n . P with n = R n_model: (R^T P) . n_model, one product per sample
+        Pm = P @ R  # camera position relative to the sample, in model axes (negated)
+        facing = np.einsum("pkj,pj->pk", self.normals, Pm) < 0
+        return ((facing & has).any(axis=1) | always) & (P[:, 2] > 0)
+
+    def _has_normals(self) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+        c = self.__dict__.get("_has")
+        if c is None:
+            has = np.linalg.norm(self.normals, axis=2) > 0.5
+            c = (has, ~has.any(axis=1))
+            object.__setattr__(self, "_has", c)
+        return c
 
 
 def with_rail_edges(model: TargetModel) -> TargetModel:
@@ -268,6 +278,17 @@ class DirectionalChamfer:
         return np.where(inside, d, np.float32(self.cap))
 
 
+@functools.lru_cache(maxsize=8)
+def _step_rotations(step_deg: float) -> NDArray[np.float64]:
+    """The 27 rotations by ``{-1, 0, 1} * step_deg`` about the camera axes (27, 3, 3)."""
+    a = np.radians(step_deg)
+    steps = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)],
+                     dtype=float) * a
+    R = np.stack([g.from_rotvec(r)[:3, :3] for r in steps])
+    R.setflags(write=False)
+    return R
+
+
 def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: DirectionalChamfer,
                  use: NDArray[np.bool_] | None = None, step_deg: float = 5.0,
                  shift_px: int = 12, shift_step_px: int = 3) -> tuple[NDArray, float]:
@@ -283,10 +304,7 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
         return T, chamfer.cap
     X = wf.points[sel]
     D = wf.dirs[sel]
-    a = np.radians(step_deg)
-    steps = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)],
-                     dtype=float) * a  # (27, 3), the identity at index 13
-    Rs = np.stack([g.from_rotvec(r)[:3, :3] for r in steps]) @ T[:3, :3]  # (27, 3, 3)
+    Rs = _step_rotations(float(step_deg)) @ T[:3, :3]  # (27, 3, 3), identity at 13
     P = np.einsum("rij,pj->rpi", Rs, X) + T[:3, 3]  # (27, P, 3)
     Q = P + 0.005 * np.einsum("rij,pj->rpi", Rs, D)
     with np.errstate(divide="ignore", invalid="ignore"):
