@@ -424,6 +424,19 @@ def _body_and_appendages(mask: NDArray[np.bool_], body_radius: int,
     ``0.45 * body_radius``); appendages are the parts that an opening of ``appendage_px``
     removes (narrow lines) and that touch the body.
     """
+    # everything happens within the mask's box (the opening only shrinks it): work on
+    # that box, a small part of the ROI, and put the result back
+    rr, cc = np.nonzero(mask)
+    if len(rr) == 0:
+        return mask
+    m = int(appendage_px) + 2  # the opening's border handling must see zeros
+    r0, r1 = max(int(rr.min()) - m, 0), min(int(rr.max()) + m + 1, mask.shape[0])
+    c0, c1 = max(int(cc.min()) - m, 0), min(int(cc.max()) + m + 1, mask.shape[1])
+    if (r1 - r0) * (c1 - c0) < mask.size:
+        out = np.zeros(mask.shape, dtype=bool)
+        out[r0:r1, c0:c1] = _body_and_appendages(mask[r0:r1, c0:c1], body_radius,
+                                                 appendage_px)
+        return out
     core = _open_disc(mask, body_radius).astype(np.uint8)
     n, lab, st, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
     if n <= 1:

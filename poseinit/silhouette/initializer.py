@@ -149,7 +149,7 @@ class SilhouetteOptions:
     edge_rank_peaks: int = 4
     edge_rank_shift_px: int = 20
     n_refined: int = 2
-    n_refined_max: int = 5
+    n_refined_max: int = 4
     good_chamfer_px: float = 1.0
     search_step_deg: float = 5.0
     search_shift_px: int = 12
@@ -275,12 +275,22 @@ class SilhouetteInitializer:
         # the search scores many poses: a sparser sampling is as discriminative there
         self._search_wireframe = wireframe_of(railed, spacing_m=0.008)
         self._maps: tuple[NDArray, NDArray] | None = None
+        self._shell: NDArray | None = None
 
     # ------------------------------------------------------------------ helpers
     def expected_area_px(self, range_m: float) -> float:
         """Median silhouette area (pixels) of the database views moved to ``range_m``."""
         db = self.database
         return float(np.median(db.area * (db.params[:, 0] / float(range_m)) ** 2))
+
+    def _shell_spectra(self) -> NDArray:
+        """Signature spectra of one range shell of the database (the signatures are scale
+        free: the other shells repeat the same directions)."""
+        if self._shell is None:
+            rho = self.database.params[:, 0]
+            mid = np.unique(rho)[len(np.unique(rho)) // 2]
+            self._shell = self.database.signature_spectra()[np.abs(rho - mid) < 1e-9]
+        return self._shell
 
     def _undistort_maps(self) -> tuple[NDArray, NDArray]:
         if self._maps is None:
@@ -350,7 +360,7 @@ class SilhouetteInitializer:
                 desc = describe_contour(s_i.contour, db.options)
             except ValueError:
                 continue
-            corr = roll_correlation(desc.signature, db.signature).max()
+            corr = roll_correlation(desc.signature, spectra=self._shell_spectra()).max()
             score = 1.0 - float(corr)
             if expected_area:
                 score += o.area_weight * abs(math.log(desc.moments.area / expected_area))

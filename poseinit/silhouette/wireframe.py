@@ -142,8 +142,9 @@ class WireframeOptions:
     agreement: float = 0.85
     min_pairs: int = 20
     cap_px: float = 4.0
+    # each LM run is followed by a new pairing: it need not converge further than 1e-4
     lm: LMOptions = field(default_factory=lambda: LMOptions(max_iterations=8, loss="huber",
-                                                            loss_scale_px=1.0))
+                                                            loss_scale_px=1.0, cost_tol=1e-4))
 
     def __post_init__(self) -> None:
         if not self.gates_px or min(self.gates_px) <= 0:
