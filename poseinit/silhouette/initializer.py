@@ -77,6 +77,7 @@ from poseinit.silhouette.symmetry import (
 from poseinit.silhouette.wireframe import (
     DirectionalChamfer,
     WireframeOptions,
+    explained_search,
     fit_wireframe,
     local_search,
     wireframe_of,
@@ -123,6 +124,10 @@ class SilhouetteOptions:
         chosen (:class:`poseinit.silhouette.wireframe.WireframeOptions`).
     polish_steps_deg : rotation steps of the final searches around the best pose (each
         followed by an alignment, kept when the fit improves).
+    reveal_steps_deg : rotation steps of the searches that score every pose by the
+        wireframe it shows (:func:`~poseinit.silhouette.wireframe.explained_search`), each
+        followed by an alignment, kept when the explained edge grows: they bring back a
+        face with faint edges that the fit turned out of view.
     refine_enabled : run stage 4; without it the best match's resection is the answer.
     roi_range_tolerance : range tolerance of the pre-selection when the range comes from
         the ROI size rather than from a prior (it is coarser).
@@ -158,6 +163,7 @@ class SilhouetteOptions:
     final_fit: WireframeOptions = field(default_factory=lambda: WireframeOptions(
         gates_px=(3.0, 2.0, 1.5), iterations_per_gate=2))
     polish_steps_deg: tuple[float, ...] = (2.0,)
+    reveal_steps_deg: tuple[float, ...] = (6.0,)
     refine_enabled: bool = True
     roi_range_tolerance: float = 0.5
     max_chamfer_px: float = 1.45
@@ -217,6 +223,7 @@ class _Hypothesis:
     search_score: float = float("inf")
     chamfer_px: float = float("inf")
     support: float = 0.0
+    explained: float = float("-inf")
     appendage_support: float = float("nan")
 
 
@@ -519,16 +526,30 @@ class SilhouetteInitializer:
             k = int(np.argmin(app))
             ff = fit_wireframe(variants[k], wf, self.pinhole, meas, o.final_fit)
             h.T, h.chamfer_px, h.support = ff.T_cam_model, ff.chamfer_px, ff.support
+            h.explained = ff.explained
             done.append(h)
-        best = min(done, key=lambda h: h.chamfer_px)
+        # the explained edge, not the mean chamfer, decides: a pose that hides a face with
+        # faint edges has the lower mean (see wireframe_scores)
+        best = max(done, key=lambda h: h.explained)
         # polish: the LM stops in the nearest minimum; a finer search around it (rotations
         # of a few degrees, shifts of a few pixels) with the whole wireframe finds deeper ones
         for step in o.polish_steps_deg:
             Ts, _ = local_search(best.T, sw, self.pinhole, dc, step_deg=step, shift_px=4,
                                  shift_step_px=2)
             ff = fit_wireframe(Ts, wf, self.pinhole, meas, o.final_fit)
-            if ff.chamfer_px < best.chamfer_px:
+            if ff.explained > best.explained:
                 best.T, best.chamfer_px, best.support = ff.T_cam_model, ff.chamfer_px, ff.support
+                best.explained = ff.explained
+        # a face that the fit turned out of view (its edges faint) comes back only through a
+        # search that scores every pose by what it shows (see explained_search)
+        for step in o.reveal_steps_deg:
+            Ts, _ = explained_search(best.T, sw, self.pinhole, dc, step_deg=step)
+            if np.allclose(Ts, best.T):
+                continue
+            ff = fit_wireframe(Ts, wf, self.pinhole, meas, o.final_fit)
+            if ff.explained > best.explained:
+                best.T, best.chamfer_px, best.support = ff.T_cam_model, ff.chamfer_px, ff.support
+                best.explained = ff.explained
         best.appendage_support = appendage_support(best.T, self._appendages, self.pinhole, meas)
         return best
 

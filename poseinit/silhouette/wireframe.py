@@ -39,7 +39,8 @@ from labrig.target import TargetModel
 from poseinit.silhouette.refine import MeasuredEdges, pair_edges
 
 __all__ = ["Wireframe", "WireframeOptions", "with_rail_edges", "WireframeFit", "wireframe_of", "fit_wireframe",
-           "wireframe_score", "DirectionalChamfer", "local_search"]
+           "wireframe_score", "wireframe_scores", "DirectionalChamfer", "local_search",
+           "explained_search"]
 
 
 @dataclass(frozen=True)
@@ -156,13 +157,15 @@ class WireframeOptions:
 @dataclass
 class WireframeFit:
     """Outcome of :func:`fit_wireframe`: the pose, LM runs, pairs of the last run, and the
-    score at the final pose (oriented chamfer, px; fraction of samples within 1.5 px)."""
+    score at the final pose (oriented chamfer, px; fraction of samples within 1.5 px;
+    explained edge, see :func:`wireframe_scores`)."""
 
     T_cam_model: NDArray[np.float64]
     iterations: int
     pairs: int
     chamfer_px: float
     support: float
+    explained: float = 0.0
 
 
 def _project_samples(wf: Wireframe, T: NDArray, camera: CameraModel,
@@ -182,15 +185,34 @@ def wireframe_score(T: NDArray, wf: Wireframe, camera: CameraModel, measured: Me
     """(oriented chamfer px, support) of the visible wireframe samples at pose T.
 
     ``use`` restricts the samples (e.g. the body only). Returns ``(cap_px, 0)`` when no
-    sample is visible.
+    sample is visible. See :func:`wireframe_scores` for the explained-edge score as well.
+    """
+    ch, sup, _ = wireframe_scores(T, wf, camera, measured, cap_px, agreement, use)
+    return ch, sup
+
+
+def wireframe_scores(T: NDArray, wf: Wireframe, camera: CameraModel, measured: MeasuredEdges,
+                     cap_px: float = 4.0, agreement: float = 0.85,
+                     use: NDArray[np.bool_] | None = None,
+                     neutral_px: float = 2.0) -> tuple[float, float, float]:
+    """(oriented chamfer px, support, explained edge) of the visible samples at pose T.
+
+    The chamfer and the support are means over the samples visible at T, so a pose that
+    turns a face with faint edges out of view scores better for hiding it. The explained
+    edge, ``sum over the visible samples of (neutral_px - min(d, cap_px))``, counts what a
+    pose explains: a sample closer than ``neutral_px`` to its edge adds, a farther one
+    takes away. Poses that show the same samples rank alike under both; between poses
+    that show different ones it compares them fairly (the sample spacing is fixed on the
+    model, so it is a length of explained wireframe, in samples).
     """
     sel = wf.visible(T) if use is None else (wf.visible(T) & use)
     if not sel.any():
-        return float(cap_px), 0.0
+        return float(cap_px), 0.0, 0.0
     _, x, n = _project_samples(wf, T, camera, sel)
     ok, _, _, dist = pair_edges(x, n, measured, cap_px, agreement)
     dist = np.where(ok, np.minimum(dist, cap_px), cap_px)
-    return float(dist.mean()), float(np.mean(dist <= 1.5))
+    return (float(dist.mean()), float(np.mean(dist <= 1.5)),
+            float(np.sum(float(neutral_px) - dist)))
 
 
 def fit_wireframe(T_init: NDArray, wf: Wireframe, camera: CameraModel,
@@ -220,9 +242,9 @@ def fit_wireframe(T_init: NDArray, wf: Wireframe, camera: CameraModel,
                 break
             T = r.T_cam_model
             n_pairs = int(ok.sum())
-    ch, sup = wireframe_score(T, wf, camera, measured, o.cap_px, o.agreement, use)
+    ch, sup, expl = wireframe_scores(T, wf, camera, measured, o.cap_px, o.agreement, use)
     return WireframeFit(T_cam_model=T, iterations=runs, pairs=n_pairs, chamfer_px=ch,
-                        support=sup)
+                        support=sup, explained=expl)
 
 
 class DirectionalChamfer:
@@ -333,3 +355,43 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
     z = float(T[2, 3])
     Tb[:3, 3] += np.array([off[0] * z / camera.fx, off[1] * z / camera.fy, 0.0])
     return Tb, best
+
+
+def explained_search(T: NDArray, wf: Wireframe, camera: CameraModel,
+                     chamfer: DirectionalChamfer, step_deg: float = 6.0, shift_px: int = 4,
+                     shift_step_px: int = 2, neutral_px: float = 2.0
+                     ) -> tuple[NDArray, float]:
+    """Best pose near T by the explained edge (:func:`wireframe_scores`), visibility per pose.
+
+    The 27 rotations by ``{-1, 0, 1} * step_deg`` about the camera axes (about the model
+    origin), each at the image shifts in ``+-shift_px``; every candidate scores the
+    samples visible at ITS pose (:func:`local_search` keeps those visible at T, so it
+    cannot bring back a face that T turned out of view). Returns the best pose and its
+    explained edge (higher is better).
+    """
+    R0, t0 = T[:3, :3], T[:3, 3]
+    Rs = _step_rotations(float(step_deg)) @ R0  # (27, 3, 3)
+    P = np.einsum("rij,pj->rpi", Rs, wf.points) + t0  # (27, N, 3)
+    has, always = wf._has_normals()
+    Pm = np.einsum("rpi,rij->rpj", P, Rs)  # the samples' camera-frame positions, model axes
+    facing = np.einsum("pkj,rpj->rpk", wf.normals, Pm) < 0
+    vis = ((facing & has).any(axis=2) | always) & (P[..., 2] > 0)  # (27, N)
+    Q = P + 0.005 * np.einsum("rij,pj->rpi", Rs, wf.dirs)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.stack([camera.fx * P[..., 0] / P[..., 2] + camera.cx,
+                      camera.fy * P[..., 1] / P[..., 2] + camera.cy], axis=-1)
+        q = np.stack([camera.fx * Q[..., 0] / Q[..., 2] + camera.cx,
+                      camera.fy * Q[..., 1] / Q[..., 2] + camera.cy], axis=-1)
+    d = q - x
+    d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+    n = np.stack([-d[..., 1], d[..., 0]], axis=-1)
+    x = np.where(vis[..., None], x, -1e6)  # hidden samples: off the image, masked below
+    s = np.arange(-shift_px, shift_px + 1, shift_step_px, dtype=float)
+    grid = np.stack(np.meshgrid(s, s, indexing="xy"), axis=-1).reshape(-1, 2)  # (G, 2)
+    dist = chamfer.score(x[:, None] + grid[None, :, None], n[:, None])  # (27, G, N)
+    expl = np.where(vis[:, None], float(neutral_px) - dist, 0.0).sum(axis=2)  # (27, G)
+    r, k = np.unravel_index(int(np.argmax(expl)), expl.shape)
+    Tb = g.make_transform(Rs[r], t0)
+    z = float(t0[2])
+    Tb[:3, 3] += np.array([grid[k, 0] * z / camera.fx, grid[k, 1] * z / camera.fy, 0.0])
+    return Tb, float(expl[r, k])
