@@ -137,6 +137,15 @@ class SilhouetteOptions:
         image edge (a body fitted in the wrong one of its symmetric poses puts them where
         the image has none).
     max_silhouette_candidates : candidate silhouettes compared with the database.
+    n_exhaustive_hypotheses, exhaustive_roll_deg : when the best pose fails the quality
+        gates, every view of the range shell at every roll (this step) is placed with the
+        model origin where that pose put it and ranked by the directional chamfer of its
+        contour; this many of the best are verified in turn (0: no second round). A
+        silhouette merged with clutter misleads the roll and view search, the image edges
+        around the located target do not.
+    choice_templates : the candidate silhouettes are told apart by how well their best
+        (view, roll) pairs by signature, this many, lie on the image edges around them
+        (0: by the signature and the area alone).
     area_weight : weight of the area's log-ratio to the expected area in that choice.
     seed : seed of the RANSAC sampling (results are reproducible).
     """
@@ -170,6 +179,9 @@ class SilhouetteOptions:
     min_support: float = 0.6
     min_appendage_support: float = 0.6
     max_silhouette_candidates: int = 4
+    choice_templates: int = 48
+    n_exhaustive_hypotheses: int = 10
+    exhaustive_roll_deg: float = 10.0
     area_weight: float = 0.1
     seed: int = 0
 
@@ -240,6 +252,7 @@ class _Stages:
     descriptions: list = field(default_factory=list)
     pairs: list = field(default_factory=list)
     match_options: MatchOptions | None = None
+    chamfer: DirectionalChamfer | None = None
 
 
 class SilhouetteInitializer:
@@ -283,6 +296,7 @@ class SilhouetteInitializer:
         self._search_wireframe = wireframe_of(railed, spacing_m=0.008)
         self._maps: tuple[NDArray, NDArray] | None = None
         self._shell: NDArray | None = None
+        self._rolls_cache: dict = {}
 
     # ------------------------------------------------------------------ helpers
     def expected_area_px(self, range_m: float) -> float:
@@ -354,8 +368,7 @@ class SilhouetteInitializer:
     def _choose_silhouette(self, sil: Silhouette, expected_area: float | None):
         """The candidate silhouettes ranked by how much they look like a view of the target
         (polar-signature correlation with the database at the best roll, and area
-        plausibility): ``(best silhouette, its description, its score, [descriptions of
-        all, best first])``."""
+        plausibility): ``[(score, silhouette, description)]``, best first."""
         db = self.database
         o = self.options
         ranked = []
@@ -373,11 +386,36 @@ class SilhouetteInitializer:
                 score += o.area_weight * abs(math.log(desc.moments.area / expected_area))
             ranked.append((score, i, s_i, desc))
         if not ranked:
-            desc = describe_contour(sil.contour, db.options)
-            return sil, desc, float("nan"), [desc]
+            return [(float("nan"), sil, describe_contour(sil.contour, db.options))]
         ranked.sort(key=lambda r: (r[0], r[1]))
-        score, _, best, desc = ranked[0]
-        return best, desc, score, [r[3] for r in ranked]
+        return [(r[0], r[2], r[3]) for r in ranked]
+
+    def _edge_evidence(self, desc, dc: DirectionalChamfer, range_m: float | None,
+                       mopts: MatchOptions) -> tuple[float, list]:
+        """How well the best views of a candidate silhouette, at their rolls, lie on the
+        image edges near it: the smallest mean capped directional chamfer of the
+        ``choice_templates`` best (view, roll) pairs by signature, over shifts of
+        ``+-edge_rank_shift_px`` (lower is better), and the candidate's roll hypotheses."""
+        o = self.options
+        db = self.database
+        pairs = roll_hypotheses(desc, db, mopts, range_m,
+                                peaks=max(int(mopts.roll_peaks), int(o.edge_rank_peaks)))
+        top = pairs[: int(o.choice_templates)]
+        if not top:
+            return float("inf"), pairs
+        V = np.array([p[1] for p in top])
+        R = np.array([p[2] for p in top])
+        if range_m and math.isfinite(range_m):
+            scale = db.params[V, 0] / float(range_m)
+        else:
+            scale = np.sqrt(float(desc.moments.area) / db.area[V])
+        centre = np.repeat(np.asarray(desc.moments.centroid, dtype=float)[None], len(V), 0)
+        pts, nn, bins = self._placed_templates(V, R, centre, scale, dc, 6)
+        sh = np.arange(-int(o.edge_rank_shift_px), int(o.edge_rank_shift_px) + 1, 10,
+                       dtype=float)
+        grid = np.stack(np.meshgrid(sh, sh), axis=-1).reshape(-1, 2)
+        sc = dc.score(pts[:, None] + grid[None, :, None], nn[:, None], bins).mean(axis=-1)
+        return float(sc.min()), pairs
 
     def _hypothesis(self, match: ViewMatch, meas_uv: NDArray, centroid: NDArray,
                     area: float, rng: np.random.Generator,
@@ -408,6 +446,24 @@ class SilhouetteInitializer:
                            inliers=n_in, inlier_ratio=n_in / max(len(X), 1),
                            rms_px=float(pnp.rms_px) if ok else float("nan"),
                            inlier_mask=pnp.inliers if ok else np.zeros(len(X), dtype=bool))
+
+    def _placed_templates(self, V: NDArray, R: NDArray, centre: NDArray, scale: NDArray,
+                          dc: DirectionalChamfer, every: int
+                          ) -> tuple[NDArray, NDArray, NDArray]:
+        """Contour samples of views ``V`` (every ``every``-th) turned by rolls ``R``, scaled
+        by ``scale`` and put at ``centre`` (M, 2): points (M, K, 2), normals, their bins."""
+        db = self.database
+        full = db.samples_uv[V].astype(float)  # (M, n, 2), ordered along the contour
+        t = np.roll(full, -1, axis=1) - np.roll(full, 1, axis=1)
+        nrm = np.stack([t[..., 1], -t[..., 0]], axis=-1)
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+        q, nr = full[:, ::every], nrm[:, ::every]
+        d = (q - db.centroid[V][:, None]) * np.asarray(scale)[:, None, None]
+        c, s_ = np.cos(R)[:, None], np.sin(R)[:, None]
+        pts = np.stack([c * d[..., 0] - s_ * d[..., 1], s_ * d[..., 0] + c * d[..., 1]],
+                       -1) + np.asarray(centre)[:, None]
+        nn = np.stack([c * nr[..., 0] - s_ * nr[..., 1], s_ * nr[..., 0] + c * nr[..., 1]], -1)
+        return pts, nn, dc.bins(nn)[:, None]
 
     def _edge_ranked(self, descs: list, dc: DirectionalChamfer, range_m: float | None,
                      mopts: MatchOptions, first_pairs: list | None = None
@@ -440,26 +496,13 @@ class SilhouetteInitializer:
             return []
         V, R, sig = np.array(V_), np.array(R_), np.array(S_)
         centre = np.array(C_, dtype=float)
-        full = db.samples_uv[V].astype(float)  # (M, n, 2), ordered along the contour
-        t = np.roll(full, -1, axis=1) - np.roll(full, 1, axis=1)
-        nrm = np.stack([t[..., 1], -t[..., 0]], axis=-1)
-        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
         if range_m and math.isfinite(range_m):
             scale = db.params[V, 0] / float(range_m)
         else:
             scale = np.sqrt(np.array(A_) / db.area[V])
-        c, s_ = np.cos(R)[:, None], np.sin(R)[:, None]
 
         def placed(sel: NDArray, every: int) -> tuple[NDArray, NDArray, NDArray]:
-            """Contour samples of templates ``sel`` placed in the image, normals, bins."""
-            q, nr = full[sel, ::every], nrm[sel, ::every]
-            d = (q - db.centroid[V[sel]][:, None]) * scale[sel, None, None]
-            cc, ss = c[sel], s_[sel]
-            pts = np.stack([cc * d[..., 0] - ss * d[..., 1], ss * d[..., 0] + cc * d[..., 1]],
-                           -1) + centre[sel][:, None]
-            nn = np.stack([cc * nr[..., 0] - ss * nr[..., 1], ss * nr[..., 0] + cc * nr[..., 1]],
-                          -1)
-            return pts, nn, dc.bins(nn)[:, None]
+            return self._placed_templates(V[sel], R[sel], centre[sel], scale[sel], dc, every)
 
         coarse = 10
         sh = np.arange(-int(o.edge_rank_shift_px), int(o.edge_rank_shift_px) + 1, coarse,
@@ -497,6 +540,75 @@ class SilhouetteInitializer:
                            costs=np.zeros(0, np.float32))
             T = similarity_pose(db, mt, centre[m] + shift[m], self.pinhole,
                                 float(db.params[v, 0] / scale[m]))
+            out.append(_Hypothesis(match=mt, T=T, pnp_ok=False, inliers=0, inlier_ratio=0.0,
+                                   rms_px=float("nan"), inlier_mask=np.zeros(0, bool)))
+        return out
+
+    def _passes(self, h: _Hypothesis) -> bool:
+        """Whether a verified hypothesis passes the quality gates of a success."""
+        o = self.options
+        return bool(h.chamfer_px <= o.max_chamfer_px and h.support >= o.min_support
+                    and h.appendage_support >= o.min_appendage_support)
+
+    def _roll_templates(self, range_m: float) -> tuple[NDArray, ...]:
+        """Every view of the range shell nearest ``range_m`` at every roll of
+        ``exhaustive_roll_deg``: (views, rolls, contour samples about the projected model
+        origin, their normals), the samples every sixth and rotated by the roll, unscaled."""
+        o = self.options
+        db = self.database
+        rho = db.params[:, 0]
+        shell = np.unique(rho)[np.argmin(np.abs(np.unique(rho) - range_m))]
+        key = (float(shell), float(o.exhaustive_roll_deg))
+        if self._rolls_cache.get("key") != key:
+            V = np.nonzero(np.abs(rho - shell) < 1e-9)[0]
+            rolls = np.radians(np.arange(0.0, 360.0, float(o.exhaustive_roll_deg)))
+            full = db.samples_uv[V].astype(float)
+            t = np.roll(full, -1, axis=1) - np.roll(full, 1, axis=1)
+            nrm = np.stack([t[..., 1], -t[..., 0]], axis=-1)
+            nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+            origin = self.pinhole.project(db.T_cam_model[V, :3, 3], distort=False)
+            q = full[:, ::6] - origin[:, None]
+            nr = nrm[:, ::6]
+            c, s_ = np.cos(rolls)[None, :, None], np.sin(rolls)[None, :, None]
+            pts = np.stack([c * q[:, None, :, 0] - s_ * q[:, None, :, 1],
+                            s_ * q[:, None, :, 0] + c * q[:, None, :, 1]], -1)
+            nn = np.stack([c * nr[:, None, :, 0] - s_ * nr[:, None, :, 1],
+                           s_ * nr[:, None, :, 0] + c * nr[:, None, :, 1]], -1)
+            self._rolls_cache = {"key": key, "value": (V, rolls, pts, nn)}
+        return self._rolls_cache["value"]
+
+    def _exhaustive(self, T_ref: NDArray, dc: DirectionalChamfer,
+                    range_m: float | None) -> list[_Hypothesis]:
+        """Hypotheses from every view at every roll with the model origin where ``T_ref``
+        projects it, at the range ``range_m`` (or T_ref's): the best
+        ``n_exhaustive_hypotheses`` by the directional chamfer of their contours over small
+        shifts. For an image whose silhouette misled the view and roll search."""
+        o = self.options
+        db = self.database
+        rng = float(range_m) if range_m else float(np.linalg.norm(T_ref[:3, 3]))
+        V, rolls, pts, nn = self._roll_templates(rng)
+        o_ref = self.pinhole.project(T_ref[:3, 3][None], distort=False)[0]
+        scale = (db.params[V, 0] / rng)[:, None, None, None]
+        P = pts * scale + o_ref  # (V, R, K, 2)
+        bins = dc.bins(nn)
+        sh = np.arange(-6.0, 7.0, 6.0)
+        grid = np.stack(np.meshgrid(sh, sh), axis=-1).reshape(-1, 2)
+        sc = np.stack([dc.score(P + gsh, nn, bins).mean(axis=-1) for gsh in grid], -1)
+        best = sc.min(axis=-1).reshape(-1)  # (V * R)
+        gi = sc.reshape(len(best), -1).argmin(axis=1)
+        out = []
+        for m in np.argsort(best)[: int(o.n_exhaustive_hypotheses)]:
+            vi, ri = divmod(int(m), len(rolls))
+            v = int(V[vi])
+            roll = float(rolls[ri])
+            mt = ViewMatch(view=v, roll_rad=roll, scale=float(db.params[v, 0] / rng),
+                           implied_range_m=rng, signature_score=float("nan"),
+                           distance=float("nan"), rows=np.zeros(0, np.intp),
+                           cols=np.zeros(0, np.intp), costs=np.zeros(0, np.float32))
+            # the centroid that puts the view's origin at o_ref (+ the best shift)
+            o_view = self.pinhole.project(db.T_cam_model[v, :3, 3][None], distort=False)[0]
+            off = rotate_points((o_view - db.centroid[v])[None] * mt.scale, roll, (0.0, 0.0))[0]
+            T = similarity_pose(db, mt, o_ref + grid[gi[m]] - off, self.pinhole, rng)
             out.append(_Hypothesis(match=mt, T=T, pnp_ok=False, inliers=0, inlier_ratio=0.0,
                                    rms_px=float("nan"), inlier_mask=np.zeros(0, bool)))
         return out
@@ -577,24 +689,43 @@ class SilhouetteInitializer:
         if not sil.ok:
             return _Stages(reason=sil.reason, roi=roi, box=box, crop=crop, silhouette=sil)
         t0 = time.perf_counter()
-        sil, desc, cand_score, descs = self._choose_silhouette(sil, exp_area)
+        ranked = self._choose_silhouette(sil, exp_area)
         mopts = o.matching
         if range_prior_m is None:
             mopts = replace(mopts, range_tolerance=o.roi_range_tolerance)
-        # one roll search serves the shape-context matching and the edge ranking
-        pairs = roll_hypotheses(desc, db, mopts, rng_ref,
-                                peaks=max(int(mopts.roll_peaks), int(o.edge_rank_peaks)))
+        ie = sil.image_edges
+        dc = DirectionalChamfer(MeasuredEdges(points=ie.points, normals=ie.normals,
+                                              mask=sil.mask, box=sil.box, contour=sil.edges),
+                                cap_px=o.body_fit.cap_px + 2.0) if len(ie) >= 20 else None
+        # the candidate whose best views lie best on the image edges is the target: a
+        # clutter blob can look like a view, it rarely has the target's edges around it
+        # (one roll search per candidate also serves the matching and the edge ranking)
+        edge_scores: list[float] = []
+        pairs = None
+        if dc is not None and len(ranked) > 1 and o.choice_templates > 0:
+            ev = [self._edge_evidence(r[2], dc, rng_ref, mopts) for r in ranked]
+            edge_scores = [e[0] for e in ev]
+            k = int(np.argmin(edge_scores))
+            ranked = [ranked[k]] + ranked[:k] + ranked[k + 1:]
+            pairs = ev[k][1]
+        cand_score, sil, desc = ranked[0]
+        descs = [r[2] for r in ranked]
+        if pairs is None:
+            pairs = roll_hypotheses(desc, db, mopts, rng_ref,
+                                    peaks=max(int(mopts.roll_peaks), int(o.edge_rank_peaks)))
         matches = match_views(desc, db, mopts, rng_ref, pairs=pairs)
         timings["match"] = time.perf_counter() - t0
         quality: dict[str, float] = {"silhouette_area_px": float(desc.moments.area),
                                      "range_roi_m": float(roi.range_m or float("nan")),
                                      "candidates": float(len(matches)),
-                                     "silhouette_score": cand_score}
+                                     "silhouette_score": cand_score,
+                                     "silhouette_edge_score": (min(edge_scores) if edge_scores
+                                                               else float("nan"))}
         reason = "" if matches else ("no database view is compatible with the silhouette's "
                                      "size and range")
         return _Stages(reason=reason, roi=roi, box=box, crop=crop, silhouette=sil,
                        description=desc, matches=matches, quality=quality,
-                       descriptions=descs, pairs=pairs, match_options=mopts)
+                       descriptions=descs, pairs=pairs, match_options=mopts, chamfer=dc)
 
     def match(self, image: NDArray, range_prior_m: float | None = None
               ) -> tuple[object, list[ViewMatch], str]:
@@ -681,13 +812,21 @@ class SilhouetteInitializer:
         meas = MeasuredEdges(points=ie.points, normals=ie.normals, mask=sil.mask, box=sil.box,
                              contour=sil.edges)
         if o.refine_enabled and len(ie) >= 20:
-            dc = DirectionalChamfer(meas, cap_px=o.body_fit.cap_px + 2.0)
+            dc = st.chamfer or DirectionalChamfer(meas, cap_px=o.body_fit.cap_px + 2.0)
             rng = range_prior_m or st.quality.get("range_roi_m")
             if rng is not None and not math.isfinite(rng):
                 rng = None
             hyps += self._edge_ranked(st.descriptions[: max(1, int(o.n_edge_silhouettes))], dc,
                                       rng, st.match_options or o.matching, st.pairs)
             best = self._verify(hyps, meas, dc)
+            if o.n_exhaustive_hypotheses > 0 and not self._passes(best):
+                # every view at every roll, placed where the best pose put the target
+                alt = self._exhaustive(best.T, dc, rng)
+                if alt:
+                    b2 = self._verify(alt, meas, dc)
+                    hyps += alt
+                    if self._passes(b2) or b2.explained > best.explained:
+                        best = b2
         else:
             best = hyps[0]
         T = best.T
