@@ -546,8 +546,10 @@ def extract_in_roi(
         mag = np.where(inner, mag, np.float32(0.0))
         gx = np.where(inner, gx, np.float32(0.0))
         gy = np.where(inner, gy, np.float32(0.0))
-    noise = float(np.median(mag)) / 1.1774  # Rayleigh: median = 1.1774 sigma
-    p99 = float(np.percentile(mag, 99.0))
+    # a regular subsample gives the same statistics as all pixels, four times cheaper
+    sub = mag[::2, ::2]
+    noise = float(np.median(sub)) / 1.1774  # Rayleigh: median = 1.1774 sigma
+    p99 = float(np.percentile(sub, 99.0))
     floor = max(o.min_edge_gradient, o.edge_noise_k * noise)
     border, img_side = _sides((u0, v0, w, h), (H, W), vcrop, int(o.border_margin_px))
     max_cell = (o.max_cell_factor * float(expected_area_px) if expected_area_px

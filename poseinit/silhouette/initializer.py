@@ -81,6 +81,7 @@ from poseinit.silhouette.wireframe import (
     fit_wireframe,
     local_search,
     wireframe_of,
+    wireframe_scores,
     with_rail_edges,
 )
 
@@ -122,6 +123,10 @@ class SilhouetteOptions:
     search_step_deg, search_shift_px : the local search's rotation step and shift range.
     body_fit, final_fit : wireframe alignments before and after the symmetric variant is
         chosen (:class:`poseinit.silhouette.wireframe.WireframeOptions`).
+    final_fit_margin : after the body alignment and the choice of the symmetric variant,
+        the hypothesis that explains most of the wireframe gets the final alignment, and
+        the runner-up too when it explains at most this much less (in samples, see
+        :func:`~poseinit.silhouette.wireframe.wireframe_scores`).
     polish_steps_deg : rotation steps of the final searches around the best pose (each
         followed by an alignment, kept when the fit improves).
     reveal_steps_deg : rotation steps of the searches that score every pose by the
@@ -171,6 +176,7 @@ class SilhouetteOptions:
         gates_px=(6.0, 4.0, 2.5), iterations_per_gate=1))
     final_fit: WireframeOptions = field(default_factory=lambda: WireframeOptions(
         gates_px=(3.0, 2.0, 1.5), iterations_per_gate=2))
+    final_fit_margin: float = 40.0
     polish_steps_deg: tuple[float, ...] = (2.0,)
     reveal_steps_deg: tuple[float, ...] = (6.0,)
     refine_enabled: bool = True
@@ -253,6 +259,7 @@ class _Stages:
     pairs: list = field(default_factory=list)
     match_options: MatchOptions | None = None
     chamfer: DirectionalChamfer | None = None
+    measured: MeasuredEdges | None = None
 
 
 class SilhouetteInitializer:
@@ -636,13 +643,20 @@ class SilhouetteInitializer:
             variants = [fb.T_cam_model @ g.make_transform(S) for S in self._symmetries]
             app = [appendage_score(Tv, self._appendages, self.pinhole, dc) for Tv in variants]
             k = int(np.argmin(app))
-            ff = fit_wireframe(variants[k], wf, self.pinhole, meas, o.final_fit)
-            h.T, h.chamfer_px, h.support = ff.T_cam_model, ff.chamfer_px, ff.support
-            h.explained = ff.explained
+            h.T = variants[k]
+            h.chamfer_px, h.support, h.explained = wireframe_scores(
+                h.T, wf, self.pinhole, meas, o.final_fit.cap_px, o.final_fit.agreement)
             done.append(h)
         # the explained edge, not the mean chamfer, decides: a pose that hides a face with
-        # faint edges has the lower mean (see wireframe_scores)
-        best = max(done, key=lambda h: h.explained)
+        # faint edges has the lower mean (see wireframe_scores); the final alignment, the
+        # costly one, is for the best alone (and the runner-up, when it is close)
+        done.sort(key=lambda h: -h.explained)
+        for h in done[: 1 + (len(done) > 1 and done[1].explained
+                             >= done[0].explained - o.final_fit_margin)]:
+            ff = fit_wireframe(h.T, wf, self.pinhole, meas, o.final_fit)
+            h.T, h.chamfer_px, h.support = ff.T_cam_model, ff.chamfer_px, ff.support
+            h.explained = ff.explained
+        best = max(done[:2], key=lambda h: h.explained)
         # polish: the LM stops in the nearest minimum; a finer search around it (rotations
         # of a few degrees, shifts of a few pixels) with the whole wireframe finds deeper ones
         for step in o.polish_steps_deg:
@@ -694,9 +708,9 @@ class SilhouetteInitializer:
         if range_prior_m is None:
             mopts = replace(mopts, range_tolerance=o.roi_range_tolerance)
         ie = sil.image_edges
-        dc = DirectionalChamfer(MeasuredEdges(points=ie.points, normals=ie.normals,
-                                              mask=sil.mask, box=sil.box, contour=sil.edges),
-                                cap_px=o.body_fit.cap_px + 2.0) if len(ie) >= 20 else None
+        me = MeasuredEdges(points=ie.points, normals=ie.normals, mask=sil.mask, box=sil.box,
+                           contour=sil.edges)
+        dc = DirectionalChamfer(me, cap_px=o.body_fit.cap_px + 2.0) if len(ie) >= 20 else None
         # the candidate whose best views lie best on the image edges is the target: a
         # clutter blob can look like a view, it rarely has the target's edges around it
         # (one roll search per candidate also serves the matching and the edge ranking)
@@ -709,6 +723,8 @@ class SilhouetteInitializer:
             ranked = [ranked[k]] + ranked[:k] + ranked[k + 1:]
             pairs = ev[k][1]
         cand_score, sil, desc = ranked[0]
+        # the image edges are the ROI's, whichever candidate: only the silhouette changes
+        me.mask, me.contour = sil.mask, sil.edges
         descs = [r[2] for r in ranked]
         if pairs is None:
             pairs = roll_hypotheses(desc, db, mopts, rng_ref,
@@ -725,7 +741,8 @@ class SilhouetteInitializer:
                                      "size and range")
         return _Stages(reason=reason, roi=roi, box=box, crop=crop, silhouette=sil,
                        description=desc, matches=matches, quality=quality,
-                       descriptions=descs, pairs=pairs, match_options=mopts, chamfer=dc)
+                       descriptions=descs, pairs=pairs, match_options=mopts, chamfer=dc,
+                       measured=me)
 
     def match(self, image: NDArray, range_prior_m: float | None = None
               ) -> tuple[object, list[ViewMatch], str]:
@@ -809,8 +826,8 @@ class SilhouetteInitializer:
         # 4. verification and refinement on the image edges
         t0 = time.perf_counter()
         ie = sil.image_edges
-        meas = MeasuredEdges(points=ie.points, normals=ie.normals, mask=sil.mask, box=sil.box,
-                             contour=sil.edges)
+        meas = st.measured or MeasuredEdges(points=ie.points, normals=ie.normals,
+                                            mask=sil.mask, box=sil.box, contour=sil.edges)
         if o.refine_enabled and len(ie) >= 20:
             dc = st.chamfer or DirectionalChamfer(meas, cap_px=o.body_fit.cap_px + 2.0)
             rng = range_prior_m or st.quality.get("range_roi_m")

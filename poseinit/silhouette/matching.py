@@ -152,11 +152,10 @@ def roll_hypotheses(measured: ContourDescription, db: ViewDatabase,
     corr = roll_correlation(measured.signature, spectra=db.signature_spectra()[cand])
     rolls, scores = best_rolls(corr, db.options.signature.bin_rad,
                                peaks=int(peaks or o.roll_peaks))
-    pairs = [(float(scores[i, k]), int(cand[i]), float(rolls[i, k]))
-             for i in range(len(cand)) for k in range(rolls.shape[1])
-             if np.isfinite(scores[i, k])]
-    pairs.sort(key=lambda p: -p[0])
-    return pairs
+    ok = np.isfinite(scores)
+    sc, vi, rl = scores[ok], np.broadcast_to(cand[:, None], scores.shape)[ok], rolls[ok]
+    order = np.argsort(-sc, kind="stable")
+    return list(zip(sc[order].tolist(), vi[order].tolist(), rl[order].tolist(), strict=True))
 
 
 def match_views(measured: ContourDescription, db: ViewDatabase,
