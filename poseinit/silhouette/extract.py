@@ -61,7 +61,10 @@ class ExtractionOptions:
 
     Attributes
     ----------
-    roi : options of the weak-gradient-elimination ROI.
+    roi : options of the weak-gradient-elimination ROI. Its padding is tighter than the
+        shared default: every pixel of clutter the ROI takes in is a chance for the
+        silhouette to merge with it (on the simulated sweep a padding of 0.2 instead of
+        0.35 of the box found 90 % of the targets instead of 86 %, and is faster).
     edge_sigma_px : Gaussian smoothing before the Sobel edges.
     edge_noise_k : edge threshold floor in units of the gradient noise sigma.
     edge_levels : edge thresholds tried, as fractions of the ROI's 99th-percentile gradient
@@ -90,7 +93,7 @@ class ExtractionOptions:
         behind the target, enclosed by its outline) are dropped.
     """
 
-    roi: RoiOptions = field(default_factory=RoiOptions)
+    roi: RoiOptions = field(default_factory=lambda: RoiOptions(pad_fraction=0.2))
     edge_sigma_px: float = 0.8
     edge_noise_k: float = 4.0
     edge_levels: tuple[float, ...] = (0.15, 0.3)

@@ -273,14 +273,21 @@ class DirectionalChamfer:
         b = self.bins(measured.normals)
         c = np.clip(np.rint(P[:, 0] - u0).astype(np.int64), 0, w - 1)
         r = np.clip(np.rint(P[:, 1] - v0).astype(np.int64), 0, h - 1)
-        dts = np.empty((self.n_bins, h, w), dtype=np.float32)
+        # a border of capped distances around the box: a lookup anywhere needs only a clip
+        # to the border, no test of being inside
+        pad = self._PAD
+        dts = np.full((self.n_bins, h + 2 * pad, w + 2 * pad), self.cap, dtype=np.float32)
         for k in range(self.n_bins):
             sel = (b == k) | (b == (k + 1) % self.n_bins) | (b == (k - 1) % self.n_bins)
             img = np.full((h, w), 255, dtype=np.uint8)
             img[r[sel], c[sel]] = 0
-            dts[k] = np.minimum(cv2.distanceTransform(img, cv2.DIST_L2, 3), self.cap)
-        self.dts = dts
+            dts[k, pad:pad + h, pad:pad + w] = np.minimum(
+                cv2.distanceTransform(img, cv2.DIST_L2, 3), self.cap)
+        self.dts = dts[:, pad:pad + h, pad:pad + w]
         self._flat = dts.reshape(-1)
+        self._shape = dts.shape[1:]
+
+    _PAD = 2
 
     def bins(self, normals: NDArray) -> NDArray[np.intp]:
         """Orientation bin of normals (..., 2)."""
@@ -291,14 +298,13 @@ class DirectionalChamfer:
         """Capped distances (..., K) of samples uv (..., K, 2) with normals (K, 2) or
         (..., K, 2) (or their precomputed ``bins``); samples outside the box score the cap."""
         u0, v0, w, h = self.box
+        H2, W2 = self._shape
         b = self.bins(normals) if bins is None else bins
-        # floor(x + 0.5) is the nearest pixel; negative coordinates stay negative
-        c = np.floor(uv[..., 0] - (u0 - 0.5)).astype(np.intp)
-        r = np.floor(uv[..., 1] - (v0 - 0.5)).astype(np.intp)
-        inside = (c >= 0) & (c < w) & (r >= 0) & (r < h)
-        flat = (b * h + np.where(inside, r, 0)) * w + np.where(inside, c, 0)
-        d = self._flat[flat]
-        return np.where(inside, d, np.float32(self.cap))
+        pad = self._PAD
+        # floor(x + 0.5) is the nearest pixel; anything outside lands on the capped border
+        c = np.clip(np.floor(uv[..., 0] - (u0 - 0.5 - pad)), 0, W2 - 1).astype(np.intp)
+        r = np.clip(np.floor(uv[..., 1] - (v0 - 0.5 - pad)), 0, H2 - 1).astype(np.intp)
+        return self._flat[(b * H2 + r) * W2 + c]
 
 
 @functools.lru_cache(maxsize=8)
