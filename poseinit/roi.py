@@ -45,7 +45,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["RoiOptions", "RoiResult", "gradient_magnitude", "to_gray", "weak_gradient_roi"]
+__all__ = ["RoiOptions", "RoiResult", "gradient_magnitude", "roi_of_candidate", "to_gray",
+           "weak_gradient_roi"]
 
 Box = tuple[int, int, int, int]
 
@@ -307,7 +308,26 @@ def weak_gradient_roi(
             "cluster: the target is not in view or the image is too noisy"))
     cands.sort(key=lambda sb: -sb[0])
     boxes = [b for _, b in cands]
-    u0, v0, w, h = boxes[0]
+    base = RoiResult(ok=True, candidates=boxes, gradient=filtered, mask=strong, threshold=thr,
+                     scale=d)
+    return roi_of_candidate(base, 0, opts, (W, H), focal_px=focal_px,
+                            target_size_m=target_size_m, valid=valid)
+
+
+def roi_of_candidate(roi: RoiResult, index: int, options: RoiOptions | None,
+                     image_size: tuple[int, int], *, focal_px: float | None = None,
+                     target_size_m: float | None = None,
+                     valid: NDArray[np.bool_] | None = None) -> RoiResult:
+    """The ROI result for cluster ``index`` of ``roi.candidates`` (0 is the best one): its
+    tight box padded as :func:`weak_gradient_roi` pads the best, with its extent, range
+    estimate and border test. For callers that try the next cluster when the first was
+    clutter. ``valid`` is the working-resolution data mask (``roi.scale``), if any."""
+    opts = options or RoiOptions()
+    if not roi.candidates or not (0 <= index < len(roi.candidates)):
+        raise ValueError(f"no ROI candidate {index}: there are {len(roi.candidates)}")
+    W, H = (int(x) for x in image_size)
+    d = int(roi.scale)
+    u0, v0, w, h = roi.candidates[index]
     ext = float(max(w, h))
     p = int(round(opts.pad_fraction * ext)) + int(opts.pad_px)
     U0, V0 = max(0, u0 - p), max(0, v0 - p)
@@ -320,7 +340,8 @@ def weak_gradient_roi(
     if focal_px is not None and target_size_m is not None and ext > 0:
         rng_m = float(focal_px) * float(target_size_m) / ext
     return RoiResult(
-        ok=True, box=(U0, V0, U1 - U0, V1 - V0), tight_box=boxes[0], candidates=boxes,
-        gradient=filtered, mask=strong, threshold=thr, extent_px=ext, range_m=rng_m,
-        touches_border=bool(touches), scale=d,
+        ok=True, box=(U0, V0, U1 - U0, V1 - V0), tight_box=roi.candidates[index],
+        candidates=roi.candidates, gradient=roi.gradient, mask=roi.mask,
+        threshold=roi.threshold, extent_px=ext, range_m=rng_m, touches_border=bool(touches),
+        scale=d,
     )

@@ -55,7 +55,7 @@ from labrig.optics import CameraModel
 from labrig.pnp import RansacOptions, estimate_pose_ransac
 from labrig.target import TargetModel
 from poseinit.result import PoseInitResult
-from poseinit.roi import to_gray, weak_gradient_roi
+from poseinit.roi import RoiResult, roi_of_candidate, to_gray, weak_gradient_roi
 from poseinit.silhouette import debug as dbg
 from poseinit.silhouette.database import (
     ViewDatabase,
@@ -148,6 +148,9 @@ class SilhouetteOptions:
         contour; this many of the best are verified in turn (0: no second round). A
         silhouette merged with clutter misleads the roll and view search, the image edges
         around the located target do not.
+    max_roi_candidates : when the best pose fails the quality gates, the next clusters of
+        strong gradients found by the ROI step, up to this many in all, are tried in turn
+        (1: the best cluster only).
     choice_templates : the candidate silhouettes are told apart by how well their best
         (view, roll) pairs by signature, this many, lie on the image edges around them
         (0: by the signature and the area alone).
@@ -185,6 +188,7 @@ class SilhouetteOptions:
     min_support: float = 0.6
     min_appendage_support: float = 0.6
     max_silhouette_candidates: int = 4
+    max_roi_candidates: int = 3
     choice_templates: int = 48
     n_exhaustive_hypotheses: int = 10
     exhaustive_roll_deg: float = 10.0
@@ -679,17 +683,23 @@ class SilhouetteInitializer:
         best.appendage_support = appendage_support(best.T, self._appendages, self.pinhole, meas)
         return best
 
+    def _roi(self, gray: NDArray, range_prior_m: float | None) -> RoiResult:
+        f = math.sqrt(self.pinhole.fx * self.pinhole.fy)
+        expected = (f * self._typical_extent_m / range_prior_m) if range_prior_m else None
+        return weak_gradient_roi(gray, self.options.extraction.roi, expected_extent_px=expected,
+                                 focal_px=f, target_size_m=self._typical_extent_m)
+
     def _silhouette_and_matches(self, image: NDArray, range_prior_m: float | None,
-                                timings: dict[str, float]) -> _Stages:
-        """Stages 1 and 2: ROI, undistorted crop, silhouette, its description, matches."""
+                                timings: dict[str, float], roi: RoiResult | None = None,
+                                gray: NDArray | None = None) -> _Stages:
+        """Stages 1 and 2: ROI (or the given one), undistorted crop, silhouette, its
+        description, matches."""
         o = self.options
         db = self.database
         t0 = time.perf_counter()
-        gray = to_gray(image)
-        f = math.sqrt(self.pinhole.fx * self.pinhole.fy)
-        expected = (f * self._typical_extent_m / range_prior_m) if range_prior_m else None
-        roi = weak_gradient_roi(gray, o.extraction.roi, expected_extent_px=expected,
-                                focal_px=f, target_size_m=self._typical_extent_m)
+        gray = to_gray(image) if gray is None else gray
+        if roi is None:
+            roi = self._roi(gray, range_prior_m)
         if not roi.ok:
             timings["extract"] = time.perf_counter() - t0
             return _Stages(reason=f"no region of interest: {roi.reason}", roi=roi)
@@ -785,7 +795,6 @@ class SilhouetteInitializer:
         if why:
             return PoseInitResult.failure(METHOD, why)
         o = self.options
-        db = self.database
         dbg_imgs: dict[str, NDArray] = {}
 
         def failed(reason: str, quality: dict | None = None) -> PoseInitResult:
@@ -794,10 +803,45 @@ class SilhouetteInitializer:
             timings["total"] = time.perf_counter() - t_start
             return r
 
-        st = self._silhouette_and_matches(image, range_prior_m, timings)
+        gray = to_gray(image)
+        roi = self._roi(gray, range_prior_m)
+        first = self._attempt(image, gray, roi, range_prior_m, timings, dbg_imgs, debug,
+                              failed)
+        # a fit that fails may have looked at clutter: the next clusters of strong
+        # gradients get their turn (the target's own cluster can rank below a dense patch
+        # of clutter of about its size)
+        tried = 1
+        if (not first.success and roi.ok and first.quality.get("fit_failed", 0.0) > 0
+                and int(o.max_roi_candidates) > 1):
+            f = math.sqrt(self.pinhole.fx * self.pinhole.fy)
+            for i in range(1, min(len(roi.candidates), int(o.max_roi_candidates))):
+                roi_i = roi_of_candidate(roi, i, o.extraction.roi, self.camera.size,
+                                         focal_px=f, target_size_m=self._typical_extent_m)
+                if roi_i.touches_border:
+                    continue
+                tried += 1
+                r = self._attempt(image, gray, roi_i, range_prior_m, timings, {}, False,
+                                  failed)
+                if r.success:
+                    r.quality["roi_rank"] = float(i)
+                    if debug:
+                        r.debug = {**dbg_imgs, **r.debug}
+                    timings["total"] = time.perf_counter() - t_start
+                    return r
+        first.quality["regions_tried"] = float(tried)
+        timings["total"] = time.perf_counter() - t_start
+        return first
+
+    def _attempt(self, image: NDArray, gray: NDArray, roi: RoiResult,
+                 range_prior_m: float | None, timings: dict, dbg_imgs: dict, debug: bool,
+                 failed) -> PoseInitResult:
+        """Stages 1 to 5 on one region of interest."""
+        o = self.options
+        db = self.database
+        st = self._silhouette_and_matches(image, range_prior_m, timings, roi=roi, gray=gray)
         sil, crop, box, roi = st.silhouette, st.crop, st.box, st.roi
         if debug and roi is not None and roi.ok:
-            dbg_imgs["roi"] = dbg.draw_roi(to_gray(image), roi.box, roi.candidates)
+            dbg_imgs["roi"] = dbg.draw_roi(gray, roi.box, roi.candidates)
         if debug and crop is not None:
             dbg_imgs["silhouette"] = dbg.draw_silhouette(crop, (0, 0, box[2], box[3]),
                                                          sil.mask if sil else None, None)
@@ -863,7 +907,6 @@ class SilhouetteInitializer:
         })
         if debug:
             self._debug_matches(dbg_imgs, crop, box, sil, desc, best, rc, T)
-        timings["total"] = time.perf_counter() - t_start
         reason = ""
         if rc is None:
             reason = "the best pose puts the model out of the image or behind the camera"
@@ -880,6 +923,7 @@ class SilhouetteInitializer:
                       "symmetric poses it is stays uncertain")
         elif not o.refine_enabled and not best.pnp_ok:
             reason = "the resection of the best view's correspondences failed"
+        quality["fit_failed"] = float(bool(reason) and rc is not None and o.refine_enabled)
         return PoseInitResult(method=METHOD, success=not reason,
                               T_cam_model=None if reason else T, reason=reason,
                               quality=quality, debug=dbg_imgs, timings_s=timings)
