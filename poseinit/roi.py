@@ -72,6 +72,10 @@ class RoiOptions:
     pad_px : extra padding, pixels.
     min_extent_px : clusters smaller than this (larger side) are not targets.
     max_candidates : how many clusters (density peaks) to return at most.
+    max_extent_factor, window_factor : with an expected extent, a cluster whose larger
+        side exceeds ``max_extent_factor`` times it is cut to a window of
+        ``window_factor`` times it around its density peak is the next candidate after
+        it (the target merged with clutter of the same density); 0: clusters only.
     downsample : work on the image reduced by this factor (area averaging): the ROI is
         a coarse box, and a 1920 x 1080 frame costs four times less at half size. Boxes
         are returned in full-resolution pixels, ``gradient`` and ``mask`` at the working
@@ -90,6 +94,8 @@ class RoiOptions:
     min_extent_px: int = 12
     max_candidates: int = 3
     downsample: int = 2
+    max_extent_factor: float = 2.0
+    window_factor: float = 1.5
 
     def __post_init__(self) -> None:
         if not (0.0 < self.keep_percent < 100.0):
@@ -107,6 +113,8 @@ class RoiOptions:
             raise ValueError("pad_fraction and pad_px must be >= 0, min_extent_px >= 1")
         if int(self.max_candidates) < 1:
             raise ValueError(f"max_candidates must be >= 1, got {self.max_candidates}")
+        if self.max_extent_factor < 0 or not self.window_factor > 0:
+            raise ValueError("max_extent_factor must be >= 0 and window_factor > 0")
         if int(self.downsample) < 1:
             raise ValueError(f"downsample must be >= 1, got {self.downsample}")
 
@@ -190,6 +198,28 @@ def _percentile_threshold(mag: NDArray[np.float32], keep_percent: float) -> floa
     # a regular subsample is as good as all pixels for a percentile and 16x cheaper
     sub = mag[::4, ::4].ravel()
     return float(np.percentile(sub, 100.0 - keep_percent))
+
+
+def _strong_box(region: NDArray[np.bool_], strong: NDArray[np.bool_], c: int, d: int,
+                work_shape: tuple[int, int], full_size: tuple[int, int]) -> Box | None:
+    """Full-resolution box of the strong pixels in the density cells ``region``."""
+    Hs, Ws = work_shape
+    W, H = full_size
+    rows, cols = np.nonzero(region)
+    if len(rows) == 0:
+        return None
+    r0, r1 = rows.min() * c, min((rows.max() + 1) * c, Hs)
+    c0, c1 = cols.min() * c, min((cols.max() + 1) * c, Ws)
+    cell_mask = np.repeat(np.repeat(region[rows.min():rows.max() + 1,
+                                           cols.min():cols.max() + 1], c, 0), c, 1)
+    rr, cc = np.nonzero(strong[r0:r1, c0:c1] & cell_mask[: r1 - r0, : c1 - c0])
+    if len(rr) == 0:
+        return None
+    # back to full-resolution pixels: a working pixel covers d x d of them
+    bu0, bv0 = d * int(c0 + cc.min()), d * int(r0 + rr.min())
+    bu1 = min(W, d * int(c0 + cc.max() + 1))
+    bv1 = min(H, d * int(r0 + rr.max() + 1))
+    return (bu0, bv0, bu1 - bu0, bv1 - bv0)
 
 
 def weak_gradient_roi(
@@ -279,28 +309,36 @@ def weak_gradient_roi(
         _, lab = cv2.connectedComponents(core.astype(np.uint8), connectivity=8)
         pr, pc = np.unravel_index(int(np.argmax(work)), work.shape)
         region = lab == lab[pr, pc]
+        regions = [region]
+        if expected_extent_px and expected_extent_px > 0 and opts.max_extent_factor > 0:
+            # a cluster much larger than the target may be the target merged with clutter
+            # of the same density (shelves, cables behind it): a window of about the
+            # target's size around the density peak is a candidate too
+            rows, cols = np.nonzero(region)
+            ext_cells = max(rows.max() - rows.min() + 1, cols.max() - cols.min() + 1)
+            if ext_cells * c * d > opts.max_extent_factor * expected_extent_px:
+                half = max(1, int(round(0.5 * opts.window_factor * expected_extent_px
+                                        / (c * d))))
+                win = np.zeros_like(region)
+                win[max(0, pr - half):pr + half + 1, max(0, pc - half):pc + half + 1] = True
+                regions.append(region & win)
         taken |= cv2.dilate(region.astype(np.uint8), np.ones((B, B), np.uint8)).astype(bool)
         work[taken] = 0.0
-        rows, cols = np.nonzero(region)
-        r0, r1 = rows.min() * c, min((rows.max() + 1) * c, Hs)
-        c0, c1 = cols.min() * c, min((cols.max() + 1) * c, Ws)
-        cell_mask = np.repeat(np.repeat(region[rows.min():rows.max() + 1,
-                                               cols.min():cols.max() + 1], c, 0), c, 1)
-        rr, cc = np.nonzero(strong[r0:r1, c0:c1] & cell_mask[: r1 - r0, : c1 - c0])
-        if len(rr) == 0:
-            continue
-        # back to full-resolution pixels: a working pixel covers d x d of them
-        bu0, bv0 = d * int(c0 + cc.min()), d * int(r0 + rr.min())
-        bu1 = min(W, d * int(c0 + cc.max() + 1))
-        bv1 = min(H, d * int(r0 + rr.max() + 1))
-        box = (bu0, bv0, bu1 - bu0, bv1 - bv0)
-        if max(box[2], box[3]) < opts.min_extent_px:
-            continue
-        score = peak
-        if expected_extent_px is not None and expected_extent_px > 0:
-            ratio = max(box[2], box[3]) / float(expected_extent_px)
-            score *= float(np.exp(-0.5 * (np.log(ratio) / np.log(1.6)) ** 2))
-        cands.append((score, box))
+        score = None
+        for reg in regions:
+            box = _strong_box(reg, strong, c, d, (Hs, Ws), (W, H))
+            if box is None or max(box[2], box[3]) < opts.min_extent_px:
+                continue
+            if score is not None:
+                # the window comes right after its whole cluster: a cluster that ranks
+                # first as a whole is usually the target alone
+                cands.append((score * (1 - 1e-9), box))
+                continue
+            score = peak
+            if expected_extent_px is not None and expected_extent_px > 0:
+                ratio = max(box[2], box[3]) / float(expected_extent_px)
+                score *= float(np.exp(-0.5 * (np.log(ratio) / np.log(1.6)) ** 2))
+            cands.append((score, box))
     if not cands:
         return RoiResult(ok=False, gradient=filtered, mask=strong, threshold=thr, scale=d,
                          reason=(

@@ -148,9 +148,10 @@ class SilhouetteOptions:
         contour; this many of the best are verified in turn (0: no second round). A
         silhouette merged with clutter misleads the roll and view search, the image edges
         around the located target do not.
-    max_roi_candidates : when the best pose fails the quality gates, the next clusters of
-        strong gradients found by the ROI step, up to this many in all, are tried in turn
-        (1: the best cluster only).
+    max_roi_candidates : when the best cluster of strong gradients found by the ROI step
+        gives no pose that passes the quality gates (or no silhouette), the next clusters,
+        up to this many in all, are tried in turn (1: the best cluster only); the first
+        cluster's reason is reported when none succeeds.
     choice_templates : the candidate silhouettes are told apart by how well their best
         (view, roll) pairs by signature, this many, lie on the image edges around them
         (0: by the signature and the area alone).
@@ -188,7 +189,7 @@ class SilhouetteOptions:
     min_support: float = 0.6
     min_appendage_support: float = 0.6
     max_silhouette_candidates: int = 4
-    max_roi_candidates: int = 3
+    max_roi_candidates: int = 4
     choice_templates: int = 48
     n_exhaustive_hypotheses: int = 10
     exhaustive_roll_deg: float = 10.0
@@ -811,8 +812,7 @@ class SilhouetteInitializer:
         # gradients get their turn (the target's own cluster can rank below a dense patch
         # of clutter of about its size)
         tried = 1
-        if (not first.success and roi.ok and first.quality.get("fit_failed", 0.0) > 0
-                and int(o.max_roi_candidates) > 1):
+        if not first.success and roi.ok and int(o.max_roi_candidates) > 1:
             f = math.sqrt(self.pinhole.fx * self.pinhole.fy)
             for i in range(1, min(len(roi.candidates), int(o.max_roi_candidates))):
                 roi_i = roi_of_candidate(roi, i, o.extraction.roi, self.camera.size,
@@ -923,7 +923,6 @@ class SilhouetteInitializer:
                       "symmetric poses it is stays uncertain")
         elif not o.refine_enabled and not best.pnp_ok:
             reason = "the resection of the best view's correspondences failed"
-        quality["fit_failed"] = float(bool(reason) and rc is not None and o.refine_enabled)
         return PoseInitResult(method=METHOD, success=not reason,
                               T_cam_model=None if reason else T, reason=reason,
                               quality=quality, debug=dbg_imgs, timings_s=timings)

@@ -117,3 +117,45 @@ def test_to_gray_and_gradient_scale():
     m = gradient_magnitude(gray, 0.0)
     assert m[20, 24] == pytest.approx(100.0, rel=1e-3) and m[20, 25] == pytest.approx(100.0)
     assert cv2.countNonZero((m > 1).astype(np.uint8)) == 2 * 40
+
+
+def test_any_cluster_is_padded_as_the_best_one(rng):
+    from poseinit.roi import roi_of_candidate
+
+    img = _scene(rng, [(100, 100, 120, 90), (600, 300, 110, 100)])
+    r = weak_gradient_roi(img, focal_px=1400.0, target_size_m=0.25)
+    assert r.ok and len(r.candidates) == 2
+    same = roi_of_candidate(r, 0, None, (960, 540), focal_px=1400.0, target_size_m=0.25)
+    assert same.box == r.box and same.tight_box == r.tight_box
+    assert same.range_m == pytest.approx(r.range_m)
+    other = roi_of_candidate(r, 1, None, (960, 540))
+    u0, v0, w, h = r.candidates[1]
+    U0, V0, Wp, Hp = other.box
+    assert U0 < u0 and V0 < v0 and U0 + Wp > u0 + w and V0 + Hp > v0 + h
+    assert other.tight_box == r.candidates[1] and other.range_m is None
+    with pytest.raises(ValueError, match="no ROI candidate 2"):
+        roi_of_candidate(r, 2, None, (960, 540))
+
+
+def test_a_target_merged_with_clutter_also_gets_a_window_of_its_size(rng):
+    # the target (textured box) touches a long dense strip (a shelf of small objects):
+    # one cluster, far larger than the target; a window of the target's size around the
+    # density peak follows it in the candidates
+    img = _scene(rng, [(420, 200, 110, 110)])
+    for k in range(8, 110, 12):  # the target's panels: a grid of cell edges
+        img[200 + k, 420:530] = 60.0
+        img[200:310, 420 + k] = 60.0
+    for u in range(40, 900, 24):  # the strip: small bright objects in a row
+        img[300:316, u:u + 8] = 140.0
+    expected = 110.0
+    r = weak_gradient_roi(img, expected_extent_px=expected)
+    assert r.ok
+    big = max(r.candidates, key=lambda b: max(b[2:]))
+    assert max(big[2:]) > 3 * expected
+    i = r.candidates.index(big)
+    window = r.candidates[i + 1]
+    assert max(window[2:]) < 2.2 * expected
+    # it holds the target's centre
+    assert window[0] < 475 < window[0] + window[2] and window[1] < 255 < window[1] + window[3]
+    whole = weak_gradient_roi(img, RoiOptions(max_extent_factor=0.0), expected_extent_px=expected)
+    assert len(whole.candidates) == len(r.candidates) - 1

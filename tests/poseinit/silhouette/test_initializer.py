@@ -101,3 +101,51 @@ def test_misuse_raises(init, nominal, built, camera, database):
     with pytest.raises(ValueError):
         SilhouetteOptions(n_pose_hypotheses=0)
     assert database.grid == TEST_GRID
+
+
+def _sym_error_deg(init, T, T_true):
+    """Rotation error up to the body's symmetries (what the view and roll search can tell)."""
+    return min(math.degrees(g.rotation_error_rad(T @ g.make_transform(S), T_true))
+               for S in init._symmetries)
+
+
+def test_second_round_finds_the_view_where_the_target_is(init, scene):
+    # the second round needs only where the target is: from a pose at the right place but
+    # turned far off, some of its hypotheses are near the true attitude
+    from poseinit.roi import to_gray
+
+    img, T = scene(-12.0, 57.0, 35.0, seed=21)
+    st = init._silhouette_and_matches(img, 1.63, {})
+    assert st.chamfer is not None
+    T_off = g.make_transform(g.from_rotvec([0.9, -0.6, 0.4])[:3, :3] @ T[:3, :3], T[:3, 3])
+    assert _sym_error_deg(init, T_off, T) > 30
+    hyps = init._exhaustive(T_off, st.chamfer, 1.63)
+    assert len(hyps) == init.options.n_exhaustive_hypotheses
+    assert min(_sym_error_deg(init, h.T, T) for h in hyps) < 12.0
+    assert to_gray(img).shape == img.shape[:2]
+
+
+def test_the_next_cluster_is_tried_when_the_first_gives_nothing(init, scene, camera):
+    # the ROI step ranks an empty patch of the lab first: no silhouette there, and the
+    # next cluster (the target) is tried
+    from poseinit.roi import RoiResult, to_gray
+
+    img, T = scene(8.0, 300.0, -20.0, seed=4)
+    true_roi = init._roi(to_gray(img), 1.63)
+    assert true_roi.ok
+
+    class FirstWrong(SilhouetteInitializer):
+        def _roi(self, gray, range_prior_m):
+            return RoiResult(ok=True, box=(60, 60, 300, 300), tight_box=(100, 100, 220, 220),
+                             candidates=[(100, 100, 220, 220), true_roi.tight_box],
+                             extent_px=220.0, scale=true_roi.scale)
+
+    res = FirstWrong(init.model, camera, init.database).estimate(img, range_prior_m=1.63)
+    assert res.success, res.reason
+    assert res.quality["roi_rank"] == 1.0
+    assert g.position_error(res.T_cam_model[:3, 3], T[:3, 3]) < 0.03
+    # with the best cluster only, the image fails with the first cluster's reason
+    one = FirstWrong(init.model, camera, init.database,
+                     replace(init.options, max_roi_candidates=1))
+    r1 = one.estimate(img, range_prior_m=1.63)
+    assert not r1.success and r1.reason and r1.quality["regions_tried"] == 1.0

@@ -53,3 +53,15 @@ def test_signature_is_unit_and_scale_invariant():
         polar_signature(np.zeros((2, 2)), (0, 0), 1.0)
     with pytest.raises(ValueError):
         roll_correlation(s1, np.zeros((3, 2, 2)))
+
+
+def test_roll_correlation_from_precomputed_spectra(database):
+    from poseinit.silhouette.signature import roll_correlation
+
+    m = database.signature[3]
+    direct = roll_correlation(m, database.signature[:20])
+    fast = roll_correlation(m, spectra=database.signature_spectra()[:20])
+    assert np.allclose(direct, fast, atol=1e-9)
+    assert direct[3].max() == pytest.approx(1.0, abs=1e-6)  # itself, unturned
+    with pytest.raises(ValueError):
+        roll_correlation(m, spectra=database.signature_spectra()[:2, :, :3])

@@ -119,3 +119,47 @@ def test_package_exports_lazily():
     assert ps.build_database.__module__ == "poseinit.silhouette.database"
     with pytest.raises(AttributeError):
         ps.nothing_here  # noqa: B018
+
+
+def test_chamfer_lookups_outside_the_box_score_the_cap(measured):
+    meas, _, _ = measured
+    dc = DirectionalChamfer(meas, cap_px=5.0)
+    u0, v0, w, h = meas.box
+    far = np.array([[u0 - 500.0, v0 + 3.0], [u0 + w + 40.0, v0 - 9.0], [-1e6, -1e6]])
+    assert np.all(dc.score(far, np.array([[1.0, 0.0]] * 3)) == 5.0)
+    # inside, a lookup is the distance transform of its orientation bin at the pixel
+    p = meas.points[len(meas.points) // 2]
+    b = dc.bins(meas.normals[len(meas.points) // 2][None])[0]
+    d = dc.score(p[None], meas.normals[len(meas.points) // 2][None])[0]
+    assert d == dc.dts[b, int(np.floor(p[1] - v0 + 0.5)), int(np.floor(p[0] - u0 + 0.5))]
+    assert d < 1.0  # an edge point lies on its own edge
+
+
+def test_explained_edge_counts_what_a_pose_shows(measured, nominal):
+    from poseinit.silhouette.wireframe import wireframe_scores
+
+    meas, T, pin = measured
+    wf = wireframe_of(with_rail_edges(nominal))
+    ch, sup, expl = wireframe_scores(T, wf, pin, meas)
+    n_vis = int(wf.visible(T).sum())
+    # the definition: sum over the visible samples of (neutral - capped distance)
+    assert expl == pytest.approx(n_vis * (2.0 - ch), rel=1e-6)
+    # a pose far off explains nothing (every sample at the cap: a negative sum)
+    T_off = T.copy()
+    T_off[:3, 3] += [0.2, 0.0, 0.0]
+    _, _, expl_off = wireframe_scores(T_off, wf, pin, meas)
+    assert expl_off < 0 < expl
+
+
+def test_explained_search_recovers_a_turned_pose(measured, nominal):
+    from poseinit.silhouette.wireframe import explained_search, wireframe_scores
+
+    meas, T, pin = measured
+    wf = wireframe_of(with_rail_edges(nominal), spacing_m=0.008)
+    dc = DirectionalChamfer(meas, cap_px=6.0)
+    # one search step away about a camera axis that turns faces in and out of view
+    T0 = g.make_transform(g.from_rotvec([math.radians(6.0), 0.0, 0.0])[:3, :3] @ T[:3, :3],
+                          T[:3, 3])
+    Ts, score = explained_search(T0, wf, pin, dc, step_deg=6.0)
+    assert math.degrees(g.rotation_error_rad(Ts, T)) < 1.0
+    assert score >= wireframe_scores(T0, wf, pin, meas, cap_px=6.0)[2] - 1e-6
