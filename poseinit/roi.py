@@ -72,10 +72,11 @@ class RoiOptions:
     pad_px : extra padding, pixels.
     min_extent_px : clusters smaller than this (larger side) are not targets.
     max_candidates : how many clusters (density peaks) to return at most.
-    max_extent_factor, window_factor : with an expected extent, a cluster whose larger
-        side exceeds ``max_extent_factor`` times it is cut to a window of
-        ``window_factor`` times it around its density peak is the next candidate after
-        it (the target merged with clutter of the same density); 0: clusters only.
+    max_extent_factor, window_factor, max_windows : with an expected extent, a cluster
+        whose larger side exceeds ``max_extent_factor`` times it is followed in the
+        candidates by up to ``max_windows`` windows of ``window_factor`` times it around
+        its densest places (the target merged with clutter of the same density);
+        ``max_extent_factor`` 0: clusters only.
     downsample : work on the image reduced by this factor (area averaging): the ROI is
         a coarse box, and a 1920 x 1080 frame costs four times less at half size. Boxes
         are returned in full-resolution pixels, ``gradient`` and ``mask`` at the working
@@ -96,6 +97,7 @@ class RoiOptions:
     downsample: int = 2
     max_extent_factor: float = 2.0
     window_factor: float = 1.5
+    max_windows: int = 2
 
     def __post_init__(self) -> None:
         if not (0.0 < self.keep_percent < 100.0):
@@ -113,8 +115,9 @@ class RoiOptions:
             raise ValueError("pad_fraction and pad_px must be >= 0, min_extent_px >= 1")
         if int(self.max_candidates) < 1:
             raise ValueError(f"max_candidates must be >= 1, got {self.max_candidates}")
-        if self.max_extent_factor < 0 or not self.window_factor > 0:
-            raise ValueError("max_extent_factor must be >= 0 and window_factor > 0")
+        if self.max_extent_factor < 0 or not self.window_factor > 0 or self.max_windows < 0:
+            raise ValueError("max_extent_factor and max_windows must be >= 0, "
+                             "window_factor > 0")
         if int(self.downsample) < 1:
             raise ValueError(f"downsample must be >= 1, got {self.downsample}")
 
@@ -319,9 +322,17 @@ def weak_gradient_roi(
             if ext_cells * c * d > opts.max_extent_factor * expected_extent_px:
                 half = max(1, int(round(0.5 * opts.window_factor * expected_extent_px
                                         / (c * d))))
-                win = np.zeros_like(region)
-                win[max(0, pr - half):pr + half + 1, max(0, pc - half):pc + half + 1] = True
-                regions.append(region & win)
+                # windows at the cluster's densest places, a window's width apart
+                dens = np.where(region, density, -1.0)
+                for _ in range(int(opts.max_windows)):
+                    wr, wc = np.unravel_index(int(np.argmax(dens)), dens.shape)
+                    if dens[wr, wc] < opts.core_fraction * peak:
+                        break
+                    win = np.zeros_like(region)
+                    win[max(0, wr - half):wr + half + 1, max(0, wc - half):wc + half + 1] = True
+                    regions.append(region & win)
+                    dens[max(0, wr - 2 * half):wr + 2 * half + 1,
+                         max(0, wc - 2 * half):wc + 2 * half + 1] = -1.0
         taken |= cv2.dilate(region.astype(np.uint8), np.ones((B, B), np.uint8)).astype(bool)
         work[taken] = 0.0
         score = None

@@ -148,10 +148,12 @@ class SilhouetteOptions:
         contour; this many of the best are verified in turn (0: no second round). A
         silhouette merged with clutter misleads the roll and view search, the image edges
         around the located target do not.
-    max_roi_candidates : when the best cluster of strong gradients found by the ROI step
-        gives no pose that passes the quality gates (or no silhouette), the next clusters,
-        up to this many in all, are tried in turn (1: the best cluster only); the first
-        cluster's reason is reported when none succeeds.
+    max_roi_candidates, max_roi_verified : when the best cluster of strong gradients
+        found by the ROI step gives no pose that passes the quality gates (or no
+        silhouette), the next clusters, up to ``max_roi_candidates`` in all, get their
+        silhouettes, and the ``max_roi_verified`` whose silhouettes have the target's
+        edges around them best are verified in turn (``max_roi_candidates`` 1: the best
+        cluster only); the first cluster's reason is reported when none succeeds.
     choice_templates : the candidate silhouettes are told apart by how well their best
         (view, roll) pairs by signature, this many, lie on the image edges around them
         (0: by the signature and the area alone).
@@ -189,7 +191,8 @@ class SilhouetteOptions:
     min_support: float = 0.6
     min_appendage_support: float = 0.6
     max_silhouette_candidates: int = 4
-    max_roi_candidates: int = 4
+    max_roi_candidates: int = 6
+    max_roi_verified: int = 2
     choice_templates: int = 48
     n_exhaustive_hypotheses: int = 10
     exhaustive_roll_deg: float = 10.0
@@ -814,16 +817,32 @@ class SilhouetteInitializer:
         tried = 1
         if not first.success and roi.ok and int(o.max_roi_candidates) > 1:
             f = math.sqrt(self.pinhole.fx * self.pinhole.fy)
+            staged = []
             for i in range(1, min(len(roi.candidates), int(o.max_roi_candidates))):
                 roi_i = roi_of_candidate(roi, i, o.extraction.roi, self.camera.size,
                                          focal_px=f, target_size_m=self._typical_extent_m)
                 if roi_i.touches_border:
                     continue
+                st = self._silhouette_and_matches(image, range_prior_m, timings, roi=roi_i,
+                                                  gray=gray)
+                if st.reason or st.chamfer is None:
+                    continue
+                ev = st.quality.get("silhouette_edge_score", float("nan"))
+                if not math.isfinite(ev):
+                    ev = self._edge_evidence(st.description, st.chamfer,
+                                             range_prior_m or roi_i.range_m,
+                                             st.match_options or o.matching)[0]
+                staged.append((ev, i, roi_i, st))
+            # the regions whose silhouettes have the target's edges around them first;
+            # the costly verification for the most promising ones only
+            staged.sort(key=lambda x: (x[0], x[1]))
+            for _, i, roi_i, st in staged[: max(1, int(o.max_roi_verified))]:
                 tried += 1
                 r = self._attempt(image, gray, roi_i, range_prior_m, timings, {}, False,
-                                  failed)
+                                  failed, stages=st)
                 if r.success:
                     r.quality["roi_rank"] = float(i)
+                    r.quality["regions_tried"] = float(tried)
                     if debug:
                         r.debug = {**dbg_imgs, **r.debug}
                     timings["total"] = time.perf_counter() - t_start
@@ -834,11 +853,12 @@ class SilhouetteInitializer:
 
     def _attempt(self, image: NDArray, gray: NDArray, roi: RoiResult,
                  range_prior_m: float | None, timings: dict, dbg_imgs: dict, debug: bool,
-                 failed) -> PoseInitResult:
-        """Stages 1 to 5 on one region of interest."""
+                 failed, stages: _Stages | None = None) -> PoseInitResult:
+        """Stages 1 to 5 on one region of interest (``stages``: 1 and 2 already done)."""
         o = self.options
         db = self.database
-        st = self._silhouette_and_matches(image, range_prior_m, timings, roi=roi, gray=gray)
+        st = stages or self._silhouette_and_matches(image, range_prior_m, timings, roi=roi,
+                                                    gray=gray)
         sil, crop, box, roi = st.silhouette, st.crop, st.box, st.roi
         if debug and roi is not None and roi.ok:
             dbg_imgs["roi"] = dbg.draw_roi(gray, roi.box, roi.candidates)
