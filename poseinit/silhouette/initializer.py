@@ -237,6 +237,16 @@ def similarity_pose(db: ViewDatabase, match: ViewMatch, centroid_uv: NDArray,
     return g.make_transform(R, ray * dist)
 
 
+def _samples_and_normals(db: ViewDatabase, V: NDArray) -> tuple[NDArray, NDArray]:
+    """Contour samples (M, n, 2) of views V, in order along the contour, and their unit
+    normals (central differences turned by 90 deg)."""
+    full = db.samples_uv[V].astype(float)
+    t = np.roll(full, -1, axis=1) - np.roll(full, 1, axis=1)
+    nrm = np.stack([t[..., 1], -t[..., 0]], axis=-1)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+    return full, nrm
+
+
 @dataclass(eq=False)
 class _Hypothesis:
     match: ViewMatch
@@ -468,10 +478,7 @@ class SilhouetteInitializer:
         """Contour samples of views ``V`` (every ``every``-th) turned by rolls ``R``, scaled
         by ``scale`` and put at ``centre`` (M, 2): points (M, K, 2), normals, their bins."""
         db = self.database
-        full = db.samples_uv[V].astype(float)  # (M, n, 2), ordered along the contour
-        t = np.roll(full, -1, axis=1) - np.roll(full, 1, axis=1)
-        nrm = np.stack([t[..., 1], -t[..., 0]], axis=-1)
-        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+        full, nrm = _samples_and_normals(db, V)
         q, nr = full[:, ::every], nrm[:, ::every]
         d = (q - db.centroid[V][:, None]) * np.asarray(scale)[:, None, None]
         c, s_ = np.cos(R)[:, None], np.sin(R)[:, None]
@@ -577,10 +584,7 @@ class SilhouetteInitializer:
         if self._rolls_cache.get("key") != key:
             V = np.nonzero(np.abs(rho - shell) < 1e-9)[0]
             rolls = np.radians(np.arange(0.0, 360.0, float(o.exhaustive_roll_deg)))
-            full = db.samples_uv[V].astype(float)
-            t = np.roll(full, -1, axis=1) - np.roll(full, 1, axis=1)
-            nrm = np.stack([t[..., 1], -t[..., 0]], axis=-1)
-            nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+            full, nrm = _samples_and_normals(db, V)
             origin = self.pinhole.project(db.T_cam_model[V, :3, 3], distort=False)
             q = full[:, ::6] - origin[:, None]
             nr = nrm[:, ::6]

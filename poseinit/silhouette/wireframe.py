@@ -318,6 +318,23 @@ def _step_rotations(step_deg: float) -> NDArray[np.float64]:
     return R
 
 
+def _project_rotated(Rs: NDArray, t: NDArray, X: NDArray, D: NDArray, camera: CameraModel
+                     ) -> tuple[NDArray, NDArray, NDArray]:
+    """Wireframe samples X (P, 3) with directions D under rotations Rs (R, 3, 3) and
+    translation t: camera-frame points (R, P, 3), pinhole pixels (R, P, 2) and the unit
+    image normals of their segments (R, P, 2)."""
+    P = np.einsum("rij,pj->rpi", Rs, X) + t
+    Q = P + 0.005 * np.einsum("rij,pj->rpi", Rs, D)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.stack([camera.fx * P[..., 0] / P[..., 2] + camera.cx,
+                      camera.fy * P[..., 1] / P[..., 2] + camera.cy], axis=-1)
+        q = np.stack([camera.fx * Q[..., 0] / Q[..., 2] + camera.cx,
+                      camera.fy * Q[..., 1] / Q[..., 2] + camera.cy], axis=-1)
+    d = q - x
+    d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+    return P, x, np.stack([-d[..., 1], d[..., 0]], axis=-1)
+
+
 def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: DirectionalChamfer,
                  use: NDArray[np.bool_] | None = None, step_deg: float = 5.0,
                  shift_px: int = 12, shift_step_px: int = 3) -> tuple[NDArray, float]:
@@ -334,16 +351,7 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
     X = wf.points[sel]
     D = wf.dirs[sel]
     Rs = _step_rotations(float(step_deg)) @ T[:3, :3]  # (27, 3, 3), identity at 13
-    P = np.einsum("rij,pj->rpi", Rs, X) + T[:3, 3]  # (27, P, 3)
-    Q = P + 0.005 * np.einsum("rij,pj->rpi", Rs, D)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.stack([camera.fx * P[..., 0] / P[..., 2] + camera.cx,
-                      camera.fy * P[..., 1] / P[..., 2] + camera.cy], axis=-1)
-        q = np.stack([camera.fx * Q[..., 0] / Q[..., 2] + camera.cx,
-                      camera.fy * Q[..., 1] / Q[..., 2] + camera.cy], axis=-1)
-    d = q - x
-    d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
-    n = np.stack([-d[..., 1], d[..., 0]], axis=-1)  # (27, P, 2)
+    _, x, n = _project_rotated(Rs, T[:3, 3], X, D, camera)  # (27, P, 2)
     s = np.arange(-shift_px, shift_px + 1, shift_step_px, dtype=float)
     grid = np.stack(np.meshgrid(s, s, indexing="xy"), axis=-1).reshape(-1, 2)  # (G, 2)
     sc0 = chamfer.score(x[13][None] + grid[:, None], n[13]).mean(axis=1)
@@ -377,20 +385,11 @@ def explained_search(T: NDArray, wf: Wireframe, camera: CameraModel,
     """
     R0, t0 = T[:3, :3], T[:3, 3]
     Rs = _step_rotations(float(step_deg)) @ R0  # (27, 3, 3)
-    P = np.einsum("rij,pj->rpi", Rs, wf.points) + t0  # (27, N, 3)
+    P, x, n = _project_rotated(Rs, t0, wf.points, wf.dirs, camera)  # (27, N, ...)
     has, always = wf._has_normals()
     Pm = np.einsum("rpi,rij->rpj", P, Rs)  # the samples' camera-frame positions, model axes
     facing = np.einsum("pkj,rpj->rpk", wf.normals, Pm) < 0
     vis = ((facing & has).any(axis=2) | always) & (P[..., 2] > 0)  # (27, N)
-    Q = P + 0.005 * np.einsum("rij,pj->rpi", Rs, wf.dirs)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.stack([camera.fx * P[..., 0] / P[..., 2] + camera.cx,
-                      camera.fy * P[..., 1] / P[..., 2] + camera.cy], axis=-1)
-        q = np.stack([camera.fx * Q[..., 0] / Q[..., 2] + camera.cx,
-                      camera.fy * Q[..., 1] / Q[..., 2] + camera.cy], axis=-1)
-    d = q - x
-    d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
-    n = np.stack([-d[..., 1], d[..., 0]], axis=-1)
     x = np.where(vis[..., None], x, -1e6)  # hidden samples: off the image, masked below
     s = np.arange(-shift_px, shift_px + 1, shift_step_px, dtype=float)
     grid = np.stack(np.meshgrid(s, s, indexing="xy"), axis=-1).reshape(-1, 2)  # (G, 2)
