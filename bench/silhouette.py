@@ -14,7 +14,16 @@ reference figure (Chiodini et al., Table I: 35 %, 14 cm, 5.7 deg) and the target
 In the same run, our shape-context distance is compared with OpenCV's
 ``cv2.createShapeContextDistanceExtractor`` (opencv-contrib-python-headless, installed only
 in its own virtual environment, ``/tmp/venv-contrib`` by default, run as a peer process on
-the same contour pairs): time per comparison and whether both pick the same best view.
+the same contour pairs): time per comparison and whether both pick the same best view
+among each frame's shape-context candidates. The view is handed to OpenCV at the measured
+silhouette's scale (OpenCV normalises both shapes by the first one's mean distance), and
+both shapes are turned by 1e-5 rad, off the angle-0 bin edge that OpenCV's binning misses
+(it drops pairs exactly to the right); the largest change that turn makes to our
+distances is printed. Two OpenCV configurations: its default (3 thin-plate-spline
+iterations and a bending-energy term: another distance) and the plain shape-context cost
+that ours computes.
+
+Seeds other than 0 lay the lab's clutter out differently (``--seed``).
 
 Run: ``python bench/silhouette.py [--frames 429] [--step-deg 0.84] [--seed 0]
 [--compare-every 10] [--no-contrib] [--venv /tmp/venv-contrib]``.
