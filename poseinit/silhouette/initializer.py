@@ -8,9 +8,11 @@ a coarse range prior: never from ground truth. The stages, each in its own modul
    is found on the grey image; the ROI is undistorted (the camera model's remap, only
    over the ROI: the rest of the frame is never needed), and the silhouette extracted
    from it (:mod:`poseinit.silhouette.extract`: Sobel edges, dilation, flood fill,
-   removal of the structures touching the border, erosion). Of the candidate silhouettes,
-   the one most like a view of the target is kept (polar-signature correlation with the
-   database, area against the one expected at the range).
+   removal of the structures touching the border, erosion). The candidate silhouettes
+   are ranked by how much they look like a view (polar-signature correlation, area at
+   the range) and then by how well their best views, placed at their centroids, lie on
+   the image edges (directional chamfer): a blob of clutter can look like a view, it
+   rarely has the target's edges around it.
 2. **Matching.** Its contour is described like the database views (arc-length samples,
    moments, polar signature) and matched: range and moment pre-selection, roll by
    signature correlation, shape-context matching (:mod:`.matching`).
@@ -20,15 +22,24 @@ a coarse range prior: never from ground truth. The stages, each in its own modul
    that fails, or disagrees with its match (rotation, range prior), is replaced by the
    pose the match implies directly (:func:`similarity_pose`).
 4. **Verification and refinement** (:mod:`.wireframe`, :mod:`.symmetry`, :mod:`.refine`).
+   More hypotheses come from the edge ranking: every pre-selected view at its best rolls,
+   at the range, scored by the directional chamfer of its contour on the image edges.
    Every hypothesis is moved to the best nearby pose by directional chamfer matching of
    the body's wireframe against the image edges (a search over small shifts and
    rotations), the best few are aligned on the image edges by LM, the symmetric variant
-   of the body that the antennas and markers support best is chosen, and the full model is
-   aligned once more. The hypothesis whose wireframe fits the image edges best wins.
-5. **Result.** Accepted if the fit passes the quality gates (oriented chamfer distance,
-   edge support); the quality signals (resection inliers and ratio, reprojection RMS,
-   shape distance, overlap of the rendered and measured silhouettes, chamfer, support)
-   are reported either way.
+   of the body that the antennas and markers support best is chosen, the hypothesis that
+   explains most of the wireframe (:func:`~poseinit.silhouette.wireframe.wireframe_scores`:
+   the mean chamfer would reward hiding a face with faint edges) is aligned once more,
+   and searches around it (one of them scoring each pose by what it shows) keep what
+   explains more.
+5. **Second chances.** When the best pose fails the quality gates, every view at every
+   roll is placed where that pose put the target and the best of them are verified; if
+   that fails too, the ROI step's next clusters get their silhouettes, and the ones with
+   the best edge evidence go through stages 2 to 4.
+6. **Result.** Accepted if the fit passes the quality gates (oriented chamfer distance,
+   edge support, antenna and marker support); the quality signals (resection inliers and
+   ratio, reprojection RMS, shape distance, overlap of the rendered and measured
+   silhouettes, chamfer, support, the regions tried) are reported either way.
 
 The pose is in the camera's optical frame (undistortion keeps the frame and ``K``), metres.
 
