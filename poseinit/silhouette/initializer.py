@@ -219,6 +219,22 @@ class SilhouetteOptions:
             raise ValueError("max_chamfer_px must be > 0 and min_support in [0, 1]")
         if int(self.max_silhouette_candidates) < 1:
             raise ValueError("max_silhouette_candidates must be >= 1")
+        if int(self.n_refined_max) < int(self.n_refined):
+            raise ValueError("n_refined_max must be >= n_refined")
+        if not self.exhaustive_roll_deg > 0 or int(self.edge_rank_shift_px) < 0:
+            raise ValueError("exhaustive_roll_deg must be > 0 and edge_rank_shift_px >= 0")
+        for name in ("n_edge_hypotheses", "n_exhaustive_hypotheses", "choice_templates",
+                     "n_edge_silhouettes"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if int(self.max_roi_candidates) < 1 or int(self.max_roi_verified) < 1:
+            raise ValueError("max_roi_candidates and max_roi_verified must be >= 1")
+
+
+def _check_range_prior(range_prior_m: float | None) -> None:
+    if range_prior_m is not None and not (math.isfinite(range_prior_m) and range_prior_m > 0):
+        raise ValueError(f"range_prior_m must be a positive number of metres, got "
+                         f"{range_prior_m}")
 
 
 def similarity_pose(db: ViewDatabase, match: ViewMatch, centroid_uv: NDArray,
@@ -422,7 +438,7 @@ class SilhouetteInitializer:
                 score += o.area_weight * abs(math.log(desc.moments.area / expected_area))
             ranked.append((score, i, s_i, desc))
         if not ranked:
-            return [(float("nan"), sil, describe_contour(sil.contour, db.options))]
+            return []
         ranked.sort(key=lambda r: (r[0], r[1]))
         return [(r[0], r[2], r[3]) for r in ranked]
 
@@ -733,6 +749,11 @@ class SilhouetteInitializer:
             return _Stages(reason=sil.reason, roi=roi, box=box, crop=crop, silhouette=sil)
         t0 = time.perf_counter()
         ranked = self._choose_silhouette(sil, exp_area)
+        if not ranked:
+            timings["match"] = time.perf_counter() - t0
+            return _Stages(reason="no candidate silhouette has a contour that can be described "
+                                  "(too few points or degenerate): no target outline in the ROI",
+                           roi=roi, box=box, crop=crop, silhouette=sil)
         mopts = o.matching
         if range_prior_m is None:
             mopts = replace(mopts, range_tolerance=o.roi_range_tolerance)
@@ -781,6 +802,7 @@ class SilhouetteInitializer:
         (None on failure) and its best (view, roll) matches, best first; ``reason`` says why
         there are none. For benchmarks and diagnostics (the shape-context comparison).
         """
+        _check_range_prior(range_prior_m)
         why = self._check_image(image)
         if why:
             return None, [], why
@@ -807,9 +829,7 @@ class SilhouetteInitializer:
         """
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
-        if range_prior_m is not None and not (math.isfinite(range_prior_m) and range_prior_m > 0):
-            raise ValueError(f"range_prior_m must be a positive number of metres, got "
-                             f"{range_prior_m}")
+        _check_range_prior(range_prior_m)
         why = self._check_image(image)
         if why:
             return PoseInitResult.failure(METHOD, why)
@@ -832,14 +852,23 @@ class SilhouetteInitializer:
         tried = 1
         if not first.success and roi.ok and int(o.max_roi_candidates) > 1:
             f = math.sqrt(self.pinhole.fx * self.pinhole.fy)
+            # each stage's time summed over the regions tried
+            rt: dict[str, float] = {}
+
+            def add_times() -> None:
+                for k, v in rt.items():
+                    timings[k] = timings.get(k, 0.0) + v
+                rt.clear()
+
             staged = []
             for i in range(1, min(len(roi.candidates), int(o.max_roi_candidates))):
                 roi_i = roi_of_candidate(roi, i, o.extraction.roi, self.camera.size,
                                          focal_px=f, target_size_m=self._typical_extent_m)
                 if roi_i.touches_border:
                     continue
-                st = self._silhouette_and_matches(image, range_prior_m, timings, roi=roi_i,
+                st = self._silhouette_and_matches(image, range_prior_m, rt, roi=roi_i,
                                                   gray=gray)
+                add_times()
                 if st.reason or st.chamfer is None:
                     continue
                 ev = st.quality.get("silhouette_edge_score", float("nan"))
@@ -853,9 +882,11 @@ class SilhouetteInitializer:
             staged.sort(key=lambda x: (x[0], x[1]))
             for _, i, roi_i, st in staged[: max(1, int(o.max_roi_verified))]:
                 tried += 1
-                r = self._attempt(image, gray, roi_i, range_prior_m, timings, {}, False,
+                r = self._attempt(image, gray, roi_i, range_prior_m, rt, {}, False,
                                   failed, stages=st)
+                add_times()
                 if r.success:
+                    r.timings_s = timings
                     r.quality["roi_rank"] = float(i)
                     r.quality["regions_tried"] = float(tried)
                     if debug:
@@ -899,7 +930,8 @@ class SilhouetteInitializer:
                 T_sim = similarity_pose(db, m, desc.moments.centroid, self.pinhole,
                                         range_prior_m)
                 hyps.append(replace(h, T=T_sim, pnp_ok=False, inliers=0, inlier_ratio=0.0,
-                                    rms_px=float("nan")))
+                                    rms_px=float("nan"),
+                                    inlier_mask=np.zeros_like(h.inlier_mask)))
         timings["pose"] = time.perf_counter() - t0
 
         # 4. verification and refinement on the image edges
@@ -945,6 +977,9 @@ class SilhouetteInitializer:
         reason = ""
         if rc is None:
             reason = "the best pose puts the model out of the image or behind the camera"
+        elif o.refine_enabled and len(ie) < 20:
+            reason = (f"too few image edges in the ROI ({len(ie)}) to verify the pose: the "
+                      "target is too small, too dim or blurred")
         elif o.refine_enabled and (best.chamfer_px > o.max_chamfer_px
                                    or best.support < o.min_support):
             reason = (f"the best pose fits the image edges poorly (chamfer "

@@ -65,6 +65,7 @@ class AppendageSamples:
     line_dirs: NDArray[np.float64]  # (P, 3) unit
     sphere_centres: NDArray[np.float64]  # (M, 3)
     sphere_radius_m: float
+    tape_width_m: float = 0.004  # the antenna strips' width (the model's spec when known)
 
 
 def appendage_samples(model: TargetModel, spacing_m: float = 0.006) -> AppendageSamples:
@@ -81,8 +82,11 @@ def appendage_samples(model: TargetModel, spacing_m: float = 0.006) -> Appendage
         dirs.append(np.repeat(((b - a) / L)[None], n, axis=0))
     P = np.vstack(pts) if pts else np.zeros((0, 3))
     D = np.vstack(dirs) if dirs else np.zeros((0, 3))
+    spec = getattr(model, "spec", None)
+    widths = [a.width_mm * 1e-3 for a in getattr(spec, "antennas", ())] if spec else []
     return AppendageSamples(line_points=P, line_dirs=D, sphere_centres=model.markers_model,
-                            sphere_radius_m=float(model.marker_radius_m))
+                            sphere_radius_m=float(model.marker_radius_m),
+                            tape_width_m=float(np.median(widths)) if widths else 0.004)
 
 
 def _project(camera: CameraModel, P: NDArray) -> NDArray:
@@ -94,7 +98,7 @@ def appendage_tests(T: NDArray, samples: AppendageSamples, camera: CameraModel,
     """Image points (K, 2) and normals (K, 2) where the appendages at pose T have edges.
 
     Antenna samples on both sides of the projected centre line (a strip's two edges, half
-    the 4 mm tape width apart), sphere samples at 12 points of the projected outline;
+    the tape width apart), sphere samples at 12 points of the projected outline;
     ``camera`` is the pinhole camera of the undistorted image. Points outside ``box`` are
     left out.
     """
@@ -109,7 +113,7 @@ def appendage_tests(T: NDArray, samples: AppendageSamples, camera: CameraModel,
         d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
         n = np.column_stack([-d[:, 1], d[:, 0]])
         zc = P[ok, 2]
-        half = np.maximum(0.5 * 0.004 * camera.fx / zc, 1.0)[:, None]  # tape half-width, px
+        half = np.maximum(0.5 * samples.tape_width_m * camera.fx / zc, 1.0)[:, None]  # px
         tests_xy += [a + half * n, a - half * n]
         tests_n += [n, n]
     if len(samples.sphere_centres):

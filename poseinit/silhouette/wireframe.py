@@ -271,8 +271,9 @@ class DirectionalChamfer:
         self.cap = float(cap_px)
         P = measured.points
         b = self.bins(measured.normals)
-        c = np.clip(np.rint(P[:, 0] - u0).astype(np.int64), 0, w - 1)
-        r = np.clip(np.rint(P[:, 1] - v0).astype(np.int64), 0, h - 1)
+        # nearest pixel as floor(x + 0.5), the rounding of the lookups in score()
+        c = np.clip(np.floor(P[:, 0] - u0 + 0.5).astype(np.int64), 0, w - 1)
+        r = np.clip(np.floor(P[:, 1] - v0 + 0.5).astype(np.int64), 0, h - 1)
         # a border of capped distances around the box: a lookup anywhere needs only a clip
         # to the border, no test of being inside
         pad = self._PAD
