@@ -6,7 +6,7 @@ Reads an ``.npz`` with ``a`` (P, N, 2) and ``b`` (P, N, 2) float32 contour sampl
 is ``a[p]`` against ``b[p]``), writes JSON to stdout: the OpenCV version and, for two
 configurations of ``cv2.ShapeContextDistanceExtractor`` with the same binning as ours (5
 radial x 12 angular bins, radii 1/8 to 2 of the mean distance), the P distances and the
-seconds per comparison: ``default`` (OpenCV's 3 iterations of thin-plate-spline warping
+median seconds per comparison: ``default`` (OpenCV's 3 iterations of thin-plate-spline warping
 and a bending-energy term) and ``aligned`` (1 iteration, no bending term: the plain
 shape-context cost that ours is). Usage: ``python bench/_sc_contrib_peer.py pairs.npz``.
 """
@@ -32,11 +32,14 @@ def main() -> None:
                                                      iterations=iterations)
         sc.setBendingEnergyWeight(bending)
         out = np.zeros(len(a))
-        t0 = time.perf_counter()
+        dts = np.zeros(len(a))
         for p in range(len(a)):
+            t0 = time.perf_counter()
             out[p] = sc.computeDistance(a[p].reshape(-1, 1, 2), b[p].reshape(-1, 1, 2))
-        dt = time.perf_counter() - t0
-        result[name] = {"distances": out.tolist(), "seconds_per_comparison": dt / max(len(a), 1),
+            dts[p] = time.perf_counter() - t0
+        # the median per call, as the benchmark takes for ours
+        result[name] = {"distances": out.tolist(),
+                        "seconds_per_comparison": float(np.median(dts)) if len(a) else 0.0,
                         "iterations": iterations, "bending_energy_weight": bending}
     json.dump(result, sys.stdout)
 

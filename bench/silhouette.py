@@ -122,6 +122,14 @@ def our_distance_timed(a: np.ndarray, b_hist: np.ndarray, params) -> tuple[float
     return d, time.perf_counter() - t0
 
 
+def view_descriptor_seconds(b: np.ndarray, params) -> float:
+    """Seconds to describe a view's samples: the database holds them precomputed, OpenCV
+    computes them on every call (printed beside ours for a like-for-like figure)."""
+    t0 = time.perf_counter()
+    shape_context(b, params)
+    return time.perf_counter() - t0
+
+
 def mean_distance(P: np.ndarray) -> float:
     """Mean of all N^2 pairwise distances of points (N, 2), pixels."""
     P = np.asarray(P, dtype=float)
@@ -188,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     reasons: collections.Counter = collections.Counter()
     pairs_a, pairs_b, pair_frame, pair_view, ours_d, ours_t = [], [], [], [], [], []
     turn_change: list[float] = []
+    view_t: list[float] = []
     params = db.options.shape_context
     H_db = db.shape_contexts()
     for k in range(n):
@@ -213,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
             for m in matches:
                 a = rotate_points(desc.samples, -m.roll_rad, desc.moments.centroid)
                 d, dt = our_distance_timed(a, H_db[m.view], params)
+                view_t.append(view_descriptor_seconds(db.samples_uv[m.view], params))
                 # OpenCV's angular bins miss the angle-0 edge (atan2 + pi lands on 2 pi +
                 # eps, past its last bin): it drops the pairs exactly to the right, ~2 % of
                 # a pixel contour's. Both shapes are turned by EDGE_TURN_RAD, which moves
@@ -259,6 +269,13 @@ def main(argv: list[str] | None = None) -> int:
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:11.0f} MB   "
           "(renderer, database and one frame at a time)")
 
+    checks = [("success", succ >= TARGET["success"]),
+              ("mean E_T", bool(et) and 100 * np.mean(et) <= TARGET["et_cm"]),
+              ("mean E_R", bool(er) and np.mean(er) <= TARGET["er_deg"]),
+              ("time", np.median(cpu) <= TARGET["time_s"]),
+              ("database build", build_s < TARGET["build_s"])]
+    print("targets: " + ", ".join(f"{k} {'met' if ok_ else 'MISSED'}" for k, ok_ in checks))
+
     # ---------------------------------------------------------------- OpenCV comparison
     print()
     if args.no_contrib or not pairs_a:
@@ -288,19 +305,27 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(np.unique(frames))} frames (each frame's shape-context candidates):")
     print(f"{'  ours':28s}{1e3 * t_ours:10.2f} ms per comparison (descriptors, chi-square "
           "costs, distance, Hungarian assignment)")
+    t_view = float(np.median(view_t))
+    print(f"{'  ours, view described too':28s}{1e3 * (t_ours + t_view):10.2f} ms per comparison "
+          "(as OpenCV works: both shapes described on every call)")
     print(f"  (inputs turned by {EDGE_TURN_RAD:g} rad off OpenCV's degenerate angle edge; our "
           f"distances change by at most {max(turn_change):.1e} with it)")
     for name in ("default", "aligned"):
         cfg = peer[name]
         cvd = np.array(cfg["distances"])
         # a frame's candidates can hold one view at two rolls: the VIEW chosen is compared
+        # frames whose candidates are one view only agree by construction: left out
+        sels = [sel for sel in (np.nonzero(frames == k)[0] for k in np.unique(frames))
+                if len(np.unique(views[sel])) >= 2]
         same = [views[sel[np.argmin(ours[sel])]] == views[sel[np.argmin(cvd[sel])]]
-                for sel in (np.nonzero(frames == k)[0] for k in np.unique(frames))]
+                for sel in sels]
         t_cv = float(cfg["seconds_per_comparison"])
         rho = float(np.corrcoef(ours, cvd)[0, 1]) if len(ours) > 2 else float("nan")
         print(f"  OpenCV {name:8s} ({cfg['iterations']} it., bending {cfg['bending_energy_weight']:g})"
-              f"{1e3 * t_cv:8.2f} ms   speed-up {t_cv / t_ours:5.1f}x (target >= 5x)   "
-              f"same best view {100 * np.mean(same):5.1f} % (target >= 90 %)   "
+              f"{1e3 * t_cv:8.2f} ms   speed-up {t_cv / t_ours:5.1f}x "
+              f"({t_cv / (t_ours + t_view):.1f}x with the view described; target >= "
+              f"{TARGET['speedup']:g}x)   same best view {100 * np.mean(same):5.1f} % of "
+              f"{len(same)} frames with 2+ views (target >= {TARGET['agree']:g} %)   "
               f"correlation {rho:+.2f}")
     return 0
 
