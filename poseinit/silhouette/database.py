@@ -314,17 +314,28 @@ class ViewDatabase:
         if meta.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"view database format {meta.get('format_version')} is not "
                              f"{FORMAT_VERSION}: rebuild it")
-        opts = meta["options"]
-        options = DatabaseOptions(
-            n_samples=opts["n_samples"],
-            shape_context=ShapeContextParams(**opts["shape_context"]),
-            signature=SignatureParams(**{**opts["signature"], "radial_edges": tuple(
-                opts["signature"]["radial_edges"])}),
-            include_markers=opts["include_markers"], closing_px=opts["closing_px"],
-        )
-        grid = ViewGrid(**{k: tuple(v) for k, v in meta["grid"].items()})
-        return cls(camera=CameraModel.from_dict(meta["camera"]), grid=grid, options=options,
-                   model_name=meta.get("model_name", ""), key=meta.get("key", ""), **arrays)
+        try:
+            opts = meta["options"]
+            options = DatabaseOptions(
+                n_samples=opts["n_samples"],
+                shape_context=ShapeContextParams(**opts["shape_context"]),
+                signature=SignatureParams(**{**opts["signature"], "radial_edges": tuple(
+                    opts["signature"]["radial_edges"])}),
+                include_markers=opts["include_markers"], closing_px=opts["closing_px"],
+            )
+            grid = ViewGrid(**{k: tuple(v) for k, v in meta["grid"].items()})
+            db = cls(camera=CameraModel.from_dict(meta["camera"]), grid=grid, options=options,
+                     model_name=meta.get("model_name", ""), key=meta.get("key", ""), **arrays)
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            # a damaged archive of the right version: missing or malformed entries
+            raise ValueError(f"view database archive is damaged ({type(e).__name__}: {e}): "
+                             "rebuild it") from None
+        V, n = len(db.params), int(options.n_samples)
+        if db.samples_uv.shape != (V, n, 2) or db.samples_xyz.shape != (V, n, 3) \
+                or len(db.area) != V or len(db.T_cam_model) != V:
+            raise ValueError(f"view database archive is damaged: arrays do not hold {V} views "
+                             f"of {n} samples: rebuild it")
+        return db
 
 
 def _options_dict(options: DatabaseOptions) -> dict:

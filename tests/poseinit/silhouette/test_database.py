@@ -70,6 +70,27 @@ def test_round_trip_and_key(nominal, camera):
         ViewDatabase.from_bytes(b"not an archive")
 
 
+def test_a_damaged_archive_of_the_right_version_is_a_clear_error(nominal, camera):
+    import io
+    import json
+
+    db = build_database(nominal, camera, SMALL)
+    with np.load(io.BytesIO(db.to_bytes()), allow_pickle=False) as z:
+        entries = {k: z[k] for k in z.files}
+    meta = json.loads(str(entries["meta"]))
+
+    def archive(**changed):
+        buf = io.BytesIO()
+        np.savez(buf, **{**entries, **changed})
+        return buf.getvalue()
+
+    no_options = {k: v for k, v in meta.items() if k != "options"}
+    with pytest.raises(ValueError, match="damaged"):
+        ViewDatabase.from_bytes(archive(meta=np.array(json.dumps(no_options))))
+    with pytest.raises(ValueError, match="damaged"):
+        ViewDatabase.from_bytes(archive(samples_uv=entries["samples_uv"][:, :5]))
+
+
 def test_key_changes_with_model_grid_camera_options(nominal, built, camera):
     k = database_key(nominal, camera, SMALL)
     assert database_key(nominal, camera, SMALL) == k
