@@ -187,10 +187,11 @@ def hough_candidates(gray: NDArray, options: MarkerDetectorOptions) -> Array:
     )
     hough = np.zeros((0, 3)) if c is None else c.reshape(-1, 3).astype(float)
     # a tiny ramp breaks the ties of flat plateaus (a saturated cable), which would
-    # otherwise make every one of their pixels a "maximum"
+    # otherwise make every one of their pixels a "maximum"; in float64, since a ramp step
+    # of 1e-3 / (H W) is below float32's resolution at 255 for any full-HD frame
     H, W = th.shape
-    ramp = (np.arange(W, dtype=np.float32)[None, :] + W * np.arange(H, dtype=np.float32)[:, None])
-    sm = cv2.GaussianBlur(th, (0, 0), 1.0).astype(np.float32) + ramp * np.float32(1e-3 / (H * W))
+    ramp = (np.arange(W, dtype=np.float64)[None, :] + W * np.arange(H, dtype=np.float64)[:, None])
+    sm = cv2.GaussianBlur(th.astype(np.float64), (0, 0), 1.0) + ramp * (1e-3 / (H * W))
     peak = (sm == cv2.dilate(sm, np.ones((5, 5), np.uint8))) & (sm >= options.min_contrast_dn)
     v, u = np.nonzero(peak)
     maxima = np.column_stack([u, v, np.full(len(u), options.min_radius_px)]).astype(float)

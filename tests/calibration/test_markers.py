@@ -119,3 +119,17 @@ def test_centroid_method_and_bgr_input():
     assert len(j) == 2
     assert np.abs(det.centres_uv[i] - c[j]).max() < 0.05
     assert g.invert(np.eye(4)).shape == (4, 4)
+
+
+def test_a_flat_plateau_gives_one_local_maximum():
+    # a saturated strip (a cable in the lamp) in a full-HD frame: one candidate, not one
+    # per pixel of the plateau
+    from calibration.markers import MarkerDetectorOptions, hough_candidates
+
+    img = np.zeros((1080, 1920), np.uint8)
+    img[500:520, 600:1400] = 255
+    opts = MarkerDetectorOptions()
+    cand = hough_candidates(img, opts)
+    maxima = cand[np.isclose(cand[:, 2], opts.min_radius_px)]
+    on_strip = maxima[(maxima[:, 1] >= 495) & (maxima[:, 1] <= 525)]
+    assert 1 <= len(on_strip) <= 5
