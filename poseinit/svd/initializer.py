@@ -118,6 +118,10 @@ class SvdOptions:
             raise ValueError("need 0 < min_support <= strong_support <= 1")
         if not (self.roi_range_below >= 1 and self.roi_range_above >= 1):
             raise ValueError("roi_range_below and roi_range_above must be >= 1")
+        if int(self.max_roi_candidates) < 1:
+            raise ValueError(f"max_roi_candidates must be >= 1, got {self.max_roi_candidates}")
+        if not (0 <= self.candidate_support <= 1):
+            raise ValueError(f"candidate_support must be in [0, 1], got {self.candidate_support}")
 
 
 @dataclass
@@ -187,6 +191,12 @@ class SvdInitializer:
         Raises ``ValueError`` for an image of the wrong shape or size, non-finite pixel
         values, or a range prior that is not a positive finite number.
         """
+        if range_prior_m is not None:
+            try:
+                range_prior_m = float(range_prior_m)
+            except (TypeError, ValueError):
+                raise ValueError(f"range_prior_m must be a positive number of metres or None, "
+                                 f"got {range_prior_m!r}") from None
         if range_prior_m is not None and not (np.isfinite(range_prior_m) and range_prior_m > 0):
             raise ValueError(f"range_prior_m must be a positive number of metres or None, got "
                              f"{range_prior_m!r}")

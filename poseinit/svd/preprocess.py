@@ -190,6 +190,10 @@ def preprocess(
     return crop_candidate(gray, roi, 0, camera, target_size_m, range_prior_m, opts)
 
 
+#: below this expected extent (pixels) the target is too small for line features
+_MIN_EXPECTED_EXTENT_PX = 16.0
+
+
 def crop_candidate(gray: NDArray[np.float32], roi: RoiResult, index: int, camera: CameraModel,
                    target_size_m: float, range_prior_m: float | None = None,
                    options: PreprocessOptions | None = None) -> Preprocessed:
@@ -213,6 +217,12 @@ def crop_candidate(gray: NDArray[np.float32], roi: RoiResult, index: int, camera
     scale = float(np.clip(extent / opts.reference_extent_px, opts.min_scale, opts.max_scale))
     cu, cv = tu + tw / 2, tv + th / 2
     m = int(opts.max_crop_px)
+    if expected is not None and expected < _MIN_EXPECTED_EXTENT_PX:
+        # a crop of a few pixels holds no line to group: say that the prior is the cause
+        return Preprocessed(ok=False, gray=gray, roi=roi, reason=(
+            f"the range prior ({range_prior_m:g} m) makes the target {expected:.1f} px "
+            f"across, too small to find its edges (the ROI's cluster is {ext_i:.0f} px): "
+            "check acquisition.range_prior_mm"))
     if expected is not None:
         side = int(min(m, round(opts.crop_factor * expected)))
         w, h = min(side, W), min(side, H)

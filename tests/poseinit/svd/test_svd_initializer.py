@@ -90,6 +90,18 @@ def test_misuse_raises(initializer, camera, nominal):
         SvdInitializer(nominal, camera, options={"refine_top": 2})  # type: ignore[arg-type]
     with pytest.raises(ValueError):
         SvdOptions(min_support=0.9, strong_support=0.5)
+    with pytest.raises(ValueError, match="max_roi_candidates"):
+        SvdOptions(max_roi_candidates=0)
+    with pytest.raises(ValueError, match="range_prior_m"):
+        initializer.estimate(img, range_prior_m="far")  # type: ignore[arg-type]
+
+
+def test_an_absurd_range_prior_says_so(initializer, built, camera):
+    # a prior of 10 km makes the target a fraction of a pixel: a reason, not a crash
+    img = image_of(built, rig_pose(20.0, 35.0, 10.0), camera, seed=4,
+                   style=SceneStyle(clutter=0))
+    res = initializer.estimate(img, range_prior_m=1e4)
+    assert not res.success and "range prior" in res.reason
 
 
 def test_other_camera_mode(nominal, built):
