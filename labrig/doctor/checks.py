@@ -221,6 +221,8 @@ def check_stage_port(cfg: RigConfig, facts: RigFacts) -> Verdict:
     acc = st.port_access
     candidates = stage_candidates(facts)
     listed = ("connected controllers: " + "; ".join(candidates)) if candidates else (
+        f"the serial ports could not be listed ({facts.serial_ports_error})"
+        if facts.serial_ports_error else
         "no Thorlabs or Zaber controller is among the serial ports: check its USB cable and "
         "its power supply (`labrig devices` lists them)")
     if acc is None:
@@ -606,6 +608,12 @@ def check_mocap_server(cfg: RigConfig, facts: RigFacts) -> Verdict:
     if not m.server_app:
         if m.error is None:
             return _fail(name, f"{where} was not asked", "see the messages above")
+        if m.malformed:
+            return _fail(name, f"{where} answers, but with {m.malformed} datagram(s) that are "
+                               f"not NatNet ({m.error.kind}: {m.error.message})",
+                         "another program may own that port, or the server speaks another "
+                         "NatNet version: check mocap.server_address, mocap.command_port and "
+                         "mocap.version against Motive's Streaming settings")
         if m.error.kind == "ProtocolError":
             return _fail(name, f"{where}: {m.error.message}",
                          "set Motive's NatNet version (Streaming settings) to one labrig "

@@ -411,6 +411,20 @@ def test_mocap_server_ok_version_note_and_failures():
     assert "Transmission Type Unicast" in v.hint and "1510" in v.hint and "firewall" in v.hint
     old = with_(silent, mocap={"error": Failure("ProtocolError", "version 2.9")})
     assert "NatNet version" in verdict(C.check_mocap_server, REAL, old, "FAIL").hint
+    # a server that answers with garbage is not "no answer"
+    garbage = with_(silent, mocap={"malformed": 3})
+    v = verdict(C.check_mocap_server, REAL, garbage, "FAIL")
+    assert "not NatNet" in v.summary and "3 datagram" in v.summary
+    assert v.summary.startswith("NatNet server") and "answers, but" in v.summary
+    assert "another program" in v.hint
+
+
+def test_stage_port_says_when_the_serial_ports_cannot_be_listed():
+    unset = rig(stage={"driver": "apt"})
+    facts = with_(stage={"port_access": None}, serial_ports=(),
+                  serial_ports_error="pyserial: permission denied")
+    v = verdict(C.check_stage_port, unset, facts, "FAIL")
+    assert "could not be listed (pyserial: permission denied)" in v.hint
 
 
 # =========================================================================== mocap.bodies
