@@ -11,7 +11,7 @@ the file can be mailed alone) and the same figures as PNG files:
 * ``cdf.png``: cumulative distributions of the position and rotation errors over every
   evaluated frame (Fig. 5), the success thresholds and the reference's success rates;
 * ``confidence.png``: precision and recall of "confident" (:mod:`labrig.confidence`)
-  against actual success, out of sample: the threshold is chosen on other sessions
+  against actual success, out of sample: the model is fitted on other sessions
   (``train_sessions``) or, for one session alone, on alternate angular blocks of it and
   reported on the others;
 * ``overlays_<method>.png``: typical good and failed frames, the nominal model's
@@ -59,7 +59,7 @@ class ConfidenceOutcome:
     """Out-of-sample confidence of one method from one set of signals.
 
     ``signals`` names them (the method's quality signals, or those and the agreement with
-    the neighbouring frames); ``how`` says where the threshold was chosen;
+    the neighbouring frames); ``how`` says where the model was fitted;
     ``scores``/``confident``/``success`` follow the method's evaluated frames; ``result`` is
     precision/recall against success.
     """
@@ -156,15 +156,17 @@ def session_confidence(evaluation: Any, train: Sequence[Any] = (), target_precis
                                        np.concatenate([p[2] for p in parts]), method=m,
                                        target_precision=target_precision)
                 conf = model.confident(q, ret)
-                how = (f"threshold chosen on {len(tr)} other session(s) "
-                       f"({sum(len(p[1]) for p in parts)} frames), reported on this one")
+                how = (f"model fitted on {len(tr)} other session(s) "
+                       f"({sum(len(p[1]) for p in parts)} frames), confident at a probability "
+                       f"of success >= {target_precision:g}, reported on this one")
                 o = ConfidenceOutcome(m, signals, how, model.score(q, ret), conf, succ,
                                       precision_recall(conf, succ), [model])
             else:
                 folds = angular_folds(ang, block_deg=block_deg,
                                       index=me.errors.index[me.errors.evaluated])
                 cf = cross_fit(q, ret, succ, folds, method=m, target_precision=target_precision)
-                how = (f"threshold chosen on alternate {block_deg:g} deg blocks of stage angle, "
+                how = (f"model fitted on alternate {block_deg:g} deg blocks of stage angle, "
+                       f"confident at a probability of success >= {target_precision:g}, "
                        "reported on the other blocks (no other session given)")
                 o = ConfidenceOutcome(m, signals, how, cf.scores, cf.confident, succ, cf.result,
                                       cf.models)
@@ -612,7 +614,7 @@ def _html(ev: Any, conf: dict[str, ConfidenceOutcome], summaries: list[Any],
         parts += ["<h2>Cumulative distributions of the errors</h2>", _png_tag(pngs["cdf"], "CDFs")]
     parts.append("<h2>Confidence without ground truth</h2>")
     rows = [["method", "signals", "precision", "recall", "confident", "successes", "target met",
-             "threshold chosen"]]
+             "how it was fitted"]]
     for c in conf.values():
         pr = c.result
         rows.append([c.method, c.signals, percent_down(pr.precision), percent_down(pr.recall),
@@ -620,8 +622,8 @@ def _html(ev: Any, conf: dict[str, ConfidenceOutcome], summaries: list[Any],
                      "yes" if pr.meets(target_precision, 0.5) else "no", c.how])
     parts.append(_html_table(rows))
     parts.append(f"<p class='note'>A frame is confident when its signals give it a "
-                 f"probability of success at or above a threshold chosen for "
-                 f"{target_precision:.0%} precision (logistic model, labrig.confidence). The "
+                 f"probability of success of at least {target_precision:.0%}, the precision "
+                 f"targeted (logistic model, labrig.confidence). The "
                  "quality signals are the method's own, from the one image; the neighbour "
                  "agreement compares the estimate with those of the neighbouring frames of the "
                  "sweep, the other methods' agreement with their estimates of the same frame "

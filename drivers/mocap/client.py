@@ -536,11 +536,12 @@ class NatNetClient:
         # as the SDK: only a 4.x server switches, and only for a unicast client
         if server_v < (4, 0) or self.multicast:
             return False
+        before = self._prev_version
         self._prev_version = want  # frames of either version parse while the server switches
         r = self._request(natnet.Request(f"Bitstream,{want[0]}.{want[1]}"),
                           (natnet.Response, natnet.UnrecognizedRequest), "the Bitstream command")
         if not isinstance(r, natnet.Response) or r.value not in (0, "0", "OK", "Ok"):
-            self._prev_version = None
+            self._prev_version = before  # the fallback _set_version kept stays
             return False
         r = self._request(natnet.Request("Bitstream"),
                           (natnet.Response, natnet.UnrecognizedRequest), "the Bitstream query")
