@@ -376,6 +376,9 @@ def roi_of_candidate(roi: RoiResult, index: int, options: RoiOptions | None,
         raise ValueError(f"no ROI candidate {index}: there are {len(roi.candidates)}")
     W, H = (int(x) for x in image_size)
     d = int(roi.scale)
+    if valid is not None and roi.mask is not None and np.shape(valid) != roi.mask.shape:
+        raise ValueError(f"valid has shape {np.shape(valid)}: pass the data mask at the ROI's "
+                         f"working resolution {roi.mask.shape} (scale {d})")
     u0, v0, w, h = roi.candidates[index]
     ext = float(max(w, h))
     p = int(round(opts.pad_fraction * ext)) + int(opts.pad_px)

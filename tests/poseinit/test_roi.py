@@ -135,6 +135,8 @@ def test_any_cluster_is_padded_as_the_best_one(rng):
     assert other.tight_box == r.candidates[1] and other.range_m is None
     with pytest.raises(ValueError, match="no ROI candidate 2"):
         roi_of_candidate(r, 2, None, (960, 540))
+    with pytest.raises(ValueError, match="working resolution"):
+        roi_of_candidate(r, 1, None, (960, 540), valid=np.ones((540, 960), bool))
 
 
 def test_a_target_merged_with_clutter_also_gets_a_window_of_its_size(rng):

@@ -112,7 +112,14 @@ def test_extract_in_roi_checks_the_crop_and_options():
     assert not extract_silhouette(np.zeros((50, 50)), roi=roi).ok
 
 
-def test_rig_pose_helper_puts_the_target_in_view():
+def test_rig_pose_helper_puts_the_target_in_view(nominal, camera):
     T = rig_pose(0.0, 0.0, 0.0)
     assert T[2, 3] == pytest.approx(1.63, abs=1e-9)
-    assert g.rotation_error_rad(T, T) == 0.0
+    uv = camera.project(g.transform_points(T, nominal.vertices))
+    W, H = camera.size
+    assert (uv[:, 0] > 0).all() and (uv[:, 0] < W).all()
+    assert (uv[:, 1] > 0).all() and (uv[:, 1] < H).all()
+    # the 15 px / -10 px offset from the image centre
+    c = camera.project(T[:3, 3][None], distort=False)[0]
+    assert c - [camera.cx, camera.cy] == pytest.approx([15.0 * camera.fx / 1400.0,
+                                                        -10.0 * camera.fy / 1400.0], abs=0.5)

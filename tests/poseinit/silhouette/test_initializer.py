@@ -122,6 +122,12 @@ def test_second_round_finds_the_view_where_the_target_is(init, scene):
     hyps = init._exhaustive(T_off, st.chamfer, 1.63)
     assert len(hyps) == init.options.n_exhaustive_hypotheses
     assert min(_sym_error_deg(init, h.T, T) for h in hyps) < 12.0
+    # every hypothesis is at the range and where T_off put the target
+    o_ref = init.pinhole.project(T_off[:3, 3][None], distort=False)[0]
+    for h in hyps:
+        assert np.linalg.norm(h.T[:3, 3]) == pytest.approx(1.63, rel=0.02)
+        o = init.pinhole.project(h.T[:3, 3][None], distort=False)[0]
+        assert np.linalg.norm(o - o_ref) < 10.0
     assert to_gray(img).shape == img.shape[:2]
 
 

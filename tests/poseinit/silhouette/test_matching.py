@@ -66,9 +66,13 @@ def test_descriptions_must_match_the_database(database, nominal, camera):
     other = describe_contour(c, DatabaseOptions(signature=SignatureParams(n_angular=36)))
     with pytest.raises(ValueError, match="options"):
         match_views(other, database)
-    # rotating the measured points is what the roll means: samples rotated by the match's
-    # roll land on the view's samples' shape
+    # the roll convention: from +u towards +v about the centre, undone by its opposite
     desc = describe_contour(c, database.options)
-    back = rotate_points(desc.samples, 0.0, desc.moments.centroid)
-    assert np.allclose(back, desc.samples)
-    assert rendered_silhouette(rc, 0).sum() == rc.mask.sum()
+    ctr = desc.moments.centroid
+    assert np.allclose(rotate_points(ctr + np.array([[10.0, 0.0]]), math.pi / 2, ctr),
+                       ctr + np.array([[0.0, 10.0]]))
+    turned = rotate_points(desc.samples, 0.7, ctr)
+    assert not np.allclose(turned, desc.samples)
+    assert np.allclose(rotate_points(turned, -0.7, ctr), desc.samples)
+    # the closing of the rendered silhouette only adds pixels
+    assert rendered_silhouette(rc, 3).sum() >= rendered_silhouette(rc, 0).sum() > 0

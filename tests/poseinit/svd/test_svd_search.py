@@ -104,6 +104,11 @@ def test_range_window_prunes_absurd_ranges(frame, svd_model, camera):
                        svd_model.groups["polygonal_tetrad"], svd_model, cam, ev, far, ho,
                        ScoreOptions())
     assert all(far[0] <= s.T_cam_model[2, 3] <= far[1] for s in seeds)
+    # the window is what prunes: around the true range the same groups give seeds
+    near = seed_poses("polygonal_tetrad", grouping.groups["polygonal_tetrad"],
+                      svd_model.groups["polygonal_tetrad"], svd_model, cam, ev,
+                      range_window(1.63, ho.range_factor), ho, ScoreOptions())
+    assert len(near) > len(seeds)
     assert range_window(None, 1.5) == (0.0, float("inf"))
     with pytest.raises(ValueError):
         HypothesisOptions(seed_kinds=("proximity_pair",))
