@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from drivers.camera.sim import SimCameraSettings, SimRenderer, sim_factory_calibration
 from drivers.world import ManualClock, SimWorld
-from labrig.optics import CameraModel
+from rigcore.optics import CameraModel
 
 __all__ = ["SweepFrame", "SimSweep", "frame_count"]
 

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from labrig import config as cfgmod
-from labrig import geometry as g
 from labrig.acquire import Acquisition, frame_count
-from labrig.target import load_target
+from rigcore import config as cfgmod
+from rigcore import geometry as g
+from rigcore.target import load_target
 from sessions import open_session, validate_session
 from sessions.groundtruth import session_ground_truth
 from sessions.truth import read_truth

@@ -51,8 +51,8 @@ from calibration.synthetic import (  # noqa: E402
     simulate_calibration,
 )
 from drivers.world import ManualClock, SimWorld, StageAxis, reference_geometry  # noqa: E402
-from labrig import geometry as g  # noqa: E402
-from labrig.optics import CameraModel, zed_hd1080_nominal  # noqa: E402
+from rigcore import geometry as g  # noqa: E402
+from rigcore.optics import CameraModel, zed_hd1080_nominal  # noqa: E402
 
 PRIOR = g.translation([0.0, 0.05, -0.03])  # the nominal bracket: a few cm and deg off the truth
 

@@ -27,7 +27,7 @@ import time
 from drivers.camera import open_camera
 from drivers.camera.sim import SimCameraSettings, SimRenderer
 from drivers.world import ManualClock, SimWorld
-from labrig.config import CameraConfig
+from rigcore.config import CameraConfig
 
 TARGET_S = 0.3
 SWEEP_FRAMES = 429

@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 
 from drivers.camera.sim import SimCameraSettings, SimRenderer  # noqa: E402
 from drivers.world import ManualClock, SimWorld  # noqa: E402
-from labrig import geometry as g  # noqa: E402
+from rigcore import geometry as g  # noqa: E402
 
 
 def label(img: np.ndarray, text: str, at: tuple[int, int] = (12, 30), scale: float = 0.8):

@@ -31,7 +31,7 @@ import numpy as np
 from drivers.mocap import natnet as nn
 from drivers.mocap.client import MOCAP_COLUMNS, NatNetClient
 from drivers.mocap.sim import NatNetSimulator, SimBody
-from labrig import geometry as g
+from rigcore import geometry as g
 
 
 def _frame(n_bodies: int, n_markers: int = 0, marker_sets: int = 0) -> nn.FrameOfData:

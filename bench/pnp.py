@@ -1,4 +1,4 @@
-"""Benchmark of labrig.pnp (P3P-RANSAC + LM) against OpenCV's solvePnPRansac + solvePnPRefineLM.
+"""Benchmark of rigcore.pnp (P3P-RANSAC + LM) against OpenCV's solvePnPRansac + solvePnPRefineLM.
 
 Seeded synthetic scenes, realistic for the rig: 50-200 points on a 0.1-0.3 m object at
 1.0-2.5 m, the nominal ZED HD1080 camera (with distortion), Gaussian pixel noise of 0.1, 0.5
@@ -6,7 +6,7 @@ and 1 px, and 0, 10, 25 and 50 % outliers displaced 10-150 px from their true pr
 Every solver gets the raw distorted pixels, the same intrinsics and the same 4 px inlier
 threshold and 0.999 confidence:
 
-* ``labrig`` : :func:`labrig.pnp.estimate_pose_ransac` (Lambda Twist in vectorised batches,
+* ``labrig`` : :func:`rigcore.pnp.estimate_pose_ransac` (Lambda Twist in vectorised batches,
   MSAC + local optimisation, LM in raw pixels on the inliers);
 * ``cv-p3p`` : ``cv2.solvePnPRansac(flags=cv2.SOLVEPNP_P3P)`` then ``cv2.solvePnPRefineLM``
   on its inliers;
@@ -34,9 +34,9 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from labrig import geometry as geo
-from labrig.optics import CameraModel, zed_hd1080_nominal
-from labrig.pnp import RansacOptions, estimate_pose_ransac, reprojection_jacobian
+from rigcore import geometry as geo
+from rigcore.optics import CameraModel, zed_hd1080_nominal
+from rigcore.pnp import RansacOptions, estimate_pose_ransac, reprojection_jacobian
 
 TIME_RATIO_TARGET = 1.5
 THRESHOLD_PX = 4.0
@@ -201,7 +201,7 @@ def main() -> None:
     for solver in SOLVERS.values():
         solver(X, uv, cam, 0)
 
-    print(f"labrig.pnp vs OpenCV {cv2.__version__}: {args.trials} scenes per cell, "
+    print(f"rigcore.pnp vs OpenCV {cv2.__version__}: {args.trials} scenes per cell, "
           f"threshold {THRESHOLD_PX} px, confidence {CONFIDENCE}, 1 thread")
     rows = []
     for noise in (0.1, 0.5, 1.0):
@@ -222,7 +222,7 @@ def main() -> None:
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"\npeak memory: labrig.pnp tracemalloc peak {peak / 2**20:.1f} MiB on 3000 points "
+    print(f"\npeak memory: rigcore.pnp tracemalloc peak {peak / 2**20:.1f} MiB on 3000 points "
           f"at 70 % outliers; process max RSS {rss_mb:.0f} MiB")
 
 

@@ -1,4 +1,4 @@
-"""Benchmark of the rasterizer (labrig.render) on the 2U CubeSat at the rig's range.
+"""Benchmark of the rasterizer (rigcore.render) on the 2U CubeSat at the rig's range.
 
 Renders the nominal ``cubesat_2u`` model (and its as-built variant with markers, as
 the simulated camera does) at 1630 mm with the ZED HD1080 nominal camera, over a set
@@ -24,10 +24,10 @@ import tracemalloc
 
 import numpy as np
 
-from labrig import geometry as g
-from labrig.optics import zed_hd1080_nominal
-from labrig.render import ray_map, render
-from labrig.target import as_built, load_target
+from rigcore import geometry as g
+from rigcore.optics import zed_hd1080_nominal
+from rigcore.render import ray_map, render
+from rigcore.target import as_built, load_target
 
 TARGET_MS = 50.0
 

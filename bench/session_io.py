@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from labrig.config import RigConfig
-from labrig.optics import zed_hd1080_nominal
+from rigcore.config import RigConfig
+from rigcore.optics import zed_hd1080_nominal
 from sessions import SessionWriter, open_session, validate_session
 
 

@@ -53,7 +53,6 @@ import numpy as np  # noqa: E402
 
 from drivers.camera.sim import SimCameraSettings, SimRenderer, sim_factory_calibration  # noqa: E402
 from drivers.world import ManualClock, SimWorld  # noqa: E402
-from labrig import geometry as g  # noqa: E402
 from labrig.dbcache import load_or_build  # noqa: E402
 from poseinit.silhouette.database import (  # noqa: E402
     DatabaseOptions,
@@ -70,6 +69,7 @@ from poseinit.silhouette.shape_context import (  # noqa: E402
     rotate_points,
     shape_context,
 )
+from rigcore import geometry as g  # noqa: E402
 
 EDGE_TURN_RAD = 1e-5
 PEER = Path(__file__).resolve().parent / "_sc_contrib_peer.py"

@@ -48,8 +48,8 @@ sys.modules["_simsweep"] = _simsweep
 _spec.loader.exec_module(_simsweep)
 SimSweep, frame_count = _simsweep.SimSweep, _simsweep.frame_count
 
-from labrig.geometry import position_error, rotation_error_rad  # noqa: E402
 from poseinit.svd import SvdInitializer  # noqa: E402
+from rigcore.geometry import position_error, rotation_error_rad  # noqa: E402
 
 REFERENCE = {"success": 27.0, "e_t_cm": 10.0, "e_r_deg": 4.7}  # Chiodini et al., Tab. I
 TARGET = {"success": 65.0, "e_t_cm": 5.0, "e_r_deg": 2.0, "time_s": 0.5}

@@ -6,12 +6,12 @@ Two ways in:
   placement or a previous calibration, composed with the support pose the mocap
   measured, predicts where each marker appears. Detections within a generous
   prior gate of a prediction are putative matches (one marker may have several);
-  P3P-RANSAC (``labrig.pnp``) over them finds the pose that explains most of
+  P3P-RANSAC (``rigcore.pnp``) over them finds the pose that explains most of
   them, which a rough prior alone cannot (a 2 deg bracket error moves the image
   by ~50 px, comparable to the marker spacing).
 * **Without a prior** (:func:`associate_without_prior`): a search over P3P
   hypotheses. Triplets of well-spread detections are paired with every ordered
-  triplet of markers; each P3P solution (``labrig.pnp.p3p_batch``, all at once)
+  triplet of markers; each P3P solution (``rigcore.pnp.p3p_batch``, all at once)
   is scored by how many markers it projects within the gate of a detection.
   Two different assignments that explain the detections equally well make the
   image ambiguous.
@@ -37,9 +37,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
-from labrig import geometry as g
-from labrig import pnp
-from labrig.optics import CameraModel
+from rigcore import geometry as g
+from rigcore import pnp
+from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.intp]

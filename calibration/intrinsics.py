@@ -3,7 +3,7 @@
 Corners are found (``cv2.findChessboardCornersSB``, or the ChArUco detector for
 ``board.kind == "charuco"``), then ``cv2.calibrateCamera`` fits the pinhole model
 with OpenCV's 5-coefficient distortion. Returns a
-:class:`labrig.optics.CameraModel` and the reprojection statistics.
+:class:`rigcore.optics.CameraModel` and the reprojection statistics.
 
 References
 ----------
@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig.optics import CameraModel
+from rigcore.optics import CameraModel
 
 
 @dataclass(frozen=True)

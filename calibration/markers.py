@@ -49,7 +49,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from labrig.optics import CameraModel
+from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
 

@@ -36,8 +36,8 @@ from calibration.solve import (
     solve_joint,
     support_cam_per_image,
 )
-from labrig import geometry as g
-from labrig.optics import CameraModel
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
 

@@ -1,6 +1,6 @@
 """Camera-to-support calibration: per-image resection, then one joint adjustment.
 
-Per image, P3P-RANSAC + Levenberg-Marquardt (:mod:`labrig.pnp`) gives
+Per image, P3P-RANSAC + Levenberg-Marquardt (:mod:`rigcore.pnp`) gives
 ``T_cam_world`` from the associated markers; with the support pose the mocap
 measured, each image alone gives ``T_support_cam_i = inv(T_world_support_i) @
 inv(T_cam_world_i)``. Their robust mean starts the joint problem, and images far
@@ -66,9 +66,9 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
-from labrig import geometry as g
-from labrig import pnp
-from labrig.optics import CameraModel
+from rigcore import geometry as g
+from rigcore import pnp
+from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
 
@@ -171,7 +171,7 @@ def solve_image_pose(
     uv: ArrayLike, points_world: ArrayLike, camera: CameraModel, options: SolveOptions | None = None,
     rng: np.random.Generator | int | None = None,
 ) -> pnp.PoseResult:
-    """``T_cam_world`` of one image from associated markers: P3P-RANSAC + LM (``labrig.pnp``).
+    """``T_cam_world`` of one image from associated markers: P3P-RANSAC + LM (``rigcore.pnp``).
 
     Parameters
     ----------

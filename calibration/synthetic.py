@@ -13,7 +13,7 @@ marker). A pixel's brightness is the fraction of its area (supersampled
 sphere's silhouette cone, times the marker brightness; the disc is then blurred
 by a Gaussian point-spread function, laid over a cluttered background, noised
 and quantised to 8 bits. The true image centre of a marker is the (distorted)
-projection of its sphere centre, :meth:`labrig.optics.CameraModel.project`.
+projection of its sphere centre, :meth:`rigcore.optics.CameraModel.project`.
 
 Pixels are ``(u, v)`` = (column, row), pixel centres at integer coordinates;
 images are indexed ``[row, col]``.
@@ -28,8 +28,8 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from labrig import geometry as g
-from labrig.optics import CameraModel
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
 

@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig import geometry as g
-from labrig.optics import CameraModel, zed_hd1080_nominal
+from rigcore import geometry as g
+from rigcore.optics import CameraModel, zed_hd1080_nominal
 
 Array = NDArray[np.float64]
 
@@ -405,7 +405,7 @@ class SimWorld:
     stage : the rotary stage's axis, driven by the stage simulator.
     camera : the camera's TRUE intrinsics (the session records the factory ones).
     geometry : fixed transforms, including the hidden ``T_support_cam``.
-    target_nominal, target_as_built : TargetModel (``labrig.target``); the
+    target_nominal, target_as_built : TargetModel (``rigcore.target``); the
         simulator renders the as-built one, the algorithms use the nominal one.
     """
 
@@ -438,7 +438,7 @@ class SimWorld:
         stage_homed: bool = False,
     ) -> SimWorld:
         """A world in the reference geometry, seeded."""
-        from labrig.target import as_built, load_target  # base layer; imported lazily
+        from rigcore.target import as_built, load_target  # base layer; imported lazily
 
         rng = np.random.default_rng(seed)
         clock = clock or SimClock(time_scale)
@@ -457,7 +457,7 @@ class SimWorld:
 
     @classmethod
     def from_config(cls, cfg, clock: SimClock | ManualClock | None = None) -> SimWorld:
-        """A world from a :class:`labrig.config.RigConfig` (its ``simulation`` section)."""
+        """A world from a :class:`rigcore.config.RigConfig` (its ``simulation`` section)."""
         s = cfg.simulation
         a = cfg.acquisition
         return cls.create(

@@ -37,9 +37,9 @@ from typing import Any
 
 import numpy as np
 
-from labrig import geometry as g
-from labrig.config import RigConfig, to_dict
-from labrig.errors import DeviceError, DeviceTimeout, LabrigError, SessionError
+from rigcore import geometry as g
+from rigcore.config import RigConfig, to_dict
+from rigcore.errors import DeviceError, DeviceTimeout, LabrigError, SessionError
 
 # =========================================================================== trigger logic (pure)
 

@@ -11,7 +11,7 @@ and the calibration file (:mod:`sessions.calibration_file`):
    (``metadata.T_support_cam_prior``, a 4x4 list, or a previous calibration file).
 2. :func:`run_calibration` calibrates; with any problem (no markers in an image,
    ambiguous associations, degenerate geometry, too few usable images) it raises
-   :class:`~labrig.errors.CalibrationError` listing them all, and writes nothing,
+   :class:`~rigcore.errors.CalibrationError` listing them all, and writes nothing,
    unless ``force``.
 3. The calibration YAML (mm and deg for people, full precision for code) and a
    report folder (detections drawn on every image, residual plots).
@@ -29,9 +29,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig import geometry as g
-from labrig.errors import CalibrationError, LabrigError
-from labrig.optics import CameraModel
+from rigcore import geometry as g
+from rigcore.errors import CalibrationError, LabrigError
+from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
 

@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labrig.config import RigConfig
-from labrig.errors import LabrigError
+from rigcore.config import RigConfig
+from rigcore.errors import LabrigError
 
 DEFAULT_TIME_SCALE = 3.0
 """Simulated seconds per real second of the demo's rig (the sweep takes 240 s simulated)."""

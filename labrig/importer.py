@@ -51,8 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from labrig import geometry as g
-from labrig.errors import ConfigError, LabrigError
+from rigcore import geometry as g
+from rigcore.errors import ConfigError, LabrigError
 
 CAMERA_FILE = "camera.yaml"
 POSES_FILE = "poses.csv"
@@ -92,8 +92,8 @@ class ImportSummary:
 
 def read_camera(path: Path) -> Any:
     """The camera model of ``camera.yaml`` (ConfigError naming the file and the problem)."""
-    from labrig.config import load_yaml
-    from labrig.optics import CameraModel
+    from rigcore.config import load_yaml
+    from rigcore.optics import CameraModel
 
     data = load_yaml(path)
     if isinstance(data, dict) and isinstance(data.get("camera"), dict):
@@ -227,8 +227,8 @@ def import_dataset(src: str | Path, out: str | Path, *, target: str = "cubesat_2
     """
     import cv2
 
-    from labrig.config import AcquisitionConfig, RigConfig
-    from labrig.target import load_target
+    from rigcore.config import AcquisitionConfig, RigConfig
+    from rigcore.target import load_target
     from sessions import SessionWriter
 
     ds = read_dataset(src)

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from labrig.errors import CalibrationError, LabrigError, SessionError
+from rigcore.errors import CalibrationError, LabrigError, SessionError
 
 METHODS: dict[str, str] = {
     "svd": "labrig.process:svd_initializer",
@@ -112,7 +112,7 @@ def dataclass_options(cls: type, data: Mapping[str, Any] | None, what: str) -> A
     """
     import dataclasses
 
-    from labrig.errors import ConfigError
+    from rigcore.errors import ConfigError
 
     def put(obj: Any, d: Any, path: str) -> Any:
         if not isinstance(d, Mapping):
@@ -275,7 +275,7 @@ def _build_state(task: FrameTask) -> _WorkerState:
 
 def nominal_model(session: Any) -> Any:
     """The NOMINAL target model named by the session (what the algorithms may know)."""
-    from labrig.target import load_target
+    from rigcore.target import load_target
 
     name = session.meta.target or session.rig_config().target
     return load_target(name)
@@ -823,8 +823,8 @@ class MethodEvaluation:
     Attributes
     ----------
     method : the method.
-    errors : per-frame errors and success (:class:`labrig.evaluate.FrameErrors`).
-    summary : Table I figures (:class:`labrig.evaluate.MethodSummary`).
+    errors : per-frame errors and success (:class:`rigcore.evaluate.FrameErrors`).
+    summary : Table I figures (:class:`rigcore.evaluate.MethodSummary`).
     T_est : (N, 4, 4) estimates (identity where none), one per frame of ``errors``.
     quality : (N rows) the method's quality columns, aligned with ``errors``.
     reasons : (N,) the reason column.
@@ -926,7 +926,7 @@ def evaluate_session(
     CalibrationError : no calibration given or recorded.
     SessionError : no results of a requested method.
     """
-    from labrig.evaluate import SuccessRule, frame_errors, summarize
+    from rigcore.evaluate import SuccessRule, frame_errors, summarize
     from sessions import open_session
     from sessions.groundtruth import session_ground_truth
     from sessions.results import list_results, read_results

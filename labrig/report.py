@@ -10,7 +10,7 @@ the file can be mailed alone) and the same figures as PNG files:
   angle (the reference's Fig. 4), successes, failures and frames without a pose marked;
 * ``cdf.png``: cumulative distributions of the position and rotation errors over every
   evaluated frame (Fig. 5), the success thresholds and the reference's success rates;
-* ``confidence.png``: precision and recall of "confident" (:mod:`labrig.confidence`)
+* ``confidence.png``: precision and recall of "confident" (:mod:`rigcore.confidence`)
   against actual success, out of sample: the model is fitted on other sessions
   (``train_sessions``) or, for one session alone, on alternate angular blocks of it and
   reported on the others;
@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from labrig import geometry as g
-from labrig.evaluate import (
+from rigcore import geometry as g
+from rigcore.evaluate import (
     REFERENCE_CITATION,
     SuccessRule,
     comparison_rows,
@@ -102,7 +102,7 @@ class Report:
 def _labelled(evaluation: Any, m: str, signals: str) -> tuple[Any, np.ndarray, np.ndarray,
                                                                np.ndarray]:
     """Signals, returned, success and angle of method ``m``'s frames with ground truth."""
-    from labrig.confidence import (
+    from rigcore.confidence import (
         NEIGHBOUR_FEATURE,
         OTHERS_FEATURE,
         method_agreement,
@@ -129,7 +129,7 @@ def session_confidence(evaluation: Any, train: Sequence[Any] = (), target_precis
     With ``train`` (evaluations of other sessions) the model and its threshold are fitted
     there and reported here; otherwise the session's frames are split into alternate
     ``block_deg`` blocks of stage angle: each block is scored by a model fitted on the
-    others (:func:`labrig.confidence.cross_fit`). Each method is judged from its own
+    others (:func:`rigcore.confidence.cross_fit`). Each method is judged from its own
     quality signals, then (``sequence``) with the agreement of its neighbouring frames
     added, then (with several methods) with the other methods' agreement added too.
 
@@ -137,7 +137,7 @@ def session_confidence(evaluation: Any, train: Sequence[Any] = (), target_precis
     """
     import pandas as pd
 
-    from labrig.confidence import angular_folds, cross_fit, fit_confidence, precision_recall
+    from rigcore.confidence import angular_folds, cross_fit, fit_confidence, precision_recall
 
     variants = [SINGLE]
     if sequence:
@@ -272,7 +272,7 @@ def cdf_figure(evaluation: Any) -> Any:
 def confidence_figure(conf: dict[str, ConfidenceOutcome], target_precision: float = 0.95,
                       target_recall: float = 0.5) -> Any:
     """Precision against recall of ``score >= t`` (out of sample), with the chosen point."""
-    from labrig.confidence import precision_recall_curve
+    from rigcore.confidence import precision_recall_curve
 
     fig = _figure(6.5, 4.5)
     ax = fig.subplots()
@@ -500,8 +500,8 @@ def build_report(
     CalibrationError : no calibration given or recorded.
     SessionError : no results.
     """
-    from labrig.errors import CalibrationError, SessionError
     from labrig.process import evaluate_session, nominal_model
+    from rigcore.errors import CalibrationError, SessionError
 
     rule = rule or SuccessRule()
     ev = evaluate_session(session_path, calibration, methods, rule)
@@ -583,7 +583,7 @@ def _write_summary(path: Path, ev: Any, conf: dict[str, ConfidenceOutcome]) -> N
 
 def _html(ev: Any, conf: dict[str, ConfidenceOutcome], summaries: list[Any],
           pngs: dict[str, bytes], target_precision: float) -> str:
-    from labrig.confidence import percent_down
+    from rigcore.confidence import percent_down
 
     s = ev.session
     esc = html.escape
@@ -623,7 +623,7 @@ def _html(ev: Any, conf: dict[str, ConfidenceOutcome], summaries: list[Any],
     parts.append(_html_table(rows))
     parts.append(f"<p class='note'>A frame is confident when its signals give it a "
                  f"probability of success of at least {target_precision:.0%}, the precision "
-                 f"targeted (logistic model, labrig.confidence). The "
+                 f"targeted (logistic model, rigcore.confidence). The "
                  "quality signals are the method's own, from the one image; the neighbour "
                  "agreement compares the estimate with those of the neighbouring frames of the "
                  "sweep, the other methods' agreement with their estimates of the same frame "

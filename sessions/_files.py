@@ -4,14 +4,27 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import importlib.metadata
 import os
 from pathlib import Path, PurePosixPath
 from typing import Any, TypeVar
 
 import numpy as np
 
-from labrig.errors import SessionError
+from rigcore.errors import SessionError
 from sessions.schema import TMP_SUFFIX
+
+
+def software_version() -> str:
+    """The installed labrig distribution's version, recorded in every session and results file.
+
+    Read from the distribution's metadata (not from the ``labrig`` package, which sits above
+    ``sessions``); ``"unknown"`` when the code runs from a tree that was never installed.
+    """
+    try:
+        return importlib.metadata.version("labrig")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
 
 
 def utc_now_iso() -> str:
@@ -95,7 +108,7 @@ def plain(obj: Any) -> Any:
     if hasattr(obj, "to_dict") and callable(obj.to_dict) and not isinstance(obj, dict):
         return plain(obj.to_dict())
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        from labrig.config import to_dict  # base layer
+        from rigcore.config import to_dict  # base layer
 
         return plain(to_dict(obj))
     if isinstance(obj, dict):

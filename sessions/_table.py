@@ -19,7 +19,7 @@ from typing import Any, TextIO
 import numpy as np
 import pandas as pd
 
-from labrig.errors import SessionError
+from rigcore.errors import SessionError
 from sessions._files import atomic_write_bytes
 from sessions.problems import Problem
 from sessions.schema import FLAG_RE, Column, split_flags

@@ -32,7 +32,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from labrig.errors import CalibrationError
+from rigcore.errors import CalibrationError
 
 FORMAT = "labrig-calibration"
 VERSION = 1

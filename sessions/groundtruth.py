@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from labrig import geometry as g
+from rigcore import geometry as g
 from sessions.results import poses_from_table
 
 if TYPE_CHECKING:

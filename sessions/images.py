@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig.errors import SessionError
+from rigcore.errors import SessionError
 from sessions._files import atomic_write_bytes
 from sessions.schema import IMAGE_FORMATS
 

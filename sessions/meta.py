@@ -10,9 +10,8 @@ from typing import Any
 
 import yaml
 
-from labrig import __version__
-from labrig.errors import SessionError
-from sessions._files import plain
+from rigcore.errors import SessionError
+from sessions._files import plain, software_version
 from sessions.schema import IMAGE_FORMATS, KINDS, META_FILE, SCHEMA_VERSION
 
 # Keys a caller may set at creation or with SessionWriter.update_meta; the others belong to the writer.
@@ -35,7 +34,7 @@ class SessionMeta:
     Attributes
     ----------
     kind : ``sweep``, ``calibration`` or ``imported``.
-    rig : the full rig configuration as plain data (``labrig.config.to_dict(RigConfig)``).
+    rig : the full rig configuration as plain data (``rigcore.config.to_dict(RigConfig)``).
     camera : the camera intrinsics (``CameraModel.to_dict()``) of the recorded image mode, or None.
     target : name of the target model (``cubesat_2u``).
     devices : identities of the devices (free mapping: serial numbers, firmware, addresses).
@@ -60,7 +59,7 @@ class SessionMeta:
     image_format: str = "png"
     metadata: dict[str, Any] = field(default_factory=dict)
     schema_version: int = SCHEMA_VERSION
-    labrig_version: str = __version__
+    labrig_version: str = field(default_factory=software_version)
     status: str = "running"
     reason: str = ""
     created_utc: str = ""

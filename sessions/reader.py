@@ -17,10 +17,10 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from labrig.config import RigConfig
-from labrig.config import from_dict as config_from_dict
-from labrig.errors import SessionError, SessionValidationError
-from labrig.optics import CameraModel
+from rigcore.config import RigConfig
+from rigcore.config import from_dict as config_from_dict
+from rigcore.errors import SessionError, SessionValidationError
+from rigcore.optics import CameraModel
 from sessions._files import safe_path
 from sessions._table import Table, empty_frame, read_table
 from sessions.images import read_image_file
@@ -85,7 +85,7 @@ class Session:
 
     # ------------------------------------------------------------------ meta as objects
     def camera_model(self) -> CameraModel:
-        """The recorded intrinsics as a :class:`labrig.optics.CameraModel`."""
+        """The recorded intrinsics as a :class:`rigcore.optics.CameraModel`."""
         if not self.meta.camera:
             raise SessionError(
                 f"session {self.path} records no camera intrinsics: calibrate the camera "
@@ -181,7 +181,7 @@ def open_session(path: str | Path, strict: bool = False) -> Session:
     ----------
     path : the session folder (the one holding ``session.yaml``).
     strict : validate everything first (:func:`sessions.validate.validate_session`)
-        and raise :class:`~labrig.errors.SessionValidationError` listing every error.
+        and raise :class:`~rigcore.errors.SessionValidationError` listing every error.
 
     Raises
     ------

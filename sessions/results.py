@@ -24,9 +24,15 @@ import pandas as pd
 import yaml
 from numpy.typing import NDArray
 
-from labrig import __version__
-from labrig.errors import SessionError
-from sessions._files import ClosesOnExit, atomic_write_bytes, plain, safe_path, utc_now_iso
+from rigcore.errors import SessionError
+from sessions._files import (
+    ClosesOnExit,
+    atomic_write_bytes,
+    plain,
+    safe_path,
+    software_version,
+    utc_now_iso,
+)
 from sessions._table import Table, TableAppender, create_table, read_header, read_table, repair_tail
 from sessions.images import write_image_file
 from sessions.meta import load_meta
@@ -99,7 +105,7 @@ class ResultsWriter(ClosesOnExit):
         cols = declare_columns(ESTIMATES_FILE, quality_columns or (), _STANDARD)
         (d / DEBUG_DIR).mkdir(parents=True, exist_ok=True)
         run = {
-            "method": method, "labrig_version": __version__, "status": "running", "reason": "",
+            "method": method, "labrig_version": software_version(), "status": "running", "reason": "",
             "created_utc": utc_now_iso(), "ended_utc": "", "params": plain(dict(params or {})),
             "columns": columns_to_yaml(cols),
         }
@@ -136,7 +142,7 @@ class ResultsWriter(ClosesOnExit):
         row = dict(row)
         T = row.pop("T_cam_model", None)
         if T is not None:
-            from labrig.geometry import to_quat_xyzw
+            from rigcore.geometry import to_quat_xyzw
 
             t, q = to_quat_xyzw(T)
             row.update(zip(pose_column_names(), [*t.tolist(), *q.tolist()], strict=True))
@@ -248,7 +254,7 @@ def poses_from_table(df: pd.DataFrame, prefix: str, valid_col: str | None = None
     given) is false or a value is missing/non-finite or the quaternion is zero;
     those poses are identity. Quaternions are normalised.
     """
-    from labrig.geometry import from_quat_xyzw
+    from rigcore.geometry import from_quat_xyzw
 
     names = pose_column_names(prefix)
     n = len(df)

@@ -19,7 +19,7 @@ import pandas as pd
 import yaml
 from numpy.typing import NDArray
 
-from labrig.errors import SessionError
+from rigcore.errors import SessionError
 from sessions.meta import load_meta
 from sessions.problems import Problem
 from sessions.reader import read_declared_table

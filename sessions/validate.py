@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from labrig.errors import SessionError
+from rigcore.errors import SessionError
 from sessions._files import parse_utc, path_escape_reason
 from sessions._table import Table
 from sessions.images import read_image_file
@@ -250,14 +250,14 @@ def _check_meta(d: dict[str, Any], lines: dict[str, int], c: _Collector) -> bool
         bad("camera", "no camera intrinsics recorded: processing will need them from elsewhere",
             "no_camera", "warning")
     else:
-        from labrig.optics import CameraModel
+        from rigcore.optics import CameraModel
 
         try:
             CameraModel.from_dict(cam if isinstance(cam, dict) else {})
         except (ValueError, TypeError) as e:
             bad("camera", f"not valid intrinsics: {e}")
     if isinstance(d.get("rig"), dict) and d.get("rig"):
-        from labrig import config
+        from rigcore import config
 
         try:
             config.from_dict(config.RigConfig, d["rig"], "rig")

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig.errors import SessionError
+from rigcore.errors import SessionError
 from sessions._files import (
     ClosesOnExit,
     atomic_write_bytes,

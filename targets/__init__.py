@@ -1,6 +1,6 @@
 """Bundled target descriptions (YAML, millimetres and degrees).
 
-``labrig.target.load_target("cubesat_2u")`` reads ``cubesat_2u.yaml`` from this folder;
+``rigcore.target.load_target("cubesat_2u")`` reads ``cubesat_2u.yaml`` from this folder;
 :data:`PATH` is the folder itself.
 """
 

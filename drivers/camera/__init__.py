@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from drivers.camera.base import Camera, CameraInfo, Frame
-from labrig.config import CameraConfig, SimulationConfig
-from labrig.errors import ConfigError, DeviceNotFound
+from rigcore.config import CameraConfig, SimulationConfig
+from rigcore.errors import ConfigError, DeviceNotFound
 
 __all__ = ["Camera", "CameraInfo", "Frame", "open_camera", "load_calibration"]
 

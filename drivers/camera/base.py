@@ -21,8 +21,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig.errors import DeviceStateError
-from labrig.optics import CameraModel
+from rigcore.errors import DeviceStateError
+from rigcore.optics import CameraModel
 
 
 class Clock(Protocol):
@@ -158,7 +158,7 @@ class Camera(abc.ABC):
         """The first frame whose mid-exposure host time is at or after ``host_time_s``.
 
         Waits for it up to ``timeout_s`` (on the host clock) and raises
-        :class:`~labrig.errors.DeviceTimeout` if it does not come.
+        :class:`~rigcore.errors.DeviceTimeout` if it does not come.
         """
         self._check_open()
         if not self._streaming:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from labrig.errors import DeviceNotFound
+from rigcore.errors import DeviceNotFound
 
 STEREOLABS_VENDOR_ID = 0x2B03
 
@@ -82,7 +82,7 @@ def discover_zed_cameras(find: Callable[[], Iterable[Any]] | None = None) -> lis
 
     ``find`` returns pyusb-like devices (``idVendor``, ``idProduct``, ``serial_number``,
     ``bus``, ``address``); default: pyusb on vendor 0x2b03. Raises
-    :class:`~labrig.errors.DeviceNotFound` (with what to do) when pyusb has no backend.
+    :class:`~rigcore.errors.DeviceNotFound` (with what to do) when pyusb has no backend.
     """
     devices = list((find or _usb_find)())
     cams: dict[str, dict[str, Any]] = {}
@@ -114,7 +114,7 @@ def calibration_file_for(folder: str | Path, serial: str | None = None,
 
     With ``serial`` None the camera is discovered on the USB bus; exactly one
     camera with a readable serial number must be connected. Raises
-    :class:`~labrig.errors.DeviceNotFound` saying what is missing.
+    :class:`~rigcore.errors.DeviceNotFound` saying what is missing.
     """
     folder = Path(folder)
     if serial is None:

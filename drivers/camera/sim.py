@@ -28,7 +28,7 @@ Two pieces:
 
 The rendering is geometric where it matters to the tests (the target mask is the
 exact z-buffer of the as-built mesh under the true distortion, from
-:func:`labrig.render.render`; marker discs are exact ray-sphere coverage with
+:func:`rigcore.render.render`; marker discs are exact ray-sphere coverage with
 supersampling) and an approximation where it does not (the background is a 2D
 procedural picture, drawn undistorted and then distorted; the motion blur warps the
 rendered target by the rigid motion's optical flow instead of re-rendering; the right
@@ -59,9 +59,9 @@ from numpy.typing import NDArray
 from drivers.camera.zed import ZED_MODES, zed_mode
 from drivers.camera.zed_calibration import ZedCalibration, format_zed_conf, parse_zed_conf
 from drivers.world import RenderRecord, SimWorld
-from labrig import geometry as g
-from labrig.optics import CameraModel
-from labrig.render import ray_map, render
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
+from rigcore.render import ray_map, render
 
 Array = NDArray[np.float64]
 

@@ -54,7 +54,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.camera.base import Camera, CameraInfo, Clock, Frame, as_clock
-from labrig.errors import (
+from rigcore.errors import (
     CalibrationError,
     ConfigError,
     DeviceError,
@@ -62,7 +62,7 @@ from labrig.errors import (
     DeviceTimeout,
     ProtocolError,
 )
-from labrig.optics import CameraModel
+from rigcore.optics import CameraModel
 
 
 @dataclass(frozen=True)

@@ -31,10 +31,10 @@ case-insensitively, absent keys as 0): spaces around ``=``, key case,
 ``LEFT_DISTO`` sections with the 8-term model of newer cameras), extra
 resolution sections. This parser accepts all of them: absent distortion terms
 are 0 and unknown keys and sections are kept (see :attr:`ZedCalibration.sections`)
-but unused. :class:`~labrig.optics.CameraModel` holds the 5-term OpenCV model,
+but unused. :class:`~rigcore.optics.CameraModel` holds the 5-term OpenCV model,
 which is what the per-resolution sections give.
 
-It rejects, with a :class:`~labrig.errors.CalibrationError` naming the file,
+It rejects, with a :class:`~rigcore.errors.CalibrationError` naming the file,
 the section, the key and the line: a line that is neither a section, a
 ``key = value`` nor a comment; a duplicate key; a missing section; a missing,
 non-numeric or non-finite ``fx fy cx cy`` (or non-positive focal length);
@@ -50,9 +50,9 @@ from pathlib import Path
 
 import numpy as np
 
-from labrig import geometry as g
-from labrig.errors import CalibrationError
-from labrig.optics import CameraModel
+from rigcore import geometry as g
+from rigcore.errors import CalibrationError
+from rigcore.optics import CameraModel
 
 #: Image size (one eye) of each resolution suffix of the file's sections.
 SECTION_SIZES: dict[str, tuple[int, int]] = {

@@ -26,7 +26,7 @@ def open_mocap(
     simulation=None,
     **client_options,
 ) -> NatNetClient:
-    """A started NatNet client for ``cfg`` (:class:`labrig.config.MocapConfig`).
+    """A started NatNet client for ``cfg`` (:class:`rigcore.config.MocapConfig`).
 
     Parameters
     ----------
@@ -37,7 +37,7 @@ def open_mocap(
         simulated, else ``time.monotonic``.
     on_sample : the sink of the raw stream (one row dict per body per frame),
         e.g. the session writer's ``mocap`` stream ``append``.
-    simulation : :class:`labrig.config.SimulationConfig` (mocap noise) when simulated.
+    simulation : :class:`rigcore.config.SimulationConfig` (mocap noise) when simulated.
     client_options : passed on to :class:`~drivers.mocap.client.NatNetClient`.
 
     Raises

@@ -40,7 +40,7 @@ import numpy as np
 from drivers.mocap import natnet
 from drivers.mocap.clock import ClockEstimate, ClockModel
 from drivers.mocap.history import BodyPose, PoseHistory
-from labrig.errors import DeviceError, DeviceNotFound, DeviceTimeout, ProtocolError
+from rigcore.errors import DeviceError, DeviceNotFound, DeviceTimeout, ProtocolError
 
 log = logging.getLogger(__name__)
 
@@ -234,7 +234,7 @@ class NatNetClient:
     # ================================================================ construction
     @classmethod
     def from_config(cls, cfg, **overrides) -> NatNetClient:
-        """A client from a :class:`labrig.config.MocapConfig` (``overrides`` win)."""
+        """A client from a :class:`rigcore.config.MocapConfig` (``overrides`` win)."""
         kw = dict(
             server_address=cfg.server_address, local_address=cfg.local_address,
             multicast=cfg.multicast, multicast_group=cfg.multicast_group,

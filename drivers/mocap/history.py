@@ -3,7 +3,7 @@
 Samples are stored on the server's clock (mid-exposure, seconds) so that a
 later, better clock estimate applies to all of them. A query between two
 tracked samples is interpolated (SLERP for the rotation, linear for the
-position, :func:`labrig.geometry.interpolate_poses`); it is invalid when the
+position, :func:`rigcore.geometry.interpolate_poses`); it is invalid when the
 two samples are further apart than ``max_gap_s``, or when a sample flagged
 "tracking lost" lies between them. Outside the tracked samples the nearest one
 is held up to ``max_extrapolation_s`` (no motion is extrapolated); beyond, invalid.
@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from labrig import geometry as g
+from rigcore import geometry as g
 
 Array = NDArray[np.float64]
 

@@ -44,7 +44,7 @@ the server's high-resolution clock (ticks) when it received the request.
 
 Parsers trust no count or length field: every count is checked against the bytes
 actually present before anything is allocated, and any malformed, truncated or
-inconsistent input raises :class:`~labrig.errors.ProtocolError` (never another
+inconsistent input raises :class:`~rigcore.errors.ProtocolError` (never another
 exception type).
 
 References
@@ -62,7 +62,7 @@ import struct
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from labrig.errors import ProtocolError
+from rigcore.errors import ProtocolError
 
 # =========================================================================== ids and versions
 

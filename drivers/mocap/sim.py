@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.mocap import natnet
-from labrig.errors import DeviceNotFound, ProtocolError
+from rigcore.errors import DeviceNotFound, ProtocolError
 
 log = logging.getLogger(__name__)
 
@@ -665,7 +665,7 @@ def make_world(seed: int = 0, time_scale: float = 1.0):
     """A :class:`drivers.world.SimWorld` in the reference geometry.
 
     Uses ``SimWorld.create`` (which loads the target model); while
-    ``labrig.target`` is not available, a world without a target model (the
+    ``rigcore.target`` is not available, a world without a target model (the
     target body is still tracked, it just has no markers).
     """
     from drivers import world as w
@@ -678,7 +678,7 @@ def make_world(seed: int = 0, time_scale: float = 1.0):
         clock = w.SimClock(time_scale)
         stage = w.StageAxis(clock, homed=True)
         geom = w.reference_geometry(rng=rng)
-        from labrig.optics import zed_hd1080_nominal
+        from rigcore.optics import zed_hd1080_nominal
 
         return w.SimWorld(clock, stage, zed_hd1080_nominal(), geom, seed=seed)
 

@@ -20,7 +20,7 @@ __all__ = ["open_stage"]
 def open_stage(cfg: Any, world: Any = None, clock: Callable[[], float] | None = None, *,
                trigger_step_deg: float | None = None, sim_options: dict | None = None,
                ) -> tuple[Any, Callable[[], None]]:
-    """Open the stage that ``cfg`` (a :class:`labrig.config.StageConfig`) describes.
+    """Open the stage that ``cfg`` (a :class:`rigcore.config.StageConfig`) describes.
 
     ``driver: apt`` / ``zaber`` opens the real driver on ``cfg.port``.
     ``driver: simulated`` starts the ``cfg.protocol`` simulator on a pty, bound
@@ -32,7 +32,7 @@ def open_stage(cfg: Any, world: Any = None, clock: Callable[[], float] | None = 
     ``trigger_step_deg``: the frame step, checked against the stage's counts
     (a :class:`~drivers.stage.base.TriggerStepWarning` when not whole).
     """
-    from labrig.errors import ConfigError
+    from rigcore.errors import ConfigError
 
     sim = None
     sleep: Callable[[float], None] = time.sleep

@@ -1,12 +1,12 @@
 """The serial link shared by the stage drivers: one receive thread, requests matched to replies.
 
 A protocol driver gives the link a way to open its port, a decoder (bytes in,
-messages out, :class:`~labrig.errors.ProtocolError` on bad bytes) and a
+messages out, :class:`~rigcore.errors.ProtocolError` on bad bytes) and a
 handler for every message. The link stamps each chunk of bytes with the host
 clock as it arrives, offers each decoded message first to the request waiting
 for it, then to the handler. Every wait is bounded in real time; a port that
 fails (unplugged, pty closed) fails the waiting request at once with a
-:class:`~labrig.errors.DeviceError`, and the next request reopens the port.
+:class:`~rigcore.errors.DeviceError`, and the next request reopens the port.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from labrig.errors import DeviceError, DeviceNotFound, DeviceTimeout, ProtocolError
+from rigcore.errors import DeviceError, DeviceNotFound, DeviceTimeout, ProtocolError
 
 log = logging.getLogger(__name__)
 
@@ -256,7 +256,7 @@ class SerialLink:
         """Send ``data`` and wait for the first message that ``match`` accepts.
 
         Returns ``(message, host receive time, host send time)``. Raises
-        :class:`~labrig.errors.DeviceTimeout` after ``timeout_s`` real seconds,
+        :class:`~rigcore.errors.DeviceTimeout` after ``timeout_s`` real seconds,
         or the error the receive thread met meanwhile.
         """
         w = _Waiter(match)

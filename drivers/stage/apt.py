@@ -16,7 +16,7 @@ generic USB unit (K-Cube, T-Cube, K10CR1, benchtop single channel) 0x50.
 
 The parser trusts no field: an unknown id, a short/long form the id does not
 have, a data length other than the id's layout, an invalid address or an
-out-of-range enumeration raises :class:`~labrig.errors.ProtocolError`, so a
+out-of-range enumeration raises :class:`~rigcore.errors.ProtocolError`, so a
 corrupted stream is detected, never mis-read.
 
 Status messages carry a 14-byte block ``chan(u16) position(i32) X(4 bytes)
@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any
 
-from labrig.errors import ConfigError, DeviceError, DeviceStateError, DeviceTimeout, ProtocolError
+from rigcore.errors import ConfigError, DeviceError, DeviceStateError, DeviceTimeout, ProtocolError
 
 from ._link import BufferedDecoder, SerialLink
 from .base import (

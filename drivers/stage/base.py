@@ -32,10 +32,10 @@ What the acquisition needs, and nothing more (ARCHITECTURE.md, "Drivers"):
 
 Public methods check their input and the device state first, then call the
 ``_do_*`` hooks that a protocol driver implements (the python-microscope
-pattern). A fault raises a typed :mod:`labrig.errors` exception: ``ValueError``
-for bad arguments, :class:`~labrig.errors.DeviceStateError` for a command the
-state does not allow, :class:`~labrig.errors.DeviceTimeout` for silence,
-:class:`~labrig.errors.ProtocolError` for bad bytes, :class:`StageFaultError`
+pattern). A fault raises a typed :mod:`rigcore.errors` exception: ``ValueError``
+for bad arguments, :class:`~rigcore.errors.DeviceStateError` for a command the
+state does not allow, :class:`~rigcore.errors.DeviceTimeout` for silence,
+:class:`~rigcore.errors.ProtocolError` for bad bytes, :class:`StageFaultError`
 for a fault the controller reports (stall, motion error).
 """
 
@@ -52,7 +52,7 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from labrig.errors import DeviceError, DeviceStateError, DeviceTimeout
+from rigcore.errors import DeviceError, DeviceStateError, DeviceTimeout
 
 log = logging.getLogger(__name__)
 
@@ -557,7 +557,7 @@ class Stage(ABC):
 
         ``timeout_s`` is in host-clock seconds (default: a stop from full speed).
         Raises :class:`StageFaultError` when the controller reports a fault or the
-        stage came to rest away from the target, :class:`~labrig.errors.DeviceTimeout`
+        stage came to rest away from the target, :class:`~rigcore.errors.DeviceTimeout`
         when the motion outlasts ``timeout_s`` or the controller falls silent.
         """
         self._check_open()

@@ -52,7 +52,7 @@ import tty
 from collections.abc import Iterator
 from typing import Any
 
-from labrig.errors import ProtocolError
+from rigcore.errors import ProtocolError
 
 from . import apt as A
 from . import zaber as Z

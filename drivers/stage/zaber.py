@@ -47,7 +47,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from labrig.errors import ConfigError, DeviceError, DeviceStateError, DeviceTimeout, ProtocolError
+from rigcore.errors import ConfigError, DeviceError, DeviceStateError, DeviceTimeout, ProtocolError
 
 from ._link import BufferedDecoder, SerialLink
 from .base import (

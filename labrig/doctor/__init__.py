@@ -6,7 +6,7 @@ USB descriptors, file permissions, device replies, timings) into a
 into verdicts with pure functions, one per check; this module runs both and
 formats the report::
 
-    from labrig.config import load_rig
+    from rigcore.config import load_rig
     from labrig.doctor import diagnose, format_report
 
     cfg = load_rig("rig.yaml")
@@ -22,9 +22,9 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-from labrig.config import RigConfig
 from labrig.doctor.checks import CHECKS, STATUSES, Verdict, ready, run_checks
 from labrig.doctor.facts import RigFacts, to_plain
+from rigcore.config import RigConfig
 
 __all__ = ["CHECKS", "DoctorReport", "RigFacts", "Verdict", "diagnose", "format_report",
            "ready", "run_checks", "to_plain"]

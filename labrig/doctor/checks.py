@@ -39,8 +39,8 @@ from typing import Literal
 
 import numpy as np
 
-from labrig.config import RigConfig
 from labrig.doctor.facts import PathAccess, RigFacts, SerialPortFact, UsbDeviceFact, UserFacts
+from rigcore.config import RigConfig
 
 Status = Literal["OK", "WARN", "FAIL"]
 STATUSES: tuple[str, ...] = ("OK", "WARN", "FAIL")
@@ -175,7 +175,7 @@ def _usb_id(vid: int | None, pid: int | None) -> str:
 
 def stage_candidates(facts: RigFacts) -> list[str]:
     """Recognised stage controllers among the serial ports, as 'labrig devices' lists them."""
-    from labrig.cmd_devices import discover
+    from labrig.cli.devices import discover
 
     report = discover(list_ports=lambda: facts.serial_ports, find_cameras=lambda: [])
     return [f"{d.port} ({d.vendor} {d.model}, serial {d.serial_number or 'unknown'}, "

@@ -37,7 +37,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from labrig.config import RigConfig
 from labrig.doctor.facts import (
     CalibrationFacts,
     CameraFacts,
@@ -53,6 +52,7 @@ from labrig.doctor.facts import (
     UsbListing,
     UserFacts,
 )
+from rigcore.config import RigConfig
 
 try:  # POSIX only; elsewhere user and group facts stay unknown
     import grp
@@ -405,7 +405,7 @@ def open_camera_for_doctor(cfg: RigConfig, world: Any) -> tuple[Any, Failure | N
     the camera streams. Returns ``(camera or None, open failure or None)``.
     """
     from drivers.camera import open_camera
-    from labrig.errors import CalibrationError
+    from rigcore.errors import CalibrationError
 
     clock = world.clock if world is not None else None
     with _quiet_opencv():

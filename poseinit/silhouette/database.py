@@ -37,13 +37,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig import geometry as g
-from labrig.optics import CameraModel
-from labrig.render import render
-from labrig.target import TargetModel
 from poseinit.silhouette.contour import arc_length_samples, outer_contour, shape_moments
 from poseinit.silhouette.shape_context import ShapeContextParams, shape_context
 from poseinit.silhouette.signature import SignatureParams, polar_signature
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
+from rigcore.render import render
+from rigcore.target import TargetModel
 
 __all__ = [
     "FORMAT_VERSION",

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig import geometry as g
-from labrig.optics import CameraModel
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
 
 __all__ = ["to_bgr8", "draw_roi", "draw_silhouette", "draw_matches", "draw_model"]
 

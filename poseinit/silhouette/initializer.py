@@ -18,7 +18,7 @@ a coarse range prior: never from ground truth. The stages, each in its own modul
    signature correlation, shape-context matching (:mod:`.matching`).
 3. **Resection.** Each of the best matches gives 2D-3D correspondences (measured contour
    sample to the model point behind the matched view sample), and P3P-RANSAC with
-   Levenberg-Marquardt (:func:`labrig.pnp.estimate_pose_ransac`) gives a pose. A resection
+   Levenberg-Marquardt (:func:`rigcore.pnp.estimate_pose_ransac`) gives a pose. A resection
    that fails, or disagrees with its match (rotation, range prior), is replaced by the
    pose the match implies directly (:func:`similarity_pose`).
 4. **Verification and refinement** (:mod:`.wireframe`, :mod:`.symmetry`, :mod:`.refine`).
@@ -61,10 +61,6 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from labrig import geometry as g
-from labrig.optics import CameraModel
-from labrig.pnp import RansacOptions, estimate_pose_ransac
-from labrig.target import TargetModel
 from poseinit.result import PoseInitResult
 from poseinit.roi import RoiResult, roi_of_candidate, to_gray, weak_gradient_roi
 from poseinit.silhouette import debug as dbg
@@ -95,6 +91,10 @@ from poseinit.silhouette.wireframe import (
     wireframe_scores,
     with_rail_edges,
 )
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
+from rigcore.pnp import RansacOptions, estimate_pose_ransac
+from rigcore.target import TargetModel
 
 __all__ = ["SilhouetteOptions", "SilhouetteInitializer", "similarity_pose"]
 

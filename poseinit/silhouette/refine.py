@@ -30,12 +30,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from labrig import geometry as g
-from labrig.optics import CameraModel
-from labrig.render import render
-from labrig.target import TargetModel
 from poseinit.silhouette.contour import contour_normals, outer_contour
 from poseinit.silhouette.database import rendered_silhouette
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
+from rigcore.render import render
+from rigcore.target import TargetModel
 
 __all__ = ["MeasuredEdges", "RenderedContour", "render_contour", "score_pose", "pair_edges"]
 

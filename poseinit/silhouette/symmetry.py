@@ -25,10 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig import geometry as g
-from labrig.optics import CameraModel
-from labrig.target import TargetModel
 from poseinit.silhouette.refine import MeasuredEdges, pair_edges
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
+from rigcore.target import TargetModel
 
 __all__ = ["body_symmetries", "AppendageSamples", "appendage_samples", "appendage_tests",
            "appendage_support", "appendage_score"]

@@ -2,7 +2,7 @@
 
 A stand-in for the simulated camera (``drivers/camera/sim.py``) that the silhouette tests
 can run without the simulated world: the (as-built) target is rasterized with
-:func:`labrig.render.render` (pinhole, supersampled 2 x 2 for anti-aliased edges) and
+:func:`rigcore.render.render` (pinhole, supersampled 2 x 2 for anti-aliased edges) and
 distorted through the full camera model (each output pixel samples where its undistorted
 ray lands), shaded with a per-material albedo under a
 directional lamp (diffuse plus ambient), laid over a dim cluttered lab background, blurred,
@@ -23,9 +23,9 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from labrig import geometry as g
-from labrig.optics import CameraModel
-from labrig.render import render
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
+from rigcore.render import render
 
 __all__ = ["SceneStyle", "lab_background", "render_target_image", "MATERIAL_ALBEDO"]
 
@@ -161,7 +161,7 @@ def render_target_image(
     Parameters
     ----------
     vertices, faces, face_material, materials : the mesh (model frame, metres) and its
-        materials, e.g. from a :class:`labrig.target.TargetModel` (``as_built`` for the
+        materials, e.g. from a :class:`rigcore.target.TargetModel` (``as_built`` for the
         physical mock-up).
     T_cam_model : (4, 4) pose of the model in the camera frame.
     camera : the camera; the image is distorted by its lens model.

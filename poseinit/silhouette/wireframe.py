@@ -3,7 +3,7 @@
 The silhouette of a box constrains some rotations weakly (turning it about its long axis
 barely changes its outline), and in a cluttered scene the nearest edge of an outline point
 is often a background edge. The wireframe (the body's twelve edges and the antenna centre
-lines, :attr:`labrig.target.TargetModel.segments`) adds the edges between two visible faces,
+lines, :attr:`rigcore.target.TargetModel.segments`) adds the edges between two visible faces,
 which the image shows too (two faces lit differently), and which pin the rotation. At a
 pose, a body edge is visible when one of its two faces faces the camera (exact for the
 convex body); antennas always count. Visible segments are sampled every few millimetres;
@@ -32,11 +32,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig import geometry as g
-from labrig.optics import CameraModel
-from labrig.pnp import LMOptions, refine_pose
-from labrig.target import TargetModel
 from poseinit.silhouette.refine import MeasuredEdges, pair_edges
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
+from rigcore.pnp import LMOptions, refine_pose
+from rigcore.target import TargetModel
 
 __all__ = ["Wireframe", "WireframeOptions", "with_rail_edges", "WireframeFit", "wireframe_of", "fit_wireframe",
            "wireframe_score", "wireframe_scores", "DirectionalChamfer", "local_search",
@@ -86,7 +86,7 @@ def with_rail_edges(model: TargetModel) -> TargetModel:
     spec = model.spec
     if spec is None or spec.wireframe.rail_edges:
         return model
-    from labrig.target import build_target  # base layer: the model's own builder
+    from rigcore.target import build_target  # base layer: the model's own builder
 
     wf = dataclasses.replace(spec.wireframe, rail_edges=True)
     return build_target(dataclasses.replace(spec, wireframe=wf), source=model.source)

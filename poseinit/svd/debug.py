@@ -17,13 +17,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig.optics import CameraModel
 from poseinit.svd.features import FeatureResult
 from poseinit.svd.hypotheses import Hypothesis
 from poseinit.svd.model import SvdModel
 from poseinit.svd.preprocess import Preprocessed
 from poseinit.svd.scoring import project_pinhole
 from poseinit.svd.segments import Segments
+from rigcore.optics import CameraModel
 
 _COLOURS = [(0, 200, 255), (255, 120, 0), (0, 255, 120), (200, 0, 255), (255, 255, 0),
             (0, 120, 255), (120, 255, 255)]

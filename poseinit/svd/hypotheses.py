@@ -8,7 +8,7 @@ of them. The search is bounded and goes from the most complex groups to the simp
 1. **Seeds** (:func:`seed_poses`). For one kind of *seed group* (polygonal tetrads, then
    polygonal triads, parallel triads, parallel pairs: the kinds with at least four
    points), every image group x every model group of the kind x every relabeling gives a
-   minimal problem: P3P (Lambda Twist, :func:`labrig.pnp.p3p_batch`, all problems in one
+   minimal problem: P3P (Lambda Twist, :func:`rigcore.pnp.p3p_batch`, all problems in one
    vectorised call) on three of its points, the remaining points choosing among the P3P
    roots and gating the seed (``seed_gate_px``). Seeds at an absurd range (outside the
    range prior's window) or whose matched model edges face away are dropped; the rest are
@@ -18,7 +18,7 @@ of them. The search is bounded and goes from the most complex groups to the simp
    groups of its kind at the seed pose; the closest matches within ``partner_gate_px`` are
    its partners. Seed + partner (and seed + all partners) are hypotheses of two or more
    groups, solved by Levenberg-Marquardt on the reprojection error of all their points
-   (:func:`labrig.pnp.refine_pose`, Huber loss: free segment ends are less reliable than
+   (:func:`rigcore.pnp.refine_pose`, Huber loss: free segment ends are less reliable than
    corners).
 3. The hypotheses are scored by edge support; the search stops early once a refined
    hypothesis reaches ``strong_support`` (see :mod:`poseinit.svd.initializer`), and never
@@ -41,12 +41,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig.geometry import make_transform
-from labrig.optics import CameraModel
-from labrig.pnp import LMOptions, p3p_batch, refine_pose
 from poseinit.svd.groups import NUM_POINTS, POINT_WEIGHTS, Group, relabelings
 from poseinit.svd.model import SvdModel
 from poseinit.svd.scoring import EdgeEvidence, ScoreOptions, project_pinhole, score_poses
+from rigcore.geometry import make_transform
+from rigcore.optics import CameraModel
+from rigcore.pnp import LMOptions, p3p_batch, refine_pose
 
 Array = NDArray[np.float64]
 

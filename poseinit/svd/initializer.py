@@ -52,9 +52,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig.geometry import make_transform, rotation_error_rad
-from labrig.optics import CameraModel
-from labrig.target import TargetModel
 from poseinit.result import PoseInitResult
 from poseinit.svd.features import FeatureOptions, FeatureResult, detect_segments
 from poseinit.svd.grouping import GroupingOptions, GroupingResult, group_segments
@@ -68,6 +65,9 @@ from poseinit.svd.hypotheses import (
 from poseinit.svd.model import SvdModel
 from poseinit.svd.preprocess import Preprocessed, PreprocessOptions, crop_candidate, preprocess
 from poseinit.svd.scoring import EdgeEvidence, ScoreOptions, refine_edges, score_poses
+from rigcore.geometry import make_transform, rotation_error_rad
+from rigcore.optics import CameraModel
+from rigcore.target import TargetModel
 
 Array = NDArray[np.float64]
 METHOD = "svd"
@@ -152,7 +152,7 @@ class SvdInitializer:
 
     Parameters
     ----------
-    model : the NOMINAL target model (``labrig.target.load_target("cubesat_2u")``).
+    model : the NOMINAL target model (``rigcore.target.load_target("cubesat_2u")``).
     camera : the camera model of the images (with its distortion).
     options : :class:`SvdOptions`.
 
@@ -165,7 +165,7 @@ class SvdInitializer:
     def __init__(self, model: TargetModel, camera: CameraModel,
                  options: SvdOptions | None = None) -> None:
         if not isinstance(camera, CameraModel):
-            raise ValueError(f"camera must be a labrig.optics.CameraModel, got {type(camera).__name__}")
+            raise ValueError(f"camera must be a rigcore.optics.CameraModel, got {type(camera).__name__}")
         self.options = options or SvdOptions()
         if not isinstance(self.options, SvdOptions):
             raise ValueError(f"options must be SvdOptions, got {type(self.options).__name__}")

@@ -1,7 +1,7 @@
 """The model side of the SVD method: the target's wireframe, its groups, its visibility.
 
 :class:`SvdModel` precomputes, once per target, everything the per-frame search needs
-from the NOMINAL :class:`labrig.target.TargetModel`:
+from the NOMINAL :class:`rigcore.target.TargetModel`:
 
 * the perceptual groups its wireframe can form (:func:`model_groups`), with the same
   kinds and point orders as the image groups (:mod:`poseinit.svd.groups`): the body's
@@ -34,8 +34,8 @@ from numpy.typing import NDArray
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from labrig.target import TargetModel
 from poseinit.svd.groups import KINDS, Group
+from rigcore.target import TargetModel
 
 Array = NDArray[np.float64]
 
@@ -248,7 +248,7 @@ class SvdModel:
 
     Parameters
     ----------
-    model : the NOMINAL target model (``labrig.target.load_target``).
+    model : the NOMINAL target model (``rigcore.target.load_target``).
     sample_spacing_m : spacing of the points sampled along each wireframe segment.
     antenna_weight : weight of antenna points relative to body edge points in the scores
         and the edge refinement (antennas are thin and may be bent on the real target).
@@ -269,7 +269,7 @@ class SvdModel:
                  antenna_weight: float = 0.7, use_panels: bool = True,
                  graze_cos: float = 0.2) -> None:
         if not isinstance(model, TargetModel):
-            raise ValueError(f"model must be a labrig.target.TargetModel, got {type(model).__name__}")
+            raise ValueError(f"model must be a rigcore.target.TargetModel, got {type(model).__name__}")
         kinds = list(model.segment_kind)
         if "edge" not in kinds:
             raise ValueError(f"target {model.name!r} has no 'edge' wireframe segments: the SVD "

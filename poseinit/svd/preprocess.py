@@ -1,7 +1,7 @@
 """SVD pre-processing: undistortion, denoising, the WGE region of interest, a first range.
 
 The raw (distorted) camera image is turned grey, undistorted to the pinhole model of the
-same intrinsics (:meth:`labrig.optics.CameraModel.without_distortion`: straight 3D edges
+same intrinsics (:meth:`rigcore.optics.CameraModel.without_distortion`: straight 3D edges
 are straight image lines from here on), and the weak gradients are eliminated by the
 shared ROI step (:func:`poseinit.roi.weak_gradient_roi`), which also gives a first range
 estimate from the ROI size. The crop around the ROI is smoothed (denoising) and its
@@ -26,8 +26,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig.optics import CameraModel
 from poseinit.roi import RoiOptions, RoiResult, to_gray, weak_gradient_roi
+from rigcore.optics import CameraModel
 
 Box = tuple[int, int, int, int]
 

@@ -40,9 +40,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from labrig.optics import CameraModel
-from labrig.pnp import rotvec_exp
 from poseinit.svd.model import Samples, SvdModel
+from rigcore.optics import CameraModel
+from rigcore.pnp import rotvec_exp
 
 Array = NDArray[np.float64]
 

@@ -7,7 +7,7 @@ import pytest
 
 from calibration.synthetic import NoiseModel, simulate_calibration
 from drivers.world import ManualClock, SimWorld, StageAxis, reference_geometry
-from labrig.optics import zed_hd1080_nominal
+from rigcore.optics import zed_hd1080_nominal
 
 
 def sim_rig(seed: int, n_images: int, n_markers: int = 10, render: bool = True,

@@ -11,7 +11,7 @@ from calibration.associate import (
     associate_without_prior,
     match_at_pose,
 )
-from labrig import geometry as g
+from rigcore import geometry as g
 
 
 def _scene(rig, image: int, sigma_px: float, n_clutter: int, rng):

@@ -8,8 +8,8 @@ from scipy.spatial.transform import Rotation
 
 from calibration.intrinsics import BoardSpec, calibrate_intrinsics, find_board
 from calibration.synthetic import board_texture, render_board_image
-from labrig import geometry as g
-from labrig.optics import CameraModel
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
 
 TRUE = CameraModel(fx=610.0, fy=606.0, cx=403.2, cy=296.7, width=800, height=600,
                    k1=-0.21, k2=0.06, p1=4e-4, p2=-3e-4)

@@ -12,8 +12,8 @@ from calibration.synthetic import (
     finish_image,
     render_marker_image,
 )
-from labrig import geometry as g
-from labrig.optics import CameraModel
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
 
 
 def _disc_image(radius, centres, rng, clutter=True, size=(480, 640)):

@@ -9,7 +9,7 @@ from conftest import sim_rig
 from calibration.markers import MarkerDetections, detect_markers
 from calibration.pipeline import calibrate
 from calibration.solve import error_vector
-from labrig import geometry as g
+from rigcore import geometry as g
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ from conftest import simcam_rig
 from calibration.markers import detect_markers
 from calibration.pipeline import calibrate
 from calibration.solve import error_vector
-from labrig import geometry as g
+from rigcore import geometry as g
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,7 @@ from calibration.solve import (
     solve_joint,
     support_cam_per_image,
 )
-from labrig import geometry as g
+from rigcore import geometry as g
 
 
 def _observations(rig, sigma_px, rng):

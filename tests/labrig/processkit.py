@@ -2,7 +2,7 @@
 (if simple) initializer that works on them.
 
 The sessions are written with the real :class:`sessions.SessionWriter`: images of the
-as-built target rendered with :func:`labrig.render.render` in the reference geometry
+as-built target rendered with :func:`rigcore.render.render` in the reference geometry
 (:func:`drivers.world.reference_geometry`), mocap poses with small noise, and the hidden
 ``T_support_cam`` returned to the test (never written where processing could read it).
 
@@ -23,12 +23,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from labrig import geometry as g
-from labrig.config import RigConfig
-from labrig.optics import CameraModel, zed_hd1080_nominal
-from labrig.render import render
-from labrig.target import as_built, load_target
 from poseinit.result import PoseInitResult
+from rigcore import geometry as g
+from rigcore.config import RigConfig
+from rigcore.optics import CameraModel, zed_hd1080_nominal
+from rigcore.render import render
+from rigcore.target import as_built, load_target
 from sessions import SessionWriter
 
 CAMERA = zed_hd1080_nominal().scaled(640, 360)

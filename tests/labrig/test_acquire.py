@@ -22,11 +22,11 @@ import numpy as np
 import pytest
 import yaml
 
-from labrig import config as cfgmod
-from labrig import geometry as g
 from labrig.acquire import Acquisition, StopRequest, frame_count
 from labrig.cli import main
-from labrig.target import load_target
+from rigcore import config as cfgmod
+from rigcore import geometry as g
+from rigcore.target import load_target
 from sessions import open_session, validate_session
 from sessions.groundtruth import session_ground_truth
 from sessions.truth import read_truth

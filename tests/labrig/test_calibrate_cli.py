@@ -14,9 +14,9 @@ import yaml
 from calibration.solve import error_vector
 from calibration.synthetic import render_marker_image, simulate_calibration
 from drivers.world import ManualClock, SimWorld, StageAxis, reference_geometry
-from labrig import geometry as g
 from labrig.cli import main
-from labrig.optics import zed_hd1080_nominal
+from rigcore import geometry as g
+from rigcore.optics import zed_hd1080_nominal
 from sessions import SessionWriter
 from sessions.calibration_file import load_calibration
 from sessions.schema import pose_column_names
@@ -163,7 +163,7 @@ def test_session_without_a_marker_field_or_with_a_bad_prior(tmp_path, rig, capsy
 def test_intrinsics_from_a_folder_of_chessboard_images(tmp_path, capsys):
     from calibration.intrinsics import BoardSpec
     from calibration.synthetic import board_texture, render_board_image
-    from labrig.optics import CameraModel
+    from rigcore.optics import CameraModel
     from sessions.images import write_image_file
 
     cam = CameraModel(fx=500.0, fy=500.0, cx=320.4, cy=240.3, width=640, height=480, k1=-0.15, k2=0.03)

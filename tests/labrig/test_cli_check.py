@@ -8,7 +8,7 @@ import sys
 import numpy as np
 
 from labrig.cli import main
-from labrig.optics import CameraModel
+from rigcore.optics import CameraModel
 from sessions import SessionWriter
 
 CAM = CameraModel(fx=20.0, fy=20.0, cx=7.5, cy=5.5, width=16, height=12)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from labrig.demo import run_demo
-from labrig.errors import LabrigError
+from rigcore.errors import LabrigError
 from sessions import open_session
 from sessions.results import read_results
 

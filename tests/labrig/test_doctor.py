@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labrig.config import RigConfig, from_dict
 from labrig.doctor import checks as C
 from labrig.doctor.facts import (
     CalibrationFacts,
@@ -36,6 +35,7 @@ from labrig.doctor.facts import (
     UsbListing,
     UserFacts,
 )
+from rigcore.config import RigConfig, from_dict
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -706,8 +706,8 @@ def test_doctor_json_holds_facts_and_verdicts(tmp_path, capsys):
 def test_doctor_on_a_natnet_server_with_other_body_names_and_no_echo(tmp_path):
     """The real mocap driver against a NatNet server on loopback: facts, not an exception."""
     from drivers.mocap.sim import NatNetSimulator, SimBody
-    from labrig import geometry as g
     from labrig.doctor import diagnose
+    from rigcore import geometry as g
 
     bodies = [SimBody(5, "CubeSat", lambda t: g.translation([0, 0, 1.0])),
               SimBody(6, "camera_support", lambda t: np.eye(4))]

@@ -11,12 +11,12 @@ import pytest
 import yaml
 from processkit import CAMERA, _shade, extra_methods
 
-from labrig import geometry as g
 from labrig import process as P
-from labrig.errors import ConfigError, LabrigError, SessionError
 from labrig.importer import import_dataset, read_dataset
-from labrig.render import render
-from labrig.target import as_built, load_target
+from rigcore import geometry as g
+from rigcore.errors import ConfigError, LabrigError, SessionError
+from rigcore.render import render
+from rigcore.target import as_built, load_target
 from sessions import open_session, validate_session
 from sessions.groundtruth import session_ground_truth
 

@@ -11,7 +11,7 @@ import pytest
 from processkit import extra_methods, make_sweep_session
 
 from labrig import process as P
-from labrig.errors import CalibrationError, LabrigError, SessionError
+from rigcore.errors import CalibrationError, LabrigError, SessionError
 from sessions import SessionWriter, validate_session
 from sessions.results import read_results
 
@@ -230,7 +230,7 @@ def test_evaluation_needs_a_calibration_and_never_uses_the_hidden_truth(sweep, t
     assert not fe.truth_valid[fe.index == 5].any()          # untracked target: no truth
     assert m.summary.n_frames == N - 1 and m.summary.n_no_truth == 1
     # successes agree with the exact poses the session was rendered at (mocap noise 0.2 mm)
-    from labrig.evaluate import pose_errors
+    from rigcore.evaluate import pose_errors
 
     est = read_results(path, "markers")
     T, ok = est.poses()
@@ -286,7 +286,7 @@ def test_command_line(sweep, tmp_path):
 def test_method_options_fill_nested_dataclasses_and_name_bad_keys():
     from dataclasses import dataclass, field
 
-    from labrig.errors import ConfigError
+    from rigcore.errors import ConfigError
 
     @dataclass(frozen=True)
     class Inner:

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from processkit import CAMERA, extra_methods, make_sweep_session
 
-from labrig import geometry as g
 from labrig import process as P
-from labrig.errors import CalibrationError
 from labrig.report import build_report, draw_wireframe, pick_typical
-from labrig.target import load_target
+from rigcore import geometry as g
+from rigcore.errors import CalibrationError
+from rigcore.target import load_target
 
 OPTS = {"markers": {"min_markers": 3}}
 

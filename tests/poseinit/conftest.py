@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from labrig.optics import zed_hd1080_nominal
-from labrig.target import as_built, load_target
+from rigcore.optics import zed_hd1080_nominal
+from rigcore.target import as_built, load_target
 
 
 @pytest.fixture(scope="session")

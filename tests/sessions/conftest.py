@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from sessionkit import CAMERA, write_frames
 
-from labrig.config import RigConfig
+from rigcore.config import RigConfig
 from sessions import SessionWriter
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from labrig import geometry as g
-from labrig.optics import CameraModel
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
 from sessions import SessionWriter
 
 W, H = 32, 24

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from sessionkit import CAMERA, write_frames
 
-from labrig.errors import SessionError
+from rigcore.errors import SessionError
 from sessions import SessionWriter, open_session, validate_session
 from sessions.results import ResultsWriter, read_results
 

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sessionkit import CAMERA, pose_cols
 
-from labrig import geometry as g
+from rigcore import geometry as g
 from sessions import SessionWriter, open_session, validate_session
 from sessions.groundtruth import ground_truth_T_cam_model, session_ground_truth
 from sessions.truth import read_truth

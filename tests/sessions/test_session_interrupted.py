@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from sessionkit import image_for, write_frames
 
-from labrig.errors import SessionError
+from rigcore.errors import SessionError
 from sessions import SessionWriter, open_session, validate_session
 from sessions.reader import NOT_CLOSED_REASON
 

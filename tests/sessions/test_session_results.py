@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labrig import geometry as g
-from labrig.errors import SessionError
+from rigcore import geometry as g
+from rigcore.errors import SessionError
 from sessions import validate_session
 from sessions.results import ResultsWriter, list_results, read_results
 

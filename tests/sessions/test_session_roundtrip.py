@@ -14,9 +14,9 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from sessionkit import CAMERA, frame_row, image_for, write_frames
 
-from labrig.config import RigConfig, from_dict
-from labrig.errors import SessionError
-from labrig.optics import CameraModel
+from rigcore.config import RigConfig, from_dict
+from rigcore.errors import SessionError
+from rigcore.optics import CameraModel
 from sessions import SessionWriter, open_session, split_flags, validate_session
 from sessions.schema import FRAME_COLUMNS, STREAM_COLUMNS
 

@@ -12,7 +12,7 @@ import pytest
 import yaml
 from sessionkit import image_for
 
-from labrig.errors import SessionError, SessionValidationError
+from rigcore.errors import SessionError, SessionValidationError
 from sessions import SessionWriter, open_session, validate_session
 from sessions.results import ResultsWriter
 

@@ -11,7 +11,7 @@ from drivers.camera.discovery import (
     calibration_file_for,
     discover_zed_cameras,
 )
-from labrig.errors import DeviceNotFound
+from rigcore.errors import DeviceNotFound
 
 
 @dataclass

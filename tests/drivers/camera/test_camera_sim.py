@@ -26,9 +26,9 @@ from drivers.camera import open_camera
 from drivers.camera.sim import SimCameraSettings, SimRenderer, SimulatedZedSource, side_by_side
 from drivers.camera.zed import ZedCamera
 from drivers.world import ManualClock, SimWorld
-from labrig import geometry as g
-from labrig.config import CameraConfig, SimulationConfig
-from labrig.errors import DeviceTimeout, ProtocolError
+from rigcore import geometry as g
+from rigcore.config import CameraConfig, SimulationConfig
+from rigcore.errors import DeviceTimeout, ProtocolError
 
 
 @pytest.fixture(scope="module")

@@ -10,14 +10,14 @@ import pytest
 from zed_scripted_source import LazyImage, ScriptedCapture, Shot, regular_shots
 
 from drivers.camera.zed import ZED_MODES, ZedCamera, split_side_by_side, zed_mode
-from labrig.errors import (
+from rigcore.errors import (
     CalibrationError,
     ConfigError,
     DeviceStateError,
     DeviceTimeout,
     ProtocolError,
 )
-from labrig.optics import CameraModel
+from rigcore.optics import CameraModel
 
 PERIOD = 1 / 30
 EXPOSURE = 0.01

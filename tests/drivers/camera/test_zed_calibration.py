@@ -15,8 +15,8 @@ from drivers.camera.zed_calibration import (
     load_zed_conf,
     parse_zed_conf,
 )
-from labrig.errors import CalibrationError
-from labrig.optics import CameraModel
+from rigcore.errors import CalibrationError
+from rigcore.optics import CameraModel
 
 # first-generation ZED: k1 k2 only, "BaseLine", no spaces
 ZED_2016 = """\

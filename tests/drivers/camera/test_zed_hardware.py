@@ -11,7 +11,7 @@ import os
 import pytest
 
 from drivers.camera import open_camera
-from labrig.config import CameraConfig
+from rigcore.config import CameraConfig
 
 
 @pytest.fixture

@@ -13,8 +13,8 @@ from scipy.spatial.transform import Rotation
 
 from drivers.mocap.client import MOCAP_COLUMNS, NatNetClient
 from drivers.mocap.sim import NatNetSimulator, SimBody
-from labrig import geometry as g
-from labrig.errors import DeviceNotFound, DeviceTimeout
+from rigcore import geometry as g
+from rigcore.errors import DeviceNotFound, DeviceTimeout
 
 RATE = 360.0
 POS_NOISE = 1e-4

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from drivers.mocap.history import PoseHistory
-from labrig import geometry as g
+from rigcore import geometry as g
 
 
 def _pose(t):

@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers.mocap import natnet as nn
-from labrig.errors import ProtocolError
+from rigcore.errors import ProtocolError
 
 ALL_VERSIONS = nn.SUPPORTED_VERSIONS
 

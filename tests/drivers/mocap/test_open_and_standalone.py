@@ -18,8 +18,8 @@ from drivers.mocap import open_mocap
 from drivers.mocap.base import MocapStream
 from drivers.mocap.client import NatNetClient
 from drivers.mocap.sim import NatNetSimulator, SimBody, make_world, run_standalone
-from labrig import geometry as g
-from labrig.config import MocapConfig, SimulationConfig
+from rigcore import geometry as g
+from rigcore.config import MocapConfig, SimulationConfig
 
 
 def _check_poses(client, world, body, pose_fn, speed_m_s, rate_rad_s, n=10):
@@ -90,7 +90,7 @@ def test_make_world_without_a_target_model(monkeypatch):
     from drivers import world as w
 
     def no_target(*a, **k):
-        raise ImportError("labrig.target is not there yet")
+        raise ImportError("rigcore.target is not there yet")
 
     monkeypatch.setattr(w.SimWorld, "create", classmethod(lambda cls, **k: no_target()))
     world = make_world(seed=1)

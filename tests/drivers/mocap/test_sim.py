@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from drivers.mocap import natnet as nn
 from drivers.mocap import sim as S
 from drivers.mocap.sim import CALIBRATION_MODEL_ID, NatNetSimulator, SimBody
-from labrig import geometry as g
+from rigcore import geometry as g
 
 T_BODY = g.make_transform(Rotation.from_rotvec([0.3, -0.2, 1.1]).as_matrix(), [0.1, 0.2, 1.3])
 MARKERS = np.array([[0.05, 0.0, 0.1], [-0.05, 0.02, 0.1]])

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.stage import apt as A
-from labrig.errors import ConfigError, ProtocolError
+from rigcore.errors import ConfigError, ProtocolError
 
 H = bytes.fromhex
 

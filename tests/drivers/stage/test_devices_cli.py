@@ -8,8 +8,8 @@ from click.testing import CliRunner
 
 from drivers.camera.discovery import STEREOLABS_VENDOR_ID
 from labrig.cli import cli
-from labrig.cmd_devices import discover, format_report
-from labrig.errors import DeviceNotFound
+from labrig.cli.devices import discover, format_report
+from rigcore.errors import DeviceNotFound
 
 
 @dataclass

@@ -22,8 +22,8 @@ from drivers.stage import zaber as Z
 from drivers.stage.base import StageFaultError, TriggerStepWarning
 from drivers.stage.sim import Fault
 from drivers.world import SimClock, StageAxis
-from labrig.config import StageConfig
-from labrig.errors import (
+from rigcore.config import StageConfig
+from rigcore.errors import (
     DeviceError,
     DeviceNotFound,
     DeviceStateError,

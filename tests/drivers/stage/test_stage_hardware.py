@@ -12,7 +12,7 @@ import os
 import pytest
 
 from drivers.stage import open_stage
-from labrig.config import StageConfig
+from rigcore.config import StageConfig
 
 
 @pytest.fixture

@@ -22,8 +22,8 @@ from drivers.stage.base import TriggerStepWarning
 from drivers.stage.sim import Fault, running, standalone_axis
 from drivers.stage.zaber import ZaberStage
 from drivers.world import ManualClock, StageAxis
-from labrig.config import StageConfig
-from labrig.errors import ConfigError, DeviceNotFound, ProtocolError
+from rigcore.config import StageConfig
+from rigcore.errors import ConfigError, DeviceNotFound, ProtocolError
 
 
 def _manual_axis(**kw) -> StageAxis:

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from drivers.stage import zaber as Z
 from drivers.stage.base import TriggerStepWarning, quantize_step
-from labrig.errors import ConfigError, ProtocolError
+from rigcore.errors import ConfigError, ProtocolError
 
 # ------------------------------------------------------------------ commands
 

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from labrig import geometry as g
 from poseinit.silhouette.database import ViewGrid
 from poseinit.silhouette.synthetic import SceneStyle
+from rigcore import geometry as g
 
 #: the reduced grid of the tests: one range, 7 elevations, azimuth every 10 deg (252 views)
 TEST_GRID = ViewGrid.from_deg(ranges_mm=(1600.0,), elevations_deg=(-30, -20, -10, 0, 10, 20, 30),

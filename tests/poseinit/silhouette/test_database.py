@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from labrig import geometry as g
 from poseinit.silhouette.database import (
     DatabaseOptions,
     ViewDatabase,
@@ -16,6 +15,7 @@ from poseinit.silhouette.database import (
     database_key,
     view_pose,
 )
+from rigcore import geometry as g
 
 SMALL = ViewGrid.from_deg(ranges_mm=(1600.0,), elevations_deg=(-20, 20), azimuth_step_deg=90.0)
 

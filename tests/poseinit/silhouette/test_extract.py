@@ -7,8 +7,6 @@ import numpy as np
 import pytest
 from silkit import rig_pose
 
-from labrig import geometry as g
-from labrig.render import render
 from poseinit.roi import weak_gradient_roi
 from poseinit.silhouette.extract import (
     ExtractionOptions,
@@ -18,6 +16,8 @@ from poseinit.silhouette.extract import (
     refine_edges,
     thin_edges,
 )
+from rigcore import geometry as g
+from rigcore.render import render
 
 
 def _iou(a, b):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from silkit import TEST_GRID
 
-from labrig import geometry as g
 from poseinit.silhouette.initializer import SilhouetteInitializer, SilhouetteOptions
 from poseinit.silhouette.synthetic import SceneStyle
+from rigcore import geometry as g
 
 
 @pytest.fixture(scope="module")

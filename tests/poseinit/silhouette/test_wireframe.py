@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from labrig import geometry as g
 from poseinit.roi import to_gray, weak_gradient_roi
 from poseinit.silhouette.extract import extract_in_roi
 from poseinit.silhouette.refine import MeasuredEdges
@@ -26,6 +25,7 @@ from poseinit.silhouette.wireframe import (
     wireframe_score,
     with_rail_edges,
 )
+from rigcore import geometry as g
 
 
 def test_symmetry_groups_of_boxes():

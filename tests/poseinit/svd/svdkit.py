@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 
-from labrig import geometry as g
-from labrig.optics import CameraModel
-from labrig.target import TargetModel
 from poseinit.silhouette.synthetic import SceneStyle, render_target_image
+from rigcore import geometry as g
+from rigcore.optics import CameraModel
+from rigcore.target import TargetModel
 
 #: a dim, lightly cluttered lab (the tests check the method, the benchmark the hard scene)
 STYLE = SceneStyle(clutter=10, noise_sigma_dn=2.0)

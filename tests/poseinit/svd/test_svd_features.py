@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from labrig.optics import CameraModel
 from poseinit.svd.features import FeatureOptions, detect_segments, merge_segments, refit_segments
 from poseinit.svd.preprocess import PreprocessOptions, preprocess, undistort_gray
 from poseinit.svd.segments import STREAM_SOBEL, STREAM_WGE, Segments, point_line_distance
+from rigcore.optics import CameraModel
 
 PINHOLE = CameraModel(fx=1400.0, fy=1400.0, cx=959.5, cy=539.5, width=1920, height=1080)
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from svdkit import image_of, pose_errors, rig_pose
 
-from labrig.optics import CameraModel
 from poseinit.result import PoseInitResult
 from poseinit.silhouette.synthetic import SceneStyle, lab_background
 from poseinit.svd import SvdInitializer, SvdOptions
+from rigcore.optics import CameraModel
 
 
 @pytest.mark.parametrize("i", [0, 1, 2])

@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from labrig import geometry as g
 from poseinit.svd.groups import KINDS, NUM_POINTS
 from poseinit.svd.model import SvdModel, model_groups, panel_outlines
+from rigcore import geometry as g
 
 
 def test_body_groups_of_a_box(nominal):

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from svdkit import pose_errors
 
-from labrig import geometry as g
-from labrig.pnp import rotvec_exp
 from poseinit.svd.features import detect_segments
 from poseinit.svd.grouping import group_segments
 from poseinit.svd.hypotheses import HypothesisOptions, combine, range_window, seed_poses
 from poseinit.svd.preprocess import preprocess
 from poseinit.svd.scoring import EdgeEvidence, ScoreOptions, refine_edges, score_poses
+from rigcore import geometry as g
+from rigcore.pnp import rotvec_exp
 
 
 @pytest.fixture(scope="module")

@@ -97,7 +97,7 @@ def calibrate(paths: tuple[Path, ...], out: Path | None, prior: Path | None, for
                           _options(intrinsics_sigma))
     res = run.result
     T = res.T_support_cam
-    from labrig import geometry as g
+    from rigcore import geometry as g
 
     rv, t = g.to_rotvec(T)
     b = res.bounds["reported"]

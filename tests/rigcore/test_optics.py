@@ -1,4 +1,4 @@
-"""labrig.optics.CameraModel against OpenCV, and its undistortion and scaling."""
+"""rigcore.optics.CameraModel against OpenCV, and its undistortion and scaling."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from labrig.optics import CameraModel, zed_hd1080_nominal
+from rigcore.optics import CameraModel, zed_hd1080_nominal
 
 ZED = zed_hd1080_nominal()
 STRONG = CameraModel(fx=900.0, fy=905.0, cx=640.2, cy=359.7, width=1280, height=720,

@@ -14,16 +14,16 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from labrig import geometry as g
-from labrig.optics import CameraModel, zed_hd1080_nominal
-from labrig.render import (
+from rigcore import geometry as g
+from rigcore.optics import CameraModel, zed_hd1080_nominal
+from rigcore.render import (
     mask_from_render,
     point_from_depth,
     project_mesh_silhouette,
     ray_map,
     render,
 )
-from labrig.target import _box_mesh, load_target
+from rigcore.target import _box_mesh, load_target
 
 CAM = zed_hd1080_nominal()
 PIN = CAM.without_distortion()
@@ -337,7 +337,7 @@ def test_triangles_reaching_far_outside_the_view_are_exact_with_distortion():
 @pytest.mark.parametrize("distort", [False, True])
 def test_small_triangle_batch_equals_per_triangle_loop(monkeypatch, cubesat, distort):
     """The vectorised pass for small triangles gives the same images as the loop."""
-    import labrig.render as R
+    import rigcore.render as R
 
     model = cubesat.with_markers()
     T = pose(t=(0.02, 0.01, 1.63))

@@ -15,7 +15,7 @@ what happened and what to do about it::
         └── DeviceStateError  a command that the device's state does not allow
 
 Algorithms that simply find no pose do not raise: they return a result with a
-reason (see :mod:`labrig.pnp`).
+reason (see :mod:`rigcore.pnp`).
 """
 
 from __future__ import annotations

@@ -6,13 +6,13 @@ from pathlib import Path
 
 import click
 
-from labrig.errors import CalibrationError, ConfigError
+from rigcore.errors import CalibrationError, ConfigError
 
 
 def _load_options(path: Path | None) -> dict:
     if path is None:
         return {}
-    from labrig.config import load_yaml
+    from rigcore.config import load_yaml
 
     data = load_yaml(path)
     if data is None:
@@ -47,7 +47,7 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
     except CalibrationError as e:
         echo(f"not evaluated: {e}")
     else:
-        from labrig.evaluate import comparison_table
+        from rigcore.evaluate import comparison_table
 
         echo(f"ground truth: mocap poses, T_support_cam {ev.calibration_source}")
         echo(comparison_table({m: e.summary for m, e in ev.methods.items()}))

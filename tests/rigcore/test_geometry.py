@@ -1,4 +1,4 @@
-"""Properties of labrig.geometry: transforms, quaternions, interpolation and the paper's metrics."""
+"""Properties of rigcore.geometry: transforms, quaternions, interpolation and the paper's metrics."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from labrig import geometry as g
+from rigcore import geometry as g
 
 SETTINGS = settings(max_examples=60, deadline=None)
 

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import click
 
-from labrig import config as cfgmod
-from labrig.errors import ConfigError
+from rigcore import config as cfgmod
+from rigcore.errors import ConfigError
 
 
 def _default_out(plan: str) -> Path:

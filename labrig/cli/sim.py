@@ -1,6 +1,6 @@
 """``labrig sim``: run a device simulator standalone, for other software to connect to.
 
-Each simulator's command lives in its own module (``labrig/cmd_sim_<device>.py``)
+Each simulator's command lives in its own module (``labrig/cli/sim_<device>.py``)
 and is attached to this group below.
 """
 
@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import click
 
-from labrig.cmd_sim_mocap import mocap
-from labrig.cmd_sim_stage import stage
+from labrig.cli.sim_mocap import mocap
+from labrig.cli.sim_stage import stage
 
 
 @click.group("sim")

@@ -34,7 +34,7 @@ def demo(out: Path | None, method: str, sweep_frames: int | None, calibration_im
     360 deg sweep, processes it with both pose initializers, evaluates them against the
     mocap ground truth and writes the report (OUT/report/report.html).
     """
-    from labrig.cmd_process import _load_options
+    from labrig.cli.process import _load_options
     from labrig.demo import DEFAULT_TIME_SCALE, run_demo
 
     if out is None:

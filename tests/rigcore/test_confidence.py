@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from labrig.confidence import (
+from rigcore.confidence import (
     ConfidenceModel,
     angular_folds,
     choose_threshold,
@@ -29,7 +29,7 @@ def test_precision_recall_hand_computed():
     none = precision_recall([False, False], [True, False])
     assert math.isnan(none.precision) and none.recall == 0.0 and not none.meets()
     assert precision_recall([True, True], [True, True]).meets()
-    from labrig.confidence import percent_down
+    from rigcore.confidence import percent_down
 
     # rounded down: a precision just under 95 % never reads as 95.0 %
     assert percent_down(0.94996) == "94.9%" and percent_down(0.95) == "95.0%"
@@ -150,8 +150,8 @@ def test_cross_fit_scores_each_fold_with_a_model_that_never_saw_it():
 
 
 def test_neighbour_agreement_spots_a_flipped_pose():
-    from labrig import geometry as g
-    from labrig.confidence import neighbour_agreement
+    from rigcore import geometry as g
+    from rigcore.confidence import neighbour_agreement
 
     # a sweep: the target turns 1 deg per frame; frame 4 is flipped by 180 deg, 6 has no pose
     T = np.stack([g.translation([0, 0, 1.6]) @ g.rot_z(math.radians(k)) for k in range(10)])
@@ -173,8 +173,8 @@ def test_neighbour_agreement_spots_a_flipped_pose():
 
 
 def test_method_agreement_counts_the_other_methods_that_found_the_same_pose():
-    from labrig import geometry as g
-    from labrig.confidence import method_agreement
+    from rigcore import geometry as g
+    from rigcore.confidence import method_agreement
 
     T = np.stack([g.translation([0, 0, 1.6]) @ g.rot_z(math.radians(10 * k)) for k in range(4)])
     other = T.copy()

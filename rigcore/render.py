@@ -1,7 +1,7 @@
 """A z-buffer rasterizer for triangle meshes, exact under lens distortion.
 
 :func:`render` draws a mesh (model-frame vertices, pose ``T_cam_model``) into depth,
-face-id, normal and mask images for a :class:`labrig.optics.CameraModel`.
+face-id, normal and mask images for a :class:`rigcore.optics.CameraModel`.
 
 How it works, and the conventions
 ---------------------------------
@@ -48,8 +48,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from labrig import geometry
-from labrig.optics import CameraModel
+from rigcore import geometry
+from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
 OUTPUTS = ("depth", "face_id", "normal", "mask")
@@ -218,7 +218,7 @@ def _check_inputs(vertices_model, faces, T_cam_model, camera, outputs, roi):
         raise ValueError(f"faces index vertices outside 0..{len(V) - 1}")
     T = geometry._check_T(T_cam_model, "T_cam_model")
     if not isinstance(camera, CameraModel):
-        raise ValueError(f"camera must be a labrig.optics.CameraModel, got {type(camera).__name__}")
+        raise ValueError(f"camera must be a rigcore.optics.CameraModel, got {type(camera).__name__}")
     if isinstance(outputs, str):
         outputs = (outputs,)
     bad = [o for o in outputs if o not in OUTPUTS]
@@ -264,7 +264,7 @@ def render(
         the result equals the same crop of the full render.
     cull_backfaces : skip triangles facing away from the camera (counter-clockwise
         outward winding assumed). Exact, and about twice as fast, for closed meshes
-        (every :class:`labrig.target.TargetModel` built from a YAML description); leave
+        (every :class:`rigcore.target.TargetModel` built from a YAML description); leave
         it off for open meshes.
     near_m : triangles with a vertex at z < ``near_m`` are not drawn.
 

@@ -500,7 +500,7 @@ def neighbour_agreement(T_est: ArrayLike, returned: ArrayLike, index: ArrayLike,
     returned : (N,) the method returned a pose.
     index : (N,) frame numbers.
     """
-    from labrig import geometry as geo
+    from rigcore import geometry as geo
 
     T = np.asarray(T_est, dtype=float).reshape(-1, 4, 4)
     ret = np.asarray(returned, dtype=bool).reshape(-1)
@@ -540,7 +540,7 @@ def method_agreement(T_est: ArrayLike, returned: ArrayLike, index: ArrayLike,
     ``others`` is ``(T_est, returned, index)`` of another method; a frame it did not
     process, or without its pose, counts as disagreeing. A frame without a pose gets 0.
     """
-    from labrig import geometry as geo
+    from rigcore import geometry as geo
 
     T = np.asarray(T_est, dtype=float).reshape(-1, 4, 4)
     ret = np.asarray(returned, dtype=bool).reshape(-1) & np.isfinite(T).all(axis=(1, 2))

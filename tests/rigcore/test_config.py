@@ -1,4 +1,4 @@
-"""labrig.config: every bad key, type or value names its key path and what is allowed."""
+"""rigcore.config: every bad key, type or value names its key path and what is allowed."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import typing
 import pytest
 import yaml
 
-from labrig import config
-from labrig.config import (
+from rigcore import config
+from rigcore.config import (
     AcquisitionConfig,
     CameraConfig,
     ConfigError,

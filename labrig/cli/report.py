@@ -32,8 +32,8 @@ def report(session: Path, out: Path | None, calibration: Path | None, methods: t
     stage angle, error CDFs, confidence precision/recall and overlays of typical frames, as
     one self-contained report.html and PNG files.
     """
-    from labrig.evaluate import SuccessRule
     from labrig.report import build_report
+    from rigcore.evaluate import SuccessRule
 
     rule = SuccessRule(max_position_error_cm / 100.0, max_rotation_error_deg)
     rep = build_report(session, out, calibration=calibration, methods=list(methods) or None,

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from labrig import geometry as g
+from rigcore import geometry as g
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

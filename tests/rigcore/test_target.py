@@ -9,10 +9,10 @@ import pytest
 import trimesh
 import yaml
 
-from labrig import geometry as g
-from labrig.errors import ConfigError
-from labrig.optics import zed_hd1080_nominal
-from labrig.target import (
+from rigcore import geometry as g
+from rigcore.errors import ConfigError
+from rigcore.optics import zed_hd1080_nominal
+from rigcore.target import (
     TargetModel,
     as_built,
     available_targets,

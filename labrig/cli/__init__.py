@@ -12,21 +12,21 @@ import sys
 import click
 
 from labrig import __version__
-from labrig.errors import LabrigError
+from rigcore.errors import LabrigError
 
 # name -> "module:attribute" of a click command; imported only when used or listed.
 # Each sub-command module adds one line here.
 COMMANDS: dict[str, str] = {
-    "acquire": "labrig.cmd_acquire:acquire",
-    "calibrate": "labrig.cmd_calibrate:calibrate",
-    "check": "labrig.cmd_check:check",
-    "demo": "labrig.cmd_demo:demo",
-    "import": "labrig.cmd_import:import_",
-    "process": "labrig.cmd_process:process",
-    "report": "labrig.cmd_report:report",
-    "devices": "labrig.cmd_devices:devices",
-    "doctor": "labrig.cmd_doctor:doctor",
-    "sim": "labrig.cmd_sim:sim",
+    "acquire": "labrig.cli.acquire:acquire",
+    "calibrate": "labrig.cli.calibrate:calibrate",
+    "check": "labrig.cli.check:check",
+    "demo": "labrig.cli.demo:demo",
+    "import": "labrig.cli.import_:import_",
+    "process": "labrig.cli.process:process",
+    "report": "labrig.cli.report:report",
+    "devices": "labrig.cli.devices:devices",
+    "doctor": "labrig.cli.doctor:doctor",
+    "sim": "labrig.cli.sim:sim",
 }
 
 

@@ -44,9 +44,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
-from labrig import geometry
-from labrig.config import from_dict, load_yaml, rng
-from labrig.errors import ConfigError
+from rigcore import geometry
+from rigcore.config import from_dict, load_yaml, rng
+from rigcore.errors import ConfigError
 
 Array = NDArray[np.float64]
 
@@ -61,7 +61,7 @@ MATERIALS = ("solar_panel", "rail", "end_plate", "antenna", "structure", "marker
 
 
 # =========================================================================== YAML schema
-# Typed, frozen dataclasses validated by labrig.config.from_dict: a malformed file
+# Typed, frozen dataclasses validated by rigcore.config.from_dict: a malformed file
 # raises ConfigError naming the file and the key path (``parts[3].size_mm``).
 
 
@@ -370,7 +370,7 @@ class TargetModel:
     @property
     def closed(self) -> bool:
         """Whether every mesh edge joins exactly two faces (then back-face culling in
-        :func:`labrig.render.render` is exact: pass ``cull_backfaces=model.closed``)."""
+        :func:`rigcore.render.render` is exact: pass ``cull_backfaces=model.closed``)."""
         F = self.faces
         e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
         _, counts = np.unique(e, axis=0, return_counts=True)
@@ -420,7 +420,7 @@ class TargetModel:
         Without a camera, a segment is visible when at least one of the two surfaces
         meeting at it faces the camera (``segment_normals``; segments without normals,
         e.g. antennas, count as facing) and it lies in front of the camera. With a
-        ``camera`` (:class:`labrig.optics.CameraModel`) the segment must also be
+        ``camera`` (:class:`rigcore.optics.CameraModel`) the segment must also be
         unoccluded: ``samples`` points along it are checked against a depth render of the
         mesh and at least ``min_fraction`` of them must be visible and inside the image.
         """
@@ -433,7 +433,7 @@ class TargetModel:
         front = (facing | ~has_n).any(axis=1) & (ends[..., 2] > 0).all(axis=1)
         if camera is None or not len(self.segments):
             return front
-        from labrig.render import render  # lazily: render is a sibling base module
+        from rigcore.render import render  # lazily: render is a sibling base module
 
         res = render(self.vertices, self.faces, T, camera, outputs=("depth",), distort=distort)
         t = (np.arange(samples) + 0.5) / samples

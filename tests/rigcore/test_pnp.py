@@ -1,4 +1,4 @@
-"""Tests of labrig.pnp: P3P, RANSAC, LM refinement, Jacobians, covariance, failure modes.
+"""Tests of rigcore.pnp: P3P, RANSAC, LM refinement, Jacobians, covariance, failure modes.
 
 Scenes are seeded and synthetic, realistic for the rig: a 0.1-0.3 m object at 1.0-2.5 m seen
 by the nominal ZED HD1080 camera, outliers at known indices displaced 20-150 px from their
@@ -17,9 +17,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from labrig import geometry as geo
-from labrig import pnp
-from labrig.optics import CameraModel, zed_hd1080_nominal
+from rigcore import geometry as geo
+from rigcore import pnp
+from rigcore.optics import CameraModel, zed_hd1080_nominal
 
 CAM = zed_hd1080_nominal()
 

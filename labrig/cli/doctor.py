@@ -33,8 +33,8 @@ def doctor(ctx: click.Context, config_path: Path | None, out_dir: Path, window_s
     driver). The stage is only asked who it is and how it is: never enabled,
     homed or moved.
     """
-    from labrig import config as cfgmod
     from labrig.doctor import diagnose, format_report, ready, to_plain
+    from rigcore import config as cfgmod
 
     cfg = cfgmod.load_rig(config_path)
     progress = None if as_json else (lambda msg: click.echo(f"... {msg}", err=True))

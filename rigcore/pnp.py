@@ -16,7 +16,7 @@ Conventions
 * The pose is ``T_cam_model`` (4x4): it maps model points into the camera's optical frame
   (x right, y down, z forward), ``p_cam = R @ X + t``; metres and radians.
 * Image points are raw, distorted pixels ``(u, v)`` = (column, row) with pixel centres at
-  integer coordinates (OpenCV); the camera is a :class:`labrig.optics.CameraModel`.
+  integer coordinates (OpenCV); the camera is a :class:`rigcore.optics.CameraModel`.
 * Pose perturbation (Jacobians and covariance) is ``delta = (omega, v)``, 6 values:
   ``R <- exp([omega]x) @ R`` and ``t <- t + v``, i.e. a rotation vector (rad) about the camera
   frame's axes applied on the left of ``R``, then a translation (m) of the model origin
@@ -47,8 +47,8 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from labrig.geometry import make_transform
-from labrig.optics import CameraModel
+from rigcore.geometry import make_transform
+from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -285,7 +285,7 @@ def _check_points(points_3d: ArrayLike, points_2d: ArrayLike) -> tuple[Array, Ar
 
 def _check_camera(camera: Any) -> CameraModel:
     if not isinstance(camera, CameraModel):
-        raise ValueError(f"camera must be a labrig.optics.CameraModel, got {type(camera).__name__}")
+        raise ValueError(f"camera must be a rigcore.optics.CameraModel, got {type(camera).__name__}")
     return camera
 
 

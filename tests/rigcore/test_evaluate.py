@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from labrig import geometry as g
-from labrig.evaluate import (
+from rigcore import geometry as g
+from rigcore.evaluate import (
     REFERENCE,
     SuccessRule,
     comparison_rows,

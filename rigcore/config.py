@@ -2,7 +2,7 @@
 
 Each section is a frozen dataclass; :func:`from_dict` builds one from plain data
 and rejects an unknown key, a wrong type or an out-of-range value with a
-:class:`~labrig.errors.ConfigError` that names the key path
+:class:`~rigcore.errors.ConfigError` that names the key path
 (``acquisition.speed_deg_s``) and what is allowed. Ranges and choices are
 declared next to the field::
 
@@ -23,7 +23,7 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin
 
 import yaml
 
-from labrig.errors import ConfigError
+from rigcore.errors import ConfigError
 
 C = TypeVar("C")
 
