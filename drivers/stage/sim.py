@@ -585,8 +585,9 @@ class ZaberControllerSim(PtyController):
     def position_usteps(self) -> int:
         return round(self.axis.state()[0] * self.usteps_per_rad)
 
-    def _busy(self) -> bool:
-        return self.axis.is_moving() or self.axis.homing
+    def _busy(self, now: float | None = None) -> bool:
+        # is_moving(t) counts a homing run still in progress at t
+        return self.axis.is_moving(self.clock.now() if now is None else now)
 
     def top_flag(self) -> str:
         for f in Z.WARNING_FLAGS:
@@ -595,7 +596,14 @@ class ZaberControllerSim(PtyController):
         return "--"
 
     def _send_reply(self, cmd: Z.ZaberCommand, flag: str, data: str, axis: int | None = None) -> None:
-        status = "BUSY" if self._busy() else "IDLE"
+        # Status and warning flags describe one instant: a motion that ended since the
+        # command arrived is retired (its flags updated, e.g. WR cleared by a finished
+        # home) before the reply says IDLE, as the firmware's single state does. Taking
+        # IDLE at a later instant than the flags let a reply say "IDLE, WR" at the end
+        # of homing: a homed stage reported not homed.
+        now = self.clock.now()
+        self._retire_motion(now)
+        status = "BUSY" if self._busy(now) else "IDLE"
         self._write(Z.format_reply(self.device, cmd.axis if axis is None else axis, flag, status,
                                    self.top_flag(), data, cmd.message_id,
                                    bool(self.settings["comm.checksum"])), reply=True)
@@ -776,10 +784,14 @@ class ZaberControllerSim(PtyController):
 
     def _periodic(self, now: float) -> None:
         self._run_triggers(now)
+        self._retire_motion(now)
+
+    def _retire_motion(self, now: float) -> None:
+        """End-of-motion state at ``now``: limit flag, reference found, the alert."""
         ax = self.axis
         if ax.limit_hit:
             self.flags.add("WL")
-        if self.busy_kind is not None and not self._busy():
+        if self.busy_kind is not None and not self._busy(now):
             kind, self.busy_kind = self.busy_kind, None
             if kind == "home" and ax.homed:
                 self.flags.discard("WR")

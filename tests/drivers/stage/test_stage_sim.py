@@ -230,3 +230,39 @@ def test_cli_sim_stage_serves_until_interrupted() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_zaber_reply_at_the_end_of_homing_is_consistent() -> None:
+    """A reply's IDLE/BUSY and its warning flags describe one instant.
+
+    The world clock moves on between the simulator's service pass and its reply
+    (the pty thread is preempted); here it is made to jump past the end of homing
+    at exactly that point. The reply must then say IDLE with the reference found,
+    never "IDLE, WR" (homing over but not homed), which made a homed stage fail
+    ``home()`` with "not homed" once in a few runs.
+    """
+    from drivers.stage import zaber as Z
+    from drivers.stage.sim import ZaberControllerSim
+
+    axis = StageAxis(ManualClock(), homed=False, initial_rad=math.radians(-20.0))
+    sim = ZaberControllerSim(axis)  # not started: commands are fed by hand, replies read from the pty
+    try:
+        def replies() -> list:
+            out = os.read(sim._slave, 65536).decode("ascii").splitlines()
+            return [Z.parse_reply(line.encode()) for line in out if line]
+
+        sim._feed(Z.format_command(1, 1, "home", 1))
+        assert replies()[-1].busy
+        service = sim._periodic
+
+        def preempted(now: float) -> None:
+            service(now)
+            axis.clock.advance(1000.0)  # homing from -20 deg ends well within this
+
+        sim._periodic = preempted
+        sim._feed(Z.format_command(1, 1, "get pos", 2))
+        r = [m for m in replies() if m.kind == "reply"][-1]
+        assert (r.status, r.warning) == ("IDLE", "--")
+        assert r.int_data() == 0
+    finally:
+        sim.stop()
