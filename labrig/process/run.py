@@ -1,0 +1,393 @@
+"""The parent side of :mod:`labrig.process`: :func:`process_session`.
+
+Tasks are submitted to an executor (:mod:`labrig.process.executors`) a bounded window ahead;
+results come back in any order and are written in frame order, one
+:class:`sessions.results.ResultsWriter` per method.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import math
+import os
+import re
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from labrig.process.executors import _make_pool
+from labrig.process.methods import METHODS, _import, nominal_model, resolve_methods
+from labrig.process.worker import _STATES, FrameTask, run_frame
+from rigcore.errors import LabrigError, SessionError
+from sessions import open_session
+from sessions.results import ResultsWriter, list_results, read_results_table
+
+
+@dataclass
+class MethodRun:
+    """What processing did for one method.
+
+    Attributes
+    ----------
+    method : the method.
+    frames : frames of the session.
+    skipped : frames already in the results (not redone).
+    processed : frames processed by this run (rows written).
+    poses : of those, frames where the method returned a pose.
+    errors : frames whose initializer raised (not written; a later run retries them).
+    first_error : the first such error, for the message.
+    status : ``complete``, ``interrupted`` or ``up to date`` (nothing to do).
+    wall_time_s : wall time of this method's frames (overlapping with other methods').
+    frame_time_s : summed per-frame processing time in the workers.
+    """
+
+    method: str
+    frames: int = 0
+    skipped: int = 0
+    processed: int = 0
+    poses: int = 0
+    errors: int = 0
+    first_error: str = ""
+    dropped_quality: set[str] = field(default_factory=set)
+    status: str = "up to date"
+    reason: str = ""
+    wall_time_s: float = 0.0
+    frame_time_s: float = 0.0
+
+    def describe(self) -> str:
+        s = (f"{self.method}: {self.processed} frames processed ({self.poses} with a pose), "
+             f"{self.skipped} already done, {self.frames} in the session")
+        if self.errors:
+            s += f"; {self.errors} raised errors (left for a later run), first: {self.first_error}"
+        if self.status == "interrupted":
+            s += f"; interrupted: {self.reason}"
+        return s
+
+
+class _MethodWriter:
+    """The results writer of one method, opened when the first rows are ready to write.
+
+    New results are created once their quality columns are known: from the first
+    successful frame, or the union over the first :attr:`DECLARE_AFTER` frames (a failed
+    frame may report fewer signals). Existing results are resumed with their columns.
+    """
+
+    DECLARE_AFTER = 16
+
+    def __init__(self, session_path: Path, method: str, params: dict, force: bool,
+                 run: MethodRun) -> None:
+        self.session_path = session_path
+        self.method = method
+        self.params = params
+        self.run = run
+        self.force = force
+        self.writer: Any = None
+        self.pending: list[dict] = []
+        self.done: set[int] = set()
+        self.resume = method in list_results(session_path) and not force
+        if self.resume:
+            old, table = read_results_table(session_path, method)
+            if _plain_json(old.get("params") or {}) != _plain_json(params):
+                raise SessionError(
+                    f"the results of {method} in {session_path} were made with other parameters "
+                    f"({json.dumps(old.get('params'), sort_keys=True, default=str)}; now "
+                    f"{json.dumps(params, sort_keys=True, default=str)}): rerun with --force to "
+                    "redo them")
+            self.done = {int(i) for i in table.df["index"]}
+
+    def add(self, row: dict) -> None:
+        if self.writer is None:
+            self.pending.append(row)
+            if self.resume or len(self.pending) >= self.DECLARE_AFTER or \
+                    any(r["success"] for r in self.pending):
+                self._open()
+            return
+        self._write(row)
+
+    def _open(self) -> None:
+        if self.resume:
+            self.writer = ResultsWriter.resume(self.session_path, self.method)
+        else:
+            names = sorted({k for r in self.pending for k in r.get("quality", {})})
+            self.writer = ResultsWriter.create(
+                self.session_path, self.method, quality_columns={n: "float" for n in names},
+                params=self.params, overwrite=self.force)
+        rows, self.pending = self.pending, []
+        for r in rows:
+            self._write(r)
+
+    def _write(self, r: dict) -> None:
+        declared = {c.name for c in self.writer.columns}
+        quality = {}
+        for k, v in r.get("quality", {}).items():
+            if k in declared:
+                quality[k] = v
+            else:
+                self.run.dropped_quality.add(k)
+        row = {"index": r["index"], "success": r["success"], "time_s": r.get("time_s", float("nan")),
+               "reason": r.get("reason", ""), **quality}
+        if r.get("T_cam_model") is not None:
+            row["T_cam_model"] = r["T_cam_model"]
+        self.writer.append(row)
+        for name, img in (r.get("debug") or {}).items():
+            self.writer.write_debug_image(r["index"], np.asarray(img), _debug_name(name))
+
+    @property
+    def opened(self) -> bool:
+        return self.writer is not None or bool(self.pending)
+
+    def close(self, status: str, reason: str = "") -> None:
+        if self.writer is None and self.pending:
+            self._open()
+        if self.writer is not None:
+            self.writer.close(status, reason)
+
+
+def _debug_name(name: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9_.-]", "_", str(name))[:60]
+    return s if s and s[0].isalnum() else f"d{s}"
+
+
+def _plain_json(d: Any) -> str:
+    return json.dumps(d, sort_keys=True, default=str)
+
+
+def range_prior_m(session: Any, range_prior_mm: float | None = None) -> float | None:
+    """The coarse range prior: ``range_prior_mm`` if given, else the rig's ``acquisition.range_prior_mm``."""
+    if range_prior_mm is not None:
+        if not (math.isfinite(range_prior_mm) and range_prior_mm > 0):
+            raise LabrigError(f"the range prior must be a positive distance in mm, got {range_prior_mm}")
+        return range_prior_mm / 1000.0
+    try:
+        mm = session.rig_config().acquisition.range_prior_mm
+    except LabrigError:
+        mm = None
+    return None if mm is None else float(mm) / 1000.0
+
+
+class _Reorder:
+    """Releases results in frame order (rows are written in the session's frame order)."""
+
+    def __init__(self, order: Iterable[int]) -> None:
+        self.order = list(order)
+        self.pos = 0
+        self.held: dict[int, dict | None] = {}
+
+    def put(self, index: int, row: dict | None) -> list[dict]:
+        """Hold ``row`` of frame ``index`` (None: it gives no row); return the rows now in order."""
+        self.held[index] = row
+        out = []
+        while self.pos < len(self.order) and self.order[self.pos] in self.held:
+            r = self.held.pop(self.order[self.pos])
+            self.pos += 1
+            if r is not None:
+                out.append(r)
+        return out
+
+    def rest(self) -> list[dict]:
+        """Rows still held (an interrupted run writes them out of order rather than lose them)."""
+        out = [r for _, r in sorted(self.held.items()) if r is not None]
+        self.held.clear()
+        return out
+
+
+def process_session(
+    session_path: str | Path,
+    methods: str | Sequence[str] = "all",
+    *,
+    workers: int | None = None,
+    force: bool = False,
+    executor: str = "local",
+    scheduler: Any = None,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+    range_prior_mm: float | None = None,
+    debug: bool = False,
+    progress: bool | Callable[[str, int, int], None] = True,
+    max_in_flight: int | None = None,
+) -> dict[str, MethodRun]:
+    """Run ``methods`` on every frame of the session and write their results.
+
+    Parameters
+    ----------
+    session_path : the session folder.
+    methods : ``"all"``, a name, ``"svd,silhouette"`` or a list (:data:`METHODS`).
+    workers : processes of the local executor (default: the CPU count).
+    force : redo every frame (earlier results of these methods are replaced).
+    executor : ``local``, ``dask`` or ``serial`` (see the module docstring).
+    scheduler : the Dask scheduler's address (``tcp://host:8786``) or a ``distributed.Client``.
+    options : per method, keyword options of its factory (stored in ``run.yaml: params``).
+    range_prior_mm : override the rig configuration's coarse range prior (mm).
+    debug : ask the initializers for debug images and store them (``results/<m>/debug/``).
+    progress : show a tqdm bar (True), nothing (False), or call ``progress(method, done, total)``.
+    max_in_flight : tasks submitted ahead (default: 2 per worker, or per Dask thread, + 2);
+        bounds memory.
+
+    Returns
+    -------
+    ``{method: MethodRun}``.
+
+    Raises
+    ------
+    SessionError : not a session, no camera intrinsics, or results made with other
+        parameters (and not ``force``).
+    LabrigError : unknown method, unloadable initializer, unreachable Dask scheduler.
+    """
+    root = Path(session_path).resolve()
+    session = open_session(root)
+    names = resolve_methods(methods)
+    session.camera_model()  # SessionError now, not in every worker
+    nominal_model(session)
+    prior = range_prior_m(session, range_prior_mm)
+    opts = {m: dict((options or {}).get(m, {})) for m in names}
+    workers = max(1, int(workers or os.cpu_count() or 1))
+    frames = session.frames
+    indices = [int(i) for i in frames["index"]]
+    has_image = {int(i): bool(img) for i, img in zip(frames["index"], frames["image"], strict=True)}
+
+    runs = {m: MethodRun(m, frames=len(indices)) for m in names}
+    writers: dict[str, _MethodWriter] = {}
+    todo: list[FrameTask] = []
+    reorder: dict[str, _Reorder] = {}
+    no_image_rows: dict[str, list[dict]] = {}
+    for m in names:
+        params = {"factory": METHODS[m], "options": opts[m], "range_prior_m": prior}
+        w = _MethodWriter(root, m, params, force, runs[m])
+        writers[m] = w
+        pending = [i for i in indices if i not in w.done]
+        runs[m].skipped = len(indices) - len(pending)
+        reorder[m] = _Reorder(pending)
+        no_image_rows[m] = []
+        oj = json.dumps(opts[m], sort_keys=True)
+        for i in pending:
+            if has_image[i]:
+                todo.append(FrameTask(str(root), m, METHODS[m], oj, i, prior, debug))
+            else:
+                no_image_rows[m].append({"index": i, "success": False, "quality": {},
+                                         "reason": "no image (see the frame's flags)",
+                                         "time_s": 0.0})
+    total = len(todo) + sum(len(v) for v in no_image_rows.values())
+    bar, report = _progress(progress, total)
+    status, reason = "complete", ""
+    pool = None
+    t0 = {m: time.perf_counter() for m in names}
+    try:
+        for m in names:
+            for r in no_image_rows[m]:
+                _accept(r, m, runs, writers, reorder)
+                report(m, 1)
+        if todo:
+            _prepare({t.method for t in todo}, session, opts)
+            pool = _make_pool(executor, workers, scheduler)
+            slots = pool.capacity(workers) if hasattr(pool, "capacity") else workers
+            window = max_in_flight or (2 * slots + 2)
+            it = iter(todo)
+            inflight: dict[Any, FrameTask] = {}
+            exhausted = False
+            while inflight or not exhausted:
+                while not exhausted and len(inflight) < window:
+                    task = next(it, None)
+                    if task is None:
+                        exhausted = True
+                        break
+                    inflight[pool.submit(run_frame, task)] = task
+                if not inflight:
+                    break
+                done, _ = pool.wait_any(set(inflight))
+                for f in done:
+                    task = inflight.pop(f)
+                    try:
+                        r = f.result()  # a failure to build the initializer propagates
+                    except cf.BrokenExecutor:
+                        raise LabrigError(
+                            "a worker process died while processing (killed, or out of "
+                            "memory?): the frames done so far are kept; rerun to resume, with "
+                            "fewer --workers if memory is short") from None
+                    _accept(r, task.method, runs, writers, reorder)
+                    report(task.method, 1)
+    except KeyboardInterrupt:
+        status, reason = "interrupted", "interrupted by the user (Ctrl-C)"
+        raise
+    except BaseException as e:
+        status, reason = "interrupted", f"{type(e).__name__}: {e}"
+        raise
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel=status != "complete")
+        for m in names:
+            for r in reorder[m].rest():
+                _write_result(r, m, runs, writers)
+            run = runs[m]
+            st = status if status != "complete" else ("interrupted" if run.errors else "complete")
+            rs = reason or (f"{run.errors} frames raised errors, first: {run.first_error}"
+                            if run.errors else "")
+            if writers[m].opened:
+                writers[m].close(st, rs)
+                run.status, run.reason = st, rs
+            elif run.errors:
+                run.status, run.reason = "interrupted", rs
+            run.wall_time_s = time.perf_counter() - t0[m]
+        if bar is not None:
+            bar.close()
+        if executor == "serial":
+            _STATES.clear()  # the next call may see a resumed, longer session
+    return runs
+
+
+def _prepare(methods: set[str], session: Any, opts: Mapping[str, Mapping[str, Any]]) -> None:
+    """Run the ``prepare`` hook of each factory that has one (e.g. build a shared cache)."""
+    model = camera = None
+    for m in sorted(methods):
+        prep = getattr(_import(METHODS[m]), "prepare", None)
+        if prep is None:
+            continue
+        if model is None:
+            model, camera = nominal_model(session), session.camera_model()
+        prep(model, camera, **opts.get(m, {}))
+
+
+def _accept(r: dict, method: str, runs: dict[str, MethodRun], writers: dict[str, _MethodWriter],
+            reorder: dict[str, _Reorder]) -> None:
+    run = runs[method]
+    if "error" in r:
+        run.errors += 1
+        run.first_error = run.first_error or f"frame {r['index']}: {r['error']}"
+        ready = reorder[method].put(r["index"], None)
+    else:
+        ready = reorder[method].put(r["index"], r)
+    for row in ready:
+        _write_result(row, method, runs, writers)
+
+
+def _write_result(r: dict, method: str, runs: dict[str, MethodRun],
+                  writers: dict[str, _MethodWriter]) -> None:
+    run = runs[method]
+    writers[method].add(r)
+    run.processed += 1
+    run.poses += int(bool(r["success"]))
+    run.frame_time_s += float(r.get("time_s") or 0.0)
+
+
+def _progress(progress: bool | Callable[[str, int, int], None], total: int):
+    """A tqdm bar (or a callback) and the function that advances it."""
+    counts: dict[str, int] = {}
+    if callable(progress):
+        def report(method: str, n: int) -> None:
+            counts[method] = counts.get(method, 0) + n
+            progress(method, sum(counts.values()), total)
+        return None, report
+    if not progress or total == 0:
+        return None, lambda method, n: None
+    bar = tqdm(total=total, unit="frame", desc="processing", dynamic_ncols=True)
+
+    def report(method: str, n: int) -> None:
+        counts[method] = counts.get(method, 0) + n
+        bar.set_postfix_str(" ".join(f"{k} {v}" for k, v in counts.items()), refresh=False)
+        bar.update(n)
+    return bar, report
+
