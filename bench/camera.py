@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> None:
     # the runner's path: ZED driver in front of the simulated source, on a manual clock
     w2 = SimWorld.create(clock=ManualClock(0.0), seed=0)
     w2.stage.move_velocity(math.radians(1.5))
-    cam = open_camera(CameraConfig(driver="simulated"), world=w2)
+    cam = open_camera(CameraConfig(driver="simulated"), world=w2).device
     cam.start()
     try:
         w2.clock.advance(0.2)

@@ -29,7 +29,7 @@ import tracemalloc
 import numpy as np
 
 from drivers.mocap import natnet as nn
-from drivers.mocap.client import MOCAP_COLUMNS, NatNetClient
+from drivers.mocap.client import MOCAP_COLUMNS, NatNetClient, NatNetOptions
 from drivers.mocap.sim import NatNetSimulator, SimBody
 from rigcore import geometry as g
 
@@ -75,8 +75,8 @@ def loopback_latency(seconds: float) -> np.ndarray:
                 if f_true is not None:
                     lat.append(now - f_true)
 
-        with NatNetClient(command_port=sim.command_port, bodies=("cubesat", "camera_support"),
-                          on_sample=sink):
+        with NatNetClient(NatNetOptions(command_port=sim.command_port,
+                                        bodies=("cubesat", "camera_support")), on_sample=sink):
             time.sleep(seconds)
     return np.array(lat)
 
@@ -96,7 +96,8 @@ def recording_cpu(seconds: float, rate_hz: float = 360.0) -> dict:
             f = open(os.path.join(d, "mocap.csv"), "w", newline="")
             w = csv.DictWriter(f, fieldnames=MOCAP_COLUMNS)
             w.writeheader()
-            with NatNetClient(command_port=int(m.group(1)), bodies=("cubesat", "camera_support"),
+            with NatNetClient(NatNetOptions(command_port=int(m.group(1)),
+                                            bodies=("cubesat", "camera_support")),
                               on_sample=w.writerow) as c:
                 time.sleep(0.5)
                 r0 = resource.getrusage(resource.RUSAGE_SELF)

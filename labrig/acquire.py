@@ -33,13 +33,22 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from rigcore import geometry as g
+from rigcore.clock import MONOTONIC, Clock
 from rigcore.config import RigConfig, to_dict
 from rigcore.errors import DeviceError, DeviceTimeout, LabrigError, SessionError
+from rigcore.streams import POSE_SUFFIXES
+
+if TYPE_CHECKING:  # the drivers are imported when a rig is opened, not by `labrig --help`
+    from drivers.camera.base import Camera
+    from drivers.mocap.base import Mocap
+    from drivers.opened import Opened
+    from drivers.stage.base import Stage
+    from drivers.world import SimWorld
 
 # =========================================================================== trigger logic (pure)
 
@@ -182,21 +191,32 @@ class AngleTrack:
 
 @dataclass
 class Rig:
-    """Open devices of one rig, and the simulated world behind them (if any)."""
+    """Open devices of one rig, and the simulated world behind them (if any).
+
+    ``clock`` is the host clock all three devices stamp with (the world's clock on a
+    simulated rig). ``simulators`` holds, per device (``"stage"``, ``"camera"``,
+    ``"mocap"``), the simulator the real driver talks to; empty on a real rig.
+    """
 
     cfg: RigConfig
-    stage: Any
-    camera: Any
-    mocap: Any
-    world: Any = None
-    clock: Callable[[], float] = time.monotonic
+    stage: Stage
+    camera: Camera
+    mocap: Mocap
+    world: SimWorld | None = None
+    clock: Clock = MONOTONIC
     closers: list[Callable[[], None]] = field(default_factory=list)
+    simulators: dict[str, Any] = field(default_factory=dict)
 
     def close(self) -> None:
-        for close in reversed(self.closers):
-            with contextlib.suppress(Exception):
-                close()
-        self.closers.clear()
+        _close_all(self.closers)
+
+
+def _close_all(closers: list[Callable[[], None]]) -> None:
+    """Call every closer, newest first, whatever each raises; empties the list."""
+    for close in reversed(closers):
+        with contextlib.suppress(Exception):
+            close()
+    closers.clear()
 
 
 #: NatNet packets per real second the simulated mocap may send on an accelerated clock:
@@ -241,25 +261,27 @@ def open_rig(cfg: RigConfig, *, mocap_sink: Callable[[dict], object] | None = No
 
     if world is None and uses_simulation(cfg):
         world = make_world(cfg)
-    clock = world.clock.now if world is not None else time.monotonic
+    clock: Clock = world.clock if world is not None else MONOTONIC
     cfg = _bounded_sim_mocap(cfg)
-    rig = Rig(cfg, None, None, None, world, clock)
+    closers: list[Callable[[], None]] = []
+
+    def opened(record: Opened) -> Opened:
+        closers.append(record.close)
+        return record
+
     try:
-        rig.stage, close_stage = open_stage(cfg.stage, world=world, clock=clock,
-                                            trigger_step_deg=cfg.acquisition.step_deg)
-        rig.closers.append(close_stage)
-        rig.mocap = open_mocap(cfg.mocap, world=world, clock=clock, on_sample=mocap_sink,
-                               simulation=cfg.simulation)
-        rig.closers.append(rig.mocap.close)
-        # the camera driver takes a clock object (now/sleep), the others a callable
-        rig.camera = open_camera(cfg.camera, world=world,
-                                 clock=world.clock if world is not None else None,
-                                 simulation=cfg.simulation)
-        rig.closers.append(rig.camera.close)
+        stage = opened(open_stage(cfg.stage, world=world, clock=clock,
+                                  trigger_step_deg=cfg.acquisition.step_deg))
+        mocap = opened(open_mocap(cfg.mocap, world=world, clock=clock, on_sample=mocap_sink,
+                                  simulation=cfg.simulation))
+        camera = opened(open_camera(cfg.camera, world=world, clock=clock,
+                                    simulation=cfg.simulation))
     except BaseException:
-        rig.close()
+        _close_all(closers)
         raise
-    return rig
+    sims = {name: r.simulator for name, r in (("stage", stage), ("mocap", mocap),
+                                              ("camera", camera)) if r.simulator is not None}
+    return Rig(cfg, stage.device, camera.device, mocap.device, world, clock, closers, sims)
 
 
 # =========================================================================== progress and stop
@@ -312,27 +334,14 @@ class AcquisitionSummary:
 # =========================================================================== recording helpers
 
 
-_POSE_KEYS = ("x_m", "y_m", "z_m", "qx", "qy", "qz", "qw")
-
-
 def _pose_columns(prefix: str, T: np.ndarray | None, valid: bool) -> dict[str, Any]:
     if T is None or not valid:
-        row = {f"{prefix}_{k}": float("nan") for k in _POSE_KEYS}
+        row = {f"{prefix}_{k}": float("nan") for k in POSE_SUFFIXES}
     else:
         t, q = g.to_quat_xyzw(T)
-        row = {f"{prefix}_{k}": float(v) for k, v in zip(_POSE_KEYS, [*t, *q], strict=True)}
+        row = {f"{prefix}_{k}": float(v) for k, v in zip(POSE_SUFFIXES, [*t, *q], strict=True)}
     row[f"{prefix}_valid"] = bool(valid)
     return row
-
-
-def _stage_row(s: Any) -> dict[str, Any]:
-    return {
-        "host_time_s": s.host_time_s,
-        "position_deg": s.position_deg,
-        "velocity_deg_s": float("nan") if s.velocity_deg_s is None else s.velocity_deg_s,
-        "moving": bool(s.moving),
-        "homed": bool(s.homed),
-    }
 
 
 class _Recorder:
@@ -358,7 +367,7 @@ class _Recorder:
         with self.lock:
             if self.stage_stream is not None and not self.writer.closed:
                 try:
-                    self.stage_stream.append(_stage_row(s))
+                    self.stage_stream.append(s.stream_row())
                 except (SessionError, ValueError, OSError):
                     self.sink_errors += 1
 
@@ -381,7 +390,7 @@ def _truth_row(world: Any, frame: Any) -> dict[str, Any] | None:
     t, q = g.to_quat_xyzw(rec.T_cam_model)
     row = {"camera_frame_counter": int(frame.counter), "exposure_time_s": rec.exposure_mid_s,
            "angle_deg": math.degrees(rec.stage_angle_rad)}
-    row.update({k: float(v) for k, v in zip(_POSE_KEYS, [*t, *q], strict=True)})
+    row.update({k: float(v) for k, v in zip(POSE_SUFFIXES, [*t, *q], strict=True)})
     return row
 
 
@@ -518,25 +527,20 @@ class Acquisition:
                                  if isinstance(v, (str, int, float, bool))}
             except Exception as e:  # identity is metadata: a failure is recorded, not fatal
                 devices[name] = {"error": str(e)}
-        m = rig.mocap
-        info = getattr(m, "server_info", None)
-        devices["mocap"] = {
-            "server": getattr(m, "server_address", ""),
-            "version": ".".join(str(v) for v in getattr(m, "version", ())),
-            "server_app": getattr(info, "app_name", "") if info else "",
-            "bodies": dict(getattr(m, "bodies", {})),
-        }
+        m = rig.mocap.identify()
+        devices["mocap"] = {"server": m.server, "version": m.version,
+                            "server_app": m.server_app, "bodies": dict(m.bodies)}
         camera_model = rig.camera.camera_model
         self.writer.update_meta(devices=devices, camera=camera_model.to_dict())
 
     # ------------------------------------------------------------------ checks
     def _check_mocap(self, rig: Rig) -> None:
-        t = rig.clock()
+        t = rig.clock.now()
         for role, body in (("target", self.cfg.mocap.target_body),
                            ("support", self.cfg.mocap.support_body)):
             deadline = time.monotonic() + self.cfg.mocap.timeout_s
             while True:
-                p = rig.mocap.pose_at(body, rig.clock())
+                p = rig.mocap.pose_at(body, rig.clock.now())
                 if p.valid:
                     break
                 if time.monotonic() > deadline:
@@ -549,9 +553,11 @@ class Acquisition:
         del t
 
     def _check_camera(self, rig: Rig) -> None:
-        rig.camera.prepare(self.plan)
+        sim = rig.simulators.get("camera")
+        if sim is not None:  # the simulated ZED: the calibration plan shows the marker field
+            sim.set_scene("calibration" if self.plan == "calibration" else "target")
         rig.camera.start()
-        rig.camera.frame_after(rig.clock(), timeout_s=self.cfg.camera.frame_timeout_s)
+        rig.camera.frame_after(rig.clock.now(), timeout_s=self.cfg.camera.frame_timeout_s)
 
     def _home_if_needed(self, rig: Rig) -> None:
         st = rig.stage.status()
@@ -601,7 +607,7 @@ class Acquisition:
                 v_deg_s = a.speed_deg_s
             # run-up samples are not at constant speed: the track starts at full speed
             track = AngleTrack(velocity_deg_s=v_deg_s)
-            accel_end_s = rig.clock() + a.speed_deg_s / a.acceleration_deg_s2
+            accel_end_s = rig.clock.now() + a.speed_deg_s / a.acceleration_deg_s2
             self.progress.message = "sweeping"
             while not det.done or pending:
                 if self.stop.is_set():
@@ -689,7 +695,7 @@ class Acquisition:
             p = rig.mocap.pose_at(body, t_exp)
             if p.valid or time.monotonic() > deadline:
                 return p
-            if rig.clock() < t_exp + self.cfg.mocap.max_gap_s:
+            if rig.clock.now() < t_exp + self.cfg.mocap.max_gap_s:
                 time.sleep(0.002)
                 continue
             # the latest samples are past the exposure: invalid means a real gap
@@ -713,7 +719,7 @@ class Acquisition:
                             "then press Enter")
             # let the mocap see the new placement for a few frames before the exposure
             _sleep_host(rig, max(0.1, 5.0 / self.cfg.mocap.rate_hz))
-            t = rig.clock()
+            t = rig.clock.now()
             frame = rig.camera.frame_after(t, timeout_s=self.cfg.camera.frame_timeout_s)
             _sleep_host(rig, 3.0 / self.cfg.mocap.rate_hz + self.cfg.mocap.max_gap_s)
             self._write_frame(rig, rec, i, frame, None, None, t)
@@ -745,11 +751,8 @@ def _resumed_world(cfg: RigConfig, session_path: Path) -> Any:
 
 def _marker_positions(rig: Rig) -> list[list[float]] | None:
     """Marker-field positions measured by the mocap (labeled markers), world frame, metres."""
-    getter = getattr(rig.mocap, "labeled_markers", None)
-    if getter is None:
-        return None
     try:
-        pts = getter()
+        pts = rig.mocap.labeled_markers()
     except Exception:
         return None
     if pts is None or len(pts) == 0:
@@ -767,10 +770,7 @@ def _mocap_stats(m: Any) -> dict[str, Any]:
 
 def _sleep_host(rig: Rig, dt_s: float) -> None:
     """Sleep ``dt_s`` seconds of the rig's host clock (simulated seconds on the simulated rig)."""
-    if rig.world is not None:
-        rig.world.clock.sleep(dt_s)
-    else:
-        time.sleep(dt_s)
+    rig.clock.sleep(dt_s)
 
 
 def _motion_timeout_s(distance_deg: float, speed_deg_s: float) -> float:

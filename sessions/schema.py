@@ -22,11 +22,23 @@ kind      written as                                  read back as
 
 from __future__ import annotations
 
-import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
+
+# The column type and the pose columns are declared in the base layer, beside the device
+# streams' rows, so the drivers that write those rows and this module share one declaration
+# (re-exported here: everything in sessions takes its names from this module).
+from rigcore import streams
+from rigcore.streams import (  # noqa: F401  (re-exported)
+    COLUMN_KINDS,
+    POSE_SUFFIXES,
+    Column,
+    ColumnKind,
+    columns_by_name,
+    pose_column_names,
+)
+from rigcore.streams import pose_columns as _pose_columns
 
 SCHEMA_VERSION = 1
 """Version of the session format written by this labrig (``session.yaml: schema_version``)."""
@@ -51,69 +63,6 @@ NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 """Allowed names of streams, truth tables and result methods (one safe path component)."""
 
 FLAG_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
-
-ColumnKind = Literal["int", "float", "bool", "str", "flags", "auto"]
-COLUMN_KINDS: tuple[str, ...] = ("int", "float", "bool", "str", "flags", "auto")
-
-_REQUIRED = object()
-
-
-@dataclass(frozen=True)
-class Column:
-    """One declared CSV column.
-
-    Attributes
-    ----------
-    name : header name (units in the name: ``_m``, ``_deg``, ``_s``).
-    kind : one of :data:`COLUMN_KINDS`.
-    doc : what the value is, with its unit.
-    required : a row must give it (no default).
-    """
-
-    name: str
-    kind: str = "float"
-    doc: str = ""
-    required: bool = False
-
-    def __post_init__(self) -> None:
-        if self.kind not in COLUMN_KINDS:
-            raise ValueError(f"column {self.name!r}: kind {self.kind!r} is not one of {COLUMN_KINDS}")
-        if not re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", self.name):
-            raise ValueError(
-                f"column name {self.name!r} must be letters, digits and underscores "
-                "(and not start with a digit)"
-            )
-
-    @property
-    def default(self) -> Any:
-        """Value written when a row omits the column (``int`` columns default to -1)."""
-        return {"int": -1, "float": math.nan, "bool": False}.get(self.kind, "")
-
-
-def columns_by_name(cols: Iterable[Column]) -> dict[str, Column]:
-    return {c.name: c for c in cols}
-
-
-POSE_SUFFIXES = ("x_m", "y_m", "z_m", "qx", "qy", "qz", "qw")
-"""Suffixes of the seven pose columns (translation in metres, quaternion x, y, z, w)."""
-
-_POSE_DOCS = (
-    "translation x, m", "translation y, m", "translation z, m",
-    "rotation quaternion x (order x, y, z, w)", "rotation quaternion y", "rotation quaternion z",
-    "rotation quaternion w",
-)
-
-
-def pose_column_names(prefix: str = "") -> list[str]:
-    """``[prefix_x_m, ..., prefix_qw]`` (no prefix: ``[x_m, ..., qw]``)."""
-    p = f"{prefix}_" if prefix else ""
-    return [p + s for s in POSE_SUFFIXES]
-
-
-def _pose_columns(prefix: str, what: str) -> list[Column]:
-    return [Column(n, "float", f"{what}: {d}")
-            for n, d in zip(pose_column_names(prefix), _POSE_DOCS, strict=True)]
-
 
 IMAGE_FILE_RE = re.compile(r"^frame_(\d+)\.(png|tiff)$")
 """Names of frame images in ``images/`` (the group is the frame index)."""
@@ -144,22 +93,8 @@ KNOWN_FLAGS = {
 }
 
 STREAM_COLUMNS: dict[str, tuple[Column, ...]] = {
-    "stage": (
-        Column("host_time_s", "float", "host clock when the status was received, s", required=True),
-        Column("position_deg", "float", "stage position reported by the controller, deg"),
-        Column("velocity_deg_s", "float", "stage velocity reported (or differentiated), deg/s"),
-        Column("moving", "bool", "the controller reports motion"),
-        Column("homed", "bool", "the controller reports a homed axis"),
-    ),
-    "mocap": (
-        Column("host_time_s", "float", "host clock at the frame's mid-exposure (clock-model estimate), s", required=True),
-        Column("server_time_s", "float", "the server's timestamp of the frame, s"),
-        Column("frame_number", "int", "NatNet frame number"),
-        Column("body", "str", "rigid body name", required=True),
-        *_pose_columns("", "T_world_body"),
-        Column("mean_error_m", "float", "mean marker error reported by the server, m"),
-        Column("tracked", "bool", "the server reports the body as tracked"),
-    ),
+    "stage": streams.STAGE_STREAM,
+    "mocap": streams.MOCAP_STREAM,
 }
 """Standard streams: a stream of one of these names has at least these columns, in this order."""
 

@@ -1,10 +1,12 @@
 """Cameras: the ZED over UVC (:mod:`.zed`), its factory calibration (:mod:`.zed_calibration`),
 USB discovery (:mod:`.discovery`) and the simulated ZED (:mod:`.sim`).
 
-:func:`open_camera` is the factory the acquisition runner uses: it always returns the
+:func:`open_camera` is the factory the acquisition runner uses: it always opens the
 ZED driver (:class:`~drivers.camera.zed.ZedCamera`), in front of either a real
 ``cv2.VideoCapture`` (V4L2) or the simulated source, so the side-by-side splitting,
-grabbing and triggering code is the same on the real and the simulated rig.
+grabbing and triggering code is the same on the real and the simulated rig. It returns
+an :class:`~drivers.opened.Opened` record whose ``simulator`` is the simulated source
+(:class:`~drivers.camera.sim.SimulatedZedSource`: scene and fault controls) or None.
 """
 
 from __future__ import annotations
@@ -13,10 +15,12 @@ from pathlib import Path
 from typing import Any
 
 from drivers.camera.base import Camera, CameraInfo, Frame
+from drivers.opened import Opened, closer
+from rigcore.clock import Clock
 from rigcore.config import CameraConfig, SimulationConfig
 from rigcore.errors import ConfigError, DeviceNotFound
 
-__all__ = ["Camera", "CameraInfo", "Frame", "open_camera", "load_calibration"]
+__all__ = ["Camera", "CameraInfo", "Frame", "Opened", "open_camera", "load_calibration"]
 
 #: Lazy frames of the simulated camera are small: keep ten minutes of them, so a reader
 #: that lags behind an accelerated clock still finds the frame after any time it asks for.
@@ -39,21 +43,23 @@ def load_calibration(cfg: CameraConfig, find: Any = None):
     return None
 
 
-def open_camera(cfg: CameraConfig, world: Any = None, clock: Any = None,
-                simulation: SimulationConfig | None = None, source: Any = None):
+def open_camera(cfg: CameraConfig, world: Any = None, clock: Clock | None = None,
+                simulation: SimulationConfig | None = None, source: Any = None) -> Opened[Camera]:
     """Open the camera that ``cfg`` describes, ready to :meth:`~Camera.start`.
 
     Parameters
     ----------
     cfg : the ``camera`` section of the rig configuration.
     world : the :class:`~drivers.world.SimWorld` (required for ``driver: simulated``).
-    clock : host clock (default: the world's clock when simulated, else ``time.monotonic``).
+    clock : host clock (default: the world's clock when simulated, else
+        :data:`rigcore.clock.MONOTONIC`).
     simulation : the ``simulation`` section (noise, clutter, motion blur, seed).
     source : a capture source to use instead of opening ``cfg.device`` (tests).
 
     Returns
     -------
-    ZedCamera
+    Opened[Camera] : the :class:`~drivers.camera.zed.ZedCamera`, its closer, and the
+    simulated source (``set_scene``) on a simulated rig, else None.
     """
     from drivers.camera.zed import ZedCamera
 
@@ -75,7 +81,7 @@ def open_camera(cfg: CameraConfig, world: Any = None, clock: Any = None,
         )
         src = source or SimulatedZedSource(world, settings)
         calibration = load_calibration(cfg) or sim_factory_calibration(world, settings)
-        return ZedCamera(
+        cam = ZedCamera(
             src, mode=cfg.mode, fps=cfg.fps, eye=cfg.eye, calibration=calibration,
             clock=world.clock if clock is None else clock, exposure_s=settings.exposure,
             buffer_frames=max(cfg.buffer_frames, int(SIM_BUFFER_SECONDS * cfg.fps)),
@@ -83,6 +89,7 @@ def open_camera(cfg: CameraConfig, world: Any = None, clock: Any = None,
             serial=calibration.serial if hasattr(calibration, "serial") else None,
             model_name="ZED (simulated)",
         )
+        return Opened(cam, closer(cam), simulator=src)
     if cfg.driver == "zed":
         calibration = load_calibration(cfg)
         if source is None:
@@ -99,9 +106,10 @@ def open_camera(cfg: CameraConfig, world: Any = None, clock: Any = None,
                     "into a USB 3 port, that camera.device names its video node (v4l2-ctl "
                     "--list-devices) and that you may read it (group 'video')"
                 )
-        return ZedCamera(
+        cam = ZedCamera(
             source, mode=cfg.mode, fps=cfg.fps, eye=cfg.eye, calibration=calibration,
             clock=clock, exposure_s=exposure_s, buffer_frames=cfg.buffer_frames,
             serial=getattr(calibration, "serial", None),
         )
+        return Opened(cam, closer(cam))
     raise ConfigError(f"unknown camera driver {cfg.driver!r}", "camera.driver")

@@ -16,64 +16,14 @@ from __future__ import annotations
 import abc
 import math
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from rigcore.clock import Clock, as_clock
 from rigcore.errors import DeviceStateError
 from rigcore.optics import CameraModel
-
-
-class Clock(Protocol):
-    """The host clock a driver stamps frames with (``time.monotonic`` or a simulated clock)."""
-
-    def now(self) -> float: ...
-
-
-class MonotonicClock:
-    """The host's monotonic clock (the clock V4L2 stamps its buffers with on Linux)."""
-
-    time_scale = 1.0
-
-    def now(self) -> float:
-        import time
-
-        return time.monotonic()
-
-    def sleep(self, dt_s: float) -> None:
-        import time
-
-        if dt_s > 0:
-            time.sleep(dt_s)
-
-    def real_seconds(self, dt_s: float) -> float:
-        return dt_s
-
-
-class _CallableClock:
-    """A clock from a bare ``now()`` function (real seconds assumed for waiting)."""
-
-    def __init__(self, now) -> None:
-        self.now = now
-
-    def real_seconds(self, dt_s: float) -> float:
-        return dt_s
-
-
-def as_clock(clock: Any) -> Clock:
-    """A clock object from ``clock``: None (``time.monotonic``), an object with ``now()``,
-    or a ``now`` function (a bound ``SimClock.now`` gives back its clock)."""
-    if clock is None:
-        return MonotonicClock()
-    if hasattr(clock, "now"):
-        return clock
-    owner = getattr(clock, "__self__", None)
-    if owner is not None and hasattr(owner, "now") and owner.now == clock:
-        return owner
-    if callable(clock):
-        return _CallableClock(clock)
-    raise ValueError(f"clock must have now() or be a function, got {clock!r}")
 
 
 @dataclass(frozen=True)
@@ -122,7 +72,9 @@ class CameraInfo:
 class Camera(abc.ABC):
     """A free-running camera the runner triggers by time (see the module docstring)."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Clock | None = None) -> None:
+        #: the host clock frames are stamped with (:mod:`rigcore.clock`)
+        self.clock: Clock = as_clock(clock)
         self._streaming = False
         self._closed = False
 
@@ -168,19 +120,6 @@ class Camera(abc.ABC):
         if not (timeout_s > 0 and math.isfinite(timeout_s)):
             raise ValueError(f"timeout_s must be a positive number, got {timeout_s!r}")
         return self._do_frame_after(float(host_time_s), float(timeout_s))
-
-    def prepare(self, plan: str) -> None:
-        """Get ready for an acquisition plan (``'sweep'`` or ``'calibration'``).
-
-        A real camera needs nothing (the operator sets up the lab); the simulated one
-        switches its scene (the calibration scene shows the retro-reflective markers).
-        """
-        if plan not in ("sweep", "calibration"):
-            raise ValueError(f"plan must be 'sweep' or 'calibration', got {plan!r}")
-        self._do_prepare(plan)
-
-    def _do_prepare(self, plan: str) -> None:
-        return None
 
     @property
     def dropped(self) -> int:

@@ -53,7 +53,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.camera.base import Camera, CameraInfo, Clock, Frame, as_clock
+from drivers.camera.base import Camera, CameraInfo, Frame
+from rigcore.clock import Clock
 from rigcore.errors import (
     CalibrationError,
     ConfigError,
@@ -161,8 +162,8 @@ class ZedCamera(Camera):
     calibration : the intrinsics of the delivered eye (a :class:`CameraModel`, or a
         :class:`~drivers.camera.zed_calibration.ZedCalibration` from the factory
         ``SN<serial>.conf``); None if unknown (then :attr:`camera_model` raises).
-    clock : host clock: an object with ``now()`` or a ``now`` function (default
-        ``time.monotonic``).
+    clock : the host clock (:class:`rigcore.clock.Clock`; default
+        :data:`rigcore.clock.MONOTONIC`, the clock V4L2 stamps buffers with).
     buffer_frames : ring buffer length; frames older than that are forgotten.
     exposure_s : exposure time; None reads ``CAP_PROP_EXPOSURE`` (V4L2 units of
         100 us) when the source reports a positive value, else assumes half a frame period.
@@ -188,7 +189,7 @@ class ZedCamera(Camera):
         model_name: str = "ZED",
         real_wait_grace_s: float = 5.0,
     ) -> None:
-        super().__init__()
+        super().__init__(clock)
         if eye not in ("left", "right"):
             raise ConfigError(f"eye must be 'left' or 'right', got {eye!r}", "camera.eye")
         if int(buffer_frames) < 1:
@@ -199,7 +200,6 @@ class ZedCamera(Camera):
         self.eye = eye
         self._source = source
         self._calibration = calibration
-        self.clock: Clock = as_clock(clock)
         self.buffer_frames = int(buffer_frames)
         self._exposure_cfg = exposure_s
         self.exposure_s = self._resolve_exposure(exposure_s)
@@ -315,11 +315,6 @@ class ZedCamera(Camera):
     def _do_close(self) -> None:
         self._source.release()
 
-    def _do_prepare(self, plan: str) -> None:
-        set_scene = getattr(self._source, "set_scene", None)
-        if set_scene is not None:  # the simulated ZED
-            set_scene("calibration" if plan == "calibration" else "target")
-
     @property
     def source(self) -> CaptureSource:
         """The capture back-end (the simulated one has scene and fault controls)."""
@@ -434,8 +429,8 @@ class ZedCamera(Camera):
     def _do_frame_after(self, host_time_s: float, timeout_s: float) -> Frame:
         now = self.clock.now()
         deadline = max(now, host_time_s) + timeout_s
-        real_seconds = getattr(self.clock, "real_seconds", lambda dt: dt)
-        real_deadline = time.monotonic() + real_seconds(deadline - now) + self.real_wait_grace_s
+        real_deadline = (time.monotonic() + self.clock.real_seconds(deadline - now)
+                         + self.real_wait_grace_s)
         with self._cond:
             while True:
                 if self._error is not None:

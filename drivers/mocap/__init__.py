@@ -1,31 +1,37 @@
 """Motion capture: the NatNet codec, client, clock model and a NatNet server simulator.
 
-:func:`open_mocap` is what the acquisition runner calls: it returns a started
-:class:`~drivers.mocap.client.NatNetClient` for a ``MocapConfig``. With
-``driver: simulated`` it first starts :class:`~drivers.mocap.sim.NatNetSimulator`
-on loopback (ephemeral ports, so parallel runs do not clash) and connects the
-real client to it; the simulator is closed with the client.
+:func:`open_mocap` is what the acquisition runner calls: it returns an
+:class:`~drivers.opened.Opened` record holding a started
+:class:`~drivers.mocap.client.NatNetClient` (a :class:`~drivers.mocap.base.Mocap`)
+for a ``MocapConfig``. With ``driver: simulated`` it first starts
+:class:`~drivers.mocap.sim.NatNetSimulator` on loopback (ephemeral ports, so
+parallel runs do not clash) and connects the real client to it; the record's
+``simulator`` is that server, and its ``close()`` closes the client, then the server.
 """
 
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-if TYPE_CHECKING:  # keep `import drivers.mocap` cheap
-    from drivers.mocap.client import NatNetClient
+from drivers.opened import Opened, closer
+from rigcore.clock import Clock
+
+if TYPE_CHECKING:  # keep `import drivers.mocap` cheap (the codec alone needs no numpy/scipy)
+    from drivers.mocap.base import Mocap
+    from drivers.mocap.clock import ClockModel
 
 
 def open_mocap(
     cfg,
     world=None,
-    clock: Callable[[], float] | None = None,
+    clock: Clock | None = None,
     on_sample: Callable[[dict], object] | None = None,
     simulation=None,
-    **client_options,
-) -> NatNetClient:
+    clock_model: ClockModel | None = None,
+    **client_options: Any,
+) -> Opened[Mocap]:
     """A started NatNet client for ``cfg`` (:class:`rigcore.config.MocapConfig`).
 
     Parameters
@@ -34,11 +40,12 @@ def open_mocap(
     world : the simulated world (:class:`drivers.world.SimWorld`) for
         ``driver: simulated``; a default reference world when None.
     clock : the host clock of the client; default the world's clock when
-        simulated, else ``time.monotonic``.
+        simulated, else :data:`rigcore.clock.MONOTONIC`.
     on_sample : the sink of the raw stream (one row dict per body per frame),
         e.g. the session writer's ``mocap`` stream ``append``.
     simulation : :class:`rigcore.config.SimulationConfig` (mocap noise) when simulated.
-    client_options : passed on to :class:`~drivers.mocap.client.NatNetClient`.
+    clock_model : the client's server-to-host clock model (default a new one).
+    client_options : :class:`~drivers.mocap.client.NatNetOptions` fields that win over ``cfg``.
 
     Raises
     ------
@@ -47,10 +54,10 @@ def open_mocap(
     from drivers.mocap.client import NatNetClient
 
     if cfg.driver != "simulated":
-        client = NatNetClient.from_config(cfg, clock=clock or time.monotonic,
-                                          on_sample=on_sample, **client_options)
+        client = NatNetClient.from_config(cfg, clock=clock, on_sample=on_sample,
+                                          clock_model=clock_model, **client_options)
         client.start()
-        return client
+        return Opened(client, closer(client))
 
     from drivers.mocap.sim import NatNetSimulator, make_world
 
@@ -67,17 +74,16 @@ def open_mocap(
     sim.start()
     try:
         client = NatNetClient.from_config(
-            cfg, server_address="127.0.0.1", local_address="127.0.0.1",
-            command_port=sim.command_port, data_port=sim.data_port,
-            clock=clock or world.clock.now, on_sample=on_sample, **client_options,
+            cfg, clock=clock if clock is not None else world.clock, on_sample=on_sample,
+            clock_model=clock_model,
+            **{"server_address": "127.0.0.1", "local_address": "127.0.0.1",
+               "command_port": sim.command_port, "data_port": sim.data_port, **client_options},
         )
-        client.simulator = sim
-        client.own(sim)
         client.start()
     except BaseException:
         sim.close()
         raise
-    return client
+    return Opened(client, closer(client, sim), simulator=sim)
 
 
 __all__ = ["open_mocap"]

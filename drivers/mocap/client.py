@@ -15,7 +15,8 @@ to that same local port, for as long as the client sends ``NAT_KEEPALIVE``; in
 A stream that falls silent for ``timeout_s`` (a restarted server forgets its
 unicast clients) makes the client reconnect, repeatedly, until frames return.
 
-Each frame yields one row per selected body (``MOCAP_COLUMNS``): the estimated
+Each frame yields one row per selected body (:data:`rigcore.streams.MOCAP_STREAM`,
+whose names are ``MOCAP_COLUMNS``): the estimated
 host time of its camera mid-exposure, the server time, the frame number, the
 pose (metres, quaternion x, y, z, w), the mean marker error and the
 tracking-valid flag. Gaps show as jumps in ``frame_number`` and are listed in
@@ -32,23 +33,21 @@ import socket
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
 from drivers.mocap import natnet
+from drivers.mocap.base import Gap, Mocap, MocapIdentity, MocapStats
 from drivers.mocap.clock import ClockEstimate, ClockModel
-from drivers.mocap.history import BodyPose, PoseHistory
-from rigcore.errors import DeviceError, DeviceNotFound, DeviceTimeout, ProtocolError
+from drivers.mocap.history import PoseHistory
+from rigcore.clock import Clock
+from rigcore.errors import DeviceNotFound, DeviceTimeout, ProtocolError
+from rigcore.streams import MOCAP_COLUMNS
 
 log = logging.getLogger(__name__)
 
-#: Columns of one mocap sample row (the session writer's ``mocap`` stream).
-MOCAP_COLUMNS = (
-    "host_time_s", "server_time_s", "frame_number", "body", "x_m", "y_m", "z_m",
-    "qx", "qy", "qz", "qw", "mean_error_m", "tracked",
-)
 DEFAULT_MULTICAST_GROUP = "239.255.42.99"
 DEFAULT_COMMAND_PORT = 1510
 DEFAULT_DATA_PORT = 1511
@@ -56,117 +55,133 @@ _RCVBUF = 4 << 20
 _SEEN_WINDOW = 8192
 
 
-@dataclass(frozen=True)
-class Gap:
-    """Frames ``after_frame + 1 .. next_frame - 1`` did not arrive (when ``next_frame`` did)."""
-
-    after_frame: int
-    next_frame: int
-    missing: int
-    host_time_s: float
+__all__ = ["NatNetClient", "NatNetOptions", "MOCAP_COLUMNS", "Gap", "MocapStats"]
 
 
 @dataclass(frozen=True)
-class MocapStats:
-    """What the client received and lost (counts since :meth:`NatNetClient.start`)."""
+class NatNetOptions:
+    """How a :class:`NatNetClient` connects and records (plain values; checked when built).
 
-    frames: int  # frames accepted (in order or late)
-    missing: int  # frame numbers skipped that have not arrived (yet)
-    late: int  # frames that arrived after a later one (accepted)
-    duplicates: int  # repeated frames (dropped)
-    malformed: int  # datagrams that failed to parse (truncated, garbage, wrong version)
-    restarts: int  # server restarts seen (frame numbers starting over)
-    reconnects: int  # reconnection attempts after a silent stream
-    gap_count: int
-    gaps: tuple[Gap, ...]  # the most recent gaps
-    samples: dict[str, int] = field(default_factory=dict)  # rows per body
-    untracked: dict[str, int] = field(default_factory=dict)  # rows with tracking lost per body
-    sink_errors: int = 0
-    sink_dropped: int = 0
-    echo_samples: int = 0
-    last_frame_number: int | None = None  # of the last frame fully handled (rows queued)
-    last_protocol_error: str = ""
+    Times are seconds: host-clock seconds where they bound poses (``max_gap_s``,
+    ``max_extrapolation_s``, ``history_s``), real seconds where they pace the network
+    (``timeout_s``, ``reconnect_after_s``, ``clock_sync_interval_s``,
+    ``keepalive_interval_s``).
+    """
+
+    server_address: str = "127.0.0.1"
+    """The NatNet server (Motive) address."""
+    local_address: str = "127.0.0.1"
+    """This machine's address on the mocap network (the multicast interface, and
+    where the command socket binds)."""
+    multicast: bool = False
+    """Frames to the multicast group on ``data_port`` (else unicast to the command socket)."""
+    multicast_group: str = DEFAULT_MULTICAST_GROUP
+    command_port: int = DEFAULT_COMMAND_PORT
+    """The server's command port (UDP)."""
+    data_port: int = DEFAULT_DATA_PORT
+    """The multicast data port (UDP)."""
+    version: str | tuple[int, int] | None = "4.1"
+    """The NatNet version to stream (``"4.1"``...), or None for the server's own. A
+    server that cannot switch keeps its version if labrig can parse it
+    (:attr:`NatNetClient.version_note`)."""
+    bodies: tuple[str | int, ...] = ()
+    """Rigid bodies to record, by name (from the model definitions) or id; empty for
+    every described body."""
+    max_gap_s: float = 0.05
+    """Host seconds: :meth:`NatNetClient.pose_at` does not interpolate across a longer gap."""
+    max_extrapolation_s: float | None = None
+    """Host seconds a query past the newest (or before the oldest) tracked sample holds
+    it; None: ``max_gap_s`` (a query at "now" is a few ms past the newest sample); 0
+    for interpolation only."""
+    timeout_s: float = 2.0
+    """Real seconds: bound of each request in :meth:`NatNetClient.start` (and of the wait
+    for the first frame)."""
+    history_s: float = 600.0
+    """Server-clock seconds of poses kept for :meth:`NatNetClient.pose_at`."""
+    clock_sync_interval_s: float = 0.5
+    """Real seconds between clock-sync echoes."""
+    clock_sync_burst: int = 16
+    """Echoes sent at start."""
+    keepalive_interval_s: float = 1.0
+    """Real seconds between unicast keep-alives."""
+    reconnect_after_s: float | None = None
+    """Real seconds of stream silence after which the client reconnects, and again after
+    each such period; None: ``timeout_s``."""
+    app_name: str = "labrig"
+    """The application name sent in ``NAT_CONNECT``."""
+    sink_queue_frames: int = 100_000
+    """Frames of rows the sink thread may lag behind before rows are dropped (counted)."""
+
+    def __post_init__(self) -> None:
+        if not self.max_gap_s > 0 or not self.timeout_s > 0:
+            raise ValueError("max_gap_s and timeout_s must be > 0")
+        object.__setattr__(self, "bodies", tuple(self.bodies))
+
+    @classmethod
+    def from_config(cls, cfg, **overrides) -> NatNetOptions:
+        """The options of a :class:`rigcore.config.MocapConfig` (``overrides`` win)."""
+        base = cls(
+            server_address=cfg.server_address, local_address=cfg.local_address,
+            multicast=cfg.multicast, multicast_group=cfg.multicast_group,
+            command_port=cfg.command_port, data_port=cfg.data_port, version=cfg.version,
+            bodies=(cfg.target_body, cfg.support_body), max_gap_s=cfg.max_gap_s,
+            timeout_s=cfg.timeout_s,
+        )
+        return replace(base, **overrides) if overrides else base
 
 
-class NatNetClient:
+_OPTION_NAMES = frozenset(f.name for f in fields(NatNetOptions))
+
+
+class NatNetClient(Mocap):
     """A NatNet client (protocol 3.0 to 4.1) that records selected rigid bodies.
 
     Parameters
     ----------
-    server_address : the NatNet server (Motive) address.
-    local_address : this machine's address on the mocap network (the multicast
-        interface, and where the command socket binds).
-    multicast, multicast_group, command_port, data_port : the transport (see module doc).
-    version : the NatNet version to stream (``"4.1"``...), or None for the
-        server's own. A server that cannot switch keeps its version if labrig
-        can parse it (see :attr:`version_note`).
-    bodies : rigid bodies to record, by name (from the model definitions) or id;
-        empty for every described body.
+    options : how to connect and what to record (:class:`NatNetOptions`).
+    clock : the host clock that stamps arrivals and echoes (:class:`rigcore.clock.Clock`;
+        default :data:`rigcore.clock.MONOTONIC`; in a simulated rig, the world clock).
     on_sample : sink called with one row dict per selected body per frame
-        (columns ``MOCAP_COLUMNS``), from the client's sink thread.
-    clock : the host clock (seconds) used to stamp arrivals and echoes; in a
-        simulated rig, the world clock's ``now``.
-    max_gap_s : :meth:`pose_at` does not interpolate across a longer gap.
-    max_extrapolation_s : how far past the newest (or before the oldest) tracked
-        sample :meth:`pose_at` holds it; default ``max_gap_s`` (a query at "now"
-        is a few ms past the newest sample). 0 for interpolation only.
-    timeout_s : bound of each request in :meth:`start` (and of the wait for the
-        first frame).
-    reconnect_after_s : stream silence (real seconds) after which the client
-        reconnects, and again after each such period; default ``timeout_s``.
-    history_s : how long poses are kept for :meth:`pose_at`.
-    clock_sync_interval_s, clock_sync_burst : echo period (real seconds) and the
-        number of echoes sent at start.
+        (:data:`rigcore.streams.MOCAP_STREAM`), from the client's sink thread.
+    clock_model : the server-to-host clock model (default a new
+        :class:`~drivers.mocap.clock.ClockModel`).
     """
 
     def __init__(
         self,
-        server_address: str = "127.0.0.1",
+        options: NatNetOptions | None = None,
         *,
-        local_address: str = "127.0.0.1",
-        multicast: bool = False,
-        multicast_group: str = DEFAULT_MULTICAST_GROUP,
-        command_port: int = DEFAULT_COMMAND_PORT,
-        data_port: int = DEFAULT_DATA_PORT,
-        version: str | natnet.Version | None = "4.1",
-        bodies: Sequence[str | int] = (),
+        clock: Clock | None = None,
         on_sample: Callable[[dict], object] | None = None,
-        clock: Callable[[], float] = time.monotonic,
-        max_gap_s: float = 0.05,
-        max_extrapolation_s: float | None = None,
-        timeout_s: float = 2.0,
-        history_s: float = 600.0,
-        clock_sync_interval_s: float = 0.5,
-        clock_sync_burst: int = 16,
-        keepalive_interval_s: float = 1.0,
-        reconnect_after_s: float | None = None,
         clock_model: ClockModel | None = None,
-        app_name: str = "labrig",
-        sink_queue_frames: int = 100_000,
     ) -> None:
-        if not max_gap_s > 0 or not timeout_s > 0:
-            raise ValueError("max_gap_s and timeout_s must be > 0")
-        self.server_address = server_address
-        self.local_address = local_address
-        self.multicast = bool(multicast)
-        self.multicast_group = multicast_group
-        self.command_port = int(command_port)
-        self.data_port = int(data_port)
-        self.requested_version = None if version is None else natnet.parse_version(version)
-        self.body_selectors = tuple(bodies)
+        super().__init__(clock)
+        o = options if options is not None else NatNetOptions()
+        if not isinstance(o, NatNetOptions):
+            raise TypeError(f"options must be a NatNetOptions, got {o!r}; build one with "
+                            "NatNetOptions(server_address=..., ...) or NatNetClient.from_config")
+        self.options = o
+        self.server_address = o.server_address
+        self.local_address = o.local_address
+        self.multicast = bool(o.multicast)
+        self.multicast_group = o.multicast_group
+        self.command_port = int(o.command_port)
+        self.data_port = int(o.data_port)
+        self.requested_version = None if o.version is None else natnet.parse_version(o.version)
+        self.body_selectors = tuple(o.bodies)
         self.on_sample = on_sample
-        self.clock = clock
-        self.max_gap_s = float(max_gap_s)
-        self.max_extrapolation_s = float(max_gap_s if max_extrapolation_s is None
-                                         else max_extrapolation_s)
-        self.timeout_s = float(timeout_s)
-        self.history_s = float(history_s)
-        self.clock_sync_interval_s = float(clock_sync_interval_s)
-        self.clock_sync_burst = int(clock_sync_burst)
-        self.keepalive_interval_s = float(keepalive_interval_s)
-        self.reconnect_after_s = float(reconnect_after_s or timeout_s)
+        self.max_gap_s = float(o.max_gap_s)
+        self.max_extrapolation_s = float(o.max_gap_s if o.max_extrapolation_s is None
+                                         else o.max_extrapolation_s)
+        self.timeout_s = float(o.timeout_s)
+        self.history_s = float(o.history_s)
+        self.clock_sync_interval_s = float(o.clock_sync_interval_s)
+        self.clock_sync_burst = int(o.clock_sync_burst)
+        self.keepalive_interval_s = float(o.keepalive_interval_s)
+        self.reconnect_after_s = float(o.reconnect_after_s or o.timeout_s)
         self.clock_model = clock_model or ClockModel()
-        self.app_name = app_name
+        self.app_name = o.app_name
+        sink_queue_frames = o.sink_queue_frames
 
         self.server_info: natnet.ServerInfo | None = None
         self.model_definitions: natnet.ModelDefinitions | None = None
@@ -174,7 +189,6 @@ class NatNetClient:
         self.version_note = ""
         # frames still in flight in the version before a switch parse with it
         self._prev_version: natnet.Version | None = None
-        self.bodies: dict[str, int] = {}  # selected: name -> id
         self._selected: list[tuple[str, int]] = []
         self._histories: dict[str, PoseHistory] = {}
         self._freq: float | None = None
@@ -187,9 +201,8 @@ class NatNetClient:
             queue.Queue(maxsize=sink_queue_frames) if on_sample is not None else None
         )
         self._stop = threading.Event()
-        self._started = False
+        self._streaming = False  # the start-up exchange is done: echoes, keep-alives, reconnects
         self._recording = False
-        self._closed = False
         self._replies: dict[type, natnet.Message] = {}
         self._reply_cv = threading.Condition()
         self._request_lock = threading.Lock()
@@ -224,37 +237,23 @@ class NatNetClient:
         self._last_reconnect_real = 0.0
         self._modeldef_wanted = False
         self._recent_markers: deque[tuple[natnet.LabeledMarker, ...]] = deque(maxlen=256)
-        self._owned: list = []
-        self.simulator = None  # the NatNetSimulator behind a simulated rig (open_mocap)
-
-    def own(self, resource) -> None:
-        """Close ``resource`` (anything with ``close()``) when the client closes."""
-        self._owned.append(resource)
 
     # ================================================================ construction
     @classmethod
-    def from_config(cls, cfg, **overrides) -> NatNetClient:
-        """A client from a :class:`rigcore.config.MocapConfig` (``overrides`` win)."""
-        kw = dict(
-            server_address=cfg.server_address, local_address=cfg.local_address,
-            multicast=cfg.multicast, multicast_group=cfg.multicast_group,
-            command_port=cfg.command_port, data_port=cfg.data_port, version=cfg.version,
-            bodies=(cfg.target_body, cfg.support_body), max_gap_s=cfg.max_gap_s,
-            timeout_s=cfg.timeout_s,
-        )
-        kw.update(overrides)
-        return cls(kw.pop("server_address"), **kw)
+    def from_config(cls, cfg, *, clock: Clock | None = None,
+                    on_sample: Callable[[dict], object] | None = None,
+                    clock_model: ClockModel | None = None, **overrides) -> NatNetClient:
+        """A client from a :class:`rigcore.config.MocapConfig`; ``overrides`` are
+        :class:`NatNetOptions` fields and win over the configuration."""
+        unknown = sorted(set(overrides) - _OPTION_NAMES)
+        if unknown:
+            raise TypeError(f"unknown NatNet options {unknown}: the options are "
+                            f"{sorted(_OPTION_NAMES)}")
+        return cls(NatNetOptions.from_config(cfg, **overrides), clock=clock,
+                   on_sample=on_sample, clock_model=clock_model)
 
     # ================================================================ lifecycle
-    def __enter__(self) -> NatNetClient:
-        if not self._started:
-            self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def start(self) -> None:
+    def _do_start(self) -> None:
         """Connect, negotiate the version, resolve the bodies, synchronise the clock, and
         wait for the first frame. Bounded by a few ``timeout_s``.
 
@@ -264,8 +263,6 @@ class NatNetClient:
         DeviceTimeout : the server does not answer, or sends no frames.
         ProtocolError : the server streams a version labrig cannot parse and will not switch.
         """
-        if self._started:
-            raise DeviceError("the NatNet client is already started; create a new one to reconnect")
         self._open_sockets()
         self._rx = threading.Thread(target=self._rx_loop, name="natnet-rx", daemon=True)
         self._rx.start()
@@ -278,19 +275,16 @@ class NatNetClient:
             self._resolve_bodies(self._request_model_defs())
             self._recording = True  # frames that arrived before the bodies were known are not ours
             self._initial_sync()
-            self._started = True
+            self._streaming = True
             self._last_frame_real = time.monotonic()
             self._wait_first_frame()
         except BaseException:
             self.close()
             raise
 
-    def close(self) -> None:
-        """Stop receiving, hand the remaining rows to the sink, close the sockets. Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        if self._cmd is not None and self._started and not self.multicast:
+    def _do_close(self) -> None:
+        """Stop receiving, hand the remaining rows to the sink, close the sockets."""
+        if self._cmd is not None and self._streaming and not self.multicast:
             try:
                 self._send(natnet.Disconnect())
             except OSError:
@@ -304,12 +298,17 @@ class NatNetClient:
         if self._sink_thread is not None:
             self._sink_q.put(None)
             self._sink_thread.join(timeout=30.0)
-        for r in reversed(self._owned):
-            r.close()
 
     # ================================================================ queries
-    def stats(self) -> MocapStats:
-        """A snapshot of the stream counters."""
+    def _do_identify(self) -> MocapIdentity:
+        info = self.server_info
+        return MocapIdentity(
+            protocol="natnet", server=self.server_address,
+            version=".".join(str(v) for v in self.version),
+            server_app=info.app_name if info else "", bodies=dict(self.bodies),
+        )
+
+    def _do_stats(self) -> MocapStats:
         return MocapStats(
             frames=self._frames, missing=self._missing, late=self._late,
             duplicates=self._dups, malformed=self._malformed, restarts=self._restarts,
@@ -334,24 +333,11 @@ class NatNetClient:
             f"body {body!r} is not recorded; recorded bodies: {sorted(self._histories)}"
         )
 
-    def pose_at(self, body: str | int, host_time_s: float) -> BodyPose:
-        """Pose of ``body`` (name or id) at host time ``host_time_s``, interpolated.
-
-        Invalid (with a reason) across a gap longer than ``max_gap_s``, where
-        tracking was lost, or further than ``max_extrapolation_s`` outside the
-        tracked samples (within it, the nearest sample is held: ``extrapolated_s``).
-        """
-        T, valid, reasons, ext = self._query(body, [host_time_s])
-        return BodyPose(bool(valid[0]), T[0], reasons[0], float(host_time_s), float(ext[0]))
-
-    def poses_at(self, body: str | int, host_times_s):
-        """Poses of ``body`` at host times (M,): (T_world_body (M, 4, 4), valid (M,))."""
-        T, valid, _, _ = self._query(body, host_times_s)
-        return T, valid
-
-    def _query(self, body, host_times_s):
+    def _do_poses_at(self, body, h):
+        """Interpolated poses (invalid across a gap longer than ``max_gap_s``, where tracking
+        was lost, or further than ``max_extrapolation_s`` outside the tracked samples;
+        within it, the nearest sample is held: ``extrapolated_s``)."""
         _, hist = self._history(body)
-        h = np.atleast_1d(np.asarray(host_times_s, dtype=float))
         est = self.clock_model.estimate
         if est is None:
             return (np.tile(np.eye(4), (len(h), 1, 1)), np.zeros(len(h), dtype=bool),
@@ -367,16 +353,9 @@ class NatNetClient:
         return {"host_time_s": np.asarray(host), "server_time_s": t, "position_m": p,
                 "quat_xyzw": q, "tracked": ok}
 
-    def labeled_markers(self, model_id: int | None = None, frames: int = 32,
-                        with_ids: bool = False):
-        """Positions (N, 3), metres, world frame, of the labeled markers, averaged over the
-        last ``frames`` frames in which each was seen (not occluded), sorted by marker id.
-
-        ``model_id`` selects one model's markers (``id >> 16``); by default the markers
-        that belong to no described rigid body (the fixed calibration field). With
-        ``with_ids``, returns ``(ids (N,), positions (N, 3))``.
-        """
-        recent = list(self._recent_markers)[-max(1, int(frames)):]
+    def _do_labeled_markers(self, model_id: int | None, frames: int, with_ids: bool):
+        """Markers not occluded, averaged per id; ``model_id`` is ``id >> 16``."""
+        recent = list(self._recent_markers)[-frames:]
         rb_ids = set((self.model_definitions.rigid_body_ids() if self.model_definitions
                       else {}).values())
         acc: dict[int, list] = {}
@@ -631,7 +610,7 @@ class NatNetClient:
         tok = self._echo_token
         if len(self._echo_pending) > 256:
             self._echo_pending.clear()
-        self._echo_pending[tok] = self.clock()
+        self._echo_pending[tok] = self.clock.now()
         try:
             self._send(natnet.EchoRequest(tok))
         except OSError:
@@ -653,9 +632,9 @@ class NatNetClient:
                         break
                     except OSError:
                         break
-                    self._handle(d, self.clock())
+                    self._handle(d, self.clock.now())
             now = time.monotonic()
-            if not self._started:
+            if not self._streaming:
                 continue
             try:
                 if now >= next_echo and self._echo_supported:
@@ -713,10 +692,10 @@ class NatNetClient:
                 self.clock_model.add_echo(t0, t_rx, msg.server_ticks / self._freq)
             return
         if isinstance(msg, natnet.ServerInfo):
-            if self._started:
+            if self._streaming:
                 self._on_server_info(msg)
         elif isinstance(msg, natnet.ModelDefinitions):
-            if self._started:
+            if self._streaming:
                 self._resolve_bodies(msg, strict=False)
         elif isinstance(msg, natnet.MessageString):
             log.info("NatNet server: %s", msg.text)
@@ -844,13 +823,9 @@ class NatNetClient:
             if not tracked:
                 self._untracked[name] += 1
             if self._sink_q is not None:
-                rows.append({
-                    "host_time_s": host_mid, "server_time_s": s_mid,
-                    "frame_number": f.frame_number, "body": name,
-                    "x_m": pos[0], "y_m": pos[1], "z_m": pos[2],
-                    "qx": quat[0], "qy": quat[1], "qz": quat[2], "qw": quat[3],
-                    "mean_error_m": err, "tracked": tracked,
-                })
+                rows.append(dict(zip(MOCAP_COLUMNS, (
+                    host_mid, s_mid, f.frame_number, name, *pos, *quat, err, tracked,
+                ), strict=True)))
         if rows:
             try:
                 self._sink_q.put_nowait(rows)

@@ -10,42 +10,40 @@
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
 from typing import Any
+
+from drivers.opened import Opened, closer
+from drivers.stage.base import Stage
+from rigcore.clock import Clock, as_clock
+from rigcore.errors import ConfigError
 
 __all__ = ["open_stage"]
 
 
-def open_stage(cfg: Any, world: Any = None, clock: Callable[[], float] | None = None, *,
+def open_stage(cfg: Any, world: Any = None, clock: Clock | None = None, *,
                trigger_step_deg: float | None = None, sim_options: dict | None = None,
-               ) -> tuple[Any, Callable[[], None]]:
+               ) -> Opened[Stage]:
     """Open the stage that ``cfg`` (a :class:`rigcore.config.StageConfig`) describes.
 
     ``driver: apt`` / ``zaber`` opens the real driver on ``cfg.port``.
     ``driver: simulated`` starts the ``cfg.protocol`` simulator on a pty, bound
     to ``world.stage`` when a :class:`drivers.world.SimWorld` is given (else a
     standalone axis at real time), and opens the real driver on that pty; its
-    host clock is then the world clock. Returns ``(stage, closer)``: call
-    ``closer()`` to close the driver and stop the simulator.
+    host clock is then the world clock (unless ``clock`` is given). Returns an
+    :class:`~drivers.opened.Opened` record: the stage, ``close()`` (closes the
+    driver and stops the simulator) and the running simulator (None on a real rig).
 
     ``trigger_step_deg``: the frame step, checked against the stage's counts
     (a :class:`~drivers.stage.base.TriggerStepWarning` when not whole).
     """
-    from rigcore.errors import ConfigError
-
     sim = None
-    sleep: Callable[[float], None] = time.sleep
     protocol = cfg.protocol if cfg.driver == "simulated" else cfg.driver
     if cfg.driver == "simulated":
         from .sim import standalone_axis, start_simulator
 
         axis = world.stage if world is not None else standalone_axis()
         if clock is None:
-            clock = axis.clock.now
-        if hasattr(axis.clock, "sleep") and getattr(axis.clock, "real_seconds", None) is not None \
-                and axis.clock.real_seconds(1.0) > 0:
-            sleep = axis.clock.sleep
+            clock = axis.clock
         opts = dict(status_rate_hz=cfg.status_rate_hz)
         if protocol == "zaber":
             opts["device"] = cfg.zaber_device
@@ -59,19 +57,19 @@ def open_stage(cfg: Any, world: Any = None, clock: Callable[[], float] | None = 
                               "run 'labrig devices' to list the connected controllers", "stage.port")
         port = cfg.port
         purge = {}
-    clock = clock or time.monotonic
+    clock = as_clock(clock)
     try:
         if protocol == "apt":
             from .apt import AptStage
 
-            stage = AptStage(port, model=cfg.model, clock=clock, timeout_s=cfg.timeout_s,
-                             allow_homing=cfg.allow_homing, trigger_step_deg=trigger_step_deg,
-                             **purge)
+            stage: Stage = AptStage(port, model=cfg.model, clock=clock, timeout_s=cfg.timeout_s,
+                                    allow_homing=cfg.allow_homing,
+                                    trigger_step_deg=trigger_step_deg, **purge)
         elif protocol == "zaber":
             from .zaber import ZaberStage
 
             stage = ZaberStage(port, model=cfg.model, device=cfg.zaber_device, axis=cfg.zaber_axis,
-                               clock=clock, sleep=sleep, timeout_s=cfg.timeout_s,
+                               clock=clock, timeout_s=cfg.timeout_s,
                                allow_homing=cfg.allow_homing, status_rate_hz=cfg.status_rate_hz,
                                trigger_step_deg=trigger_step_deg)
         else:
@@ -80,13 +78,4 @@ def open_stage(cfg: Any, world: Any = None, clock: Callable[[], float] | None = 
         if sim is not None:
             sim.stop()
         raise
-
-    def closer() -> None:
-        try:
-            stage.close()
-        finally:
-            if sim is not None:
-                sim.stop()
-
-    stage.simulator = sim  # the running simulator (None on a real rig), for tests and reports
-    return stage, closer
+    return Opened(stage, closer(stage, sim, "stop"), simulator=sim)

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from rigcore.clock import Clock
 from rigcore.errors import DeviceError, DeviceNotFound, DeviceTimeout, ProtocolError
 
 log = logging.getLogger(__name__)
@@ -78,7 +79,7 @@ class SerialLink:
 
     def __init__(self, open_port: Callable[[], Any], new_decoder: Callable[[], Decoder],
                  on_message: Callable[[Any, float, bool], None], on_error: Callable[[DeviceError], None],
-                 *, clock: Callable[[], float], name: str, on_tick: Callable[[], None] | None = None,
+                 *, clock: Clock, name: str, on_tick: Callable[[], None] | None = None,
                  tick_s: float = 0.1, truncated_after_s: float = 0.5) -> None:
         self._open_port = open_port
         self._new_decoder = new_decoder
@@ -154,7 +155,7 @@ class SerialLink:
                                   "controller: the next command reopens the port")
                 self._deliver_error(err)
                 return
-            now_host = self._clock()
+            now_host = self._clock.now()
             now = time.monotonic()
             if data:
                 self.bytes_in += len(data)
@@ -240,7 +241,7 @@ class SerialLink:
         port = self._port
         if port is None or not self.connected:
             raise DeviceError(f"{self.name}: not connected; the controller is unplugged or off")
-        t = self._clock()
+        t = self._clock.now()
         with self._write_lock:
             try:
                 port.write(data)
@@ -263,7 +264,7 @@ class SerialLink:
         with self._wlock:
             self._waiters.append(w)
         try:
-            t_sent = self.send(data) if data is not None else self._clock()
+            t_sent = self.send(data) if data is not None else self._clock.now()
             if not w.event.wait(timeout_s):
                 raise DeviceTimeout(f"{self.name}: no reply to {what} within {timeout_s:g} s; check "
                                     "that the controller is powered and connected")

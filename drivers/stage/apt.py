@@ -596,7 +596,7 @@ class AptStage(Stage):
 
     protocol = "apt"
 
-    def __init__(self, port: Any, *, model: str = "K10CR1", clock: Clock = time.monotonic,
+    def __init__(self, port: Any, *, model: str = "K10CR1", clock: Clock | None = None,
                  timeout_s: float = 2.0, allow_homing: bool = True, channel: int = 1,
                  dest: int = USB_UNIT, purge_dwell_s: float = 0.05, status_updates: bool = True,
                  query_retries: int = 1, trigger_step_deg: float | None = None,
@@ -628,7 +628,7 @@ class AptStage(Stage):
                                       "to allow reconnection")
                 return port
         self.port_name = port if isinstance(port, str) else repr(port)
-        self._link = SerialLink(opener, AptDecoder, self._on_message, self._post_error, clock=clock,
+        self._link = SerialLink(opener, AptDecoder, self._on_message, self._post_error, clock=self.clock,
                                 name=f"APT {self.spec.name}", on_tick=self._on_tick, tick_s=0.1)
         if trigger_step_deg is not None:
             quantize_step(trigger_step_deg, self.counts_per_deg, what=self.spec.name)

@@ -6,9 +6,9 @@ configuration speak degrees, so this device edge does too; callers convert to
 radians once, where they enter geometry. Positions are continuous (not wrapped
 into [0, 360)): two turns forward read 720 deg.
 
-Times: every ``*_time_s`` is on the driver's host clock, the ``clock`` callable
-given to the driver (``time.monotonic`` on a real rig; the world clock's ``now``
-in a simulated rig, so all timestamps are world time). Communication timeouts
+Times: every ``*_time_s`` is on the driver's host clock, the
+:class:`rigcore.clock.Clock` given to the driver (:data:`rigcore.clock.MONOTONIC`
+on a real rig; the world clock in a simulated rig, so all timestamps are world time). Communication timeouts
 (``timeout_s`` of a driver) are real, wall-clock seconds and bounded; motion
 deadlines (``timeout_s`` of :meth:`Stage.wait_until_stopped` and the motion
 commands) are host-clock seconds, because a motion takes host-clock time.
@@ -52,11 +52,11 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from rigcore.clock import Clock, as_clock
 from rigcore.errors import DeviceError, DeviceStateError, DeviceTimeout
+from rigcore.streams import STAGE_COLUMNS
 
 log = logging.getLogger(__name__)
-
-Clock = Callable[[], float]
 
 #: real seconds between fresh status requests while waiting for a motion when
 #: the controller's own stream has gone quiet
@@ -121,6 +121,12 @@ class StageStatus:
     fault: str | None = None
     source: str = ""
     raw: Any = None
+
+    def stream_row(self) -> dict[str, Any]:
+        """This sample as a row of the stage stream (:data:`rigcore.streams.STAGE_STREAM`)."""
+        velocity = math.nan if self.velocity_deg_s is None else self.velocity_deg_s
+        return dict(zip(STAGE_COLUMNS, (self.host_time_s, self.position_deg, velocity,
+                                        bool(self.moving), bool(self.homed)), strict=True))
 
 
 @dataclass(frozen=True)
@@ -268,10 +274,10 @@ class Stage(ABC):
 
     protocol: ClassVar[str] = ""
 
-    def __init__(self, *, clock: Clock = time.monotonic, counts_per_deg: float,
+    def __init__(self, *, clock: Clock | None = None, counts_per_deg: float,
                  max_velocity_deg_s: float, enable_may_move: bool, allow_homing: bool = True,
                  stage_model: str = "") -> None:
-        self.clock = clock
+        self.clock: Clock = as_clock(clock)
         self.counts_per_deg = float(counts_per_deg)
         self.max_velocity_deg_s = float(max_velocity_deg_s)
         self.allow_homing = bool(allow_homing)
@@ -563,7 +569,7 @@ class Stage(ABC):
         self._check_open()
         timeout_s = self._stop_timeout_s() if timeout_s is None else float(timeout_s)
         barrier = _barrier or self._do_request_status()
-        deadline = self.clock() + timeout_s
+        deadline = self.clock.now() + timeout_s
         last_seq = -1
         last_fresh = time.monotonic()
         while True:
@@ -579,7 +585,7 @@ class Stage(ABC):
                 if not st.moving and not st.homing:
                     self._check_arrival(st, _target_deg, _homing)
                     return st
-            if self.clock() > deadline:
+            if self.clock.now() > deadline:
                 where = f" at {st.position_deg:.4f} deg" if st else ""
                 raise DeviceTimeout(f"the stage was still moving{where} after {timeout_s:.3g} s "
                                     "(host clock); check for an obstruction or raise the timeout")

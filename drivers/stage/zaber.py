@@ -47,6 +47,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from rigcore.clock import pace
 from rigcore.errors import ConfigError, DeviceError, DeviceStateError, DeviceTimeout, ProtocolError
 
 from ._link import BufferedDecoder, SerialLink
@@ -405,13 +406,12 @@ class ZaberStage(Stage):
     model : stage-table entry (:data:`ZABER_STAGES`).
     device, axis : the device address in the daisy chain and the axis number.
     status_rate_hz : rate of the ``get pos`` polls, in host-clock Hz.
-    sleep : sleeps host-clock seconds (the world clock's ``sleep`` in a simulated rig).
     """
 
     protocol = "zaber"
 
     def __init__(self, port: Any, *, model: str = "X-RSW60C", device: int = 1, axis: int = 1,
-                 clock: Clock = time.monotonic, sleep: Callable[[float], None] = time.sleep,
+                 clock: Clock | None = None,
                  timeout_s: float = 2.0, allow_homing: bool = True, status_rate_hz: float = 10.0,
                  baudrate: int = 115200, query_retries: int = 1,
                  trigger_step_deg: float | None = None) -> None:
@@ -425,7 +425,6 @@ class ZaberStage(Stage):
         self.timeout_s = float(timeout_s)
         self.status_rate_hz = float(status_rate_hz)
         self.query_retries = int(query_retries)
-        self._sleep = sleep
         self._cmd_lock = threading.RLock()
         self._next_id = 0
         self._flags: set[str] = set()
@@ -442,7 +441,7 @@ class ZaberStage(Stage):
             def opener() -> Any:
                 return port
         self.port_name = port if isinstance(port, str) else repr(port)
-        self._link = SerialLink(opener, LineDecoder, self._on_message, self._post_error, clock=clock,
+        self._link = SerialLink(opener, LineDecoder, self._on_message, self._post_error, clock=self.clock,
                                 name=f"Zaber {self.spec.name}")
         if trigger_step_deg is not None:
             quantize_step(trigger_step_deg, self.counts_per_deg, what=self.spec.name)
@@ -619,7 +618,7 @@ class ZaberStage(Stage):
                 time.sleep(0.1)
             if self._poll_stop.is_set():
                 return
-            self._sleep(period)
+            pace(self.clock, period)  # host-clock polls; real seconds on a manual clock
 
     # ------------------------------------------------------------------ hooks
     def _do_identify(self) -> StageIdentity:

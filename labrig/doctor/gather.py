@@ -52,6 +52,7 @@ from labrig.doctor.facts import (
     UsbListing,
     UserFacts,
 )
+from rigcore.clock import MONOTONIC, Clock
 from rigcore.config import RigConfig
 
 try:  # POSIX only; elsewhere user and group facts stay unknown
@@ -306,7 +307,7 @@ def _counts_per_deg(cfg: RigConfig) -> tuple[float | None, str]:
         return None, str(e)
 
 
-def gather_stage(cfg: RigConfig, world: Any, clock: Callable[[], float]) -> StageFacts:
+def gather_stage(cfg: RigConfig, world: Any, clock: Clock) -> StageFacts:
     """Open the stage, ask its identity and status, close it. Never moves, never raises."""
     from drivers.stage import open_stage
 
@@ -327,9 +328,10 @@ def gather_stage(cfg: RigConfig, world: Any, clock: Callable[[], float]) -> Stag
             return dataclasses.replace(base, error=Failure(
                 "PermissionError", f"{sc.port} may not be read and written by this user"))
     try:
-        stage, closer = open_stage(sc, world=world, clock=clock)
+        opened = open_stage(sc, world=world, clock=clock)
     except Exception as e:  # noqa: BLE001 - recorded, reported by the checks
         return dataclasses.replace(base, error=Failure.of(e), attempted=True)
+    stage = opened.device
     try:
         port = getattr(stage, "port_name", None) or sc.port
         if base.simulated and port:
@@ -346,7 +348,7 @@ def gather_stage(cfg: RigConfig, world: Any, clock: Callable[[], float]) -> Stag
         return dataclasses.replace(base, error=Failure.of(e), attempted=True)
     finally:
         with contextlib.suppress(Exception):
-            closer()
+            opened.close()
 
 
 def gather_calibration(cfg: RigConfig, serial: str | None) -> CalibrationFacts:
@@ -411,7 +413,7 @@ def open_camera_for_doctor(cfg: RigConfig, world: Any) -> tuple[Any, Failure | N
     with _quiet_opencv():
         try:
             return open_camera(cfg.camera, world=world, clock=clock,
-                               simulation=cfg.simulation), None
+                               simulation=cfg.simulation).device, None
         except CalibrationError:
             bare = dataclasses.replace(cfg.camera, calibration_file=None, calibration_dir=None)
         except Exception as e:  # noqa: BLE001
@@ -421,7 +423,8 @@ def open_camera_for_doctor(cfg: RigConfig, world: Any) -> tuple[Any, Failure | N
             else:
                 return None, Failure.of(e)
         try:
-            return open_camera(bare, world=world, clock=clock, simulation=cfg.simulation), None
+            return open_camera(bare, world=world, clock=clock,
+                               simulation=cfg.simulation).device, None
         except Exception as e:  # noqa: BLE001
             return None, Failure.of(e)
 
@@ -442,9 +445,10 @@ def _recording_clock_model():
     return RecordingClockModel()
 
 
-def open_mocap_for_doctor(cfg: RigConfig, world: Any, clock: Callable[[], float]
-                          ) -> tuple[Any, Any, Failure | None]:
-    """A started NatNet client recording every described body: ``(client, clock model, failure)``.
+def open_mocap_for_doctor(cfg: RigConfig, world: Any, clock: Clock
+                          ) -> tuple[Any, Any, Failure | None, Callable[[], None] | None]:
+    """A started NatNet client recording every described body:
+    ``(client, clock model, failure, close)`` (``close`` also stops a simulated server).
 
     On failure the client is returned too (closed): it still holds what the
     server answered before the failure (server info, model definitions).
@@ -453,24 +457,23 @@ def open_mocap_for_doctor(cfg: RigConfig, world: Any, clock: Callable[[], float]
     from drivers.mocap.client import NatNetClient
 
     model = _recording_clock_model()
-    options = dict(bodies=(), clock_model=model)
     if cfg.mocap.driver == "simulated":
         try:
-            client = open_mocap(cfg.mocap, world=world, clock=clock, simulation=cfg.simulation,
-                                **options)
+            opened = open_mocap(cfg.mocap, world=world, clock=clock, simulation=cfg.simulation,
+                                clock_model=model, bodies=())
         except Exception as e:  # noqa: BLE001
-            return None, model, Failure.of(e)
-        return client, model, None
+            return None, model, Failure.of(e), None
+        return opened.device, model, None, opened.close
     # open_mocap's real branch, keeping the client: it holds what the server said
     try:
-        client = NatNetClient.from_config(cfg.mocap, clock=clock, **options)
+        client = NatNetClient.from_config(cfg.mocap, clock=clock, clock_model=model, bodies=())
     except Exception as e:  # noqa: BLE001
-        return None, model, Failure.of(e)
+        return None, model, Failure.of(e), None
     try:
         client.start()
     except Exception as e:  # noqa: BLE001
-        return client, model, Failure.of(e)
-    return client, model, None
+        return client, model, Failure.of(e), client.close
+    return client, model, None, client.close
 
 
 def _version(v: Any) -> str:
@@ -524,8 +527,8 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
             world = make_world(cfg)
         except Exception as e:  # noqa: BLE001
             world_error = Failure.of(e)
-    clock = world.clock.now if world is not None else time.monotonic
-    sleep = world.clock.sleep if world is not None else time.sleep
+    host: Clock = world.clock if world is not None else MONOTONIC
+    clock, sleep = host.now, host.sleep
 
     def sim_failed(section: str) -> Failure | None:
         if world_error is not None and getattr(cfg, section).driver == "simulated":
@@ -534,7 +537,7 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
 
     say("asking the stage")
     stage = (StageFacts(simulated=True, error=sim_failed("stage"), attempted=True)
-             if sim_failed("stage") else gather_stage(cfg, world, clock))
+             if sim_failed("stage") else gather_stage(cfg, world, host))
 
     say("connecting to the mocap")
     m = cfg.mocap
@@ -543,8 +546,8 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
     if not mocap_base.simulated:
         mocap_base = dataclasses.replace(mocap_base, interface_addresses=interface_addresses(),
                                          local_address_error=bind_error(m.local_address))
-    client, model, mocap_error = (None, None, sim_failed("mocap")) if sim_failed("mocap") \
-        else open_mocap_for_doctor(cfg, world, clock)
+    client, model, mocap_error, close_mocap = (None, None, sim_failed("mocap"), None) \
+        if sim_failed("mocap") else open_mocap_for_doctor(cfg, world, host)
 
     say("starting the camera")
     serial = None
@@ -574,10 +577,10 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
                        for body in (m.target_body, m.support_body) if body in client.bodies}
             mocap = dataclasses.replace(mocap, tracked_now=tracked)
     finally:
-        for dev in (camera, client):
-            if dev is not None:
+        for close in (camera.close if camera is not None else None, close_mocap):
+            if close is not None:
                 with contextlib.suppress(Exception):
-                    dev.close()
+                    close()
     return RigFacts(user, ports, ports_error, usb, stage, cam, mocap, disk)
 
 
@@ -603,8 +606,7 @@ def _first_frame(cfg: RigConfig, camera: Any, clock: Callable[[], float],
     try:
         info = camera.identify()
         cam = dataclasses.replace(cam, identity=_plain(vars(info)))
-        camera.prepare("sweep")
-        camera.start()
+        camera.start()  # a new simulated camera shows the target scene, as a sweep does
         frame = camera.frame_after(clock(), timeout_s=cfg.camera.frame_timeout_s)
     except Exception as e:  # noqa: BLE001
         return dataclasses.replace(cam, frame_error=Failure.of(e))

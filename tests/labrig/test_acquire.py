@@ -127,7 +127,7 @@ def test_faults_are_recorded_per_frame(tmp_path: Path) -> None:
         if p.done == 2 and "lost" not in injected:
             # the simulated devices run on the world clock, which may be ahead of the
             # frames being written: lose the target for 1.5 s (about 3 frame intervals)
-            injected["lost"] = rig.mocap.simulator.lose_tracking(cfg.mocap.target_body, 1.5)
+            injected["lost"] = rig.simulators["mocap"].lose_tracking(cfg.mocap.target_body, 1.5)
 
     acq = Acquisition(cfg, tmp_path / "s", max_frames=12, on_progress=on_progress)
     summary = acq.run()
@@ -170,7 +170,7 @@ def test_stage_stops_answering_ends_cleanly(tmp_path: Path) -> None:
 
     def on_progress(p) -> None:
         if p.done == 3:
-            acq.rig.stage.simulator.inject("no_reply")
+            acq.rig.simulators["stage"].inject("no_reply")
 
     t0 = time.monotonic()
     acq = Acquisition(cfg, tmp_path / "s", max_frames=20, on_progress=on_progress)

@@ -236,8 +236,9 @@ def test_faults_stall_and_garbage(fault, error):
 def test_open_camera_simulated_with_factory_calibration():
     w = SimWorld.create(clock=ManualClock(0.0), seed=4)
     cfg = CameraConfig(driver="simulated", mode="HD1080", fps=30)
-    # the runner passes the world clock's now(): the driver finds the clock behind it
-    cam = open_camera(cfg, world=w, clock=w.clock.now, simulation=SimulationConfig(seed=4))
+    # no clock given: the simulated camera stamps with the world's clock
+    opened = open_camera(cfg, world=w, simulation=SimulationConfig(seed=4))
+    cam = opened.device
     assert cam.clock is w.clock
     try:
         info = cam.identify()
@@ -251,13 +252,13 @@ def test_open_camera_simulated_with_factory_calibration():
         f = cam.frame_after(0.2, timeout_s=1.0)
         assert f.image.shape == (1080, 1920, 3) and f.other_eye.shape == (1080, 1920, 3)
         assert 10 < f.image.mean() < 90  # a dark lab
-        # a calibration plan switches the simulated scene to the marker field
-        cam.prepare("calibration")
+        # the runner's calibration plan switches the simulated scene to the marker field
+        opened.simulator.set_scene("calibration")
         run_clock(w, 1.0)
         c = cam.frame_after(0.7, timeout_s=1.0)
         assert c.image.mean() < 0.5 * f.image.mean()  # short exposure: the markers stand out
         assert (c.image.max(axis=2) > 200).sum() > 12 * 80  # a dozen bright discs of ~100 px
         with pytest.raises(ValueError):
-            cam.prepare("party")
+            opened.simulator.set_scene("party")
     finally:
-        cam.close()
+        opened.close()

@@ -25,7 +25,7 @@ def device(request):
 def test_real_zed_streams_and_triggers_by_time(device):
     cfg = CameraConfig(driver="zed", device=device, mode="HD720", fps=30,
                        calibration_file=os.environ.get("LABRIG_ZED_CONF"))
-    cam = open_camera(cfg)
+    cam = open_camera(cfg).device
     with cam:
         cam.start()
         first = cam.frame_after(cam.clock.now(), timeout_s=3.0)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from drivers.mocap.client import MOCAP_COLUMNS, NatNetClient
+from drivers.mocap.client import MOCAP_COLUMNS, NatNetClient, NatNetOptions
 from drivers.mocap.sim import NatNetSimulator, SimBody
 from rigcore import geometry as g
 from rigcore.errors import DeviceNotFound, DeviceTimeout
@@ -49,10 +49,11 @@ def running(version="4.1", client_version="same", multicast=False, rate=RATE, cl
     rows: list[dict] = []
     kw = dict(command_port=sim.command_port, data_port=sim.data_port, multicast=multicast,
               multicast_group=sim.multicast_group, bodies=("cubesat", "camera_support"),
-              on_sample=rows.append, timeout_s=2.0)
+              timeout_s=2.0)
     kw["version"] = version if client_version == "same" else client_version
     kw.update(client_kw or {})
-    client = NatNetClient(**kw)
+    sink = kw.pop("on_sample", rows.append)
+    client = NatNetClient(NatNetOptions(**kw), on_sample=sink)
     try:
         client.start()
         yield sim, client, rows
@@ -361,7 +362,7 @@ def test_unknown_body_name_is_reported_with_the_known_ones():
 
 
 def test_no_server_times_out_quickly():
-    c = NatNetClient(command_port=9, timeout_s=0.3)  # discard port: nobody answers
+    c = NatNetClient(NatNetOptions(command_port=9, timeout_s=0.3))  # discard port: nobody answers
     t = time.monotonic()
     with pytest.raises(DeviceTimeout, match="did not answer NAT_CONNECT"):
         c.start()
@@ -419,7 +420,8 @@ def test_a_server_without_echo_is_mapped_from_frame_arrivals():
 def test_no_frames_is_a_timeout_that_names_the_transport():
     with NatNetSimulator([SimBody(1, "cubesat", target_pose)], multicast=True,
                          multicast_group=_group(), rate_hz=100) as sim:
-        c = NatNetClient(command_port=sim.command_port, data_port=sim.data_port, multicast=True,
-                         multicast_group="239.255.254.254", bodies=("cubesat",), timeout_s=0.5)
+        c = NatNetClient(NatNetOptions(
+            command_port=sim.command_port, data_port=sim.data_port, multicast=True,
+            multicast_group="239.255.254.254", bodies=("cubesat",), timeout_s=0.5))
         with pytest.raises(DeviceTimeout, match="received no frame.*multicast 239.255.254.254"):
             c.start()

@@ -15,16 +15,16 @@ import numpy as np
 import pytest
 
 from drivers.mocap import open_mocap
-from drivers.mocap.base import MocapStream
-from drivers.mocap.client import NatNetClient
+from drivers.mocap.base import Mocap
+from drivers.mocap.client import NatNetClient, NatNetOptions
 from drivers.mocap.sim import NatNetSimulator, SimBody, make_world, run_standalone
 from rigcore import geometry as g
+from rigcore.clock import MONOTONIC
 from rigcore.config import MocapConfig, SimulationConfig
 
 
-def _check_poses(client, world, body, pose_fn, speed_m_s, rate_rad_s, n=10):
+def _check_poses(client, sim, body, pose_fn, speed_m_s, rate_rad_s, n=10):
     """Poses within the noise of two samples, plus what the clock error costs at speed."""
-    sim = client.simulator
     est = client.clock_estimate
     clock_tol = (est.uncertainty_s + abs(sim.clock_drift_ppm) * 1e-6 * (est.span_s + 1.0)
                  + 2.0 / sim.tick_hz)
@@ -46,19 +46,19 @@ def test_open_mocap_simulated_world(time_scale):
     world.stage.move_velocity(math.radians(10.0))
     cfg = MocapConfig(driver="simulated", rate_hz=120.0)
     rows = []
-    client = open_mocap(cfg, world=world, on_sample=rows.append, simulation=SimulationConfig())
+    opened = open_mocap(cfg, world=world, on_sample=rows.append, simulation=SimulationConfig())
+    client, sim = opened.device, opened.simulator
     try:
-        assert isinstance(client, MocapStream)
+        assert isinstance(client, Mocap) and client.clock is world.clock
         assert client.bodies == {"cubesat": 1, "camera_support": 2}
-        sim = client.simulator
         assert sim.command_port != 1510  # ephemeral, parallel runs do not clash
         assert sim.position_noise_m == pytest.approx(1e-4)
         assert sim.rotation_noise_rad == pytest.approx(math.radians(0.03))
         world.clock.sleep(0.4)
         # the target's origin is within 0.3 m of the stage axis turning at 10 deg/s
         omega = math.radians(10.0)
-        _check_poses(client, world, "cubesat", world.T_world_target, 0.3 * omega, omega)
-        _check_poses(client, world, "camera_support", world.T_world_support, 0.0, 0.0)
+        _check_poses(client, sim, "cubesat", world.T_world_target, 0.3 * omega, omega)
+        _check_poses(client, sim, "camera_support", world.T_world_support, 0.0, 0.0)
         assert client.flush()
         assert {r["body"] for r in rows} == {"cubesat", "camera_support"}
         est = client.clock_estimate
@@ -68,7 +68,7 @@ def test_open_mocap_simulated_world(time_scale):
         assert field.shape == world.geometry.marker_field_world.shape
         assert np.max(np.abs(field - world.geometry.marker_field_world)) < 1e-3
     finally:
-        client.close()
+        opened.close()
     assert not any(t.name.startswith("natnet-sim") for t in threading.enumerate())
 
 
@@ -77,13 +77,15 @@ def test_open_mocap_real_driver_against_a_server():
                           SimBody(6, "camera_support", lambda t: np.eye(4))],
                          rate_hz=100, version="4.0", rng=1) as sim:
         cfg = MocapConfig(driver="natnet", command_port=sim.command_port, version="4.0")
-        client = open_mocap(cfg)
+        opened = open_mocap(cfg)
+        client = opened.device
         try:
+            assert opened.simulator is None
             assert client.bodies == {"cubesat": 5, "camera_support": 6}
-            assert client.version == (4, 0) and client.clock is time.monotonic
+            assert client.version == (4, 0) and client.clock is MONOTONIC
             assert client.wait_for_frames(10, 2.0)
         finally:
-            client.close()
+            opened.close()
 
 
 def test_make_world_without_a_target_model(monkeypatch):
@@ -114,7 +116,7 @@ def test_run_standalone_serves_until_stopped():
         while not ready and time.monotonic() < deadline:
             time.sleep(0.01)
         sim = ready[0]
-        with NatNetClient(command_port=sim.command_port, bodies=("cubesat",)) as c:
+        with NatNetClient(NatNetOptions(command_port=sim.command_port, bodies=("cubesat",))) as c:
             assert c.wait_for_frames(10, 2.0)
             T0 = c.pose_at("cubesat", time.monotonic() - 0.05)
             assert T0.valid
@@ -133,8 +135,8 @@ def test_cli_serves_until_interrupted():
         line = p.stdout.readline()
         m = re.search(r"NatNet 3\.1 simulator serving on 127\.0\.0\.1:(\d+)", line)
         assert m, line + p.stderr.read()
-        with NatNetClient(command_port=int(m.group(1)), version=None,
-                          bodies=("cubesat", "camera_support")) as c:
+        with NatNetClient(NatNetOptions(command_port=int(m.group(1)), version=None,
+                                        bodies=("cubesat", "camera_support"))) as c:
             assert c.version == (3, 1)
             assert c.wait_for_frames(5, 3.0)
         p.send_signal(signal.SIGINT)

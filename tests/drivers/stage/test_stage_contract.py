@@ -51,8 +51,8 @@ class Rig:
                               homed=homed, limits_rad=lim)
         cfg = StageConfig(driver="simulated", protocol=protocol, model=model, timeout_s=TIMEOUT_S,
                           allow_homing=allow_homing, status_rate_hz=10.0)
-        self.stage, self._close = open_stage(cfg, types.SimpleNamespace(stage=self.axis))
-        self.sim = self.stage.simulator
+        opened = open_stage(cfg, types.SimpleNamespace(stage=self.axis))
+        self.stage, self._close, self.sim = opened.device, opened.close, opened.simulator
         self.q_deg = self.stage.resolution_deg
 
     def model_deg(self, t: float) -> float:

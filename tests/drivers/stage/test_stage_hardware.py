@@ -22,7 +22,8 @@ def real_stage(request):
         pytest.skip("no --stage-port given: real-hardware test skipped")
     protocol = os.environ.get("LABRIG_STAGE_PROTOCOL", "apt")
     model = os.environ.get("LABRIG_STAGE_MODEL", "K10CR1" if protocol == "apt" else "X-RSW60C")
-    stage, close = open_stage(StageConfig(driver=protocol, port=port, model=model))
+    opened = open_stage(StageConfig(driver=protocol, port=port, model=model))
+    stage, close = opened.device, opened.close
     yield stage
     close()
 

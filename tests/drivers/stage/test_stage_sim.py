@@ -22,6 +22,7 @@ from drivers.stage.base import TriggerStepWarning
 from drivers.stage.sim import Fault, running, standalone_axis
 from drivers.stage.zaber import ZaberStage
 from drivers.world import ManualClock, StageAxis
+from rigcore.clock import MONOTONIC
 from rigcore.config import StageConfig
 from rigcore.errors import ConfigError, DeviceNotFound, ProtocolError
 
@@ -37,10 +38,9 @@ def test_positions_are_the_model_quantised_on_a_frozen_clock(protocol: str, mode
     clock = axis.clock
     with running(protocol, axis, model, status_rate_hz=10.0) as sim:
         if protocol == "apt":
-            stage = AptStage(sim.link_path, model=model, clock=clock.now, timeout_s=1.0, purge_dwell_s=0)
+            stage = AptStage(sim.link_path, model=model, clock=clock, timeout_s=1.0, purge_dwell_s=0)
         else:
-            stage = ZaberStage(sim.link_path, model=model, clock=clock.now, timeout_s=1.0,
-                               sleep=lambda dt: time.sleep(0.002))
+            stage = ZaberStage(sim.link_path, model=model, clock=clock, timeout_s=1.0)
         try:
             stage.enable()
             stage.move_velocity(1.5)
@@ -65,7 +65,7 @@ def test_positions_are_the_model_quantised_on_a_frozen_clock(protocol: str, mode
 def test_zaber_distance_trigger_toggles_every_step() -> None:
     axis = standalone_axis(20.0, homed=True)
     with running("zaber", axis, "X-RSW60C") as sim:
-        stage = ZaberStage(sim.link_path, clock=axis.clock.now, sleep=axis.clock.sleep, timeout_s=0.5)
+        stage = ZaberStage(sim.link_path, clock=axis.clock, timeout_s=0.5)
         try:
             step = stage.arm_distance_trigger(0.84, output=1)
             assert step.exact and step.counts == 3584
@@ -88,7 +88,7 @@ def test_zaber_distance_trigger_toggles_every_step() -> None:
 def test_zaber_rejections_are_typed() -> None:
     axis = standalone_axis(20.0, homed=True)
     with running("zaber", axis, "X-RSW60C") as sim:
-        stage = ZaberStage(sim.link_path, clock=axis.clock.now, sleep=axis.clock.sleep, timeout_s=0.5)
+        stage = ZaberStage(sim.link_path, clock=axis.clock, timeout_s=0.5)
         try:
             with pytest.raises(ProtocolError, match="BADCOMMAND"):
                 stage._command("frobnicate")
@@ -128,7 +128,7 @@ def test_truncated_frame_then_silence_is_a_protocol_error() -> None:
     """APT has no checksum: a frame cut short is caught when the rest never comes."""
     axis = standalone_axis(10.0, homed=True)
     with running("apt", axis, "K10CR1") as sim:
-        stage = AptStage(sim.link_path, clock=axis.clock.now, timeout_s=1.5, purge_dwell_s=0,
+        stage = AptStage(sim.link_path, clock=axis.clock, timeout_s=1.5, purge_dwell_s=0,
                          status_updates=False, query_retries=0)
         try:
             sim.inject(Fault.TRUNCATE)  # half a frame, then silence
@@ -165,7 +165,7 @@ def test_link_reports_a_truncated_frame() -> None:
     errors: list[Exception] = []
     got = threading.Event()
     link = SerialLink(Port, A.AptDecoder, lambda m, t, c: None,
-                      lambda e: (errors.append(e), got.set()), clock=time.monotonic, name="test",
+                      lambda e: (errors.append(e), got.set()), clock=MONOTONIC, name="test",
                       truncated_after_s=0.1)
     link.open()
     try:
@@ -189,7 +189,7 @@ def test_open_stage_checks_the_controller_model() -> None:
     axis = standalone_axis(10.0, homed=True)
     with running("apt", axis, "K10CR1") as sim:
         with pytest.raises(ConfigError, match="does not drive a PRM1-Z8"):
-            AptStage(sim.link_path, model="PRM1-Z8", clock=axis.clock.now, purge_dwell_s=0)
+            AptStage(sim.link_path, model="PRM1-Z8", clock=axis.clock, purge_dwell_s=0)
 
 
 def test_open_stage_simulated_on_a_world_warns_about_the_step() -> None:
@@ -198,13 +198,14 @@ def test_open_stage_simulated_on_a_world_warns_about_the_step() -> None:
     world = types.SimpleNamespace(stage=StageAxis(SimClock(20.0), homed=True))
     cfg = StageConfig(driver="simulated", protocol="apt", model="PRM1-Z8", timeout_s=0.5)
     with pytest.warns(TriggerStepWarning, match="PRM1-Z8"):
-        stage, close = open_stage(cfg, world, trigger_step_deg=0.84)
+        opened = open_stage(cfg, world, trigger_step_deg=0.84)
+    stage = opened.device
     try:
-        assert stage.clock == world.stage.clock.now
+        assert stage.clock is world.stage.clock
         assert stage.identify().model == "KDC101"
     finally:
-        close()
-    assert stage.simulator.device_path and not os.path.exists(stage.simulator.link_path)
+        opened.close()
+    assert opened.simulator.device_path and not os.path.exists(opened.simulator.link_path)
 
 
 def test_cli_sim_stage_serves_until_interrupted() -> None:
