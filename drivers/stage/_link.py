@@ -1,8 +1,9 @@
 """The serial link shared by the stage drivers: one receive thread, requests matched to replies.
 
 A protocol driver gives the link a way to open its port, a decoder (bytes in,
-messages out, :class:`~rigcore.errors.ProtocolError` on bad bytes) and a
-handler for every message. The link stamps each chunk of bytes with the host
+messages out; :class:`~rigcore.errors.ProtocolError` raised on bad bytes after
+which it cannot find the next message, or returned in its place among the
+messages for one it dropped alone) and a handler for every message. The link stamps each chunk of bytes with the host
 clock as it arrives, offers each decoded message first to the request waiting
 for it, then to the handler. Every wait is bounded in real time; a port that
 fails (unplugged, pty closed) fails the waiting request at once with a
@@ -24,7 +25,8 @@ log = logging.getLogger(__name__)
 
 
 class Decoder(Protocol):
-    def feed(self, data: bytes) -> list[Any]: ...
+    def feed(self, data: bytes) -> list[Any]:
+        """Messages decoded so far; a :class:`ProtocolError` item stands for one dropped alone."""
 
     def reset(self) -> None: ...
 
@@ -167,7 +169,11 @@ class SerialLink:
                     self._deliver_error(ProtocolError(f"{self.name}: {e}"))
                     msgs = []
                 for msg in msgs:
-                    self._dispatch(msg, now_host)
+                    if isinstance(msg, ProtocolError):
+                        # one bad message, dropped by the decoder; the bytes after it are kept
+                        self._deliver_error(ProtocolError(f"{self.name}: {msg}"))
+                    else:
+                        self._dispatch(msg, now_host)
                 partial_since = (partial_since or now) if decoder.pending else None
             elif partial_since is not None and now - partial_since > self._truncated_after_s:
                 n = decoder.pending

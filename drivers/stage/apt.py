@@ -14,10 +14,21 @@ A set bit 7 of the destination byte marks a long message; its data packet
 follows. Addresses: host 0x01, rack motherboard 0x11, bays 0x21..0x2A, a
 generic USB unit (K-Cube, T-Cube, K10CR1, benchtop single channel) 0x50.
 
-The parser trusts no field: an unknown id, a short/long form the id does not
-have, a data length other than the id's layout, an invalid address or an
-out-of-range enumeration raises :class:`~rigcore.errors.ProtocolError`, so a
-corrupted stream is detected, never mis-read.
+The parser trusts no field: a short/long form the id does not have, a data
+length other than the id's layout, an invalid address or an out-of-range
+enumeration raises :class:`~rigcore.errors.ProtocolError`, so a corrupted
+stream is detected, never mis-read. A message whose id this codec does not
+implement but whose header is well formed (valid addresses; a long form's data
+length at most :data:`MAX_UNKNOWN_DATA_LENGTH`) is skipped whole by the stream
+decoder, as the controllers skip what they do not implement: the header gives
+every message's length, so every byte after it is kept (logged at DEBUG with
+its id and length). :func:`parse_message` on such a single frame still raises.
+
+Parameter messages (``SET``/``REQ``/``GET`` triples) the set-up of public
+clients uses are implemented: velocity 0x0413-5, jog 0x0416-8, limit switches
+0x0423-5, power 0x0426-8, general move (backlash) 0x043A-C, home 0x0440-2,
+encoder counter 0x0409-B, position counter 0x0410-2 and the stored relative
+and absolute move distances 0x0445-7 / 0x0450-2.
 
 Status messages carry a 14-byte block ``chan(u16) position(i32) X(4 bytes)
 status bits(u32)``; X is ``encoder count(i32)`` in the stepper form
@@ -80,19 +91,41 @@ class MsgId(IntEnum):
     MOD_REQ_CHANENABLESTATE = 0x0211
     MOD_GET_CHANENABLESTATE = 0x0212
     MOD_IDENTIFY = 0x0223
+    MOT_SET_ENCCOUNTER = 0x0409
+    MOT_REQ_ENCCOUNTER = 0x040A
+    MOT_GET_ENCCOUNTER = 0x040B
+    MOT_SET_POSCOUNTER = 0x0410
     MOT_REQ_POSCOUNTER = 0x0411
     MOT_GET_POSCOUNTER = 0x0412
     MOT_SET_VELPARAMS = 0x0413
     MOT_REQ_VELPARAMS = 0x0414
     MOT_GET_VELPARAMS = 0x0415
+    MOT_SET_JOGPARAMS = 0x0416
+    MOT_REQ_JOGPARAMS = 0x0417
+    MOT_GET_JOGPARAMS = 0x0418
+    MOT_SET_LIMSWITCHPARAMS = 0x0423
+    MOT_REQ_LIMSWITCHPARAMS = 0x0424
+    MOT_GET_LIMSWITCHPARAMS = 0x0425
+    MOT_SET_POWERPARAMS = 0x0426
+    MOT_REQ_POWERPARAMS = 0x0427
+    MOT_GET_POWERPARAMS = 0x0428
     MOT_REQ_STATUSBITS = 0x0429
     MOT_GET_STATUSBITS = 0x042A
+    MOT_SET_GENMOVEPARAMS = 0x043A
+    MOT_REQ_GENMOVEPARAMS = 0x043B
+    MOT_GET_GENMOVEPARAMS = 0x043C
     MOT_SET_HOMEPARAMS = 0x0440
     MOT_REQ_HOMEPARAMS = 0x0441
     MOT_GET_HOMEPARAMS = 0x0442
     MOT_MOVE_HOME = 0x0443
     MOT_MOVE_HOMED = 0x0444
+    MOT_SET_MOVERELPARAMS = 0x0445
+    MOT_REQ_MOVERELPARAMS = 0x0446
+    MOT_GET_MOVERELPARAMS = 0x0447
     MOT_MOVE_RELATIVE = 0x0448
+    MOT_SET_MOVEABSPARAMS = 0x0450
+    MOT_REQ_MOVEABSPARAMS = 0x0451
+    MOT_GET_MOVEABSPARAMS = 0x0452
     MOT_MOVE_ABSOLUTE = 0x0453
     MOT_MOVE_VELOCITY = 0x0457
     MOT_MOVE_COMPLETED = 0x0464
@@ -163,19 +196,47 @@ _INFO = _Layout("<l8sH4B48s12sHHH", ("serial_number", "model_number", "hw_type",
                                       "hw_version", "mod_state", "n_channels"))
 _CHAN_POS = _Layout("<Hl", ("chan_ident", "position"))
 _VELPARAMS = _Layout("<Hlll", ("chan_ident", "min_velocity", "acceleration", "max_velocity"))
+_HOMEPARAMS = _Layout("<HHHll", ("chan_ident", "home_dir", "limit_switch", "home_velocity",
+                                 "offset_distance"))
+#: jog_mode 1 continuous / 2 single step; stop_mode 1 immediate / 2 profiled
+_JOGPARAMS = _Layout("<HHllllH", ("chan_ident", "jog_mode", "step_size", "min_velocity",
+                                  "acceleration", "max_velocity", "stop_mode"))
+#: hard limits: 1 ignore, 2 make on contact, 3 break on contact, ...; soft limits in
+#: position counts; soft_limit_mode 1 ignore, 2 stop immediate, 3 stop profiled
+_LIMSWITCH = _Layout("<HHHllH", ("chan_ident", "cw_hardlimit", "ccw_hardlimit", "cw_softlimit",
+                                 "ccw_softlimit", "soft_limit_mode"))
+#: phase power while resting / moving, percent of full
+_POWERPARAMS = _Layout("<HHH", ("chan_ident", "rest_factor", "move_factor"))
+_GENMOVE = _Layout("<Hl", ("chan_ident", "backlash_distance"))
+_ENCCOUNT = _Layout("<Hl", ("chan_ident", "encoder_count"))
+_MOVEREL = _Layout("<Hl", ("chan_ident", "relative_distance"))
+_MOVEABS = _Layout("<Hl", ("chan_ident", "absolute_position"))
 
 #: data-packet layout of every long message (its exact length)
 LONG_LAYOUTS: dict[int, _Layout] = {
     MsgId.HW_GET_INFO: _INFO,
     MsgId.HW_RICHRESPONSE: _Layout("<HH64s", ("msg_ident", "code", "notes")),
+    MsgId.MOT_SET_ENCCOUNTER: _ENCCOUNT,
+    MsgId.MOT_GET_ENCCOUNTER: _ENCCOUNT,
+    MsgId.MOT_SET_POSCOUNTER: _CHAN_POS,
     MsgId.MOT_GET_POSCOUNTER: _CHAN_POS,
     MsgId.MOT_SET_VELPARAMS: _VELPARAMS,
     MsgId.MOT_GET_VELPARAMS: _VELPARAMS,
+    MsgId.MOT_SET_JOGPARAMS: _JOGPARAMS,
+    MsgId.MOT_GET_JOGPARAMS: _JOGPARAMS,
+    MsgId.MOT_SET_LIMSWITCHPARAMS: _LIMSWITCH,
+    MsgId.MOT_GET_LIMSWITCHPARAMS: _LIMSWITCH,
+    MsgId.MOT_SET_POWERPARAMS: _POWERPARAMS,
+    MsgId.MOT_GET_POWERPARAMS: _POWERPARAMS,
     MsgId.MOT_GET_STATUSBITS: _Layout("<HI", ("chan_ident", "status_bits")),
-    MsgId.MOT_SET_HOMEPARAMS: _Layout("<HHHll", ("chan_ident", "home_dir", "limit_switch",
-                                                 "home_velocity", "offset_distance")),
-    MsgId.MOT_GET_HOMEPARAMS: _Layout("<HHHll", ("chan_ident", "home_dir", "limit_switch",
-                                                 "home_velocity", "offset_distance")),
+    MsgId.MOT_SET_GENMOVEPARAMS: _GENMOVE,
+    MsgId.MOT_GET_GENMOVEPARAMS: _GENMOVE,
+    MsgId.MOT_SET_HOMEPARAMS: _HOMEPARAMS,
+    MsgId.MOT_GET_HOMEPARAMS: _HOMEPARAMS,
+    MsgId.MOT_SET_MOVERELPARAMS: _MOVEREL,
+    MsgId.MOT_GET_MOVERELPARAMS: _MOVEREL,
+    MsgId.MOT_SET_MOVEABSPARAMS: _MOVEABS,
+    MsgId.MOT_GET_MOVEABSPARAMS: _MOVEABS,
     MsgId.MOT_MOVE_RELATIVE: _CHAN_POS,
     MsgId.MOT_MOVE_ABSOLUTE: _CHAN_POS,
     MsgId.MOT_MOVE_COMPLETED: _STATUS_BLOCK,
@@ -196,8 +257,15 @@ SHORT_PARAMS: dict[int, tuple[str | None, str | None]] = {
     MsgId.MOD_REQ_CHANENABLESTATE: ("chan_ident", None),
     MsgId.MOD_GET_CHANENABLESTATE: ("chan_ident", "enable_state"),
     MsgId.MOD_IDENTIFY: ("chan_ident", None),
+    MsgId.MOT_REQ_ENCCOUNTER: ("chan_ident", None),
     MsgId.MOT_REQ_POSCOUNTER: ("chan_ident", None),
     MsgId.MOT_REQ_VELPARAMS: ("chan_ident", None),
+    MsgId.MOT_REQ_JOGPARAMS: ("chan_ident", None),
+    MsgId.MOT_REQ_LIMSWITCHPARAMS: ("chan_ident", None),
+    MsgId.MOT_REQ_POWERPARAMS: ("chan_ident", None),
+    MsgId.MOT_REQ_GENMOVEPARAMS: ("chan_ident", None),
+    MsgId.MOT_REQ_MOVERELPARAMS: ("chan_ident", None),
+    MsgId.MOT_REQ_MOVEABSPARAMS: ("chan_ident", None),
     MsgId.MOT_REQ_STATUSBITS: ("chan_ident", None),
     MsgId.MOT_REQ_HOMEPARAMS: ("chan_ident", None),
     MsgId.MOT_MOVE_HOME: ("chan_ident", None),
@@ -218,8 +286,16 @@ _PARAM_ALLOWED = {
     "stop_mode": (STOP_IMMEDIATE, STOP_PROFILED),
 }
 
-#: the longest data packet of any known message (bounds the stream decoder's buffer)
-MAX_DATA_LENGTH = max(lay.size for lay in LONG_LAYOUTS.values())
+#: the longest data packet a message not implemented here may declare: the protocol
+#: manual states that no data packet exceeds 255 bytes
+MAX_UNKNOWN_DATA_LENGTH = 255
+#: the longest data packet the stream decoder accepts (bounds its buffer)
+MAX_DATA_LENGTH = max(MAX_UNKNOWN_DATA_LENGTH, *(lay.size for lay in LONG_LAYOUTS.values()))
+
+
+def is_implemented(msg_id: int) -> bool:
+    """True when this codec knows ``msg_id``'s layout."""
+    return msg_id in SHORT_PARAMS or msg_id in LONG_LAYOUTS
 
 
 @dataclass(frozen=True)
@@ -291,10 +367,15 @@ def frame_length(header: bytes) -> int:
     if len(header) < HEADER_SIZE:
         raise ProtocolError(f"APT header needs {HEADER_SIZE} bytes, got {len(header)}")
     msg_id, length, dest, source = struct.unpack_from("<HHBB", header)
-    if msg_id not in SHORT_PARAMS and msg_id not in LONG_LAYOUTS:
-        raise ProtocolError(f"unknown APT message id 0x{msg_id:04X}")
     _check_address(dest & 0x7F, "destination")
     _check_address(source, "source")
+    if not is_implemented(msg_id):
+        if not dest & 0x80:
+            return HEADER_SIZE
+        if length > MAX_UNKNOWN_DATA_LENGTH:
+            raise ProtocolError(f"APT message 0x{msg_id:04X} declares {length} data bytes; no "
+                                f"message has more than {MAX_UNKNOWN_DATA_LENGTH}")
+        return HEADER_SIZE + length
     if dest & 0x80:
         lay = LONG_LAYOUTS.get(msg_id)
         if lay is None:
@@ -315,6 +396,8 @@ def parse_message(frame: bytes) -> AptMessage:
     if len(frame) != n:
         raise ProtocolError(f"APT frame of {len(frame)} bytes, its header says {n}")
     msg_id, p12, dest, source = struct.unpack_from("<HHBB", frame)
+    if not is_implemented(msg_id):
+        raise ProtocolError(f"unknown APT message id 0x{msg_id:04X}")
     if dest & 0x80:
         lay = LONG_LAYOUTS[msg_id]
         values = struct.unpack_from(lay.fmt, frame, HEADER_SIZE)
@@ -363,10 +446,20 @@ class AptDecoder(BufferedDecoder):
     """Splits a byte stream into :class:`AptMessage` s.
 
     Bytes of an incomplete frame wait in the buffer (never more than one
-    frame's worth). A bad header raises :class:`ProtocolError` and empties the
-    buffer: after garbage the position of the next frame is unknown, so the
-    caller purges the port and starts afresh.
+    frame's worth). A well-formed message this codec does not implement is
+    skipped whole (its header gives its length), logged at DEBUG with its id and
+    length, and counted in :attr:`skipped`; the bytes after it are kept. A bad
+    header raises :class:`ProtocolError` and empties the buffer: after garbage
+    the position of the next frame is unknown, so the caller purges the port and
+    starts afresh.
+
+    ``name`` labels the log records (the port, or the simulator).
     """
+
+    def __init__(self, name: str = "APT") -> None:
+        super().__init__()
+        self.name = name
+        self.skipped = 0
 
     def feed(self, data: bytes) -> list[AptMessage]:
         self._buf += data
@@ -376,7 +469,13 @@ class AptDecoder(BufferedDecoder):
                 n = frame_length(self._buf)
                 if len(self._buf) < n:
                     break
-                out.append(parse_message(bytes(self._buf[:n])))
+                msg_id = self._buf[0] | self._buf[1] << 8
+                if is_implemented(msg_id):
+                    out.append(parse_message(bytes(self._buf[:n])))
+                else:
+                    self.skipped += 1
+                    log.debug("%s: skipped APT message 0x%04X (%d bytes, %s form): not implemented",
+                              self.name, msg_id, n, "long" if self._buf[4] & 0x80 else "short")
             except ProtocolError:
                 self._buf.clear()
                 raise
@@ -628,7 +727,8 @@ class AptStage(Stage):
                                       "to allow reconnection")
                 return port
         self.port_name = port if isinstance(port, str) else repr(port)
-        self._link = SerialLink(opener, AptDecoder, self._on_message, self._post_error, clock=self.clock,
+        self._link = SerialLink(opener, lambda: AptDecoder(f"APT {self.port_name}"), self._on_message,
+                                self._post_error, clock=self.clock,
                                 name=f"APT {self.spec.name}", on_tick=self._on_tick, tick_s=0.1)
         if trigger_step_deg is not None:
             quantize_step(trigger_step_deg, self.counts_per_deg, what=self.spec.name)

@@ -18,9 +18,9 @@ unplug: after :meth:`PtyController.clear_faults` it points to the new pty, as
 Faults on demand (:meth:`PtyController.inject`, :class:`Fault`):
 
 * ``no_reply``   the controller hangs: reads and ignores everything, sends nothing.
-* ``corrupt``    the next ``count`` frames go out garbled (APT: the message-id
-  byte, as APT has no checksum and only a garbled header is detectable; Zaber:
-  one character, caught by the reply checksum).
+* ``corrupt``    the next ``count`` frames go out garbled (APT: the source
+  address byte, as APT has no checksum and only a header naming an address no
+  unit has is detectable; Zaber: one character, caught by the reply checksum).
 * ``truncate``   the next frame goes out cut in half, then the controller
   falls silent (it died mid-frame) until the fault is cleared.
 * ``unexpected`` the next reply is replaced by a well-formed message the host
@@ -32,6 +32,10 @@ Faults on demand (:meth:`PtyController.inject`, :class:`Fault`):
   encoder-equipped controller would.
 * ``disconnect`` the cable is pulled: the pty closes (the client's port
   fails) and ``link_path`` disappears until the fault is cleared.
+
+The APT simulator adds ``no_homed_message``, ``power_cycle`` and
+``zero_velocity`` (see :class:`AptControllerSim`): faults users of these
+stages report in public issue trackers.
 
 Simulator behaviour beyond the vendor documents is marked "sim:" in comments.
 """
@@ -67,6 +71,10 @@ class Fault(str, enum.Enum):
     UNEXPECTED = "unexpected"
     STALL = "stall"
     DISCONNECT = "disconnect"
+    # APT only (AptControllerSim)
+    NO_HOMED_MESSAGE = "no_homed_message"
+    POWER_CYCLE = "power_cycle"
+    ZERO_VELOCITY = "zero_velocity"
 
 
 class PtyController:
@@ -322,6 +330,34 @@ class AptControllerSim(PtyController):
     (DC servo and brushless) after ``HW_START_UPDATEMSGS``; a DC controller
     pauses its stream when no ``MOT_ACK_DCSTATUSUPDATE`` came for
     ``keepalive_timeout_s`` real seconds (sim: it resumes at the next one).
+
+    It answers the set-up requests public clients send with the firmware's
+    replies and keeps what the host sets: velocity, jog, home, general-move
+    (backlash), limit-switch, power, move-absolute/relative parameters, the
+    encoder and position counters, the channel enable state and the hardware
+    information. Messages it does not implement are skipped whole (the header
+    gives their length), as the controllers do. After power-up the channel is
+    disabled (``start_enabled``), as on the hardware: motion commands are then
+    ignored without a reply, and only the status bits tell.
+
+    APT-only faults (:meth:`inject`):
+
+    * ``no_homed_message``: homing ends (the status bits say homed) but no
+      ``MOT_MOVE_HOMED`` is sent, as K10CR1 units are reported to do
+      (moonshot-nagayama-pj/PnPQ issue 104).
+    * ``power_cycle``: the controller loses power and restarts at once: the
+      motor stops where it is, the channel comes back disabled, the position
+      counter reads 0 there and the stage is no longer homed, status streaming
+      is off (pyLabLib issue 83: after power-up the channel stays disabled until
+      a host enables it).
+    * ``zero_velocity``: the stored maximum velocity and home velocity are 0,
+      as a controller whose EEPROM holds zeros (Thorlabs Motion_Control_Examples
+      issue 33: a home velocity defaulting to 0; qpit/thorlabs_apt issue 24:
+      a K10CR1 that would not home until its velocity and home parameters were
+      set). A move or home then sets the moving/homing bits and never
+      progresses (sim: nothing in the manual says what the firmware does; the
+      users' reports say it does not move). The host's ``MOT_SET_VELPARAMS`` /
+      ``MOT_SET_HOMEPARAMS`` repair it; :meth:`clear_faults` does not.
     """
 
     protocol = "apt"
@@ -329,29 +365,47 @@ class AptControllerSim(PtyController):
     def __init__(self, axis: Any, model: str = "K10CR1", *, serial_number: int | None = None,
                  firmware: tuple[int, int, int] = (3, 0, 10), start_enabled: bool = False,
                  keepalive_timeout_s: float = 3.0, **kw: Any) -> None:
-        self.spec = A.apt_stage(model)
-        self.counts_per_rad = self.spec.counts_per_deg * 180.0 / math.pi
-        self.serial_number = serial_number or self.spec.serial_prefix * 1_000_000 + 4321
+        self.spec = sp = A.apt_stage(model)
+        self.counts_per_rad = sp.counts_per_deg * 180.0 / math.pi
+        self.serial_number = serial_number or sp.serial_prefix * 1_000_000 + 4321
         self.firmware = firmware
         self.keepalive_timeout_s = keepalive_timeout_s
         self.enabled = start_enabled
         self.updates = False
         self.fault_bits = 0
         self.kind: str | None = None  # the motion in progress: move, velocity, home, stop
-        self.home_params = (2, 1, round(self.spec.home_velocity_deg_s * self.spec.velocity_scale), 0)
+        self.stuck: str | None = None  # a motion that reports moving but cannot progress
+        self.home_lost = False  # sim: a power cycle forgets the reference
+        # the position and encoder counters are registers of their own: each is the
+        # axis position in counts plus an offset the host (or a power cycle) sets
+        self.count_offset = 0
+        self.enc_offset = 0
         self._last_ack = time.monotonic()
-        self._decoder = A.AptDecoder()
-        acc = round(self.spec.default_acceleration_deg_s2 * self.spec.acceleration_scale)
-        vel = round(self.spec.default_velocity_deg_s * self.spec.velocity_scale)
+        self._decoder = A.AptDecoder(f"apt-sim-{sp.name}")
+        acc = round(sp.default_acceleration_deg_s2 * sp.acceleration_scale)
+        vel = round(sp.default_velocity_deg_s * sp.velocity_scale)
+        home_vel = round(sp.home_velocity_deg_s * sp.velocity_scale)
         self.velparams = (0, acc, vel)
-        super().__init__(axis, name=f"apt-sim-{self.spec.name}", **kw)
+        # sim: defaults below are plausible values, not read from a unit
+        self.home_params = (2, 1, home_vel, 0)  # reverse, reverse limit switch, velocity, offset
+        self.params: dict[int, tuple[int, ...]] = {
+            # jog: single step of 1 deg at the default profile, profiled stop
+            A.MsgId.MOT_GET_JOGPARAMS: (2, round(sp.counts_per_deg), 0, acc, vel, 2),
+            # CW hard limit ignored, CCW switch makes on contact (home only); soft limits off
+            A.MsgId.MOT_GET_LIMSWITCHPARAMS: (1, 4, 0, 0, 1),
+            A.MsgId.MOT_GET_POWERPARAMS: (10, 30),  # rest / move phase power, percent
+            A.MsgId.MOT_GET_GENMOVEPARAMS: (0,),  # backlash distance, counts
+            A.MsgId.MOT_GET_MOVERELPARAMS: (0,),
+            A.MsgId.MOT_GET_MOVEABSPARAMS: (0,),
+        }
+        super().__init__(axis, name=f"apt-sim-{sp.name}", **kw)
         self._apply_velparams()
-        axis.home_velocity = _rad(self.spec.home_velocity_deg_s)
+        axis.home_velocity = _rad(sp.home_velocity_deg_s)
         axis.enabled = start_enabled
 
     def _on_connect(self) -> None:
         self.updates = False  # sim: a replugged controller starts with streaming off
-        self._decoder = A.AptDecoder()
+        self._decoder = A.AptDecoder(self.name)
 
     # ------------------------------------------------------------------ state
     def _apply_velparams(self) -> None:
@@ -361,19 +415,27 @@ class AptControllerSim(PtyController):
         if acc > 0:
             self.axis.acceleration = _rad(acc / self.spec.acceleration_scale)
 
-    def position_counts(self) -> int:
-        return round(self.axis.state()[0] * self.counts_per_rad)
+    def _raw_counts(self, now: float | None = None) -> int:
+        return round(self.axis.state(now)[0] * self.counts_per_rad)
 
-    def status_bits(self) -> int:
+    def position_counts(self, now: float | None = None) -> int:
+        return self._raw_counts(now) + self.count_offset
+
+    def encoder_counts(self, now: float | None = None) -> int:
+        return self._raw_counts(now) + self.enc_offset
+
+    def status_bits(self, now: float | None = None) -> int:
+        """The status word at one instant ``now`` (world time; default: the clock now)."""
         ax = self.axis
-        _, v = ax.state()
+        now = self.clock.now() if now is None else now
+        _, v = ax.state(now)
         bits = A.SB_CONNECTED | self.fault_bits
-        moving = ax.is_moving() or ax.homing
+        moving = ax.is_moving(now) or self.stuck is not None  # is_moving counts homing
         if moving:
             bits |= A.SB_MOVING_REV if v < 0 else A.SB_MOVING_FWD
-        if ax.homing:
+        if moving and (self.kind == "home" or self.stuck == "home"):
             bits |= A.SB_HOMING
-        if ax.homed:
+        if ax.homed and not self.home_lost and not (moving and self.kind == "home"):
             bits |= A.SB_HOMED
         if self.enabled:
             bits |= A.SB_ENABLED
@@ -385,11 +447,11 @@ class AptControllerSim(PtyController):
 
     def _status_msg(self, msg_id: int, dc_form: bool | None = None) -> bytes:
         dc = self.spec.dc_status if dc_form is None else dc_form
-        pos = self.position_counts()
-        _, v = self.axis.state()
+        now = self.clock.now()
+        _, v = self.axis.state(now)
         vel = max(-32768, min(32767, round(v * self.counts_per_rad)))  # sim: counts/s, clipped
-        return A.status_block(msg_id, pos, self.status_bits(), enc_count=pos, velocity=vel,
-                              dc_form=dc)
+        return A.status_block(msg_id, self.position_counts(now), self.status_bits(now),
+                              enc_count=self.encoder_counts(now), velocity=vel, dc_form=dc)
 
     # ------------------------------------------------------------------ input
     def _feed(self, data: bytes) -> None:
@@ -408,19 +470,24 @@ class AptControllerSim(PtyController):
     def _reply(self, data: bytes) -> None:
         self._write(data, reply=True)
 
-    def _error(self, msg_id: int, code: int, text: str) -> None:
-        # sim: codes are the simulator's own; the frame layout is the protocol's
-        self._reply(A.pack_long(A.MsgId.HW_RICHRESPONSE, msg_id, code, text.encode("ascii"),
-                                dest=A.HOST, source=A.USB_UNIT))
+    def _get(self, msg_id: int, chan: int, *values: Any) -> None:
+        self._reply(A.pack_long(msg_id, chan, *values, dest=A.HOST, source=A.USB_UNIT))
 
-    def _start_motion(self, m: A.AptMessage) -> bool:
+    def _start_motion(self, kind: str) -> bool:
+        """Whether a motion command may start; ``kind`` is move, velocity or home."""
         if not self.enabled:
-            self._error(m.msg_id, 1, "channel disabled: enable it first")
-            return False
+            return False  # sim: ignored without a reply, as users report: only the bits tell
         self.fault_bits &= ~A.SB_MOTION_ERROR  # a new move clears the motion error
         if self.axis.stalled:
             self._on_stall()
             return False
+        velocity = self.home_params[2] if kind == "home" else self.velparams[2]
+        if velocity <= 0:
+            # zero profile velocity: the controller reports the motion and never progresses
+            self.axis.stop(immediate=True)
+            self.stuck, self.kind = kind, kind
+            return False
+        self.stuck = None
         return True
 
     def _on_stall(self) -> None:
@@ -428,11 +495,36 @@ class AptControllerSim(PtyController):
         self.kind = None
         self._write(self._status_msg(A.MsgId.MOT_MOVE_STOPPED))
 
+    #: parameter messages kept in :attr:`params`: set message -> the reply that reports them
+    _SETTERS = {
+        A.MsgId.MOT_SET_JOGPARAMS: A.MsgId.MOT_GET_JOGPARAMS,
+        A.MsgId.MOT_SET_LIMSWITCHPARAMS: A.MsgId.MOT_GET_LIMSWITCHPARAMS,
+        A.MsgId.MOT_SET_POWERPARAMS: A.MsgId.MOT_GET_POWERPARAMS,
+        A.MsgId.MOT_SET_GENMOVEPARAMS: A.MsgId.MOT_GET_GENMOVEPARAMS,
+        A.MsgId.MOT_SET_MOVERELPARAMS: A.MsgId.MOT_GET_MOVERELPARAMS,
+        A.MsgId.MOT_SET_MOVEABSPARAMS: A.MsgId.MOT_GET_MOVEABSPARAMS,
+    }
+    #: request -> the reply that answers it
+    _REQUESTS = {
+        A.MsgId.MOT_REQ_JOGPARAMS: A.MsgId.MOT_GET_JOGPARAMS,
+        A.MsgId.MOT_REQ_LIMSWITCHPARAMS: A.MsgId.MOT_GET_LIMSWITCHPARAMS,
+        A.MsgId.MOT_REQ_POWERPARAMS: A.MsgId.MOT_GET_POWERPARAMS,
+        A.MsgId.MOT_REQ_GENMOVEPARAMS: A.MsgId.MOT_GET_GENMOVEPARAMS,
+        A.MsgId.MOT_REQ_MOVERELPARAMS: A.MsgId.MOT_GET_MOVERELPARAMS,
+        A.MsgId.MOT_REQ_MOVEABSPARAMS: A.MsgId.MOT_GET_MOVEABSPARAMS,
+    }
+
     def _handle(self, m: A.AptMessage) -> None:
         M = A.MsgId
         mid = m.msg_id
         ax = self.axis
-        if mid == M.HW_REQ_INFO:
+        chan = m.fields.get("chan_ident", 1)
+        if mid in self._SETTERS:
+            names = A.LONG_LAYOUTS[mid].names[1:]
+            self.params[self._SETTERS[mid]] = tuple(m[n] for n in names)
+        elif mid in self._REQUESTS:
+            self._get(self._REQUESTS[mid], chan, *self.params[self._REQUESTS[mid]])
+        elif mid == M.HW_REQ_INFO:
             self._reply(A.hw_get_info(self.serial_number, self.spec.controllers[0], self.spec.hw_type,
                                       self.firmware, notes=f"APT {self.spec.name} (simulated)"))
         elif mid == M.HW_START_UPDATEMSGS:
@@ -448,61 +540,95 @@ class AptControllerSim(PtyController):
             ax.enabled = self.enabled
             if self.enabled:
                 self.fault_bits &= ~A.SB_MOTION_ERROR  # sim: re-enabling resets the error latch
-            if not self.enabled and (ax.is_moving() or ax.homing):
-                ax.stop(immediate=True)
+            else:
+                self.stuck = None
+                if ax.is_moving():
+                    ax.stop(immediate=True)
         elif mid == M.MOD_REQ_CHANENABLESTATE:
-            self._reply(A.pack_short(M.MOD_GET_CHANENABLESTATE, m["chan_ident"],
+            self._reply(A.pack_short(M.MOD_GET_CHANENABLESTATE, chan,
                                      A.ENABLE if self.enabled else A.DISABLE, dest=A.HOST,
                                      source=A.USB_UNIT))
         elif mid == M.MOT_SET_VELPARAMS:
             self.velparams = (m["min_velocity"], m["acceleration"], m["max_velocity"])
             self._apply_velparams()
         elif mid == M.MOT_REQ_VELPARAMS:
-            self._reply(A.pack_long(M.MOT_GET_VELPARAMS, m["chan_ident"], *self.velparams,
-                                    dest=A.HOST, source=A.USB_UNIT))
+            self._get(M.MOT_GET_VELPARAMS, chan, *self.velparams)
         elif mid == M.MOT_SET_HOMEPARAMS:
             self.home_params = (m["home_dir"], m["limit_switch"], m["home_velocity"],
                                 m["offset_distance"])
             if m["home_velocity"] > 0:
                 ax.home_velocity = _rad(m["home_velocity"] / self.spec.velocity_scale)
         elif mid == M.MOT_REQ_HOMEPARAMS:
-            self._reply(A.pack_long(M.MOT_GET_HOMEPARAMS, m["chan_ident"], *self.home_params,
-                                    dest=A.HOST, source=A.USB_UNIT))
+            self._get(M.MOT_GET_HOMEPARAMS, chan, *self.home_params)
+        elif mid == M.MOT_SET_POSCOUNTER:
+            self.count_offset += m["position"] - self.position_counts()
+        elif mid == M.MOT_REQ_POSCOUNTER:
+            self._get(M.MOT_GET_POSCOUNTER, chan, self.position_counts())
+        elif mid == M.MOT_SET_ENCCOUNTER:
+            self.enc_offset += m["encoder_count"] - self.encoder_counts()
+        elif mid == M.MOT_REQ_ENCCOUNTER:
+            self._get(M.MOT_GET_ENCCOUNTER, chan, self.encoder_counts())
         elif mid == M.MOT_MOVE_HOME:
-            if self._start_motion(m):
+            if self._start_motion("home"):
                 ax.home()
                 self.kind = "home"
         elif mid in (M.MOT_MOVE_ABSOLUTE, M.MOT_MOVE_RELATIVE):
-            if self._start_motion(m):
-                counts = m.fields.get("position", 0)
+            if self._start_motion("move"):
                 if mid == M.MOT_MOVE_RELATIVE:
-                    counts += self.position_counts()  # relative to the present count
-                ax.move_to(counts / self.counts_per_rad)
+                    d = m["position"] if m.long else self.params[M.MOT_GET_MOVERELPARAMS][0]
+                    counts = self.position_counts() + d  # relative to the present count
+                else:
+                    counts = m["position"] if m.long else self.params[M.MOT_GET_MOVEABSPARAMS][0]
+                ax.move_to((counts - self.count_offset) / self.counts_per_rad)
                 self.kind = "move"
         elif mid == M.MOT_MOVE_VELOCITY:
-            if self._start_motion(m):
+            if self._start_motion("velocity"):
                 v = ax.max_velocity
                 ax.move_velocity(v if m["direction"] == A.FORWARD else -v)
                 self.kind = "velocity"
         elif mid == M.MOT_MOVE_STOP:
             ax.stop(immediate=m["stop_mode"] == A.STOP_IMMEDIATE)
-            self.kind = "stop"
+            if self.kind is not None or self.stuck is not None:
+                self.kind = "stop"
+            self.stuck = None
         elif mid == M.MOT_REQ_STATUSUPDATE:
             self._reply(self._status_msg(M.MOT_GET_STATUSUPDATE, dc_form=False))
         elif mid == M.MOT_REQ_DCSTATUSUPDATE:
             self._reply(self._status_msg(M.MOT_GET_DCSTATUSUPDATE, dc_form=True))
-        elif mid == M.MOT_REQ_POSCOUNTER:
-            self._reply(A.pack_long(M.MOT_GET_POSCOUNTER, m["chan_ident"], self.position_counts(),
-                                    dest=A.HOST, source=A.USB_UNIT))
         elif mid == M.MOT_REQ_STATUSBITS:
-            self._reply(A.pack_long(M.MOT_GET_STATUSBITS, m["chan_ident"], self.status_bits(),
-                                    dest=A.HOST, source=A.USB_UNIT))
+            self._get(M.MOT_GET_STATUSBITS, chan, self.status_bits())
         # HW_NO_FLASH_PROGRAMMING, HW_DISCONNECT, MOD_IDENTIFY and controller-to-host
         # messages need no answer
 
     # ------------------------------------------------------------------ faults
+    def inject(self, fault: Fault | str, count: int | None = None) -> None:
+        fault = Fault(fault)
+        if fault is Fault.POWER_CYCLE:
+            with self._lock:
+                self._power_cycle()
+            return
+        if fault is Fault.ZERO_VELOCITY:
+            with self._lock:
+                self.velparams = (0, self.velparams[1], 0)
+                self.home_params = (*self.home_params[:2], 0, self.home_params[3])
+            return
+        super().inject(fault, count)
+
+    def _power_cycle(self) -> None:
+        ax = self.axis
+        ax.stop(immediate=True)  # power lost: the motor stops where it is
+        self.enabled = ax.enabled = False
+        self.updates = False
+        self.kind = self.stuck = None
+        self.fault_bits = 0
+        self.home_lost = True
+        self.count_offset = self.enc_offset = -self._raw_counts()  # the counters restart at 0
+        self._decoder = A.AptDecoder(self.name)
+
     def _corrupt(self, data: bytes) -> bytes:
-        return data[:1] + b"\xff" + data[2:]  # message id 0xFFxx: unknown
+        # a garbled source address: APT has no checksum, only a header that names an
+        # address no unit has is detectable (an unknown id would be skipped as unimplemented)
+        return data[:5] + b"\x7e" + data[6:]
 
     def _unexpected(self, data: bytes) -> bytes:
         return A.pack_short(A.MsgId.MOD_GET_CHANENABLESTATE, 1, A.ENABLE, dest=A.HOST,
@@ -510,17 +636,21 @@ class AptControllerSim(PtyController):
 
     # ------------------------------------------------------------------ periodic
     def _event_times(self, now: float) -> list[float]:
-        if self.kind is None:
+        if self.kind is None or self.stuck is not None:
             return []
         end = self.axis.motion_end_time()
         return [end] if math.isfinite(end) else []
 
     def _periodic(self, now: float) -> None:
         ax = self.axis
-        if self.kind is not None and not (ax.is_moving(now) or ax.homing):
+        if self.kind is not None and self.stuck is None and not ax.is_moving(now):
             kind, self.kind = self.kind, None
             if kind == "home":
-                self._write(A.pack_short(A.MsgId.MOT_MOVE_HOMED, 1, dest=A.HOST, source=A.USB_UNIT))
+                if ax.homed:
+                    self.home_lost = False
+                    self.count_offset = self.enc_offset = 0  # the home switch zeroes the counters
+                if not self._fault_active(Fault.NO_HOMED_MESSAGE):
+                    self._write(A.pack_short(A.MsgId.MOT_MOVE_HOMED, 1, dest=A.HOST, source=A.USB_UNIT))
             elif kind == "move":
                 self._write(self._status_msg(A.MsgId.MOT_MOVE_COMPLETED))
             else:
@@ -567,13 +697,13 @@ class ZaberControllerSim(PtyController):
         self.busy_kind: str | None = None
         self.triggers: dict[int, dict[str, Any]] = {}
         self.trigger_log: list[tuple[int, float, int]] = []
-        self._decoder = Z.LineDecoder(Z.parse_command)
+        self._decoder = Z.LineDecoder(Z.parse_command, name=f"zaber-sim-{self.spec.name}")
         super().__init__(axis, name=f"zaber-sim-{self.spec.name}", **kw)
         self._apply_settings()
         axis.home_velocity = _rad(self.spec.home_velocity_deg_s)
 
     def _on_connect(self) -> None:
-        self._decoder = Z.LineDecoder(Z.parse_command)
+        self._decoder = Z.LineDecoder(Z.parse_command, name=self.name)
 
     # ------------------------------------------------------------------ state
     def _apply_settings(self) -> None:
@@ -620,6 +750,12 @@ class ZaberControllerSim(PtyController):
         with self._lock:
             self._periodic(self.clock.now())  # end-of-move state first: replies must be current
             for c in cmds:
+                if isinstance(c, ProtocolError):
+                    # sim: a line that does not parse (bad checksum, garbage) is ignored;
+                    # the lines after it are served
+                    self.host_errors += 1
+                    log.debug("%s: bad line from the host: %s", self.name, c)
+                    continue
                 self.commands += 1
                 if c.device not in (0, self.device):
                     continue

@@ -228,8 +228,24 @@ def _parse_address(tokens: list[str], text: str) -> tuple[int, int]:
 
 def _parse_warning(tok: str, text: str) -> str:
     if tok != "--" and tok not in WARNING_FLAGS:
+        if re.fullmatch(r"[FWN][A-Z]", tok):
+            # a flag of the manual's form (F* fault, W* warning, N* notice) that is
+            # not in the table, e.g. from newer firmware: kept, ranked below the known
+            log.debug("Zaber warning flag %s is not in labrig's table; kept as %s", tok,
+                      "a fault" if tok[0] == "F" else "a warning or notice")
+            return tok
         raise ProtocolError(f"unknown Zaber warning flag {tok!r} in {text!r}")
     return tok
+
+
+def flag_text(flag: str) -> str:
+    """The manual's meaning of a warning flag (or a note that the table lacks it)."""
+    return WARNING_FLAGS.get(flag, "not in labrig's table: see the Zaber ASCII protocol manual")
+
+
+def is_fault_flag(flag: str) -> bool:
+    """F* flags are faults (the manual's classes: F fault, W warning, N notice)."""
+    return flag.startswith("F")
 
 
 def parse_reply(line: bytes) -> ZaberReply:
@@ -296,17 +312,22 @@ def _finish(lead: str, body: str, with_checksum: bool) -> bytes:
 class LineDecoder(BufferedDecoder):
     """Splits a byte stream into lines (CR, LF or CRLF) and parses each with ``parse``.
 
-    A line longer than :data:`MAX_LINE` raises :class:`ProtocolError` (and the
-    buffer is emptied), so a stream without line ends cannot grow without bound.
+    Lines delimit themselves, so a line that does not parse (bad checksum,
+    garbage) is dropped alone: it comes back in the returned list as the
+    :class:`ProtocolError` it raised, in its place among the messages, and
+    every line after it is kept. A line longer than :data:`MAX_LINE` raises
+    :class:`ProtocolError` (and the buffer is emptied), so a stream without
+    line ends cannot grow without bound.
     """
 
-    def __init__(self, parse: Callable[[bytes], Any] = parse_reply) -> None:
+    def __init__(self, parse: Callable[[bytes], Any] = parse_reply, name: str = "Zaber") -> None:
         super().__init__()
         self._parse = parse
+        self.name = name
 
     def feed(self, data: bytes) -> list[Any]:
         self._buf += data
-        out = []
+        out: list[Any] = []
         while True:
             idx = [i for i in (self._buf.find(b"\n"), self._buf.find(b"\r")) if i >= 0]
             if not idx:
@@ -318,9 +339,9 @@ class LineDecoder(BufferedDecoder):
                 continue
             try:
                 out.append(self._parse(line))
-            except ProtocolError:
-                self._buf.clear()
-                raise
+            except ProtocolError as e:
+                log.debug("%s: dropped a line of %d bytes: %s", self.name, len(line), e)
+                out.append(e)
         if len(self._buf) > MAX_LINE:
             n = len(self._buf)
             self._buf.clear()
@@ -441,7 +462,8 @@ class ZaberStage(Stage):
             def opener() -> Any:
                 return port
         self.port_name = port if isinstance(port, str) else repr(port)
-        self._link = SerialLink(opener, LineDecoder, self._on_message, self._post_error, clock=self.clock,
+        self._link = SerialLink(opener, lambda: LineDecoder(name=f"Zaber {self.port_name}"),
+                                self._on_message, self._post_error, clock=self.clock,
                                 name=f"Zaber {self.spec.name}")
         if trigger_step_deg is not None:
             quantize_step(trigger_step_deg, self.counts_per_deg, what=self.spec.name)
@@ -480,7 +502,10 @@ class ZaberStage(Stage):
             self._async_poll()
             return
         if msg.kind == "info":
-            return  # info lines outside a request carry nothing the stage needs
+            # info lines outside a request carry nothing the stage needs
+            log.debug("%s: info line outside a request skipped (%d characters)", self.port_name,
+                      len(msg.data))
+            return
         if msg.kind == "reply" and msg.device == self.device and msg.message_id in self._async_ids:
             with self._id_lock:
                 self._async_ids.discard(msg.message_id)
@@ -536,20 +561,24 @@ class ZaberStage(Stage):
         except (ValueError, IndexError):
             raise ProtocolError(f"bad reply to 'warnings': {r.data!r}") from None
         flags = parts[1:]
-        if n != len(flags) or any(f not in WARNING_FLAGS for f in flags):
+        try:
+            flags = [_parse_warning(f, r.data) for f in flags]
+        except ProtocolError:
+            raise ProtocolError(f"bad reply to 'warnings': {r.data!r}") from None
+        if n != len(flags):
             raise ProtocolError(f"bad reply to 'warnings': {r.data!r}")
         self._flags = set(flags)
 
     def _status(self, position_deg: float, busy: bool, top: str, t: float, source: str) -> StageStatus:
         self._note_flag(top)
         flags = self._flags
-        faults = sorted(f for f in flags if f in FAULT_FLAGS)
+        faults = sorted(f for f in flags if is_fault_flag(f))
         return StageStatus(
             host_time_s=t, position_deg=position_deg, moving=busy and not self._homing_flag(),
             homed="WR" not in flags and "WH" not in flags, homing=busy and self._homing_flag(),
             enabled=self._enabled and "FD" not in flags, velocity_deg_s=None,
             limit="unknown" if "WL" in flags or "FE" in flags else None,
-            fault="; ".join(f"{f} {WARNING_FLAGS[f]}" for f in faults) or None, source=source,
+            fault="; ".join(f"{f} {flag_text(f)}" for f in faults) or None, source=source,
             raw=" ".join(sorted(flags)) or "--")
 
     def _homing_flag(self) -> bool:

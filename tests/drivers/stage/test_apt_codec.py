@@ -248,3 +248,72 @@ def test_stage_table_scaling_matches_the_manual() -> None:
     assert h.counts_per_deg == pytest.approx(75093.33, abs=0.01) and not h.dc_status
     with pytest.raises(ConfigError, match="known: K10CR1"):
         A.apt_stage("NR360")
+
+
+# ------------------------------------------------------------------ parameter messages and skipping
+
+
+@pytest.mark.parametrize(
+    ("frame", "name", "fields"),
+    [
+        # requests public clients send at set-up (hand-written from the manual's ids)
+        (H("3b 04 01 00 50 01"), "MOT_REQ_GENMOVEPARAMS", {"chan_ident": 1}),
+        (H("17 04 01 00 50 01"), "MOT_REQ_JOGPARAMS", {"chan_ident": 1}),
+        (H("0a 04 01 00 50 01"), "MOT_REQ_ENCCOUNTER", {"chan_ident": 1}),
+        (H("24 04 01 00 50 01"), "MOT_REQ_LIMSWITCHPARAMS", {"chan_ident": 1}),
+        (H("27 04 01 00 50 01"), "MOT_REQ_POWERPARAMS", {"chan_ident": 1}),
+        # replies and settings: chan 1, then the values
+        (H("3c 04 06 00 81 50 01 00 e8 03 00 00"), "MOT_GET_GENMOVEPARAMS",
+         {"chan_ident": 1, "backlash_distance": 1000}),
+        (H("3a 04 06 00 d0 01 01 00 18 fc ff ff"), "MOT_SET_GENMOVEPARAMS",
+         {"chan_ident": 1, "backlash_distance": -1000}),
+        (H("0b 04 06 00 81 50 01 00 40 e2 01 00"), "MOT_GET_ENCCOUNTER",
+         {"chan_ident": 1, "encoder_count": 123456}),
+        (H("10 04 06 00 d0 01 01 00 00 00 00 00"), "MOT_SET_POSCOUNTER",
+         {"chan_ident": 1, "position": 0}),
+        (H("18 04 16 00 81 50 01 00 02 00 55 15 02 00 00 00 00 00 ac 3a 00 00 55 55 5e 04 02 00"),
+         "MOT_GET_JOGPARAMS", {"chan_ident": 1, "jog_mode": 2, "step_size": 136533, "min_velocity": 0,
+                               "acceleration": 15020, "max_velocity": 73291093, "stop_mode": 2}),
+        (H("25 04 10 00 81 50 01 00 01 00 04 00 00 00 00 00 00 00 00 00 01 00"),
+         "MOT_GET_LIMSWITCHPARAMS", {"chan_ident": 1, "cw_hardlimit": 1, "ccw_hardlimit": 4,
+                                     "cw_softlimit": 0, "ccw_softlimit": 0, "soft_limit_mode": 1}),
+        (H("28 04 06 00 81 50 01 00 0a 00 1e 00"), "MOT_GET_POWERPARAMS",
+         {"chan_ident": 1, "rest_factor": 10, "move_factor": 30}),
+    ],
+)
+def test_parameter_messages(frame: bytes, name: str, fields: dict) -> None:
+    m = A.parse_message(frame)
+    assert m.name == name
+    assert m.fields == fields
+
+
+def test_decoder_skips_well_formed_messages_it_does_not_implement(caplog) -> None:
+    """A header gives every message's length: the unknown one goes, every byte after it stays."""
+    avmodes = H("b4 04 01 00 50 01")  # MOT_REQ_AVMODES (0x04B4), short form: not implemented here
+    bowindex = H("f4 04 04 00 d0 01 01 00 03 00")  # MOT_SET_BOWINDEX (0x04F4), 4 data bytes
+    homed = H("44 04 01 00 01 50")
+    stream = avmodes + bowindex + homed + H("3b 04 01 00 50 01")
+    dec = A.AptDecoder("test port")
+    with caplog.at_level("DEBUG", logger="drivers.stage.apt"):
+        got = []
+        for i in range(len(stream)):  # one byte at a time: the skip survives any split
+            got += dec.feed(stream[i:i + 1])
+    assert [m.name for m in got] == ["MOT_MOVE_HOMED", "MOT_REQ_GENMOVEPARAMS"]
+    assert dec.skipped == 2 and dec.pending == 0
+    text = caplog.text
+    assert "0x04B4 (6 bytes" in text and "0x04F4 (10 bytes" in text and "test port" in text
+    # a single unknown frame handed to the parser is still refused
+    with pytest.raises(ProtocolError, match="unknown APT message id 0x04B4"):
+        A.parse_message(avmodes)
+
+
+def test_decoder_still_refuses_garbage_after_the_skip_rule() -> None:
+    dec = A.AptDecoder()
+    # an unknown id with an address no unit has: garbage, the buffer is dropped
+    with pytest.raises(ProtocolError, match="source address"):
+        dec.feed(H("b4 04 01 00 50 77") + H("44 04 01 00 01 50"))
+    assert dec.pending == 0
+    # an unknown long message declaring more than any message has
+    with pytest.raises(ProtocolError, match="no message has more than 255"):
+        dec.feed(H("f4 04 00 01 d0 01"))
+    assert [m.name for m in dec.feed(H("44 04 01 00 01 50"))] == ["MOT_MOVE_HOMED"]

@@ -267,3 +267,26 @@ def test_zaber_reply_at_the_end_of_homing_is_consistent() -> None:
         assert r.int_data() == 0
     finally:
         sim.stop()
+
+
+@pytest.mark.parametrize(("command", "reply"), [
+    # the firmware's rejection of a command it does not know, to the device and to the axis
+    (b"/1 0 05 frobnicate\n", b"@01 0 05 RJ IDLE -- BADCOMMAND"),
+    (b"/1 1 06 get nosuchsetting\n", b"@01 1 06 RJ IDLE -- BADCOMMAND"),
+    (b"/1 0 07 move abs 10\n", b"@01 0 07 RJ IDLE -- BADAXIS"),
+])
+def test_zaber_simulator_rejects_what_it_does_not_implement(command: bytes, reply: bytes) -> None:
+    axis = standalone_axis(20.0, homed=True)
+    with running("zaber", axis, "X-RSW60C") as sim:
+        port = serial.Serial(sim.device_path, 115200, timeout=0.05)
+        try:
+            # a corrupted line first: ignored alone, the command after it is served
+            port.write(b"/1 1 04 get pos:00\n" + command)
+            deadline = time.monotonic() + 5.0
+            buf = b""
+            while b"\n" not in buf and time.monotonic() < deadline:
+                buf += port.read(256)
+            assert buf.strip() == reply
+            assert sim.host_errors == 1
+        finally:
+            port.close()

@@ -221,3 +221,24 @@ def test_trigger_step_quantisation() -> None:
     assert not s.exact and s.counts in (1612, 1613)
     with pytest.raises(ValueError):
         quantize_step(0.0, 1000.0)
+
+
+def test_line_decoder_drops_a_bad_line_alone_and_keeps_the_rest(caplog) -> None:
+    """Lines delimit themselves: a corrupted one is reported in its place, the next ones are kept."""
+    good = Z.format_reply(1, 1, "OK", "IDLE", "--", "0", 7, True)
+    bad = good.replace(b"OK", b"OJ")  # the checksum no longer matches
+    dec = Z.LineDecoder(name="test port")
+    with caplog.at_level("DEBUG", logger="drivers.stage.zaber"):
+        out = dec.feed(bad + b"!01 1 IDLE --\r\n" + good)
+    assert isinstance(out[0], ProtocolError) and "checksum mismatch" in str(out[0])
+    assert [m.kind for m in out[1:]] == ["alert", "reply"] and out[2].message_id == 7
+    assert "test port: dropped a line of 24 bytes" in caplog.text
+
+
+def test_a_warning_flag_of_the_manuals_form_that_the_table_lacks_is_kept() -> None:
+    r = Z.parse_reply(b"@01 1 OK IDLE FX 0")  # F*: a fault the table does not list
+    assert r.warning == "FX"
+    assert Z.is_fault_flag("FX") and not Z.is_fault_flag("WX")
+    assert "manual" in Z.flag_text("FX")
+    with pytest.raises(ProtocolError, match="unknown Zaber warning flag"):
+        Z.parse_reply(b"@01 1 OK IDLE X1 0")  # not of the form [FWN][A-Z]
