@@ -122,6 +122,7 @@ class Mocap(abc.ABC):
         Invalid (with a reason) across a gap, where tracking was lost, or outside
         the recorded samples beyond the driver's extrapolation bound.
         """
+        self._check_started("pose_at")
         t = self._time(host_time_s)
         T, valid, reasons, ext = self._do_poses_at(body, np.array([t]))
         return BodyPose(bool(valid[0]), T[0], reasons[0], t, float(ext[0]))
@@ -129,6 +130,7 @@ class Mocap(abc.ABC):
     def poses_at(self, body: str | int,
                  host_times_s: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
         """Poses of ``body`` at host times (M,): ``(T_world_body (M, 4, 4), valid (M,))``."""
+        self._check_started("poses_at")
         h = np.atleast_1d(np.asarray(host_times_s, dtype=float))
         if h.ndim != 1:
             raise ValueError(f"host_times_s must be one-dimensional, got shape {h.shape}")
@@ -159,6 +161,11 @@ class Mocap(abc.ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _check_started(self, what: str) -> None:
+        # a closed stream still answers from the poses it recorded
+        if not self._started:
+            raise DeviceStateError(f"the mocap stream is not started: call start() before {what}()")
 
     @staticmethod
     def _time(host_time_s: float) -> float:

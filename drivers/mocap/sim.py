@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.mocap import natnet
+from rigcore.clock import Clock, as_clock
 from rigcore.errors import DeviceNotFound, ProtocolError
 
 log = logging.getLogger(__name__)
@@ -100,7 +101,8 @@ class NatNetSimulator:
     bodies : the rigid bodies streamed.
     fixed_markers : (M, 3) world-frame markers (the calibration field), streamed
         as labeled markers of model ``CALIBRATION_MODEL_ID``.
-    clock : world time (seconds); ``time_scale`` world seconds pass per real second.
+    clock : the world's clock (a :class:`rigcore.clock.Clock`: world seconds, and how many
+        real seconds they take; default :data:`rigcore.clock.MONOTONIC`).
     version : the NatNet version streamed at start (the server's own); a 4.x
         server switches to any supported version on a ``Bitstream`` command.
     rate_hz : frame rate. host, command_port, data_port : where to serve (0: an
@@ -116,8 +118,7 @@ class NatNetSimulator:
         bodies: Sequence[SimBody],
         *,
         fixed_markers: Array | None = None,
-        clock: Callable[[], float] = time.monotonic,
-        time_scale: float = 1.0,
+        clock: Clock | None = None,
         version: str | natnet.Version = "4.1",
         rate_hz: float = 120.0,
         host: str = "127.0.0.1",
@@ -138,16 +139,15 @@ class NatNetSimulator:
         client_timeout_s: float = 10.0,
         answer_echo: bool = True,
     ) -> None:
-        if not rate_hz > 0 or not time_scale > 0 or latency_s < 0 or tick_hz <= 0:
-            raise ValueError("rate_hz, time_scale and tick_hz must be > 0 and latency_s >= 0")
+        if not rate_hz > 0 or latency_s < 0 or tick_hz <= 0:
+            raise ValueError("rate_hz and tick_hz must be > 0 and latency_s >= 0")
         ids = [b.id for b in bodies]
         if len(set(ids)) != len(ids) or len({b.name for b in bodies}) != len(ids):
             raise ValueError("simulated bodies need distinct ids and names")
         self.bodies = list(bodies)
         self.fixed_markers = (np.zeros((0, 3)) if fixed_markers is None
                               else np.asarray(fixed_markers, dtype=float).reshape(-1, 3))
-        self.clock = clock
-        self.time_scale = float(time_scale)
+        self.clock: Clock = as_clock(clock)
         self.native_version = natnet.parse_version(version)
         self.stream_version = self.native_version
         self.rate_hz = float(rate_hz)
@@ -204,8 +204,7 @@ class NatNetSimulator:
             SimBody(2, support_body, world.T_world_support),
         ]
         kw.setdefault("fixed_markers", world.geometry.marker_field_world)
-        kw.setdefault("clock", world.clock.now)
-        kw.setdefault("time_scale", getattr(world.clock, "time_scale", 1.0))
+        kw.setdefault("clock", world.clock)
         kw.setdefault("rng", getattr(world, "seed", 0) + 404)
         return cls(bodies, **kw)
 
@@ -240,7 +239,7 @@ class NatNetSimulator:
         """Simulate a server restart: ``downtime_s`` (world s) of silence, clients forgotten,
         frame numbers and the software timestamp start over, the stream version resets."""
         with self._lock:
-            self._down_until = self.clock() + float(downtime_s)
+            self._down_until = self.clock.now() + float(downtime_s)
             self._clients.clear()
             self.stream_version = self.native_version
             self._stats.restarts += 1
@@ -248,7 +247,7 @@ class NatNetSimulator:
     def lose_tracking(self, body: str | int, duration_s: float, start_s: float | None = None) -> tuple[float, float]:
         """Body ``body`` is untracked from ``start_s`` (default now) for ``duration_s`` world seconds."""
         b = self._body(body)
-        t0 = self.clock() if start_s is None else float(start_s)
+        t0 = self.clock.now() if start_s is None else float(start_s)
         with self._lock:
             self._lost.append((b.id, t0, t0 + float(duration_s)))
         return t0, t0 + float(duration_s)
@@ -308,7 +307,7 @@ class NatNetSimulator:
         else:
             self.data_port = data.getsockname()[1]
         self._stop.clear()
-        self._server_start_s = self.clock()
+        self._server_start_s = self.clock.now()
         for target, name in ((self._command_loop, "natnet-sim-cmd"),
                              (self._stream_loop, "natnet-sim-stream")):
             th = threading.Thread(target=target, name=name, daemon=True)
@@ -415,15 +414,16 @@ class NatNetSimulator:
     def _sleep_until(self, t: float) -> bool:
         """Wait until world time ``t``; False if stopped meanwhile."""
         while not self._stop.is_set():
-            dt = (t - self.clock()) / self.time_scale
+            dt = t - self.clock.now()
             if dt <= 0:
                 return True
-            self._stop.wait(min(dt, 0.05))
+            # a clock that does not run by itself (a manual test clock) is waited on in real time
+            self._stop.wait(min(self.clock.real_seconds(dt) or dt, 0.05))
         return False
 
     def _stream_loop(self) -> None:
         period = 1.0 / self.rate_hz
-        t0 = self.clock()
+        t0 = self.clock.now()
         k = 0
         k_base = 0
         while not self._stop.is_set():
@@ -445,7 +445,7 @@ class NatNetSimulator:
                 continue
             n = k - k_base
             try:
-                frame = self.build_frame(n, t_mid, self.clock())
+                frame = self.build_frame(n, t_mid, self.clock.now())
                 data = natnet.encode(frame, self.stream_version)
             except Exception:  # a pose source that fails must not kill the server
                 log.exception("NatNet simulator: cannot build frame %d", n)
@@ -534,7 +534,7 @@ class NatNetSimulator:
                     break
                 continue
             with self._lock:
-                if self._down_until is not None and self.clock() < self._down_until:
+                if self._down_until is not None and self.clock.now() < self._down_until:
                     continue  # the server is down
             try:
                 reply = self._answer(d, addr)
@@ -549,7 +549,7 @@ class NatNetSimulator:
 
     def _answer(self, d: bytes, addr: tuple[str, int]) -> bytes | None:
         """The reply datagram to one command datagram (None: no reply)."""
-        t_rx = self.clock()
+        t_rx = self.clock.now()
         v = self.stream_version
         with self._lock:
             self._stats.commands += 1

@@ -30,6 +30,7 @@ from rigcore.errors import (
     DeviceTimeout,
     ProtocolError,
 )
+from rigcore.streams import STAGE_COLUMNS
 
 TIME_SCALE = 20.0
 TIMEOUT_S = 0.3  # real seconds per reply
@@ -192,6 +193,18 @@ class TestStageContract:
         # the simulated controller applies them to the mechanics
         assert math.degrees(rig.axis.max_velocity) == pytest.approx(p.velocity_deg_s, rel=1e-9)
         assert math.degrees(rig.axis.acceleration) == pytest.approx(p.acceleration_deg_s2, rel=1e-9)
+
+    def test_status_samples_are_rows_of_the_stage_stream(self, rig: Rig) -> None:
+        assert rig.stage.clock is rig.axis.clock  # the world's clock, given by open_stage
+        _home_ready(rig)
+        rig.stage.move_to(2.0)
+        st = rig.stage.status()
+        row = st.stream_row()
+        assert tuple(row) == STAGE_COLUMNS
+        assert (row["host_time_s"], row["position_deg"]) == (st.host_time_s, st.position_deg)
+        assert row["moving"] is False and row["homed"] is True
+        v = row["velocity_deg_s"]
+        assert math.isnan(v) if st.velocity_deg_s is None else v == st.velocity_deg_s
 
     def test_bad_arguments_raise_value_error(self, rig: Rig) -> None:
         rig.stage.enable()
