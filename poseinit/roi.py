@@ -45,6 +45,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.edges import gradient_magnitude
+
 __all__ = ["RoiOptions", "RoiResult", "gradient_magnitude", "roi_of_candidate", "to_gray",
            "weak_gradient_roi"]
 
@@ -181,20 +183,6 @@ def to_gray(image: NDArray) -> NDArray[np.float32]:
     if img.dtype.kind == "f" and not np.all(np.isfinite(out)):
         raise ValueError("image contains non-finite values (NaN or inf)")
     return out
-
-
-def gradient_magnitude(gray: NDArray, smooth_sigma_px: float = 1.0) -> NDArray[np.float32]:
-    """Sobel gradient magnitude (H, W) float32 of a grey image, grey levels per pixel.
-
-    The 3x3 Sobel kernels are divided by 8 so that a unit step edge gives magnitude ~1
-    per grey level (the threshold options are then in grey levels).
-    """
-    g = np.asarray(gray, dtype=np.float32)
-    if smooth_sigma_px > 0:
-        g = cv2.GaussianBlur(g, (0, 0), smooth_sigma_px)
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    return cv2.magnitude(gx, gy)
 
 
 def _percentile_threshold(mag: NDArray[np.float32], keep_percent: float) -> float:

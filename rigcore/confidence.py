@@ -20,7 +20,11 @@ step per frame, so a flipped pose stands out), and, with several methods, whethe
 other methods found the same pose (:func:`method_agreement`); the report gives the
 confidence from the method's own signals alone, then with each of these added.
 
-Features: every quality signal finite in training; a non-negative one is taken as
+Features: the scene-independent quality keys every initializer makes (:data:`QUALITY_KEYS`,
+normalised by the target's image size, the edge density and the contrast, so that a model
+fitted in one lab reads the same in another) and the sequence signals, when the results
+hold them (:func:`default_features`; older results: every quality signal finite in
+training); a non-negative one is taken as
 ``log1p`` (counts and residuals are skewed); all are standardised by the training mean and
 spread; a missing value is the training mean. Frames where the method returned no pose are
 never confident.
@@ -268,6 +272,27 @@ def _transform(X: Array, log_mask: BoolArray) -> Array:
     return Y
 
 
+#: The quality signals that mean the same in any scene (normalised by the target's image
+#: size, the edge density, the contrast), made by every pose initializer
+#: (``poseinit.base.pose_quality`` documents each); the confidence model reads these by
+#: default, not the method-specific counts and pixel values, which shift with the range,
+#: the lens and the lab.
+QUALITY_KEYS: tuple[str, ...] = ("q_support", "q_chamfer_rel", "q_fit_rms_rel", "q_margin",
+                                 "q_edge_density", "q_contrast", "q_range_ratio")
+
+
+def default_features(quality: pd.DataFrame) -> list[str]:
+    """The features the confidence model reads by default: the usable
+    :data:`QUALITY_KEYS` and sequence signals (:data:`NEIGHBOUR_FEATURE`,
+    :data:`OTHERS_FEATURE`) when the columns hold any of the keys; otherwise (results of
+    an older version) every usable quality column (:func:`quality_features`)."""
+    usable = quality_features(quality)
+    shared = [k for k in (*QUALITY_KEYS, NEIGHBOUR_FEATURE, OTHERS_FEATURE) if k in usable]
+    if any(k in usable for k in QUALITY_KEYS):
+        return shared
+    return usable
+
+
 def quality_features(quality: pd.DataFrame, exclude: Sequence[str] = ()) -> list[str]:
     """Numeric quality columns usable as features: finite somewhere and not constant."""
     out = []
@@ -343,7 +368,7 @@ def fit_confidence(
     quality : (N rows) the method's quality signals per frame (``estimates.csv`` columns).
     returned : (N,) the method returned a pose; only those frames are fitted.
     success : (N,) the frame is a success (from ground truth).
-    features : quality columns to use (default: :func:`quality_features`).
+    features : quality columns to use (default: :func:`default_features`).
     l2 : ridge penalty on the standardised weights (``l2 * ||w||^2 / 2``).
     target_precision, z : see :func:`choose_threshold`.
     threshold_folds : (N,) fold of each training row for the ``empirical`` rule (default:
@@ -379,7 +404,7 @@ def fit_confidence(
         raise ValueError(f"{len(q)} quality rows for {len(ret)} frames")
     q = q.reset_index(drop=True)
     s = s & ret
-    names = list(features) if features is not None else quality_features(q[ret])
+    names = list(features) if features is not None else default_features(q[ret])
     m = _fit_logistic(q, ret, s, method, names, l2, target_precision)
     if rule == "probability":
         single_class = not (s.any() and (ret & ~s).any())

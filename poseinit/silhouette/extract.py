@@ -44,6 +44,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.edges import EdgeSet, thin_edges
+from poseinit.edges import sobel_gradients as _sobel
 from poseinit.roi import RoiOptions, RoiResult, weak_gradient_roi
 from poseinit.silhouette.contour import contour_normals, fill_holes, outer_contour
 from poseinit.silhouette.database import closing_kernel
@@ -52,7 +54,6 @@ __all__ = ["ExtractionOptions", "EdgeSet", "Silhouette", "extract_silhouette", "
            "refine_edges", "thin_edges"]
 
 Box = tuple[int, int, int, int]
-
 
 
 @dataclass(frozen=True)
@@ -130,25 +131,6 @@ class ExtractionOptions:
 
 
 @dataclass
-class EdgeSet:
-    """Thin image edges (non-maximum suppressed Sobel edges) with sub-pixel positions.
-
-    Attributes
-    ----------
-    points : (N, 2) edge positions ``(u, v)``, pixels.
-    normals : (N, 2) unit gradient directions (towards brighter).
-    strength : (N,) gradient magnitude, grey levels per pixel.
-    """
-
-    points: NDArray[np.float64]
-    normals: NDArray[np.float64]
-    strength: NDArray[np.float32]
-
-    def __len__(self) -> int:
-        return len(self.points)
-
-
-@dataclass
 class Silhouette:
     """The measured silhouette (undistorted pixels).
 
@@ -204,59 +186,6 @@ class Silhouette:
         off = np.array([u0, v0], dtype=float)
         return dataclasses.replace(self, mask=mask, contour=contour + off, normals=normals,
                                    edges=edges_px + off, edge_found=found)
-
-
-def _sobel(img: NDArray[np.float32], sigma: float) -> tuple[NDArray, NDArray]:
-    """Sobel derivatives of a grey (h, w) or colour (h, w, c) image, float32 (h, w).
-
-    For colour, each pixel takes the derivatives of the channel with the strongest gradient
-    there (an edge between two colours of equal brightness is still an edge).
-    """
-    s = cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0 else img
-    gx = cv2.Sobel(s, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(s, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    if gx.ndim == 3:
-        m2 = gx * gx + gy * gy
-        k = np.argmax(m2, axis=2)[..., None]
-        gx = np.take_along_axis(gx, k, axis=2)[..., 0]
-        gy = np.take_along_axis(gy, k, axis=2)[..., 0]
-    return np.ascontiguousarray(gx), np.ascontiguousarray(gy)
-
-
-def thin_edges(gx: NDArray, gy: NDArray, threshold: float,
-               offset: tuple[float, float] = (0.0, 0.0)) -> EdgeSet:
-    """Non-maximum suppression of the gradient along its direction, sub-pixel positions.
-
-    A pixel is an edge when its magnitude exceeds ``threshold`` and both neighbours along
-    the gradient direction (quantised to 0, 45, 90, 135 deg); the position is refined by a
-    parabola through the three magnitudes (Canny's suppression, Devernay's sub-pixel step).
-
-    References
-    ----------
-    Canny, "A Computational Approach to Edge Detection", IEEE TPAMI 8(6), 1986;
-    Devernay, "A Non-Maxima Suppression Method for Edge Detection with Sub-Pixel Accuracy",
-    INRIA RR-2724, 1995.
-    """
-    mag = cv2.magnitude(gx, gy)
-    h, w = mag.shape
-    M = np.pad(mag, 1)
-    r, c = np.nonzero(mag > threshold)
-    m1 = mag[r, c]
-    q = (np.round(np.arctan2(gy[r, c], gx[r, c]) / (np.pi / 4)).astype(np.int64)) % 4
-    steps = np.array([(1, 0), (1, 1), (0, 1), (-1, 1)])  # (du, dv): u, diagonal, v, anti
-    du, dv = steps[q, 0], steps[q, 1]
-    m2 = M[1 + r + dv, 1 + c + du]  # ahead along the gradient
-    m0 = M[1 + r - dv, 1 + c - du]  # behind
-    keep = (m1 >= m2) & (m1 > m0)
-    r, c, m0, m1, m2, q = r[keep], c[keep], m0[keep], m1[keep], m2[keep], q[keep]
-    den = m0 - 2 * m1 + m2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(den < 0, 0.5 * (m0 - m2) / den, 0.0)
-    s = np.clip(s, -0.5, 0.5)
-    pts = (np.column_stack([c, r]).astype(float) + s[:, None] * steps[q]
-           + np.asarray(offset, float))
-    nrm = np.column_stack([gx[r, c], gy[r, c]]).astype(float) / np.maximum(m1, 1e-12)[:, None]
-    return EdgeSet(points=pts, normals=nrm, strength=m1.astype(np.float32))
 
 
 def _erode_disc(mask: NDArray, radius: float, pad: bool = False) -> NDArray[np.bool_]:

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from poseinit.edges import pair_edges
 from poseinit.silhouette.contour import contour_normals, outer_contour
 from poseinit.silhouette.database import rendered_silhouette
 from rigcore import geometry as g
@@ -111,35 +112,6 @@ def render_contour(model: TargetModel, T: NDArray, camera: CameraModel,
     X = res.points_model(c)
     return RenderedContour(edges=(c + 0.5 * n)[keep], normals=n[keep], points_model=X[keep],
                            mask=sil, box=box)
-
-
-_NEIGHBOURS = 6
-
-
-def pair_edges(y: NDArray, ny: NDArray, meas: MeasuredEdges, gate: float,
-          agreement: float) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-    """Pair predicted edge points y (K, 2), normals ny, with parallel image edges.
-
-    Among the few nearest image edges within ``1.5 gate``, the nearest whose direction
-    agrees (``|cos| >= agreement``) is taken. Returns ``(ok, index, signed distance along
-    the image edge's normal, distance)``.
-    """
-    k = min(_NEIGHBOURS, len(meas.points))
-    dist, j = meas.tree.query(y, k=k, distance_upper_bound=1.5 * gate)
-    dist = np.asarray(dist).reshape(len(y), k)
-    j = np.asarray(j).reshape(len(y), k)
-    fin = np.isfinite(dist)
-    jj = np.where(fin, j, 0)
-    cos = np.abs(np.einsum("ikj,ij->ik", meas.normals[jj], ny))
-    good = fin & (cos >= agreement)
-    first = np.argmax(good, axis=1)
-    ar = np.arange(len(y))
-    ok = good[ar, first]
-    idx = jj[ar, first]
-    m = meas.normals[idx]
-    d = np.einsum("ij,ij->i", m, meas.points[idx] - y)
-    ok &= np.abs(d) <= gate
-    return ok, idx, d, np.where(ok, dist[ar, first], np.inf)
 
 
 def score_pose(rendered: RenderedContour, meas: MeasuredEdges, cap_px: float,

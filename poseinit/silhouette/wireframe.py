@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.edges import DirectionalChamfer, project_with_normals
 from poseinit.silhouette.refine import MeasuredEdges, pair_edges
 from rigcore import geometry as g
 from rigcore.optics import CameraModel
@@ -247,67 +248,6 @@ def fit_wireframe(T_init: NDArray, wf: Wireframe, camera: CameraModel,
                         support=sup, explained=expl)
 
 
-class DirectionalChamfer:
-    """Distance transforms of the image edges per orientation, for fast pose scoring.
-
-    The edge orientations (modulo pi: the sign of a silhouette's contrast is unknown) are
-    binned into ``n_bins``; each bin's distance transform is computed over the edges of that
-    bin and its two neighbours (so an orientation error of up to 1.5 bins is tolerated).
-    A sample at pixel (u, v) with normal angle theta scores the distance to the nearest
-    edge of its orientation, capped at ``cap_px``.
-
-    References
-    ----------
-    Liu, Tuzel, Veeraraghavan and Chellappa, "Fast Directional Chamfer Matching", CVPR
-    2010; Borgefors, "Hierarchical Chamfer Matching", IEEE TPAMI 10(6), 1988.
-    """
-
-    def __init__(self, measured: MeasuredEdges, n_bins: int = 6, cap_px: float = 6.0) -> None:
-        import cv2
-
-        u0, v0, w, h = measured.box
-        self.box = (u0, v0, w, h)
-        self.n_bins = int(n_bins)
-        self.cap = float(cap_px)
-        P = measured.points
-        b = self.bins(measured.normals)
-        # nearest pixel as floor(x + 0.5), the rounding of the lookups in score()
-        c = np.clip(np.floor(P[:, 0] - u0 + 0.5).astype(np.int64), 0, w - 1)
-        r = np.clip(np.floor(P[:, 1] - v0 + 0.5).astype(np.int64), 0, h - 1)
-        # a border of capped distances around the box: a lookup anywhere needs only a clip
-        # to the border, no test of being inside
-        pad = self._PAD
-        dts = np.full((self.n_bins, h + 2 * pad, w + 2 * pad), self.cap, dtype=np.float32)
-        for k in range(self.n_bins):
-            sel = (b == k) | (b == (k + 1) % self.n_bins) | (b == (k - 1) % self.n_bins)
-            img = np.full((h, w), 255, dtype=np.uint8)
-            img[r[sel], c[sel]] = 0
-            dts[k, pad:pad + h, pad:pad + w] = np.minimum(
-                cv2.distanceTransform(img, cv2.DIST_L2, 3), self.cap)
-        self.dts = dts[:, pad:pad + h, pad:pad + w]
-        self._flat = dts.reshape(-1)
-        self._shape = dts.shape[1:]
-
-    _PAD = 2
-
-    def bins(self, normals: NDArray) -> NDArray[np.intp]:
-        """Orientation bin of normals (..., 2)."""
-        ang = np.arctan2(normals[..., 1], normals[..., 0]) % np.pi
-        return np.minimum((ang * (self.n_bins / np.pi)).astype(np.intp), self.n_bins - 1)
-
-    def score(self, uv: NDArray, normals: NDArray, bins: NDArray | None = None) -> NDArray:
-        """Capped distances (..., K) of samples uv (..., K, 2) with normals (K, 2) or
-        (..., K, 2) (or their precomputed ``bins``); samples outside the box score the cap."""
-        u0, v0, w, h = self.box
-        H2, W2 = self._shape
-        b = self.bins(normals) if bins is None else bins
-        pad = self._PAD
-        # floor(x + 0.5) is the nearest pixel; anything outside lands on the capped border
-        c = np.clip(np.floor(uv[..., 0] - (u0 - 0.5 - pad)), 0, W2 - 1).astype(np.intp)
-        r = np.clip(np.floor(uv[..., 1] - (v0 - 0.5 - pad)), 0, H2 - 1).astype(np.intp)
-        return self._flat[(b * H2 + r) * W2 + c]
-
-
 @functools.lru_cache(maxsize=8)
 def _step_rotations(step_deg: float) -> NDArray[np.float64]:
     """The 27 rotations by ``{-1, 0, 1} * step_deg`` about the camera axes (27, 3, 3)."""
@@ -317,23 +257,6 @@ def _step_rotations(step_deg: float) -> NDArray[np.float64]:
     R = np.stack([g.from_rotvec(r)[:3, :3] for r in steps])
     R.setflags(write=False)
     return R
-
-
-def _project_rotated(Rs: NDArray, t: NDArray, X: NDArray, D: NDArray, camera: CameraModel
-                     ) -> tuple[NDArray, NDArray, NDArray]:
-    """Wireframe samples X (P, 3) with directions D under rotations Rs (R, 3, 3) and
-    translation t: camera-frame points (R, P, 3), pinhole pixels (R, P, 2) and the unit
-    image normals of their segments (R, P, 2)."""
-    P = np.einsum("rij,pj->rpi", Rs, X) + t
-    Q = P + 0.005 * np.einsum("rij,pj->rpi", Rs, D)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.stack([camera.fx * P[..., 0] / P[..., 2] + camera.cx,
-                      camera.fy * P[..., 1] / P[..., 2] + camera.cy], axis=-1)
-        q = np.stack([camera.fx * Q[..., 0] / Q[..., 2] + camera.cx,
-                      camera.fy * Q[..., 1] / Q[..., 2] + camera.cy], axis=-1)
-    d = q - x
-    d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
-    return P, x, np.stack([-d[..., 1], d[..., 0]], axis=-1)
 
 
 def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: DirectionalChamfer,
@@ -352,7 +275,7 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
     X = wf.points[sel]
     D = wf.dirs[sel]
     Rs = _step_rotations(float(step_deg)) @ T[:3, :3]  # (27, 3, 3), identity at 13
-    _, x, n = _project_rotated(Rs, T[:3, 3], X, D, camera)  # (27, P, 2)
+    _, x, n = project_with_normals(Rs, T[:3, 3], X, D, camera)  # (27, P, 2)
     s = np.arange(-shift_px, shift_px + 1, shift_step_px, dtype=float)
     grid = np.stack(np.meshgrid(s, s, indexing="xy"), axis=-1).reshape(-1, 2)  # (G, 2)
     sc0 = chamfer.score(x[13][None] + grid[:, None], n[13]).mean(axis=1)
@@ -386,7 +309,7 @@ def explained_search(T: NDArray, wf: Wireframe, camera: CameraModel,
     """
     R0, t0 = T[:3, :3], T[:3, 3]
     Rs = _step_rotations(float(step_deg)) @ R0  # (27, 3, 3)
-    P, x, n = _project_rotated(Rs, t0, wf.points, wf.dirs, camera)  # (27, N, ...)
+    P, x, n = project_with_normals(Rs, t0, wf.points, wf.dirs, camera)  # (27, N, ...)
     has, always = wf._has_normals()
     Pm = np.einsum("rpi,rij->rpj", P, Rs)  # the samples' camera-frame positions, model axes
     facing = np.einsum("pkj,rpj->rpk", wf.normals, Pm) < 0

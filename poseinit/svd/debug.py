@@ -17,11 +17,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.edges import project_pinhole
 from poseinit.svd.features import FeatureResult
 from poseinit.svd.hypotheses import Hypothesis
 from poseinit.svd.model import SvdModel
 from poseinit.svd.preprocess import Preprocessed
-from poseinit.svd.scoring import project_pinhole
 from poseinit.svd.segments import Segments
 from rigcore.optics import CameraModel
 

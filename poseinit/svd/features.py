@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.edges import canny_edges
 from poseinit.svd.preprocess import Preprocessed
 from poseinit.svd.segments import (
     STREAM_SOBEL,
@@ -124,19 +125,6 @@ class FeatureResult:
     edges: NDArray[np.uint8]
     wge_edges: NDArray[np.uint8]
     sobel_edges: NDArray[np.uint8]
-
-
-def _nms_edges(gx: NDArray[np.float32], gy: NDArray[np.float32], low: float,
-               high: float) -> NDArray[np.uint8]:
-    """Thin edges: non-maximum suppression along the gradient plus hysteresis (Canny).
-
-    ``gx, gy`` in grey levels per pixel; thresholds in the same unit. The derivatives are
-    passed to OpenCV as int16 at 1/16 grey level resolution.
-    """
-    k = 16.0
-    dx = np.clip(np.rint(gx * k), -32767, 32767).astype(np.int16)
-    dy = np.clip(np.rint(gy * k), -32767, 32767).astype(np.int16)
-    return cv2.Canny(dx, dy, float(low * k), float(high * k), L2gradient=True)
 
 
 def _hough(edges: NDArray[np.uint8], opts: FeatureOptions, scale: float) -> Array:
@@ -290,9 +278,9 @@ def detect_segments(pre: Preprocessed, options: FeatureOptions | None = None) ->
     s = pre.scale
     mag = pre.magnitude
     high = max(float(np.percentile(mag[::2, ::2], opts.sobel_high_percentile)), opts.sobel_high_min)
-    sobel_edges = _nms_edges(pre.gx, pre.gy, opts.sobel_low_ratio * high, high)
+    sobel_edges = canny_edges(pre.gx, pre.gy, opts.sobel_low_ratio * high, high)
     # stream 1: the ridges (non-maximum suppression) of the WGE-filtered gradient image
-    ridges = _nms_edges(pre.gx, pre.gy, opts.sobel_high_min, opts.sobel_high_min)
+    ridges = canny_edges(pre.gx, pre.gy, opts.sobel_high_min, opts.sobel_high_min)
     wge_edges = np.where(pre.wge_mask, ridges, 0).astype(np.uint8)
     min_len = opts.min_length_px * s
     streams = []

@@ -41,9 +41,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.base import focal_px
+from poseinit.edges import project_pinhole
 from poseinit.svd.groups import NUM_POINTS, POINT_WEIGHTS, Group, relabelings
 from poseinit.svd.model import SvdModel
-from poseinit.svd.scoring import EdgeEvidence, ScoreOptions, project_pinhole, score_poses
+from poseinit.svd.scoring import EdgeEvidence, ScoreOptions, score_poses
 from rigcore.geometry import make_transform
 from rigcore.optics import CameraModel
 from rigcore.pnp import LMOptions, p3p_batch, refine_pose
@@ -77,8 +79,6 @@ class HypothesisOptions:
     partner_gate_px : largest mean distance between a partner group's points and the
         projected model group's points at the seed pose.
     partner_kinds : kinds a partner may be.
-    range_factor : a pose is absurd when its range (model origin depth) is outside
-        ``[prior / range_factor, prior * range_factor]``.
     max_hypotheses : cap on the hypotheses solved per frame.
     lm_iterations : LM iterations per hypothesis.
     huber_px : LM Huber loss scale (not scaled).
@@ -94,7 +94,6 @@ class HypothesisOptions:
     partner_gate_px: float = 14.0
     partner_kinds: tuple[str, ...] = ("antenna", "polygonal_tetrad", "polygonal_triad",
                                       "proximity_pair")
-    range_factor: float = 1.35
     max_hypotheses: int = 400
     lm_iterations: int = 5
     huber_px: float = 3.0
@@ -104,8 +103,6 @@ class HypothesisOptions:
             if k not in _P3P_POINTS:
                 raise ValueError(f"seed kind {k!r} has fewer than 4 points; seed kinds are "
                                  f"{', '.join(_P3P_POINTS)}")
-        if not self.range_factor > 1:
-            raise ValueError(f"range_factor must be > 1, got {self.range_factor}")
         for name in ("max_seeds", "max_partners", "max_hypotheses", "lm_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1")
@@ -155,13 +152,6 @@ def _bearings(uv: Array, camera: CameraModel) -> Array:
     return np.stack([x, y, np.ones_like(x)], axis=-1)
 
 
-def range_window(prior_m: float | None, factor: float) -> tuple[float, float]:
-    """The range window of plausible poses (0, inf without a prior)."""
-    if prior_m is None or not np.isfinite(prior_m) or prior_m <= 0:
-        return 0.0, float("inf")
-    return prior_m / factor, prior_m * factor
-
-
 def seed_poses(kind: str, image_groups: list[Group], model_groups: list[Group],
                model: SvdModel, camera: CameraModel, ev: EdgeEvidence,
                window: tuple[float, float], options: HypothesisOptions,
@@ -178,7 +168,7 @@ def seed_poses(kind: str, image_groups: list[Group], model_groups: list[Group],
     Gp = G[:, perms]  # (NG, K, P, 2)
     # a projection is never larger than the model at the nearest plausible range: drop
     # the combinations whose image distances exceed that (cheap, before any P3P)
-    f = 0.5 * (camera.fx + camera.fy)
+    f = focal_px(camera)
     smax = f / max(window[0], 1e-3) * 1.1
     tol = options.seed_gate_px * ev.scale
     Di = np.linalg.norm(G[:, :, None] - G[:, None, :], axis=-1)  # (NG, P, P)
@@ -413,4 +403,4 @@ def combine(seeds: list[Hypothesis], image_groups: dict[str, list[Group]],
 
 
 __all__ = ["HypothesisOptions", "Hypothesis", "Match", "seed_poses", "find_partners",
-           "combine", "solve", "range_window"]
+           "combine", "solve"]

@@ -52,6 +52,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.base import (
+    DEFAULT_PRIOR_TOLERANCE,
+    InitializerBase,
+    RangeHint,
+    pose_quality,
+    try_candidates,
+)
 from poseinit.result import PoseInitResult
 from poseinit.svd.features import FeatureOptions, FeatureResult, detect_segments
 from poseinit.svd.grouping import GroupingOptions, GroupingResult, group_segments
@@ -59,7 +66,6 @@ from poseinit.svd.hypotheses import (
     Hypothesis,
     HypothesisOptions,
     combine,
-    range_window,
     seed_poses,
 )
 from poseinit.svd.model import SvdModel
@@ -93,6 +99,10 @@ class SvdOptions:
     max_roi_candidates : ROI candidates (clusters of strong gradients, best first) searched
         until one gives a fit of at least ``candidate_support`` (clutter rarely explains
         the model's edges that well); the best fit of those searched wins.
+    prior_tolerance : a range prior is taken to be within this fraction of the true range
+        (:class:`poseinit.base.RangeHint`; default +-25 %).
+    prior_margin : with a prior, the plausible ranges are the hint's window widened by this
+        factor on each side (so no gate is tighter than the tolerance).
     """
 
     preprocess: PreprocessOptions = field(default_factory=PreprocessOptions)
@@ -110,6 +120,8 @@ class SvdOptions:
     roi_range_above: float = 3.5
     max_roi_candidates: int = 3
     candidate_support: float = 0.68
+    prior_tolerance: float = DEFAULT_PRIOR_TOLERANCE
+    prior_margin: float = 1.1
 
     def __post_init__(self) -> None:
         if int(self.refine_top) < 1 or int(self.final_top) < 1:
@@ -120,6 +132,8 @@ class SvdOptions:
             raise ValueError("roi_range_below and roi_range_above must be >= 1")
         if int(self.max_roi_candidates) < 1:
             raise ValueError(f"max_roi_candidates must be >= 1, got {self.max_roi_candidates}")
+        if not (0 < self.prior_tolerance < 1 and self.prior_margin >= 1):
+            raise ValueError("prior_tolerance must be in (0, 1) and prior_margin >= 1")
         if not (0 <= self.candidate_support <= 1):
             raise ValueError(f"candidate_support must be in [0, 1], got {self.candidate_support}")
 
@@ -135,10 +149,6 @@ class _Refined:
     runner_up: float = 0.0
 
 
-def _inside(u: float, v: float, box: tuple[int, int, int, int]) -> bool:
-    return box[0] <= u < box[0] + box[2] and box[1] <= v < box[1] + box[3]
-
-
 def _distinct(T: Array, others: list[Array], rot_deg: float = 10.0, pos_m: float = 0.02) -> bool:
     for S in others:
         if (np.linalg.norm(T[:3, 3] - S[:3, 3]) < pos_m
@@ -147,7 +157,24 @@ def _distinct(T: Array, others: list[Array], rot_deg: float = 10.0, pos_m: float
     return True
 
 
-class SvdInitializer:
+@dataclass
+class _Attempt:
+    """The search in one ROI candidate's crop."""
+
+    pre: Preprocessed
+    feats: FeatureResult
+    grouping: GroupingResult
+    best: _Refined | None
+    hyps: list[Hypothesis]
+    reason: str
+    ev: EdgeEvidence | None = None
+
+    @property
+    def support(self) -> float:
+        return -1.0 if self.best is None else self.best.support
+
+
+class SvdInitializer(InitializerBase):
     """The SVD pose initializer (see the module docstring).
 
     Parameters
@@ -159,93 +186,72 @@ class SvdInitializer:
     Raises
     ------
     ValueError
-        ``model`` is not a TargetModel with edge segments, ``camera`` is not a CameraModel.
+        ``camera`` is not a CameraModel or ``options`` not SvdOptions. A model without
+        edge segments is not raised: every frame then says so
+        (:class:`poseinit.base.InitializerBase`).
     """
+
+    method = METHOD
 
     def __init__(self, model: TargetModel, camera: CameraModel,
                  options: SvdOptions | None = None) -> None:
-        if not isinstance(camera, CameraModel):
-            raise ValueError(f"camera must be a rigcore.optics.CameraModel, got {type(camera).__name__}")
         self.options = options or SvdOptions()
         if not isinstance(self.options, SvdOptions):
             raise ValueError(f"options must be SvdOptions, got {type(self.options).__name__}")
-        self.model = SvdModel(model)
-        self.camera = camera
-        self.pinhole = camera.without_distortion()
+        super().__init__(model, camera, self.options.prior_tolerance)
+        self.model: SvdModel | None = None
+        if not self.problem:
+            try:
+                self.model = SvdModel(model)
+            except ValueError as e:  # a wireframe the groups cannot be made of
+                self.problem = f"the target model cannot serve the SVD method: {e}"
+        if self.model is not None:
+            d = self.model.segments[:, 1] - self.model.segments[:, 0]
+            d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+            self._sample_dirs = d[self.model.samples.segment]
 
     # ------------------------------------------------------------------ the chain
-    def estimate(self, image: NDArray, range_prior_m: float | None = None,
-                 debug: bool = False) -> PoseInitResult:
-        """Estimate ``T_cam_model`` from one raw (distorted) image.
-
-        Parameters
-        ----------
-        image : (H, W, 3) BGR or (H, W) grey image of ``camera``'s size, any numeric dtype.
-        range_prior_m : coarse range prior to the target (m), or None (the ROI's range
-            estimate is used, with a wider window).
-        debug : fill ``debug`` with the debug images.
-
-        Returns
-        -------
-        PoseInitResult (``success=False`` with a reason when no pose is found).
-        Raises ``ValueError`` for an image of the wrong shape or size, non-finite pixel
-        values, or a range prior that is not a positive finite number.
-        """
-        if range_prior_m is not None:
-            try:
-                range_prior_m = float(range_prior_m)
-            except (TypeError, ValueError):
-                raise ValueError(f"range_prior_m must be a positive number of metres or None, "
-                                 f"got {range_prior_m!r}") from None
-        if range_prior_m is not None and not (np.isfinite(range_prior_m) and range_prior_m > 0):
-            raise ValueError(f"range_prior_m must be a positive number of metres or None, got "
-                             f"{range_prior_m!r}")
-        if image is None or np.asarray(image).size == 0:
-            return PoseInitResult.failure(METHOD, "empty image: no pixels to search")
+    def _estimate(self, image: NDArray, hint: RangeHint | None,
+                  debug: bool) -> PoseInitResult:
+        """The chain on one checked image (:meth:`InitializerBase.estimate` is the entry)."""
         o = self.options
+        assert self.model is not None
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        pre = preprocess(image, self.camera, self.model.size_per_range, range_prior_m,
-                         o.preprocess)
+        pre = preprocess(image, self.camera, self.model.size_per_range, hint, o.preprocess)
         timings["preprocess"] = time.perf_counter() - t0
         if not pre.ok:
             res = PoseInitResult.failure(METHOD, f"no region of interest: {pre.reason}")
             res.timings_s = timings
             return res
+
         # the ROI step's best cluster may be clutter of the target's size: the next
         # candidates are tried until one gives a good fit; the best fit wins
-        attempts = []
-        n_cand = min(int(o.max_roi_candidates), len(pre.roi.candidates))
-        for i in range(n_cand):
-            if i > 0:
-                c = pre.roi.candidates[i]
-                cu, cv = c[0] + c[2] / 2, c[1] + c[3] / 2
-                if any(_inside(cu, cv, a[0].box) for a in attempts):
-                    continue  # already searched in an earlier crop
-                pre_i = crop_candidate(pre.gray, pre.roi, i, self.camera,
-                                       self.model.size_per_range, range_prior_m, o.preprocess)
-            else:
-                pre_i = pre
-            attempts.append(self._attempt(pre_i, range_prior_m, timings))
-            best_i = attempts[-1][3]
-            if best_i is not None and best_i.support >= o.candidate_support:
-                break
-        pre, feats, grouping, best, hyps, reason = max(
-            attempts, key=lambda a: -1.0 if a[3] is None else a[3].support)
-        timings["total"] = time.perf_counter() - t0
+        def attempt(i: int) -> _Attempt:
+            pre_i = pre if i == 0 else crop_candidate(
+                pre.gray, pre.roi, i, self.camera, self.model.size_per_range, hint,
+                o.preprocess)
+            return self._attempt(pre_i, hint, timings)
+
+        best_a, attempts = try_candidates(
+            pre.roi.candidates, attempt, lambda a: a.support,
+            max_candidates=o.max_roi_candidates, good_enough=o.candidate_support,
+            searched_box=lambda a: a.pre.box)
+        pre, feats, grouping, best = best_a.pre, best_a.feats, best_a.grouping, best_a.best
         quality: dict[str, float] = {
             "segments": float(len(feats.merged)),
             "range_roi_m": float("nan") if pre.range_roi_m is None else float(pre.range_roi_m),
             "roi_extent_px": float(max(pre.roi.candidates[pre.candidate][2:])),
             "roi_candidate": float(pre.candidate),
             "roi_candidates_tried": float(len(attempts)),
-            "hypotheses": float(sum(len(a[4]) for a in attempts)),
+            "hypotheses": float(sum(len(a.hyps) for a in attempts)),
         }
         for k, v in grouping.count().items():
             quality[f"groups_{k}"] = float(v)
         dbg = self._debug(pre, feats, best) if debug else {}
         if best is None:
-            return PoseInitResult(METHOD, False, None, reason, quality, dbg, timings)
+            timings["total"] = time.perf_counter() - t0
+            return PoseInitResult(METHOD, False, None, best_a.reason, quality, dbg, timings)
         quality.update({
             "edge_support": best.support,
             "chamfer_px": best.chamfer,
@@ -256,6 +262,13 @@ class SvdInitializer:
             "range_m": float(best.T[2, 3]),
         })
         quality["support_margin"] = float(best.support - best.runner_up)
+        smp = self.model.samples
+        vis = self.model.visible(best.T[None, :3, :3], best.T[None, :3, 3], smp)[0]
+        quality.update(pose_quality(
+            best.T, smp.points, self._sample_dirs, vis * smp.weight, self.pinhole, best_a.ev,
+            fit_rms_px=best.edge_rms, margin=quality["support_margin"],
+            range_roi_m=pre.range_roi_m))
+        timings["total"] = time.perf_counter() - t0
         if best.support < o.min_support:
             return PoseInitResult(METHOD, False, None, (
                 f"best pose explains too few image edges: edge support {best.support:.2f} "
@@ -264,36 +277,32 @@ class SvdInitializer:
         return PoseInitResult(METHOD, True, best.T, "", quality, dbg, timings)
 
     # ------------------------------------------------------------------ the search
-    def _attempt(self, pre: Preprocessed, range_prior_m: float | None,
-                 timings: dict[str, float]):
-        """Features, grouping and search in one crop: (pre, feats, grouping, best, hyps,
-        reason); ``timings`` accumulates the stages' seconds."""
+    def _attempt(self, pre: Preprocessed, hint: RangeHint | None,
+                 timings: dict[str, float]) -> _Attempt:
+        """Features, grouping and search in one crop; ``timings`` accumulates the stages'
+        seconds."""
         o = self.options
         t1 = time.perf_counter()
         feats = detect_segments(pre, o.features)
         t2 = time.perf_counter()
         grouping = group_segments(feats.merged, pre.scale, o.grouping)
         t3 = time.perf_counter()
-        best, hyps, reason = self._search(pre, feats, grouping, range_prior_m)
+        ev = EdgeEvidence.build(pre.box, feats.edges, pre.gx, pre.gy, pre.scale)
+        best, hyps, reason = self._search(pre, feats, grouping, ev, hint)
         t4 = time.perf_counter()
         for name, dt in (("features", t2 - t1), ("grouping", t3 - t2), ("search", t4 - t3)):
             timings[name] = timings.get(name, 0.0) + dt
-        return pre, feats, grouping, best, hyps, reason
+        return _Attempt(pre, feats, grouping, best, hyps, reason, ev)
 
     def _search(self, pre: Preprocessed, feats: FeatureResult, grouping: GroupingResult,
-                range_prior_m: float | None) -> tuple[_Refined | None, list[Hypothesis], str]:
+                ev: EdgeEvidence, hint: RangeHint | None
+                ) -> tuple[_Refined | None, list[Hypothesis], str]:
         o = self.options
         ho = o.hypotheses
         if len(feats.merged) < 3:
             return None, [], (f"only {len(feats.merged)} line segments in the ROI: the target's "
                               "edges are not visible (too dark, blurred or too small?)")
-        ev = EdgeEvidence.build(pre.box, feats.edges, pre.gx, pre.gy, pre.scale)
-        if range_prior_m is not None:
-            window = range_window(range_prior_m, ho.range_factor)
-        else:
-            r = pre.range_roi_m
-            window = ((r / o.roi_range_below, r * o.roi_range_above) if r
-                      else range_window(None, 2.0))
+        window = self._window(pre, hint)
         cam = self.pinhole
         mg = self.model.groups
         all_hyps: list[Hypothesis] = []
@@ -332,6 +341,15 @@ class SvdInitializer:
         others = [c for c in cands + final if _distinct(c.T, [best.T])]
         best.runner_up = max((c.support for c in others), default=0.0)
         return best, all_hyps, ""
+
+    def _window(self, pre: Preprocessed, hint: RangeHint | None) -> tuple[float, float]:
+        """Plausible ranges (m) of a pose: the hint's window widened by ``prior_margin``
+        (never tighter than the hint's tolerance), else around the ROI's range estimate."""
+        o = self.options
+        if hint is not None:
+            return hint.window(o.prior_margin)
+        r = pre.range_roi_m
+        return (r / o.roi_range_below, r * o.roi_range_above) if r else (0.0, float("inf"))
 
     def _disambiguate(self, R: Array, t: Array, cam: CameraModel,
                       ev: EdgeEvidence) -> tuple[Array, Array, float, float]:
@@ -380,6 +398,7 @@ class SvdInitializer:
     # ------------------------------------------------------------------ debug images
     def _debug(self, pre: Preprocessed, feats: FeatureResult,
                best: _Refined | None) -> dict[str, NDArray]:
+        assert self.model is not None
         from poseinit.svd.debug import draw_groups, draw_model, draw_streams
 
         out = {"lines": draw_streams(pre, feats)}

@@ -26,6 +26,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.base import RangeHint, focal_px
+from poseinit.edges import sobel_gradients
 from poseinit.roi import RoiOptions, RoiResult, to_gray, weak_gradient_roi
 from rigcore.optics import CameraModel
 
@@ -44,9 +46,9 @@ class PreprocessOptions:
     reference_extent_px : ROI extent at which the pixel thresholds of the later steps hold
         as given; they scale with ``extent / reference_extent_px`` (the default is the
         2U CubeSat with its antennas at 1.63 m seen by a ZED at 1080p).
-    crop_factor : with an expected extent (from the range prior), the crop is this many
-        expected extents wide, centred on the ROI's tight box (clutter beside the target
-        may widen the ROI; the crop stays of the target's size).
+    crop_factor : with a range hint, the crop is this many expected extents wide (the
+        candidate's extent clipped to the hint's window), centred on the ROI's tight box
+        (clutter beside the target may widen the ROI; the crop stays of the target's size).
     min_scale, max_scale : bounds of that scale factor.
     max_crop_px : the crop is at most this large per side (centred on the ROI) so the time
         per frame stays bounded when clutter inflates the ROI.
@@ -84,8 +86,8 @@ class Preprocessed:
     magnitude : (h, w) float32 gradient magnitude of ``crop``.
     wge_mask : (h, w) bool, the gradients the weak gradient elimination kept (crop).
     range_roi_m : first range estimate from the ROI size (None when it cannot be made).
-    extent_px : expected target extent in the image, pixels (from the range prior when
-        given, else the ROI's).
+    extent_px : expected target extent in the image, pixels (the ROI candidate's, clipped
+        to the range hint's window when there is one).
     scale : pixel-threshold scale factor ``extent_px / reference_extent_px`` (clipped).
     candidate : which of the ROI step's candidates the crop is around.
     reason : why there is no ROI.
@@ -154,7 +156,7 @@ def preprocess(
     image: NDArray,
     camera: CameraModel,
     target_size_m: float,
-    range_prior_m: float | None = None,
+    hint: RangeHint | None = None,
     options: PreprocessOptions | None = None,
 ) -> Preprocessed:
     """Undistort, find the WGE ROI and its range, crop, denoise and differentiate.
@@ -165,7 +167,9 @@ def preprocess(
     camera : the camera model (with its distortion).
     target_size_m : the target's typical image extent per unit range, metres (the larger
         side of its image box times range / focal length, a median over views).
-    range_prior_m : coarse range prior (m) or None.
+    hint : coarse range prior with its tolerance (:class:`poseinit.base.RangeHint`), or
+        None. It ranks the ROI step's clusters (softly) and bounds the crop's size to the
+        target's size anywhere in the hint's window, never tighter.
     options : :class:`PreprocessOptions`.
 
     Returns
@@ -179,15 +183,15 @@ def preprocess(
     """
     opts = options or PreprocessOptions()
     gray = undistort_gray(image, camera)
-    f = 0.5 * (camera.fx + camera.fy)
-    expected = None if range_prior_m is None else f * target_size_m / range_prior_m
+    f = focal_px(camera)
+    expected = None if hint is None else f * target_size_m / hint.range_m
     # the undistorted image has no data where the distorted one is not sampled
     valid = valid_mask(camera)
     roi = weak_gradient_roi(gray, opts.roi, focal_px=f, target_size_m=target_size_m,
                             expected_extent_px=expected, valid=valid)
     if not roi.ok or roi.box is None:
         return Preprocessed(ok=False, gray=gray, roi=roi, reason=roi.reason)
-    return crop_candidate(gray, roi, 0, camera, target_size_m, range_prior_m, opts)
+    return crop_candidate(gray, roi, 0, camera, target_size_m, hint, opts)
 
 
 #: below this expected extent (pixels) the target is too small for line features
@@ -195,36 +199,43 @@ _MIN_EXPECTED_EXTENT_PX = 16.0
 
 
 def crop_candidate(gray: NDArray[np.float32], roi: RoiResult, index: int, camera: CameraModel,
-                   target_size_m: float, range_prior_m: float | None = None,
+                   target_size_m: float, hint: RangeHint | None = None,
                    options: PreprocessOptions | None = None) -> Preprocessed:
     """The pre-processed crop around ROI candidate ``index`` (0: the ROI step's best).
 
     The ROI step ranks its clusters of strong gradients by density and size; clutter of
     the target's size can outrank the target (:attr:`RoiResult.candidates` lists the
-    others "for callers that want to try the next one"). With a range prior the crop is
-    ``crop_factor`` expected extents wide, centred on the candidate; without one it is the
-    candidate padded as the ROI step pads its best box, at most ``max_crop_px`` wide.
+    others "for callers that want to try the next one"). The target's expected extent is
+    the candidate's own; with a range hint it is clipped to the extents the target can
+    have anywhere in the hint's window (a cluster merged with clutter is larger than the
+    target), and the crop is ``crop_factor`` of it wide, centred on the candidate; without
+    a hint the crop is the candidate padded as the ROI step pads its best box. Either way
+    at most ``max_crop_px`` wide.
     """
     opts = options or PreprocessOptions()
     H, W = gray.shape
     if not (0 <= index < len(roi.candidates)):
         raise ValueError(f"ROI candidate {index} does not exist ({len(roi.candidates)} found)")
-    f = 0.5 * (camera.fx + camera.fy)
-    expected = None if range_prior_m is None else f * target_size_m / range_prior_m
+    f = focal_px(camera)
     tu, tv, tw, th = roi.candidates[index]
     ext_i = float(max(tw, th))
-    extent = ext_i if expected is None else float(expected)
+    m = int(opts.max_crop_px)
+    if hint is not None:
+        near, far = hint.window()
+        e_max, e_min = f * target_size_m / near, f * target_size_m / far
+        if e_max < _MIN_EXPECTED_EXTENT_PX:
+            # a crop of a few pixels holds no line to group: say that the prior is the cause
+            return Preprocessed(ok=False, gray=gray, roi=roi, reason=(
+                f"the range prior ({hint.range_m:g} m) makes the target at most {e_max:.1f} px "
+                f"across, too small to find its edges (the ROI's cluster is {ext_i:.0f} px): "
+                "check acquisition.range_prior_mm"))
+        extent = float(np.clip(ext_i, e_min, e_max))
+    else:
+        extent = ext_i
     scale = float(np.clip(extent / opts.reference_extent_px, opts.min_scale, opts.max_scale))
     cu, cv = tu + tw / 2, tv + th / 2
-    m = int(opts.max_crop_px)
-    if expected is not None and expected < _MIN_EXPECTED_EXTENT_PX:
-        # a crop of a few pixels holds no line to group: say that the prior is the cause
-        return Preprocessed(ok=False, gray=gray, roi=roi, reason=(
-            f"the range prior ({range_prior_m:g} m) makes the target {expected:.1f} px "
-            f"across, too small to find its edges (the ROI's cluster is {ext_i:.0f} px): "
-            "check acquisition.range_prior_mm"))
-    if expected is not None:
-        side = int(min(m, round(opts.crop_factor * expected)))
+    if hint is not None:
+        side = int(min(m, round(opts.crop_factor * extent)))
         w, h = min(side, W), min(side, H)
     else:
         pad = opts.roi.pad_fraction * ext_i + opts.roi.pad_px
@@ -237,8 +248,7 @@ def crop_candidate(gray: NDArray[np.float32], roi: RoiResult, index: int, camera
         crop = cv2.GaussianBlur(crop, (0, 0), opts.denoise_sigma_px)
     else:
         crop = crop.copy()
-    gx = cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    gx, gy = sobel_gradients(crop)
     range_m = f * target_size_m / ext_i if ext_i > 0 else None
     return Preprocessed(
         ok=True, gray=gray, roi=roi, box=box, crop=crop, gx=gx, gy=gy,

@@ -1,9 +1,9 @@
 """How well a pose explains the image edges: edge support scores and edge refinement.
 
 :class:`EdgeEvidence` holds, for the crop of one frame, the thinned edge map of both
-streams, its distance transform (``cv2.distanceTransform``: the chamfer distance of any
-pixel to the nearest edge) with the nearest edge pixel of every pixel, and the crop's
-gradients.
+streams as a :class:`poseinit.edges.NearestEdgeMap` (the chamfer distance of any pixel to
+the nearest edge and that edge's direction, shared with the silhouette method) and the
+frame's pixel scale.
 
 * :func:`score_poses` projects the visible model sample points (:class:`SvdModel`) at
   many poses at once and measures the *edge support*: the weighted fraction of visible
@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.edges import NearestEdgeMap, project_pinhole, segment_normals
 from poseinit.svd.model import Samples, SvdModel
 from rigcore.optics import CameraModel
 from rigcore.pnp import rotvec_exp
@@ -105,69 +106,20 @@ class ScoreOptions:
 
 
 @dataclass
-class EdgeEvidence:
-    """The edge evidence of one crop (see the module docstring).
+class EdgeEvidence(NearestEdgeMap):
+    """The edge evidence of one crop: a :class:`poseinit.edges.NearestEdgeMap` (box, edge
+    map, distance to and direction of the nearest edge, gradients) and the frame's
+    pixel-threshold ``scale`` factor."""
 
-    Attributes
-    ----------
-    box : (u0, v0, w, h) of the crop in the undistorted image.
-    edges : (h, w) uint8 edge map (255 on edges).
-    distance : (h, w) float32 distance (px) to the nearest edge pixel.
-    nearest_dir : (h, w, 2) float32 unit gradient direction at the nearest edge pixel.
-    gx, gy : (h, w) float32 crop gradients.
-    scale : pixel-threshold scale factor of the frame.
-    """
-
-    box: tuple[int, int, int, int]
-    edges: NDArray[np.uint8]
-    distance: NDArray[np.float32]
-    nearest_dir: NDArray[np.float32]
-    gx: NDArray[np.float32]
-    gy: NDArray[np.float32]
-    scale: float
+    scale: float = 1.0
 
     @classmethod
     def build(cls, box: tuple[int, int, int, int], edges: NDArray[np.uint8],
-              gx: NDArray[np.float32], gy: NDArray[np.float32], scale: float) -> EdgeEvidence:
-        """Distance transform with nearest-edge labels, and the edges' gradient directions."""
-        h, w = edges.shape
-        src = np.where(edges > 0, 0, 255).astype(np.uint8)
-        if not (edges > 0).any():
-            dist = np.full((h, w), 1e6, np.float32)
-            ndir = np.zeros((h, w, 2), np.float32)
-            return cls(box, edges, dist, ndir, gx, gy, scale)
-        dist, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5,
-                                                       labelType=cv2.DIST_LABEL_PIXEL)
-        rr, cc = np.nonzero(edges > 0)
-        # labels number the zero pixels of src 1..K in row-major order
-        g = np.stack([gx[rr, cc], gy[rr, cc]], axis=1)
-        g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
-        lut = np.zeros((len(rr) + 1, 2), np.float32)
-        lut[1:] = g
-        ndir = lut[np.clip(labels, 0, len(rr))]
-        return cls(box, edges, dist.astype(np.float32), ndir, gx, gy, scale)
-
-
-def project_pinhole(P_cam: Array, camera: CameraModel) -> Array:
-    """Undistorted pixels (..., 2) of camera-frame points (..., 3) (NaN behind the camera)."""
-    z = P_cam[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = camera.fx * P_cam[..., 0] / z + camera.cx
-        v = camera.fy * P_cam[..., 1] / z + camera.cy
-    uv = np.stack([u, v], axis=-1)
-    uv[z <= 1e-6] = np.nan
-    return uv
-
-
-def _sample_normals(model: SvdModel, R: Array, t: Array, camera: CameraModel) -> Array:
-    """(K, S, 2) unit image normals of the projected segments at K poses."""
-    S = len(model.segments)
-    P = (np.matmul(model.segments.reshape(1, -1, 3), np.swapaxes(R, -1, -2))
-         + t[:, None, :]).reshape(len(R), S, 2, 3)
-    uv = project_pinhole(P, camera)  # (K, S, 2, 2)
-    d = uv[:, :, 1] - uv[:, :, 0]
-    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
-    return np.stack([-d[..., 1], d[..., 0]], axis=-1)
+              gx: NDArray[np.float32], gy: NDArray[np.float32],
+              scale: float = 1.0) -> EdgeEvidence:
+        """The nearest-edge map of ``edges`` (:meth:`NearestEdgeMap.build`) with ``scale``."""
+        m = NearestEdgeMap.build(box, edges, gx, gy)
+        return cls(m.box, m.edges, m.distance, m.nearest_dir, m.gx, m.gy, float(scale))
 
 
 def score_poses(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: EdgeEvidence,
@@ -209,15 +161,8 @@ def score_poses(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: Ed
     vis = model.visible(R, t, smp)
     P = np.matmul(X[None], np.swapaxes(R, -1, -2)) + t[:, None, :]
     uv = project_pinhole(P, camera)
-    u0, v0, W, H = ev.box
-    cu = np.rint(uv[..., 0] - u0)
-    cv_ = np.rint(uv[..., 1] - v0)
-    inside = np.isfinite(cu) & np.isfinite(cv_) & (cu >= 0) & (cu < W) & (cv_ >= 0) & (cv_ < H)
-    ci = np.where(inside, cu, 0).astype(np.intp)
-    ri = np.where(inside, cv_, 0).astype(np.intp)
-    dist = ev.distance[ri, ci]
-    ndir = ev.nearest_dir[ri, ci]  # (K, M, 2)
-    nrm = _sample_normals(model, R, t, camera)[:, seg]  # (K, M, 2)
+    dist, ndir, inside = ev.lookup(uv)  # ndir (K, M, 2)
+    nrm = segment_normals(model.segments, R, t, camera)[:, seg]  # (K, M, 2)
     align = np.abs(np.sum(ndir * nrm, axis=-1))
     s = ev.scale
     ok = inside & (dist <= o.support_px * s) & (align >= np.cos(np.radians(o.support_angle_deg)))
@@ -452,5 +397,4 @@ def _edge_step(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: Edg
     return R, t, rms, matched
 
 
-__all__ = ["ScoreOptions", "EdgeEvidence", "EdgeFit", "score_poses", "refine_edges",
-           "project_pinhole"]
+__all__ = ["ScoreOptions", "EdgeEvidence", "EdgeFit", "score_poses", "refine_edges"]

@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from poseinit.base import RangeHint
 from poseinit.svd.features import FeatureOptions, detect_segments, merge_segments, refit_segments
 from poseinit.svd.preprocess import PreprocessOptions, preprocess, undistort_gray
 from poseinit.svd.segments import STREAM_SOBEL, STREAM_WGE, Segments, point_line_distance
@@ -58,7 +59,7 @@ def test_refit_moves_a_coarse_segment_onto_its_edge_pixels():
 def test_both_streams_find_the_sides_of_a_quadrilateral(rng):
     corners = np.array([[880.0, 430.0], [1080.0, 470.0], [1050.0, 640.0], [860.0, 600.0]])
     img = _quad_image(corners, rng)
-    pre = preprocess(img, PINHOLE, target_size_m=0.3, range_prior_m=1.63)
+    pre = preprocess(img, PINHOLE, target_size_m=0.3, hint=RangeHint(1.63))
     assert pre.ok, pre.reason
     u0, v0, w, h = pre.box
     assert u0 <= corners[:, 0].min() and u0 + w >= corners[:, 0].max()
@@ -111,15 +112,15 @@ def test_crop_candidate_centres_on_each_roi_candidate(rng):
     img = _quad_image(corners, rng)
     # a second bright block far away: a second candidate
     img[100:260, 200:380] = np.clip(img[100:260, 200:380].astype(int) + 120, 0, 255)
-    pre = preprocess(img, PINHOLE, target_size_m=0.3, range_prior_m=1.63)
+    pre = preprocess(img, PINHOLE, target_size_m=0.3, hint=RangeHint(1.63))
     assert pre.ok and len(pre.roi.candidates) >= 2 and pre.candidate == 0
     from poseinit.svd.preprocess import crop_candidate
 
     for i, c in enumerate(pre.roi.candidates):
-        p = crop_candidate(pre.gray, pre.roi, i, PINHOLE, 0.3, 1.63)
+        p = crop_candidate(pre.gray, pre.roi, i, PINHOLE, 0.3, RangeHint(1.63))
         u0, v0, w, h = p.box
         cu, cv = c[0] + c[2] / 2, c[1] + c[3] / 2
         assert p.candidate == i and u0 <= cu <= u0 + w and v0 <= cv <= v0 + h
         assert p.crop.shape == (h, w) and p.wge_mask.shape == (h, w)
     with pytest.raises(ValueError, match="candidate"):
-        crop_candidate(pre.gray, pre.roi, len(pre.roi.candidates), PINHOLE, 0.3, 1.63)
+        crop_candidate(pre.gray, pre.roi, len(pre.roi.candidates), PINHOLE, 0.3, RangeHint(1.63))

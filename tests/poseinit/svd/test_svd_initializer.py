@@ -72,18 +72,22 @@ def test_target_at_another_range_than_the_prior_is_not_forced(initializer, built
     assert "range" in res.reason or "support" in res.reason
 
 
-def test_misuse_raises(initializer, camera, nominal):
+def test_bad_input_is_a_reason_per_frame_not_an_exception(initializer, camera, nominal):
+    # a session run must lose nothing: every bad frame or prior gives a reason
     img = np.zeros((camera.height, camera.width), np.uint8)
-    with pytest.raises(ValueError, match="camera model is"):
-        initializer.estimate(np.zeros((480, 640), np.uint8))
-    with pytest.raises(ValueError, match="non-finite"):
-        initializer.estimate(np.full((camera.height, camera.width), np.nan, np.float32))
-    with pytest.raises(ValueError, match="range_prior_m"):
-        initializer.estimate(img, range_prior_m=-1.0)
-    with pytest.raises(ValueError, match="range_prior_m"):
-        initializer.estimate(img, range_prior_m=float("nan"))
-    with pytest.raises(ValueError, match="shape"):
-        initializer.estimate(np.zeros((camera.height, camera.width, 2), np.uint8))
+    cases = [
+        (np.zeros((480, 640), np.uint8), None, "camera model is"),
+        (np.full((camera.height, camera.width), np.nan, np.float32), None, "non-finite"),
+        (np.zeros((camera.height, camera.width, 2), np.uint8), None, "shape"),
+        (np.array([["a"]]), None, "dtype"),
+        (img, -1.0, "not a positive distance"),
+        (img, float("nan"), "not a positive distance"),
+        (img, "far", "not a number"),
+    ]
+    for image, prior, why in cases:
+        res = initializer.estimate(image, range_prior_m=prior)
+        assert not res.success and res.T_cam_model is None
+        assert why in res.reason, (why, res.reason)
     with pytest.raises(ValueError, match="CameraModel"):
         SvdInitializer(nominal, "zed")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="SvdOptions"):
@@ -92,8 +96,19 @@ def test_misuse_raises(initializer, camera, nominal):
         SvdOptions(min_support=0.9, strong_support=0.5)
     with pytest.raises(ValueError, match="max_roi_candidates"):
         SvdOptions(max_roi_candidates=0)
-    with pytest.raises(ValueError, match="range_prior_m"):
-        initializer.estimate(img, range_prior_m="far")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="prior_tolerance"):
+        SvdOptions(prior_tolerance=1.5)
+
+
+def test_a_model_without_wireframe_says_so_per_frame(nominal, camera):
+    import dataclasses
+
+    bare = dataclasses.replace(nominal, segments=np.zeros((0, 2, 3)),
+                               segment_kind=(), segment_name=(),
+                               segment_normals=np.zeros((0, 2, 3)))
+    init = SvdInitializer(bare, camera)
+    res = init.estimate(np.zeros((camera.height, camera.width), np.uint8), 1.63)
+    assert not res.success and "wireframe" in res.reason
 
 
 def test_an_absurd_range_prior_says_so(initializer, built, camera):
@@ -125,10 +140,10 @@ def test_a_clutter_candidate_ranked_first_is_passed_over(initializer, scenes, mo
 
     real = ini_mod.preprocess
 
-    def clutter_first(image, camera, size, prior, opts):
-        pre = real(image, camera, size, prior, opts)
+    def clutter_first(image, camera, size, hint, opts):
+        pre = real(image, camera, size, hint, opts)
         pre.roi.candidates.insert(0, (60, 60, 250, 250))
-        return ini_mod.crop_candidate(pre.gray, pre.roi, 0, camera, size, prior, opts)
+        return ini_mod.crop_candidate(pre.gray, pre.roi, 0, camera, size, hint, opts)
 
     monkeypatch.setattr(ini_mod, "preprocess", clutter_first)
     T, img = scenes[2]

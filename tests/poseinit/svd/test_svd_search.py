@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from svdkit import pose_errors
 
+from poseinit.base import RangeHint
 from poseinit.svd.features import detect_segments
 from poseinit.svd.grouping import group_segments
-from poseinit.svd.hypotheses import HypothesisOptions, combine, range_window, seed_poses
+from poseinit.svd.hypotheses import HypothesisOptions, combine, seed_poses
 from poseinit.svd.preprocess import preprocess
 from poseinit.svd.scoring import EdgeEvidence, ScoreOptions, refine_edges, score_poses
 from rigcore import geometry as g
@@ -19,7 +20,7 @@ from rigcore.pnp import rotvec_exp
 def frame(scenes, camera, svd_model):
     """The first scene pre-processed: (T_true, evidence, groups)."""
     T, img = scenes[0]
-    pre = preprocess(img, camera, svd_model.size_per_range, 1.63)
+    pre = preprocess(img, camera, svd_model.size_per_range, RangeHint(1.63))
     feats = detect_segments(pre)
     ev = EdgeEvidence.build(pre.box, feats.edges, pre.gx, pre.gy, pre.scale)
     return T, ev, group_segments(feats.merged, pre.scale)
@@ -77,7 +78,7 @@ def test_seeds_and_hypotheses_contain_the_true_pose(frame, svd_model, camera):
     T, ev, grouping = frame
     cam = camera.without_distortion()
     ho = HypothesisOptions()
-    window = range_window(1.63, ho.range_factor)
+    window = RangeHint(1.63).window()
     seeds = []
     for kind in ho.seed_kinds:
         seeds += seed_poses(kind, grouping.groups[kind], svd_model.groups[kind], svd_model, cam,
@@ -99,7 +100,7 @@ def test_range_window_prunes_absurd_ranges(frame, svd_model, camera):
     _, ev, grouping = frame
     cam = camera.without_distortion()
     ho = HypothesisOptions()
-    far = range_window(4.0, ho.range_factor)  # the target is at 1.63 m
+    far = RangeHint(4.0).window()  # the target is at 1.63 m
     seeds = seed_poses("polygonal_tetrad", grouping.groups["polygonal_tetrad"],
                        svd_model.groups["polygonal_tetrad"], svd_model, cam, ev, far, ho,
                        ScoreOptions())
@@ -107,8 +108,7 @@ def test_range_window_prunes_absurd_ranges(frame, svd_model, camera):
     # the window is what prunes: around the true range the same groups give seeds
     near = seed_poses("polygonal_tetrad", grouping.groups["polygonal_tetrad"],
                       svd_model.groups["polygonal_tetrad"], svd_model, cam, ev,
-                      range_window(1.63, ho.range_factor), ho, ScoreOptions())
+                      RangeHint(1.63).window(), ho, ScoreOptions())
     assert len(near) > len(seeds)
-    assert range_window(None, 1.5) == (0.0, float("inf"))
     with pytest.raises(ValueError):
         HypothesisOptions(seed_kinds=("proximity_pair",))
