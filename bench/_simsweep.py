@@ -12,6 +12,12 @@ The camera model handed to the initializers is the simulated factory calibration
 (:func:`drivers.camera.sim.sim_factory_calibration`), as on the rig, not the world's
 hidden true intrinsics; the range prior is the rig's nominal set-up distance.
 
+A ``simulation`` section (:class:`rigcore.config.SimulationConfig`) sets the lab as the
+simulated rig does (``drivers.world.SimWorld.from_config`` and the simulated camera's
+look: range, axis tilt, camera elevation, lighting, background, exposure, noise; the
+camera seeded with the world's seed, as :func:`drivers.camera.open_camera` does); without
+one the sweep is the built-in one (the camera's own seed 0 whatever the world's).
+
 References
 ----------
 Chiodini et al., "Experimental Evaluation of Pose Initialization Methods for Relative
@@ -21,6 +27,7 @@ every 0.84 deg, rotation axis 30 deg from the CubeSat's long side).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -28,8 +35,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.camera.sim import SimCameraSettings, SimRenderer, sim_factory_calibration
+from drivers.camera.sim import (
+    SimCameraSettings,
+    SimRenderer,
+    look_from_simulation,
+    sim_factory_calibration,
+)
 from drivers.world import ManualClock, SimWorld
+from rigcore.config import RigConfig, SimulationConfig
 from rigcore.optics import CameraModel
 
 __all__ = ["SweepFrame", "SimSweep", "frame_count"]
@@ -69,14 +82,23 @@ class SimSweep:
     sweep_deg, step_deg : the sweep's extent and the angle between frames, degrees.
     velocity_deg_s : stage rate during the sweep, deg/s.
     settings : the simulated camera's settings (defaults: a ZED at 1080p).
+    simulation : the simulated lab (range, tilt, elevation, look; its ``seed`` replaces
+        ``seed``); None: the built-in sweep.
     """
 
     def __init__(self, seed: int = 0, sweep_deg: float = 360.0, step_deg: float = 0.84,
-                 velocity_deg_s: float = 1.5, settings: SimCameraSettings | None = None) -> None:
+                 velocity_deg_s: float = 1.5, settings: SimCameraSettings | None = None,
+                 simulation: SimulationConfig | None = None) -> None:
         if not (step_deg > 0 and sweep_deg > 0 and velocity_deg_s > 0):
             raise ValueError("sweep_deg, step_deg and velocity_deg_s must be > 0")
         self.clock = ManualClock()
-        self.world = SimWorld.create(clock=self.clock, seed=seed, stage_homed=True)
+        if simulation is None:
+            self.world = SimWorld.create(clock=self.clock, seed=seed, stage_homed=True)
+        else:
+            sim = dataclasses.replace(simulation, stage_homed=True)
+            self.world = SimWorld.from_config(RigConfig(simulation=sim), clock=self.clock)
+            settings = settings or SimCameraSettings(look=look_from_simulation(sim), seed=sim.seed)
+        self.simulation = simulation
         self.renderer = SimRenderer(self.world, settings)
         self.sweep_deg, self.step_deg = float(sweep_deg), float(step_deg)
         self.velocity_deg_s = float(velocity_deg_s)

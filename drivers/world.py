@@ -346,14 +346,18 @@ def reference_geometry(
     axis_tilt_rad: float = math.radians(30.0),
     camera_height_m: float = 0.0,
     rng: np.random.Generator | int | None = 0,
+    *,
+    camera_elevation_rad: float = 0.0,
 ) -> WorldGeometry:
     """The reference set-up (Chiodini et al., Sec. III) with seeded small imperfections.
 
     The stage stands at the world origin with a vertical axis; the target's
     centre sits 0.25 m above the platter, its long axis tilted from the rotation
-    axis; the camera looks horizontally at the target centre from
-    ``target_distance_m`` along world -y. ``T_support_cam`` is a plausible bracket
-    offset (a few cm, a degree or two) drawn from ``rng``: hidden from processing.
+    axis; the camera looks at the target centre from ``target_distance_m`` along
+    world -y, raised by ``camera_elevation_rad`` (the eye on the sphere of that
+    radius, looking down; 0: horizontal) and then by ``camera_height_m``.
+    ``T_support_cam`` is a plausible bracket offset (a few cm, a degree or two)
+    drawn from ``rng``: hidden from processing.
     """
     r = _rng(rng)
     T_world_stage = g.make_transform(np.eye(3), [0.0, 0.0, 0.8])
@@ -364,7 +368,8 @@ def reference_geometry(
         g.rot_z(math.radians(15.0)),
     )
     target_w = g.transform_points(T_world_stage, [0.0, 0.0, centre_height])
-    eye = target_w + np.array([0.0, -target_distance_m, camera_height_m])
+    d, el = float(target_distance_m), float(camera_elevation_rad)
+    eye = target_w + np.array([0.0, -d * math.cos(el), d * math.sin(el) + camera_height_m])
     T_cam_world = g.look_at(eye, target_w, up_w=(0.0, 0.0, 1.0))
     # the bracket: camera optical centre a few cm in front of/below the support origin
     T_support_cam = g.compose(
@@ -431,6 +436,7 @@ class SimWorld:
         target_distance_m: float = 1.63,
         axis_tilt_rad: float = math.radians(30.0),
         camera_height_m: float = 0.0,
+        camera_elevation_rad: float = 0.0,
         camera: CameraModel | None = None,
         clock: SimClock | ManualClock | None = None,
         stage_max_velocity_rad_s: float = math.radians(10.0),
@@ -449,7 +455,8 @@ class SimWorld:
             initial_rad=float(rng.uniform(0, 2 * math.pi)) if not stage_homed else 0.0,
             homed=stage_homed,
         )
-        geom = reference_geometry(target_distance_m, axis_tilt_rad, camera_height_m, rng)
+        geom = reference_geometry(target_distance_m, axis_tilt_rad, camera_height_m, rng,
+                                  camera_elevation_rad=camera_elevation_rad)
         nominal = load_target(target)
         built = as_built(nominal, rng)
         cam = camera or zed_hd1080_nominal()
@@ -467,6 +474,7 @@ class SimWorld:
             target_distance_m=s.target_distance_mm / 1000.0,
             axis_tilt_rad=math.radians(s.axis_tilt_deg),
             camera_height_m=s.camera_height_mm / 1000.0,
+            camera_elevation_rad=math.radians(s.camera_elevation_deg),
             clock=clock,
             stage_acceleration_rad_s2=math.radians(a.acceleration_deg_s2),
             stage_homed=getattr(s, "stage_homed", False),

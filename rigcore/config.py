@@ -299,17 +299,50 @@ class AcquisitionConfig:
 
 @dataclass(frozen=True)
 class SimulationConfig:
-    """The simulated lab (used when any device is ``simulated``). Reference geometry by default."""
+    """The simulated lab (used when any device is ``simulated``). Reference geometry by default.
 
-    seed: int = 0
-    time_scale: float = field(default=1.0, metadata=rng(gt=0, le=10000))
-    target_distance_mm: float = field(default=1630.0, metadata=rng(gt=100, le=20000, unit="mm"))
-    axis_tilt_deg: float = field(default=30.0, metadata=rng(ge=-90, le=90, unit="deg"))
-    camera_height_mm: float = field(default=0.0, metadata=rng(ge=-2000, le=2000, unit="mm"))
-    pixel_noise: float = field(default=2.0, metadata=rng(ge=0, le=50, unit="DN"))
+    Everything random in the lab (the as-built target, the camera bracket, the clutter,
+    the curtain's folds, the noise) is drawn from ``seed``: tuning uses seeds 0-4, the
+    held-out benchmark (``bench/generalization.py``) seeds 100 and up.
+    """
+
+    seed: int = field(default=0, metadata=rng(ge=0, doc=(
+        "seeds the whole simulated lab; tune on 0-4, report on 100 and up")))
+    time_scale: float = field(default=1.0, metadata=rng(gt=0, le=10000, doc=(
+        "simulated seconds per real second")))
+    target_distance_mm: float = field(default=1630.0, metadata=rng(gt=100, le=20000, unit="mm", doc=(
+        "range: camera to the target's centre")))
+    axis_tilt_deg: float = field(default=30.0, metadata=rng(ge=-90, le=90, unit="deg", doc=(
+        "tilt of the target's long axis from the stage's rotation axis")))
+    camera_height_mm: float = field(default=0.0, metadata=rng(ge=-2000, le=2000, unit="mm", doc=(
+        "camera raised above the target's centre (still looking at it)")))
+    camera_elevation_deg: float = field(default=0.0, metadata=rng(ge=-60, le=60, unit="deg", doc=(
+        "camera elevation: it looks down at the target from this angle above the "
+        "horizontal, at target_distance_mm")))
+    lighting: Literal["lamp", "sun", "dim"] = field(default="lamp", metadata=rng(doc=(
+        "lamp: a lamp beside the camera, soft shadows; sun: a hard, sun-like light, sharp "
+        "shadows, specular glints on the solar panels; dim: the lamp at 30 % power, room "
+        "lights off")))
+    lamp_azimuth_deg: float | None = field(default=None, metadata=rng(ge=-90, le=90, unit="deg", doc=(
+        "key light's direction seen from the target, right of the line to the camera; "
+        "null: the lighting's own (lamp: its place beside the camera; sun: 30)")))
+    lamp_elevation_deg: float | None = field(default=None, metadata=rng(ge=-90, le=90, unit="deg", doc=(
+        "key light's direction seen from the target, above the line to the camera; "
+        "null: the lighting's own (sun: 10)")))
+    lamp_power: float | None = field(default=None, metadata=rng(ge=0, le=100, doc=(
+        "key light's power relative to the lighting's own; null: 1")))
+    background: Literal["clutter", "curtain", "wall"] = field(default="clutter", metadata=rng(doc=(
+        "clutter: a cluttered dark lab; curtain: a black velvet curtain (as behind the "
+        "reference experiment); wall: a bright painted wall")))
+    exposure_ev: float = field(default=0.0, metadata=rng(ge=-6, le=6, unit="EV", doc=(
+        "camera exposure relative to the nominal, stops: -1 under-exposed (half the "
+        "signal), +1 over-exposed (twice, saturating)")))
+    pixel_noise: float = field(default=2.0, metadata=rng(ge=0, le=50, unit="DN", doc=(
+        "sensor read noise (shot noise comes on top)")))
     mocap_position_noise_mm: float = field(default=0.1, metadata=rng(ge=0, le=10, unit="mm"))
     mocap_rotation_noise_deg: float = field(default=0.03, metadata=rng(ge=0, le=5, unit="deg"))
-    clutter: bool = True
+    clutter: bool = field(default=True, metadata=rng(doc=(
+        "draw the lab's clutter (background: clutter); false: a plain dark wall")))
     motion_blur: bool = True
     stage_homed: bool = False
 

@@ -53,7 +53,8 @@ def open_camera(cfg: CameraConfig, world: Any = None, clock: Clock | None = None
     world : the :class:`~drivers.world.SimWorld` (required for ``driver: simulated``).
     clock : host clock (default: the world's clock when simulated, else
         :data:`rigcore.clock.MONOTONIC`).
-    simulation : the ``simulation`` section (noise, clutter, motion blur, seed).
+    simulation : the ``simulation`` section (the look: lighting, background, exposure,
+        noise, clutter, motion blur; the seed).
     source : a capture source to use instead of opening ``cfg.device`` (tests).
 
     Returns
@@ -71,14 +72,13 @@ def open_camera(cfg: CameraConfig, world: Any = None, clock: Clock | None = None
         from drivers.camera.sim import (
             SimCameraSettings,
             SimulatedZedSource,
+            look_from_simulation,
             sim_factory_calibration,
         )
 
         sim = simulation or SimulationConfig()
-        settings = SimCameraSettings(
-            mode=cfg.mode, fps=cfg.fps, exposure_s=exposure_s, pixel_noise_dn=sim.pixel_noise,
-            clutter=sim.clutter, motion_blur=sim.motion_blur, seed=sim.seed,
-        )
+        settings = SimCameraSettings(mode=cfg.mode, fps=cfg.fps, exposure_s=exposure_s,
+                                     look=look_from_simulation(sim), seed=sim.seed)
         src = source or SimulatedZedSource(world, settings)
         calibration = load_calibration(cfg) or sim_factory_calibration(world, settings)
         cam = ZedCamera(

@@ -29,6 +29,7 @@ from drivers.world import ManualClock, SimWorld
 from rigcore import geometry as g
 from rigcore.config import CameraConfig, SimulationConfig
 from rigcore.errors import DeviceTimeout, ProtocolError
+from rigcore.synth import SceneLook
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +39,7 @@ def world():
 
 @pytest.fixture(scope="module")
 def renderer(world):
-    return SimRenderer(world, SimCameraSettings(motion_blur=False))
+    return SimRenderer(world, SimCameraSettings(look=SceneLook(motion_blur=False)))
 
 
 def ellipse_centre_px(camera, C, R):
@@ -107,7 +108,7 @@ def independent_silhouette(renderer, T_cam_built):
     V = g.transform_points(T_cam_built, renderer.target.vertices).reshape(-1, 3)
     uv = cam.project(V)
     mask = np.zeros((cam.height, cam.width), np.uint8)
-    tris = np.round(uv[renderer._faces] * 256).astype(np.int32)
+    tris = np.round(uv[renderer.scene.faces] * 256).astype(np.int32)
     for tri in tris:  # one by one: fillPoly of overlapping polygons leaves their overlap empty
         cv2.fillConvexPoly(mask, tri, 1, cv2.LINE_8, 8)
     return mask.astype(bool)
@@ -144,8 +145,8 @@ def test_motion_blur_smears_a_fast_rotation():
     w = SimWorld.create(clock=ManualClock(0.0), seed=1, stage_max_velocity_rad_s=math.radians(60),
                         stage_acceleration_rad_s2=math.radians(1000))
     w.stage.move_velocity(math.radians(60))
-    sharp = SimRenderer(w, SimCameraSettings(motion_blur=False, exposure_s=0.03, psf_sigma_px=0))
-    blurred = SimRenderer(w, SimCameraSettings(motion_blur=True, exposure_s=0.03, psf_sigma_px=0))
+    sharp = SimRenderer(w, SimCameraSettings(exposure_s=0.03, look=SceneLook(motion_blur=False, psf_sigma_px=0)))
+    blurred = SimRenderer(w, SimCameraSettings(exposure_s=0.03, look=SceneLook(motion_blur=True, psf_sigma_px=0)))
     snap = sharp.snapshot(1.0)
     a = sharp.render_eye(snap, noise=False, record=False)
     b = blurred.render_eye(snap, noise=False, record=False)
