@@ -32,9 +32,10 @@ row without a pose is recorded with ``target_valid: false`` (flag ``target_untra
 The host times of the frames are their numbers (0, 1, 2, ... s): imported images carry no
 clock. The images are stored losslessly (PNG by default): a JPEG's decoded pixels are kept as
 they are. The rig configuration records ``acquisition.range_prior_mm``, the coarse range
-prior given to the initializers: the ``range_prior_mm`` given, else the median range of the
-data set's poses rounded to 10 cm (a set-up figure, as one would measure on a rig, not a
-per-image truth).
+hint given to the initializers: the ``range_prior_mm`` given (a distance measured on the
+rig), else none (``null``). It is never derived from the data set's poses: those are the
+ground truth the initializers are evaluated against, and a prior made from them would tell
+the initializers the answer.
 
 Everything is checked before anything is written: a bad row is reported with its line, all
 at once; the data set itself is only read.
@@ -196,14 +197,6 @@ def read_dataset(root: str | Path) -> Dataset:
     return Dataset(root, camera, rows)
 
 
-def default_range_prior_mm(rows: list[DatasetRow]) -> float | None:
-    """Median range of the data set's poses, rounded to 100 mm (None without poses)."""
-    r = [float(np.linalg.norm(row.T_cam_model[:3, 3])) for row in rows if row.T_cam_model is not None]
-    if not r:
-        return None
-    return max(100.0, round(float(np.median(r)) * 10.0) * 100.0)
-
-
 def import_dataset(src: str | Path, out: str | Path, *, target: str = "cubesat_2u",
                    range_prior_mm: float | None = None, image_format: str = "png",
                    progress: Any = None) -> ImportSummary:
@@ -214,7 +207,8 @@ def import_dataset(src: str | Path, out: str | Path, *, target: str = "cubesat_2
     src : the data set folder (module docstring).
     out : the new session folder (absent or empty).
     target : the target model the poses refer to (name or file).
-    range_prior_mm : the coarse range prior to record (default: see the module docstring).
+    range_prior_mm : the coarse range prior to record, mm (default: none, see the module
+        docstring).
     image_format : ``png`` or ``tiff``.
     progress : optional ``progress(done, total)``.
 
@@ -234,7 +228,7 @@ def import_dataset(src: str | Path, out: str | Path, *, target: str = "cubesat_2
     ds = read_dataset(src)
     model = load_target(target)
     T_model_target = g.invert(model.T_target_model)
-    prior = range_prior_mm if range_prior_mm is not None else default_range_prior_mm(ds.rows)
+    prior = range_prior_mm
     if prior is not None and not (math.isfinite(prior) and prior > 0):
         raise ConfigError(f"the range prior must be a positive distance in mm, got {prior}")
     rig = RigConfig(name=f"imported: {Path(src).name}", target=target,

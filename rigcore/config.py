@@ -294,7 +294,9 @@ class AcquisitionConfig:
     settle_s: float = field(default=0.0, metadata=rng(ge=0, le=60, unit="s"))
     range_prior_mm: float | None = field(default=1630.0, metadata=rng(
         gt=0, le=100000, unit="mm",
-        doc="coarse camera-to-target range given to the pose initializers; null: none"))
+        doc="coarse camera-to-target range given to the pose initializers, a hint they take "
+            "within +-25 % (the rig's nominal set-up, a tape measure); null: none, the "
+            "initializers estimate the range from the images"))
 
 
 @dataclass(frozen=True)

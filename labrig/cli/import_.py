@@ -14,8 +14,9 @@ import click
 @click.option("--target", default="cubesat_2u", show_default=True,
               help="Target model the poses refer to (a bundled name, or a YAML/mesh file).")
 @click.option("--range-prior-mm", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Coarse camera-to-target range for the initializers "
-                   "(default: the median range of the poses, rounded to 10 cm).")
+              help="Coarse camera-to-target range for the initializers, as measured on the "
+                   "rig (a hint within +-25 %; default: none, the initializers estimate it "
+                   "from the images).")
 @click.option("--image-format", type=click.Choice(["png", "tiff"]), default="png",
               show_default=True, help="Lossless format of the stored images.")
 def import_(dataset: Path, out: Path, target: str, range_prior_mm: float | None,

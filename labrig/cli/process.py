@@ -26,7 +26,8 @@ def _load_options(path: Path | None) -> dict:
 def process_and_summarize(session: Path, method: str, *, calibration: Path | None = None,
                           workers: int | None = None, force: bool = False, executor: str = "local",
                           scheduler: str | None = None, options: dict | None = None,
-                          range_prior_mm: float | None = None, debug: bool = False,
+                          range_prior_mm: float | None = None, no_range_prior: bool = False,
+                          debug: bool = False,
                           progress: bool = True, echo=click.echo) -> bool:
     """Process, print what was done and (when a calibration is at hand) the comparison table.
 
@@ -36,7 +37,7 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
 
     runs = process_session(session, method, workers=workers, force=force, executor=executor,
                            scheduler=scheduler, options=options, range_prior_mm=range_prior_mm,
-                           debug=debug, progress=progress)
+                           no_range_prior=no_range_prior, debug=debug, progress=progress)
     for r in runs.values():
         echo(r.describe())
         if r.dropped_quality:
@@ -69,14 +70,18 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
 @click.option("--options", "options_path", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="YAML: per method, options of its initializer.")
 @click.option("--range-prior-mm", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Coarse camera-to-target range (default: the rig's acquisition.range_prior_mm).")
+              help="Coarse camera-to-target range, a hint taken within +-25 % (default: the "
+                   "rig's acquisition.range_prior_mm; none when that is null).")
+@click.option("--no-range-prior", is_flag=True,
+              help="Give the initializers no range prior (they estimate it from the images), "
+                   "whatever the rig configuration says.")
 @click.option("--debug", is_flag=True, help="Store the initializers' debug images.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @click.pass_context
 def process(ctx: click.Context, session: Path, method: str, calibration: Path | None,
             workers: int | None, force: bool, executor: str, scheduler: str | None,
-            options_path: Path | None, range_prior_mm: float | None, debug: bool,
-            quiet: bool) -> None:
+            options_path: Path | None, range_prior_mm: float | None, no_range_prior: bool,
+            debug: bool, quiet: bool) -> None:
     """Run the pose initializers on every frame of SESSION and store per-frame results.
 
     Results go to SESSION/results/<method>/ (recorded data is never touched). A second run
@@ -86,8 +91,10 @@ def process(ctx: click.Context, session: Path, method: str, calibration: Path | 
     """
     if executor == "dask" and not scheduler:
         raise click.UsageError("--executor dask needs --scheduler ADDRESS")
+    if no_range_prior and range_prior_mm is not None:
+        raise click.UsageError("give --range-prior-mm or --no-range-prior, not both")
     ok = process_and_summarize(session, method, calibration=calibration, workers=workers,
                                force=force, executor=executor, scheduler=scheduler,
                                options=_load_options(options_path), range_prior_mm=range_prior_mm,
-                               debug=debug, progress=not quiet)
+                               no_range_prior=no_range_prior, debug=debug, progress=not quiet)
     ctx.exit(0 if ok else 1)

@@ -158,8 +158,16 @@ def _plain_json(d: Any) -> str:
     return json.dumps(d, sort_keys=True, default=str)
 
 
-def range_prior_m(session: Any, range_prior_mm: float | None = None) -> float | None:
-    """The coarse range prior: ``range_prior_mm`` if given, else the rig's ``acquisition.range_prior_mm``."""
+def range_prior_m(session: Any, range_prior_mm: float | None = None,
+                  no_prior: bool = False) -> float | None:
+    """The coarse range prior (m) handed to the initializers, a hint within their tolerance
+    (+-25 % by default): ``range_prior_mm`` if given, else the rig's
+    ``acquisition.range_prior_mm`` (None: ``null``, the initializers estimate the range from
+    the image); ``no_prior`` gives None whatever the rig says."""
+    if no_prior:
+        if range_prior_mm is not None:
+            raise LabrigError("give either a range prior or no_prior, not both")
+        return None
     if range_prior_mm is not None:
         if not (math.isfinite(range_prior_mm) and range_prior_mm > 0):
             raise LabrigError(f"the range prior must be a positive distance in mm, got {range_prior_mm}")
@@ -207,6 +215,7 @@ def process_session(
     scheduler: Any = None,
     options: Mapping[str, Mapping[str, Any]] | None = None,
     range_prior_mm: float | None = None,
+    no_range_prior: bool = False,
     debug: bool = False,
     progress: bool | Callable[[str, int, int], None] = True,
     max_in_flight: int | None = None,
@@ -222,7 +231,10 @@ def process_session(
     executor : ``local``, ``dask`` or ``serial`` (see the module docstring).
     scheduler : the Dask scheduler's address (``tcp://host:8786``) or a ``distributed.Client``.
     options : per method, keyword options of its factory (stored in ``run.yaml: params``).
-    range_prior_mm : override the rig configuration's coarse range prior (mm).
+    range_prior_mm : override the rig configuration's coarse range prior (mm), a hint the
+        initializers take within +-25 %.
+    no_range_prior : give the initializers no prior whatever the rig configuration says
+        (they estimate the range from the image).
     debug : ask the initializers for debug images and store them (``results/<m>/debug/``).
     progress : show a tqdm bar (True), nothing (False), or call ``progress(method, done, total)``.
     max_in_flight : tasks submitted ahead (default: 2 per worker, or per Dask thread, + 2);
@@ -243,7 +255,7 @@ def process_session(
     names = resolve_methods(methods)
     session.camera_model()  # SessionError now, not in every worker
     nominal_model(session)
-    prior = range_prior_m(session, range_prior_mm)
+    prior = range_prior_m(session, range_prior_mm, no_range_prior)
     opts = {m: dict((options or {}).get(m, {})) for m in names}
     workers = max(1, int(workers or os.cpu_count() or 1))
     frames = session.frames

@@ -56,11 +56,13 @@ def make_dataset(root: Path, n: int = 5, no_truth: tuple[int, ...] = (2,), jpeg:
 def test_import_round_trips_the_ground_truth(tmp_path):
     poses = make_dataset(tmp_path / "ds")
     s = import_dataset(tmp_path / "ds", tmp_path / "sess")
-    assert (s.frames, s.with_truth, s.range_prior_mm) == (5, 4, 1500.0)
+    # no prior unless one is given: never one made from the ground truth
+    assert (s.frames, s.with_truth, s.range_prior_mm) == (5, 4, None)
     assert validate_session(tmp_path / "sess").ok
     sess = open_session(tmp_path / "sess")
     assert sess.meta.kind == "imported" and sess.camera_model() == CAMERA
-    assert sess.rig_config().acquisition.range_prior_mm == 1500.0
+    assert sess.rig_config().acquisition.range_prior_mm is None
+    assert P.range_prior_m(sess) is None
     # the evaluation's chain gives back the data set's T_cam_model exactly
     T_sc, source = P.session_T_support_cam(sess)
     assert source == "recorded in the session" and np.array_equal(T_sc, np.eye(4))

@@ -12,7 +12,7 @@ from processkit import extra_methods, make_sweep_session
 
 from labrig import process as P
 from rigcore.errors import CalibrationError, LabrigError, SessionError
-from sessions import SessionWriter, validate_session
+from sessions import SessionWriter, open_session, validate_session
 from sessions.results import read_results
 
 OPTS = {"markers": {"min_markers": 3}}
@@ -110,6 +110,19 @@ def test_second_run_resumes_and_force_redoes(sweep, tmp_path):
                                progress=False)
     assert (forced["markers"].skipped, forced["markers"].processed) == (0, N)
     assert _table(path).equals(_table(straight))
+
+
+def test_no_range_prior_overrides_the_rig_configuration(sweep, tmp_path):
+    path = _copy(sweep, tmp_path)
+    session = open_session(path)
+    assert P.range_prior_m(session) == pytest.approx(1.63)
+    assert P.range_prior_m(session, 2000.0) == pytest.approx(2.0)
+    assert P.range_prior_m(session, no_prior=True) is None
+    with pytest.raises(LabrigError, match="not both"):
+        P.range_prior_m(session, 2000.0, no_prior=True)
+    P.process_session(path, "markers", executor="serial", options=OPTS, no_range_prior=True,
+                      progress=False)
+    assert read_results(path, "markers").run["params"]["range_prior_m"] is None
 
 
 def test_results_of_other_parameters_are_not_mixed(sweep, tmp_path):
