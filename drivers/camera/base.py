@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.checks import finite
 from rigcore.clock import Clock, as_clock
 from rigcore.errors import DeviceStateError
 from rigcore.optics import CameraModel
@@ -115,8 +116,7 @@ class Camera(abc.ABC):
         self._check_open()
         if not self._streaming:
             raise DeviceStateError("camera is not streaming: call start() before frame_after()")
-        if not math.isfinite(host_time_s):
-            raise ValueError(f"host_time_s must be finite, got {host_time_s!r}")
+        host_time_s = finite(host_time_s, "host_time_s")
         if not (timeout_s > 0 and math.isfinite(timeout_s)):
             raise ValueError(f"timeout_s must be a positive number, got {timeout_s!r}")
         return self._do_frame_after(float(host_time_s), float(timeout_s))

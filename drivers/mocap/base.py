@@ -17,7 +17,6 @@ Motive) is the implementation.
 from __future__ import annotations
 
 import abc
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from drivers.checks import finite
 from drivers.mocap.history import BodyPose
 from rigcore.clock import Clock, as_clock
 from rigcore.errors import DeviceError, DeviceStateError
@@ -123,7 +123,7 @@ class Mocap(abc.ABC):
         the recorded samples beyond the driver's extrapolation bound.
         """
         self._check_started("pose_at")
-        t = self._time(host_time_s)
+        t = finite(host_time_s, "host_time_s")
         T, valid, reasons, ext = self._do_poses_at(body, np.array([t]))
         return BodyPose(bool(valid[0]), T[0], reasons[0], t, float(ext[0]))
 
@@ -166,16 +166,6 @@ class Mocap(abc.ABC):
         # a closed stream still answers from the poses it recorded
         if not self._started:
             raise DeviceStateError(f"the mocap stream is not started: call start() before {what}()")
-
-    @staticmethod
-    def _time(host_time_s: float) -> float:
-        try:
-            t = float(host_time_s)
-        except (TypeError, ValueError):
-            raise ValueError(f"host_time_s must be a number, got {host_time_s!r}") from None
-        if not math.isfinite(t):
-            raise ValueError(f"host_time_s must be finite, got {host_time_s!r}")
-        return t
 
     # ---------------------------------------------------------------- hooks
     @abc.abstractmethod

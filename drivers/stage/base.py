@@ -52,6 +52,7 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from drivers.checks import finite
 from rigcore.clock import Clock, as_clock
 from rigcore.errors import DeviceError, DeviceStateError, DeviceTimeout
 from rigcore.streams import STAGE_COLUMNS
@@ -625,15 +626,7 @@ class Stage(ABC):
     def _homing_timeout_s(self) -> float:
         return self._move_timeout_s(360.0) + 10.0
 
-    @staticmethod
-    def _finite(x: float, name: str) -> float:
-        try:
-            x = float(x)
-        except (TypeError, ValueError):
-            raise ValueError(f"{name} must be a number, got {x!r}") from None
-        if not math.isfinite(x):
-            raise ValueError(f"{name} must be finite, got {x!r}")
-        return x
+    _finite = staticmethod(finite)
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 import time
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
+from mocap_scene import own_group as _group
+from mocap_scene import support_pose, target_pose
 
 from drivers.mocap.client import MOCAP_COLUMNS, NatNetClient, NatNetOptions
 from drivers.mocap.sim import NatNetSimulator, SimBody
@@ -23,19 +23,6 @@ MARKERS = np.array([[0.05, 0.05, 0.11], [-0.05, 0.05, 0.11], [0.05, -0.05, -0.11
 CAL = np.array([[0.3, 0.1, 1.0], [-0.2, 0.0, 0.9]])
 
 
-def target_pose(t: float) -> np.ndarray:
-    return g.make_transform(Rotation.from_rotvec([0.0, 0.0, 0.4 * t]).as_matrix(),
-                            [0.05 * math.sin(t), 0.2, 1.05])
-
-
-def support_pose(t: float) -> np.ndarray:
-    return g.make_transform(np.eye(3), [0.0, -1.63, 1.05])
-
-
-def _group() -> str:
-    # a group of our own, so parallel runs on this machine do not hear each other
-    r = np.random.default_rng()
-    return f"239.255.{os.getpid() % 250}.{int(r.integers(1, 250))}"
 
 
 @contextlib.contextmanager

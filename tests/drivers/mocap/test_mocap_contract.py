@@ -11,11 +11,13 @@ sigma per axis) plus what the clock model's uncertainty costs at the body's spee
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
+from mocap_scene import TARGET_RATE_RAD_S as RATE_RAD_S
+from mocap_scene import TARGET_SPEED_M_S as SPEED_M_S
+from mocap_scene import own_group as _group
+from mocap_scene import support_pose, target_pose
 
 from drivers.mocap.base import Mocap, MocapIdentity, MocapStats
 from drivers.mocap.client import NatNetClient, NatNetOptions
@@ -28,24 +30,7 @@ from rigcore.streams import MOCAP_COLUMNS
 RATE_HZ = 200.0
 POS_NOISE_M = 1e-4
 ROT_NOISE_RAD = math.radians(0.03)
-SPEED_M_S = 0.05  # the target's largest speed (sin motion, amplitude 0.05 m, 1 rad/s)
-RATE_RAD_S = 0.4
 FIELD_M = np.array([[0.3, 0.1, 1.0], [-0.2, 0.0, 0.9], [0.1, -0.3, 1.1]])
-
-
-def target_pose(t: float) -> np.ndarray:
-    return g.make_transform(Rotation.from_rotvec([0.0, 0.0, RATE_RAD_S * t]).as_matrix(),
-                            [0.05 * math.sin(t), 0.2, 1.05])
-
-
-def support_pose(t: float) -> np.ndarray:
-    return g.make_transform(np.eye(3), [0.0, -1.63, 1.05])
-
-
-def _group() -> str:
-    # a group of our own, so parallel runs on this machine do not hear each other
-    r = np.random.default_rng()
-    return f"239.255.{os.getpid() % 250}.{int(r.integers(1, 250))}"
 
 
 IMPLEMENTATIONS = [
