@@ -1,0 +1,65 @@
+"""The held-out scenario benchmark runs end to end (a smoke test: one frame per sweep).
+
+``bench/generalization.py --quick 1 --cells 1,6 --methods svd``: five tuning sweeps (seeds
+0-4) fit the confidence model, two held-out cells (seeds 100 and 105: 1.63 m with no prior
+under the lamp in the cluttered lab; 1.2 m with a prior 20 % long under the hard sun in
+front of the curtain) are scored. The figures of one frame say nothing of the methods:
+the test checks the bench's bookkeeping (what each cell got as prior, what it counts and
+prints), not the initializer.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[2] / "bench" / "generalization.py"
+
+
+def load_bench():
+    spec = importlib.util.spec_from_file_location("bench_generalization", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["bench_generalization"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_matrix_is_held_out_and_covers_the_factors():
+    gen = load_bench()
+    assert 12 <= len(gen.CELLS) <= 16
+    assert {c.seed for c in gen.CELLS} <= set(range(100, 110))
+    assert {c.seed for c in gen.TRAIN} <= {0, 1, 2, 3, 4}
+    assert {c.range_m for c in gen.CELLS} >= {1.2, 1.63, 2.5}
+    assert {c.prior for c in gen.CELLS} == {"none", "-20", "+20"}
+    assert {c.lighting for c in gen.CELLS} == {"lamp", "sun", "dim"}
+    assert {c.background for c in gen.CELLS} >= {"clutter", "curtain"}
+    # a prior 20 % off is off the set-up range, never the simulator's exact one
+    c = next(c for c in gen.CELLS if c.prior == "+20")
+    assert c.prior_m(True) == c.range_m * 1.2
+    none = next(c for c in gen.CELLS if c.prior == "none")
+    assert none.prior_m(True) is None and none.prior_m(False) == gen.RIG_PRIOR_M
+
+
+def test_quick_run_prints_cells_worst_cell_and_targets(tmp_path, capsys):
+    gen = load_bench()
+    out = tmp_path / "figures.json"
+    assert gen.main(["--quick", "1", "--cells", "1,6", "--methods", "svd", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "confidence fitted on the tuning seeds [0, 1, 2, 3, 4] only" in text
+    assert "worst cell" in text and "mean of 2 cells" in text
+    for target in ("success >= 90 % in every cell", "median time per frame <= 0.45 s",
+                   "confidence precision >= 95 % at recall >= 80 % in every cell"):
+        line = next(ln for ln in text.splitlines() if target in ln)
+        assert line.split(target)[1].split()[0] in ("met", "MISSED")
+    assert "peak memory of one estimate" in text
+    data = json.loads(out.read_text())
+    figs = {f["cell"]: f for f in data["figures"]["svd"]}
+    assert set(figs) == {1, 6}
+    assert figs[1]["prior_m"] is None  # SVD takes no prior: "none" is none
+    assert abs(figs[6]["prior_m"] - 1.2 * 1.2) < 1e-12
+    for f in figs.values():
+        assert f["n"] == 1 and 0.0 <= f["success"] <= 1.0
+        assert f["false_pos"] <= f["returned"] <= f["n"]
+        assert f["median_s"] > 0
