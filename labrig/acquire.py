@@ -3,9 +3,12 @@
 The sweep (a plan over the three devices, in the bluesky manner: a start record
 with all metadata, one event per frame, a stop record with the exit status):
 
-1. check the devices: the stage is homed or homing is allowed, both mocap
-   bodies are tracked, the camera streams;
-2. move to a run-up angle before the start angle, so the stage turns at the set
+1. pre-flight, before anything is written: open every device and check it (the
+   stage says who it is and reports no fault, and is homed or homing is allowed;
+   both mocap bodies are tracked; the camera gives a frame). A failure raises
+   :class:`PreflightError` and leaves no session folder behind;
+2. create the session (or reopen the interrupted one), home the stage if needed,
+   and move to a run-up angle before the start angle, so the stage turns at the set
    speed when it reaches the first trigger angle;
 3. turn continuously at ``speed_deg_s``; each time the stage passes the next
    multiple of ``step_deg`` (found by interpolating the controller's status
@@ -26,6 +29,7 @@ Units at this edge: degrees and seconds (``*_deg``, ``*_s``); poses in metres.
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import threading
 import time
@@ -37,10 +41,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from labrig.runlog import run_log
 from rigcore import geometry as g
 from rigcore.clock import MONOTONIC, Clock
 from rigcore.config import RigConfig, to_dict
-from rigcore.errors import DeviceError, DeviceTimeout, LabrigError, SessionError
+from rigcore.errors import ConfigError, DeviceError, DeviceTimeout, LabrigError, SessionError
 from rigcore.streams import POSE_SUFFIXES
 
 if TYPE_CHECKING:  # the drivers are imported when a rig is opened, not by `labrig --help`
@@ -49,6 +54,8 @@ if TYPE_CHECKING:  # the drivers are imported when a rig is opened, not by `labr
     from drivers.opened import Opened
     from drivers.stage.base import Stage
     from drivers.world import SimWorld
+
+log = logging.getLogger(__name__)
 
 # =========================================================================== trigger logic (pure)
 
@@ -269,15 +276,20 @@ def open_rig(cfg: RigConfig, *, mocap_sink: Callable[[dict], object] | None = No
         closers.append(record.close)
         return record
 
+    opening = "stage"  # named on a failure, for the operator (PreflightError)
     try:
         stage = opened(open_stage(cfg.stage, world=world, clock=clock,
                                   trigger_step_deg=cfg.acquisition.step_deg))
+        opening = "mocap"
         mocap = opened(open_mocap(cfg.mocap, world=world, clock=clock, on_sample=mocap_sink,
                                   simulation=cfg.simulation))
+        opening = "camera"
         camera = opened(open_camera(cfg.camera, world=world, clock=clock,
                                     simulation=cfg.simulation))
-    except BaseException:
+    except BaseException as e:
         _close_all(closers)
+        if isinstance(e, LabrigError):
+            e.device = opening  # type: ignore[attr-defined]
         raise
     sims = {name: r.simulator for name, r in (("stage", stage), ("mocap", mocap),
                                               ("camera", camera)) if r.simulator is not None}
@@ -329,6 +341,25 @@ class AcquisitionSummary:
     dropped_frames: int
     flagged_frames: int
     wall_time_s: float
+    #: frames in the session, this run's and earlier runs' (``--resume`` makes sense only when > 0)
+    recorded_frames: int = 0
+    #: the run was stopped by the operator (Ctrl-C, SIGTERM), not by a device fault
+    stopped_by_user: bool = False
+
+
+class PreflightError(DeviceError):
+    """A device failed the pre-flight check: nothing was written.
+
+    ``check`` names what failed (``stage``, ``mocap``, ``camera``, or ``open``
+    for a device that could not be opened); the message says what to do.
+    """
+
+    def __init__(self, check: str, message: str) -> None:
+        self.check = check
+        super().__init__(
+            f"pre-flight check failed ({check}): {message}\nnothing was recorded and no session "
+            "folder was created; run 'labrig doctor' (with the same --config) to check every device"
+        )
 
 
 # =========================================================================== recording helpers
@@ -347,7 +378,8 @@ def _pose_columns(prefix: str, T: np.ndarray | None, valid: bool) -> dict[str, A
 class _Recorder:
     """Serialises writes from the device threads and the runner into one session writer."""
 
-    def __init__(self, writer: Any) -> None:
+    def __init__(self, writer: Any = None) -> None:
+        # None during the pre-flight: device samples are dropped until the session exists
         self.writer = writer
         self.lock = threading.Lock()
         self.mocap_stream = None
@@ -428,6 +460,7 @@ class Acquisition:
         self._flagged = 0
         # a frame taken for a crossing whose exposure the stage track does not reach yet
         self._pending_frame: tuple[int, Any] | None = None
+        self._preflight_notes: list[str] = []
 
     # ------------------------------------------------------------------ session
     def _open_session(self) -> tuple[Any, int]:
@@ -449,10 +482,31 @@ class Acquisition:
 
     # ------------------------------------------------------------------ run
     def run(self) -> AcquisitionSummary:
-        """Record the session; never raises for a device fault (the session says why it ended)."""
+        """Record the session; never raises for a device fault once the session exists.
+
+        Raises :class:`PreflightError` (a :class:`DeviceError`) when a device fails its
+        pre-flight check, and :class:`ConfigError` for a configuration the devices
+        refuse: in both cases nothing was written.
+        """
         t_wall = time.perf_counter()
-        self.writer, first = self._open_session()
-        rec = _Recorder(self.writer)
+        rec = _Recorder()
+        self.rig = self.preflight(rec)
+        if self.stop.is_set():  # Ctrl-C during the pre-flight: nothing to record
+            self.rig.close()
+            raise KeyboardInterrupt(self.stop.reason)
+        try:
+            self.writer, first = self._open_session()
+        except BaseException:
+            self.rig.close()
+            raise
+        rec.writer = self.writer
+        logs = contextlib.ExitStack()
+        with contextlib.suppress(OSError):  # a log that cannot be written loses no frame
+            logs.enter_context(run_log(self.out, "acquire"))
+        # after the log file exists, so that the session's log says what was checked
+        log.info("pre-flight passed: %s", "; ".join(self._preflight_notes))
+        log.info("session %s %s at frame %d (plan %s, config %s)", self.out,
+                 "resumed" if self.resume else "created", first, self.plan, self.cfg.name)
         total = frame_count(self.cfg.acquisition.sweep_deg, self.cfg.acquisition.step_deg) \
             if self.plan == "sweep" else self.images
         if self.max_frames is not None:
@@ -461,10 +515,11 @@ class Acquisition:
         self.progress.done = first
         status, reason = "complete", ""
         frames_before = first
+        by_user = False
         try:
-            rec.mocap_stream = self.writer.stream("mocap")
-            rec.stage_stream = self.writer.stream("stage")
-            self.rig = open_rig(self.cfg, mocap_sink=rec.mocap_sink, world=self.world)
+            with rec.lock:
+                rec.mocap_stream = self.writer.stream("mocap")
+                rec.stage_stream = self.writer.stream("stage")
             rig = self.rig
             if rig.world is not None:
                 rec.truth = self.writer.truth_table("frames")
@@ -476,12 +531,13 @@ class Acquisition:
                 else:
                     self._calibration(rig, rec, first, total)
             if self.stop.is_set():
-                status, reason = "interrupted", self.stop.reason
+                status, reason, by_user = "interrupted", self.stop.reason, True
             elif self.progress.done < total:
                 status, reason = "interrupted", self.progress.message or "stopped early"
         except KeyboardInterrupt:
-            status, reason = "interrupted", "interrupted by the user (Ctrl-C)"
+            status, reason, by_user = "interrupted", "interrupted by the user (Ctrl-C)", True
         except (LabrigError, OSError) as e:
+            log.exception("the acquisition stopped on a fault")
             status, reason = "interrupted", f"{type(e).__name__}: {e}"
         finally:
             self._safe_stop_stage()
@@ -497,10 +553,52 @@ class Acquisition:
                 self.rig.close()
             with rec.lock:
                 self.writer.close(status, reason)
+            log.info("session %s closed %s%s: %d frames of %d", self.out, status,
+                     f" ({reason})" if reason else "", self.progress.done, total)
+            logs.close()
         return AcquisitionSummary(
             self.out, status, reason, self.progress.done - frames_before, total - frames_before,
             self.progress.dropped, self._flagged, time.perf_counter() - t_wall,
+            recorded_frames=self.progress.done, stopped_by_user=by_user,
         )
+
+    # ------------------------------------------------------------------ pre-flight
+    def preflight(self, rec: _Recorder | None = None) -> Rig:
+        """Open every device and check it, writing nothing; the open rig on success.
+
+        Checks, in order: the stage identifies itself, reports no fault, and is homed
+        or may be homed (a sweep); the mocap tracks the target and the support (a
+        calibration set: the support); the camera delivers a frame. On a failure
+        every device is closed again and :class:`PreflightError` says which check
+        failed and why (a :class:`ConfigError` is passed on as it is).
+        """
+        if self.resume and self.world is None and uses_simulation(self.cfg):
+            self.world = _resumed_world(self.cfg, self.out)
+        log.info("pre-flight: opening the devices (stage %s, camera %s, mocap %s)",
+                 self.cfg.stage.driver, self.cfg.camera.driver, self.cfg.mocap.driver)
+        self.progress.message = "pre-flight: opening the devices"
+        self.on_progress(self.progress)
+        sink = rec.mocap_sink if rec is not None else None
+        try:
+            rig = open_rig(self.cfg, mocap_sink=sink, world=self.world)
+        except ConfigError:
+            raise
+        except (LabrigError, OSError) as e:
+            raise PreflightError(getattr(e, "device", "opening the devices"),
+                                 f"{type(e).__name__}: {e}") from e
+        check = "stage"
+        try:
+            self._check_stage(rig)
+            check = "mocap"
+            self._check_mocap(rig)
+            check = "camera"
+            self._check_camera(rig)
+        except BaseException as e:
+            rig.close()
+            if isinstance(e, ConfigError) or not isinstance(e, (LabrigError, OSError)):
+                raise
+            raise PreflightError(check, f"{type(e).__name__}: {e}") from e
+        return rig
 
     def _camera_dropped(self) -> int:
         try:
@@ -534,10 +632,27 @@ class Acquisition:
         self.writer.update_meta(devices=devices, camera=camera_model.to_dict())
 
     # ------------------------------------------------------------------ checks
+    def _check_stage(self, rig: Rig) -> None:
+        """The stage answers who it is, reports no fault, and is homed or may be homed (sweeps)."""
+        ident = rig.stage.identify()
+        st = rig.stage.status()
+        self._note(f"stage {ident.model} serial {ident.serial_number}, "
+                   f"{'homed' if st.homed else 'not homed'} at {st.position_deg:.3f} deg")
+        if st.fault:
+            raise DeviceError(
+                f"the stage reports a fault ({st.fault}): check that nothing blocks the platter "
+                "and the cable to the stage, then power-cycle the controller")
+        if self.plan == "sweep" and not st.homed and not self.cfg.stage.allow_homing:
+            raise DeviceError(
+                "the stage is not homed and stage.allow_homing is false: home it by hand (or "
+                "set allow_homing: true), then run again")
+
     def _check_mocap(self, rig: Rig) -> None:
-        t = rig.clock.now()
-        for role, body in (("target", self.cfg.mocap.target_body),
-                           ("support", self.cfg.mocap.support_body)):
+        """Both bodies are tracked (a calibration set needs the support only), within mocap.timeout_s."""
+        bodies = [("target", self.cfg.mocap.target_body), ("support", self.cfg.mocap.support_body)]
+        if self.plan == "calibration":
+            bodies = bodies[1:]
+        for role, body in bodies:
             deadline = time.monotonic() + self.cfg.mocap.timeout_s
             while True:
                 p = rig.mocap.pose_at(body, rig.clock.now())
@@ -550,14 +665,22 @@ class Acquisition:
                         f"under the name set in mocap.{role}_body"
                     )
                 time.sleep(0.02)
-        del t
+            self._note(f"mocap {role} body {body!r} tracked")
 
     def _check_camera(self, rig: Rig) -> None:
+        """The camera's intrinsics read (its factory file), and it streams: one frame in time."""
+        model = rig.camera.camera_model
         sim = rig.simulators.get("camera")
         if sim is not None:  # the simulated ZED: the calibration plan shows the marker field
             sim.set_scene("calibration" if self.plan == "calibration" else "target")
         rig.camera.start()
-        rig.camera.frame_after(rig.clock.now(), timeout_s=self.cfg.camera.frame_timeout_s)
+        f = rig.camera.frame_after(rig.clock.now(), timeout_s=self.cfg.camera.frame_timeout_s)
+        self._note(f"camera {model.width}x{model.height} (fx {model.fx:.1f} px), frame "
+                   f"{f.counter} received")
+
+    def _note(self, text: str) -> None:
+        log.info("pre-flight: %s", text)
+        self._preflight_notes.append(text)
 
     def _home_if_needed(self, rig: Rig) -> None:
         st = rig.stage.status()
@@ -568,6 +691,7 @@ class Acquisition:
                 "the stage is not homed and stage.allow_homing is false: home it by hand (or "
                 "set allow_homing: true), then run again"
             )
+        log.info("homing the stage")
         self.progress.message = "homing the stage"
         self.on_progress(self.progress)
         rig.stage.home()
@@ -578,8 +702,6 @@ class Acquisition:
         stage = rig.stage
         stage.enable()
         self._home_if_needed(rig)
-        self._check_mocap(rig)
-        self._check_camera(rig)
         with contextlib.suppress(Exception):
             stage.check_trigger_step(a.step_deg)
         det = CrossingDetector(a.start_deg, a.step_deg, total, first_index=first)
@@ -703,7 +825,6 @@ class Acquisition:
 
     # ------------------------------------------------------------------ calibration set
     def _calibration(self, rig: Rig, rec: _Recorder, first: int, total: int) -> None:
-        self._check_camera(rig)
         world = rig.world
         poses = world.calibration_support_poses(total) if world is not None else None
         markers = _marker_positions(rig)

@@ -21,6 +21,8 @@ and the calibration file (:mod:`sessions.calibration_file`):
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,9 +31,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from labrig.runlog import run_log
 from rigcore import geometry as g
 from rigcore.errors import CalibrationError, LabrigError
 from rigcore.optics import CameraModel
+
+log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
@@ -249,22 +254,31 @@ def run_calibration(
     from sessions.calibration_file import write_calibration
 
     inputs = load_inputs(session_path, prior_path)
-    res = calibrate(inputs.images, inputs.T_world_support, inputs.markers_world, inputs.camera,
-                    inputs.prior, options, seed)
-    listing = "\n  ".join(res.problems)
-    if not res.has_transform:
-        raise CalibrationError(f"calibration of {session_path} failed:\n  {listing}")
-    if res.problems and not force:
-        raise CalibrationError(
-            f"calibration of {session_path} found problems, so no calibration file was written:\n  "
-            f"{listing}\n  (use --force to write it anyway, marked 'forced')")
-    out_path = Path(out) if out is not None else Path(session_path) / "calibration.yaml"
-    write_calibration(out_path, result_data(res, inputs, session_path, bool(res.problems), options))
-    report_dir = None
-    if report:
-        report_dir = out_path.with_name(out_path.stem + "_report")
-        write_report(res, inputs, report_dir)
-    return CalibrationRun(res, inputs, out_path, report_dir)
+    with contextlib.ExitStack() as logs:
+        with contextlib.suppress(OSError):  # a log that cannot be written stops nothing
+            logs.enter_context(run_log(session_path, "calibrate"))
+        log.info("calibrating %s: %d images, %d markers, seed %d", session_path,
+                 len(inputs.images), len(inputs.markers_world), seed)
+        res = calibrate(inputs.images, inputs.T_world_support, inputs.markers_world, inputs.camera,
+                        inputs.prior, options, seed)
+        listing = "\n  ".join(res.problems)
+        for p in res.problems:
+            log.warning("calibration problem: %s", p)
+        if not res.has_transform:
+            raise CalibrationError(f"calibration of {session_path} failed:\n  {listing}")
+        if res.problems and not force:
+            raise CalibrationError(
+                f"calibration of {session_path} found problems, so no calibration file was "
+                f"written:\n  {listing}\n  (use --force to write it anyway, marked 'forced')")
+        out_path = Path(out) if out is not None else Path(session_path) / "calibration.yaml"
+        write_calibration(out_path, result_data(res, inputs, session_path, bool(res.problems),
+                                                options))
+        log.info("wrote %s (residual RMS %.3f px)", out_path, res.residual_stats["rms_px"])
+        report_dir = None
+        if report:
+            report_dir = out_path.with_name(out_path.stem + "_report")
+            write_report(res, inputs, report_dir)
+        return CalibrationRun(res, inputs, out_path, report_dir)
 
 
 def write_report(res: Any, inputs: CalibrationInputs, folder: str | Path) -> Path:

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from rigcore import geometry as g
-from rigcore.errors import ConfigError, LabrigError
+from rigcore.errors import ConfigError, DataError, LabrigError
 
 CAMERA_FILE = "camera.yaml"
 POSES_FILE = "poses.csv"
@@ -92,7 +92,7 @@ class ImportSummary:
 
 
 def read_camera(path: Path) -> Any:
-    """The camera model of ``camera.yaml`` (ConfigError naming the file and the problem)."""
+    """The camera model of ``camera.yaml`` (DataError naming the file and the problem)."""
     from rigcore.config import load_yaml
     from rigcore.optics import CameraModel
 
@@ -100,37 +100,37 @@ def read_camera(path: Path) -> Any:
     if isinstance(data, dict) and isinstance(data.get("camera"), dict):
         data = data["camera"]
     if not isinstance(data, dict):
-        raise ConfigError("expected a mapping with fx, fy, cx, cy, width, height "
+        raise DataError("expected a mapping with fx, fy, cx, cy, width, height "
                           "(and optionally k1, k2, p1, p2, k3)", source=str(path))
     try:
         return CameraModel.from_dict(data)
     except (ValueError, TypeError) as e:
-        raise ConfigError(f"{e}", source=str(path)) from None
+        raise DataError(f"{e}", source=str(path)) from None
 
 
 def read_dataset(root: str | Path) -> Dataset:
-    """Read and check a data set folder; every problem is listed in one ConfigError."""
+    """Read and check a data set folder; every problem is listed in one DataError."""
     root = Path(root)
     if not root.is_dir():
-        raise ConfigError(f"data set folder {root} does not exist or is not a folder")
+        raise DataError(f"data set folder {root} does not exist or is not a folder")
     camera = read_camera(root / CAMERA_FILE)
     path = root / POSES_FILE
     try:
         text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
-        raise ConfigError(f"the data set has no {POSES_FILE}: see 'labrig import --help' for "
+        raise DataError(f"the data set has no {POSES_FILE}: see 'labrig import --help' for "
                           "the layout", source=str(path)) from None
     except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"cannot read it: {e}", source=str(path)) from None
+        raise DataError(f"cannot read it: {e}", source=str(path)) from None
     reader = csv.reader(text.splitlines())
     header = [h.strip() for h in next(reader, [])]
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
-        raise ConfigError(f"line 1: the header lacks {', '.join(missing)}; expected "
+        raise DataError(f"line 1: the header lacks {', '.join(missing)}; expected "
                           f"{','.join(REQUIRED_COLUMNS)}[,angle_deg]", source=str(path))
     unknown = [c for c in header if c not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS]
     if unknown:
-        raise ConfigError(f"line 1: unknown column(s) {', '.join(unknown)}", source=str(path))
+        raise DataError(f"line 1: unknown column(s) {', '.join(unknown)}", source=str(path))
     col = {c: header.index(c) for c in header}
     rows: list[DatasetRow] = []
     problems: list[str] = []
@@ -192,7 +192,7 @@ def read_dataset(root: str | Path) -> Dataset:
         problems.append("it lists no image")
     if problems:
         more = f"\n  ... and {len(problems) - 50} more" if len(problems) > 50 else ""
-        raise ConfigError(f"{len(problems)} problem(s), nothing was imported:\n  "
+        raise DataError(f"{len(problems)} problem(s), nothing was imported:\n  "
                           + "\n  ".join(problems[:50]) + more, source=str(path))
     return Dataset(root, camera, rows)
 
@@ -214,7 +214,7 @@ def import_dataset(src: str | Path, out: str | Path, *, target: str = "cubesat_2
 
     Raises
     ------
-    ConfigError : a bad data set (every problem listed; nothing written).
+    DataError : a bad data set (every problem listed; nothing written).
     SessionError : ``out`` exists and is not empty.
     LabrigError : an image that cannot be decoded or has the wrong size; the session is
         closed ``interrupted`` with the frames before it.

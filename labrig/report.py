@@ -490,9 +490,10 @@ def build_report(
     calibration : calibration file or 4x4 ``T_support_cam`` (default: recorded in the session).
     methods : methods to report (default: all with results).
     rule : success rule (default 30 cm, 10 deg).
-    train_sessions : other processed sessions to choose the confidence threshold on.
+    train_sessions : other processed sessions to fit the confidence model on.
     train_calibration : their calibration (default: theirs recorded, else ``calibration``).
-    target_precision : precision the confidence threshold is chosen for.
+    target_precision : the confidence threshold, a probability of success: a pose is
+        confident when the model gives it at least this.
     n_overlays : good and failed frames shown per method.
 
     Raises

@@ -5,6 +5,7 @@ what happened and what to do about it::
 
     LabrigError
     ├── ConfigError           malformed or invalid configuration (names the key path)
+    ├── DataError             invalid input data (a data set to import): names file and line
     ├── SessionError          a session folder that cannot be read or written
     │   └── SessionValidationError   the reader's list of problems, all at once
     ├── CalibrationError      a calibration that cannot be computed or is too poor
@@ -37,6 +38,14 @@ class ConfigError(LabrigError, ValueError):
         if key_path:
             prefix += f"{key_path}: "
         super().__init__(prefix + message)
+
+
+class DataError(LabrigError, ValueError):
+    """Invalid input data that is not configuration (a data set to import); names the file."""
+
+    def __init__(self, message: str, source: str | None = None) -> None:
+        self.source = source
+        super().__init__(f"{source}: {message}" if source else message)
 
 
 class SessionError(LabrigError):

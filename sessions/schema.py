@@ -51,6 +51,8 @@ IMAGES_DIR = "images"
 STREAMS_DIR = "streams"
 TRUTH_DIR = "truth"
 RESULTS_DIR = "results"
+#: run logs (``sessions.logs``): ``logs/<run>-<UTC time>.log``, plain text
+LOGS_DIR = "logs"
 
 KINDS = ("sweep", "calibration", "imported")
 STATUSES = ("running", "complete", "interrupted")

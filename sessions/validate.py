@@ -37,6 +37,7 @@ from sessions.schema import (
     IMAGE_FORMATS,
     IMAGES_DIR,
     KINDS,
+    LOGS_DIR,
     META_FILE,
     NAME_RE,
     RESULTS_DIR,
@@ -57,7 +58,7 @@ QUAT_NORM_TOL = 5e-4
 """Allowed | |q| - 1 | of a stored quaternion: the mocap driver's own test for a tracked pose
 (``| |q|^2 - 1 | < 1e-3``); float32 NatNet quaternions are within about 1e-7."""
 
-_TOP_LEVEL = {META_FILE, FRAMES_FILE, IMAGES_DIR, STREAMS_DIR, TRUTH_DIR, RESULTS_DIR}
+_TOP_LEVEL = {META_FILE, FRAMES_FILE, IMAGES_DIR, STREAMS_DIR, TRUTH_DIR, RESULTS_DIR, LOGS_DIR}
 
 RULES: dict[str, str] = {
     "not_a_session": "no readable session.yaml mapping",
@@ -571,6 +572,13 @@ def _check_tree(root: Path, c: _Collector) -> None:
     for entry in sorted(root.iterdir()):
         if entry.name not in _TOP_LEVEL and not entry.name.endswith(TMP_SUFFIX):
             c.add("warning", entry.name, None, "not part of the session format", "unexpected_file")
+    logs = root / LOGS_DIR
+    if logs.is_dir() and not logs.is_symlink():
+        # run logs are free text: any *.log file is part of the format, read by people only
+        for p in sorted(logs.iterdir()):
+            if not (p.is_file() and p.suffix == ".log"):
+                c.add("warning", f"{LOGS_DIR}/{p.name}", None, "not a run log (*.log)",
+                      "unexpected_file")
     for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
         for n in sorted(dirnames + filenames):
             p = Path(dirpath) / n

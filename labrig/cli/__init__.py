@@ -7,12 +7,14 @@ Each sub-command lives in its own module and is registered here lazily, so
 from __future__ import annotations
 
 import importlib
+import logging
 import sys
+from pathlib import Path
 
 import click
 
 from labrig import __version__
-from rigcore.errors import LabrigError
+from rigcore.errors import ConfigError, DeviceError, LabrigError
 
 # name -> "module:attribute" of a click command; imported only when used or listed.
 # Each sub-command module adds one line here.
@@ -43,14 +45,52 @@ class LazyGroup(click.Group):
         return super().get_command(ctx, name)
 
 
-@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+#: exit statuses, the same in every command (README "Exit status")
+EXIT_OK = 0
+EXIT_INVALID = 1  # invalid data (a session, a calibration, a data set), or frames that failed
+EXIT_USAGE = 2  # a usage or configuration error
+EXIT_DEVICE = 3  # a device error (fault, timeout, protocol, not found, failed pre-flight)
+EXIT_INTERRUPTED = 130  # interrupted (Ctrl-C, SIGTERM)
+
+EXIT_TEXT = """\b
+Exit status (every command):
+  0    success
+  1    invalid data (a session, a calibration, a data set) or frames that failed
+  2    usage or configuration error
+  3    device error (fault, timeout, no answer, failed pre-flight)
+  130  interrupted (Ctrl-C, SIGTERM)"""
+
+
+def exit_status(e: BaseException) -> int:
+    """The exit status of a LabrigError (see :data:`EXIT_TEXT`)."""
+    if isinstance(e, ConfigError):
+        return EXIT_USAGE
+    if isinstance(e, DeviceError):
+        return EXIT_DEVICE
+    return EXIT_INVALID
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]},
+             epilog=EXIT_TEXT)
 @click.version_option(__version__, prog_name="labrig")
-def cli() -> None:
-    """labrig: run the satellite relative-navigation test rig and evaluate pose initializers."""
+@click.option("-v", "--verbose", count=True,
+              help="More messages on standard error: -v progress (INFO), -vv the devices' "
+                   "conversations (DEBUG).")
+@click.option("--log-file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also append every message, DEBUG included, to this file.")
+def cli(verbose: int, log_file: Path | None) -> None:
+    """labrig: run the satellite relative-navigation test rig and evaluate pose initializers.
+
+    Acquisition and processing runs also write their log into the session folder
+    (SESSION/logs/).
+    """
+    from labrig.cli._logging import configure
+
+    configure(verbose, log_file)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console entry point: LabrigError becomes a one-line message and exit status 2."""
+    """Console entry point: a LabrigError becomes a one-line message and its exit status."""
     try:
         # without standalone mode click returns (not raises) a sub-command's ctx.exit(n) code
         rv = cli.main(args=argv, prog_name="labrig", standalone_mode=False)
@@ -61,10 +101,15 @@ def main(argv: list[str] | None = None) -> int:
         return e.exit_code
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
-        return 130
+        return EXIT_INTERRUPTED
     except LabrigError as e:
+        logging.getLogger("labrig.cli").debug("error", exc_info=True)
         click.echo(f"labrig: error: {e}", err=True)
-        return 2
+        return exit_status(e)
+    finally:
+        from labrig.cli._logging import reset
+
+        reset()
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
 
 

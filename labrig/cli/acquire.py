@@ -10,6 +10,7 @@ from pathlib import Path
 
 import click
 
+from labrig.cli import EXIT_DEVICE, EXIT_INTERRUPTED
 from rigcore import config as cfgmod
 from rigcore.errors import ConfigError
 
@@ -38,7 +39,7 @@ def load_resume_config(session: Path) -> cfgmod.RigConfig:
         raise ConfigError(f"the configuration recorded in {session} is not valid: {e}") from None
 
 
-@click.command("acquire")
+@click.command("acquire", short_help="Record a sweep or a calibration set.")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Rig configuration (YAML). Default: the built-in simulated rig.")
 @click.option("--print-config", is_flag=True, help="Print the configuration in use as YAML and exit.")
@@ -54,7 +55,8 @@ def load_resume_config(session: Path) -> cfgmod.RigConfig:
 @click.option("--frames", "max_frames", type=click.IntRange(1), default=None,
               help="Stop after this many frames (a short test sweep).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def acquire(config_path: Path | None, print_config: bool, out: Path | None, resume: Path | None,
+@click.pass_context
+def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, out: Path | None, resume: Path | None,
             plan: str, images: int, time_scale: float | None, max_frames: int | None,
             quiet: bool) -> None:
     """Record a position-triggered sweep (or a calibration set) into a session folder.
@@ -62,6 +64,11 @@ def acquire(config_path: Path | None, print_config: bool, out: Path | None, resu
     With no --config, the built-in simulated rig is used: the reference geometry
     (target 1630 mm from the camera, rotation axis tilted 30 deg from its long side),
     with every device's real driver in front of its simulator.
+
+    Every device is opened and checked first (the stage's identity and state, both
+    mocap bodies tracked, a camera frame): a failed check writes nothing and exits 3.
+    Exit status 0 complete, 3 a device fault ended the run, 130 stopped by Ctrl-C or
+    SIGTERM (the session is readable and says why; continue with --resume).
     """
     from labrig.acquire import Acquisition, StopRequest
 
@@ -129,6 +136,10 @@ def acquire(config_path: Path | None, print_config: bool, out: Path | None, resu
                f"{summary.dropped_frames}, flagged frames: {summary.flagged_frames}, "
                f"wall time {summary.wall_time_s:.1f} s")
     if summary.status != "complete":
-        if summary.frames < summary.expected:
+        click.echo(f"the run's log: {summary.path / 'logs'}/")
+        if summary.recorded_frames > 0 and summary.frames < summary.expected:
             click.echo(f"continue with: labrig acquire --resume {summary.path}")
-        raise SystemExit(3)
+        elif summary.recorded_frames == 0:
+            click.echo(f"no frame was recorded: run 'labrig doctor' to check the rig, then start "
+                       f"again in a new folder (or remove {summary.path})")
+        ctx.exit(EXIT_INTERRUPTED if summary.stopped_by_user else EXIT_DEVICE)

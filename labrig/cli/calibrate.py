@@ -3,8 +3,8 @@
 ``labrig calibrate SESSION [--out calibration.yaml] [--prior previous.yaml] [--force]``
 calibrates the camera on its support; ``labrig calibrate --intrinsics IMAGES...``
 estimates a camera model from chessboard or ChArUco images. A calibration with
-problems exits with status 2 (``labrig: error: ...``, via :func:`labrig.cli.main`) and
-writes nothing unless ``--force``.
+problems exits with status 1 (``labrig: error: ...``, via :func:`labrig.cli.main`) and
+writes nothing unless ``--force``; a usage error exits 2.
 """
 
 from __future__ import annotations
@@ -48,8 +48,8 @@ def _options(intrinsics_sigma: str | None):
     return CalibrationOptions(solve=SolveOptions(intrinsics_sigma=sig))
 
 
-@click.command("calibrate")
-@click.argument("paths", nargs=-1, type=click.Path(path_type=Path))
+@click.command("calibrate", short_help="Calibrate the camera to its tracked support.")
+@click.argument("paths", nargs=-1, type=click.Path(path_type=Path), metavar="SESSION | --intrinsics IMAGES...")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
               help="Calibration file to write (default SESSION/calibration.yaml; "
                    "intrinsics.yaml with --intrinsics).")

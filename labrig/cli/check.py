@@ -21,7 +21,7 @@ def check_session(path: str | Path, decode_images: bool = True, warnings: bool =
     return report.ok, text
 
 
-@click.command("check")
+@click.command("check", short_help="Validate a session, every problem listed.")
 @click.argument("session", type=click.Path(path_type=Path))
 @click.option("--no-decode", is_flag=True, help="Only check that images exist; do not decode them (faster).")
 @click.option("--errors-only", is_flag=True, help="List errors only (warnings are still counted).")

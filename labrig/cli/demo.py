@@ -7,8 +7,10 @@ from pathlib import Path
 
 import click
 
+from labrig.cli._common import refuse_busy_folder
 
-@click.command("demo")
+
+@click.command("demo", short_help="Run the whole job on the simulated rig.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Demo folder (default: a time-stamped folder here).")
 @click.option("--method", default="all", show_default=True,
@@ -39,6 +41,7 @@ def demo(out: Path | None, method: str, sweep_frames: int | None, calibration_im
 
     if out is None:
         out = Path.cwd() / f"labrig-demo-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    refuse_busy_folder(out)
     run_demo(out, methods=method, calibration_images=calibration_images,
              sweep_frames=sweep_frames, time_scale=time_scale or DEFAULT_TIME_SCALE,
              workers=workers, options=_load_options(options_path), seed=seed, quiet=quiet,

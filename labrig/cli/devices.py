@@ -123,7 +123,7 @@ def format_report(report: DiscoveryReport) -> str:
     return "\n".join(lines)
 
 
-@click.command("devices")
+@click.command("devices", short_help="List connected stages and cameras.")
 def devices() -> None:
     """List the connected stage controllers (Thorlabs APT, Zaber) and ZED cameras."""
     click.echo(format_report(discover()))

@@ -1,7 +1,8 @@
 """``labrig doctor``: check everything about the rig that can be checked without moving it.
 
 Exit status: 0 when the rig is ready (no FAIL; with ``--strict``, no WARN
-either), 1 when it is not, 2 for an invalid configuration.
+either), 3 when it is not (a device error, as in every command), 2 for an invalid
+configuration.
 """
 
 from __future__ import annotations
@@ -11,8 +12,10 @@ from pathlib import Path
 
 import click
 
+from labrig.cli import EXIT_DEVICE, EXIT_OK
 
-@click.command("doctor")
+
+@click.command("doctor", short_help="Check the rig without moving it.")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Rig configuration (YAML). Default: the built-in simulated rig.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
@@ -31,7 +34,7 @@ def doctor(ctx: click.Context, config_path: Path | None, out_dir: Path, window_s
     Each check prints OK, WARN or FAIL with what to do. With no --config, the
     built-in simulated rig is checked (every device simulated behind its real
     driver). The stage is only asked who it is and how it is: never enabled,
-    homed or moved.
+    homed or moved. Exit status 0 when the rig is ready, 3 when it is not.
     """
     from labrig.doctor import diagnose, format_report, ready, to_plain
     from rigcore import config as cfgmod
@@ -48,4 +51,4 @@ def doctor(ctx: click.Context, config_path: Path | None, out_dir: Path, window_s
         }, indent=2))
     else:
         click.echo(format_report(cfg, report.verdicts, strict))
-    ctx.exit(0 if ok else 1)
+    ctx.exit(EXIT_OK if ok else EXIT_DEVICE)

@@ -6,8 +6,10 @@ from pathlib import Path
 
 import click
 
+from labrig.cli._common import refuse_busy_folder
 
-@click.command("import")
+
+@click.command("import", short_help="Convert a data set into a session.")
 @click.argument("dataset", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="The new session folder.")
@@ -35,6 +37,8 @@ def import_(dataset: Path, out: Path, target: str, range_prior_mm: float | None,
     session without a calibration file (the calibration is recorded: identity).
     """
     from labrig.importer import import_dataset
+
+    refuse_busy_folder(out)
 
     s = import_dataset(dataset, out, target=target, range_prior_mm=range_prior_mm,
                        image_format=image_format)

@@ -55,7 +55,7 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
     return all(r.errors == 0 and r.status != "interrupted" for r in runs.values())
 
 
-@click.command("process")
+@click.command("process", short_help="Run the pose initializers on a session.")
 @click.argument("session", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--method", default="all", show_default=True,
               help="svd, silhouette, all, or a comma-separated list.")

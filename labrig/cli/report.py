@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 
-@click.command("report")
+@click.command("report", short_help="Write the evaluation report of a session.")
 @click.argument("session", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Report folder (default: SESSION-report beside the session).")
@@ -16,13 +16,16 @@ import click
 @click.option("--method", "methods", multiple=True, help="Only these methods (repeatable).")
 @click.option("--train", "train", multiple=True,
               type=click.Path(file_okay=False, exists=True, path_type=Path),
-              help="Other processed sessions to choose the confidence threshold on (repeatable).")
+              help="Other processed sessions to fit the confidence model on (repeatable); each "
+                   "is evaluated with the calibration recorded in it.")
 @click.option("--max-position-error-cm", type=click.FloatRange(min=0, min_open=True), default=30.0,
               show_default=True, help="Success bound on E_T.")
 @click.option("--max-rotation-error-deg", type=click.FloatRange(min=0, min_open=True),
               default=10.0, show_default=True, help="Success bound on E_R.")
 @click.option("--target-precision", type=click.FloatRange(0, 1, min_open=True), default=0.95,
-              show_default=True, help="Precision the confidence threshold is chosen for.")
+              show_default=True,
+              help="Confidence threshold: a pose is confident when its modelled probability of "
+                   "success is at least this.")
 def report(session: Path, out: Path | None, calibration: Path | None, methods: tuple[str, ...],
            train: tuple[Path, ...], max_position_error_cm: float, max_rotation_error_deg: float,
            target_precision: float) -> None:

@@ -12,7 +12,7 @@ from labrig.cli.sim_mocap import mocap
 from labrig.cli.sim_stage import stage
 
 
-@click.group("sim")
+@click.group("sim", short_help="Run a simulated device standalone.")
 def sim() -> None:
     """Run a simulated device (mocap, stage) standalone until interrupted."""
 

@@ -13,9 +13,11 @@ import threading
 
 import click
 
+from rigcore.errors import DeviceError
 
-@click.command("mocap")
-@click.option("--version", "version", default="4.1", show_default=True,
+
+@click.command("mocap", short_help="Serve a simulated NatNet stream.")
+@click.option("--natnet-version", "version", default="4.1", show_default=True,
               help="NatNet protocol version streamed (3.0, 3.1, 4.0, 4.1).")
 @click.option("--rate", "rate_hz", type=click.FloatRange(min=1.0, max=1000.0), default=120.0,
               show_default=True, help="Frame rate, Hz.")
@@ -40,7 +42,10 @@ def mocap(version: str, rate_hz: float, command_port: int, data_port: int, host:
     from drivers.mocap import natnet
     from drivers.mocap.sim import run_standalone
 
-    natnet.parse_version(version)  # a bad version is a one-line error before any socket
+    try:  # a bad version is a usage error before any socket
+        natnet.parse_version(version)
+    except DeviceError as e:
+        raise click.BadParameter(str(e), param_hint="--natnet-version") from None
 
     def ready(sim) -> None:
         names = ", ".join(f"{b.name} (id {b.id})" for b in sim.bodies)

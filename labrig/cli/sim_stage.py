@@ -16,7 +16,7 @@ import threading
 import click
 
 
-@click.command("stage")
+@click.command("stage", short_help="Serve a simulated stage controller on a pty.")
 @click.option("--protocol", type=click.Choice(["apt", "zaber"]), required=True,
               help="Wire protocol of the simulated controller.")
 @click.option("--model", default=None,

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import yaml
 
-from labrig.acquire import Acquisition, StopRequest, frame_count
+from labrig.acquire import Acquisition, PreflightError, StopRequest, frame_count
 from labrig.cli import main
 from rigcore import config as cfgmod
 from rigcore import geometry as g
@@ -112,10 +112,11 @@ def test_homing_refused_when_not_allowed(tmp_path: Path) -> None:
     cfg = dataclasses.replace(
         cfg, stage=dataclasses.replace(cfg.stage, allow_homing=False),
         simulation=dataclasses.replace(cfg.simulation, stage_homed=False))
-    acq, summary = run(cfg, tmp_path / "s", max_frames=2)
-    assert summary.status == "interrupted"
-    assert "not homed" in summary.reason
-    assert open_session(tmp_path / "s").status == "interrupted"
+    # a pre-flight failure: nothing is written
+    with pytest.raises(PreflightError, match="not homed") as e:
+        run(cfg, tmp_path / "s", max_frames=2)
+    assert e.value.check == "stage" and "labrig doctor" in str(e.value)
+    assert not (tmp_path / "s").exists()
 
 
 def test_faults_are_recorded_per_frame(tmp_path: Path) -> None:
@@ -289,5 +290,5 @@ def test_signal_or_kill_leaves_readable_session(tmp_path: Path, sig: int) -> Non
     rep = validate_session(out)
     assert not rep.errors, str(rep)
     if sig == signal.SIGTERM:
-        assert rc == 3
+        assert rc == 130  # interrupted by the operator, not a device error
         assert "SIGTERM" in s.meta.reason

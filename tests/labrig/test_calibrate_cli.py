@@ -99,7 +99,7 @@ def test_an_image_without_markers_fails_unless_forced(tmp_path, rig, capsys):
     s = write_session(tmp_path / "blank", images, rig.T_world_support, rig.markers_world,
                       prior=g.translation([0.0, 0.05, -0.03]))
     code, out, err = run([s], capsys)
-    assert code == 2
+    assert code == 1
     assert "image 3: no markers found in the image" in err and "--force" in err
     assert not (s / "calibration.yaml").exists() and not (s / "calibration_report").exists()
     code, out, err = run([s, "--force", "--no-report"], capsys)
@@ -122,10 +122,10 @@ def test_ambiguous_associations_fail(tmp_path, rig, capsys):
               for T in rig.truth_T_world_support[:3]]
     s = write_session(tmp_path / "amb", images, rig.truth_T_world_support[:3], X)
     code, out, err = run([s], capsys)
-    assert code == 2 and "ambiguous" in err
+    assert code == 1 and "ambiguous" in err
     assert not (s / "calibration.yaml").exists()
     # nothing can be forced when no image could be associated
-    assert run([s, "--force"], capsys)[0] == 2
+    assert run([s, "--force"], capsys)[0] == 1
     assert not (s / "calibration.yaml").exists()
 
 
@@ -133,7 +133,7 @@ def test_degenerate_marker_field_fails(tmp_path, rig, capsys):
     X = rig.markers_world[0] + np.outer(np.linspace(0, 1, 10), [0.3, 0.0, 0.1])  # on one line
     s = write_session(tmp_path / "line", rig.images, rig.T_world_support, X)
     code, out, err = run([s, "--force"], capsys)
-    assert code == 2 and "degenerate geometry" in err and "one line" in err
+    assert code == 1 and "degenerate geometry" in err and "one line" in err
     assert not (s / "calibration.yaml").exists()
 
 
@@ -142,20 +142,20 @@ def test_fewer_usable_images_than_required_fail(tmp_path, rig, capsys):
     valid = [True, False, False, True, False, False]
     s = write_session(tmp_path / "few", rig.images, rig.T_world_support, rig.markers_world, valid=valid)
     code, out, err = run([s, "--force"], capsys)
-    assert code == 2 and "too few usable images: 2 of 2, need at least 3" in err
+    assert code == 1 and "too few usable images: 2 of 2, need at least 3" in err
     assert not (s / "calibration.yaml").exists()
 
 
 def test_session_without_a_marker_field_or_with_a_bad_prior(tmp_path, rig, capsys):
     s = write_session(tmp_path / "nofield", rig.images[:3], rig.T_world_support[:3], None)
     code, out, err = run([s], capsys)
-    assert code == 2 and "markers_world_m" in err and "labrig acquire --plan calibration" in err
+    assert code == 1 and "markers_world_m" in err and "labrig acquire --plan calibration" in err
     s = write_session(tmp_path / "badprior", rig.images[:3], rig.T_world_support[:3],
                       rig.markers_world, prior=np.eye(3))
     code, out, err = run([s], capsys)
-    assert code == 2 and "T_support_cam_prior" in err
+    assert code == 1 and "T_support_cam_prior" in err
     code, out, err = run([tmp_path / "does-not-exist"], capsys)
-    assert code == 2
+    assert code == 1
     code, out, err = run([], capsys)
     assert code == 2 and "exactly one SESSION" in err
 
@@ -190,7 +190,7 @@ def test_intrinsics_from_a_folder_of_chessboard_images(tmp_path, capsys):
     # a wrong board size: the board is found nowhere, the command says so
     code, out, err = run(["--intrinsics", folder, "--board-size", "7x5", "--out", tmp_path / "x.yaml"],
                          capsys)
-    assert code == 2 and "found in 0 of 7 images" in err
+    assert code == 1 and "found in 0 of 7 images" in err
     assert not (tmp_path / "x.yaml").exists()
     assert run(["--intrinsics", folder, "--board-size", "9by6"], capsys)[0] == 2
 

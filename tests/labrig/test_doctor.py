@@ -677,7 +677,7 @@ def test_doctor_reports_absent_devices_plainly(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(gather, "list_usb", lambda root="/sys": gather.list_usb_sysfs(
         tmp_path / "sys"))
     cfg = _absent_rig(tmp_path)
-    assert main(["doctor", "--config", str(cfg), "--out", str(tmp_path)]) == 1
+    assert main(["doctor", "--config", str(cfg), "--out", str(tmp_path)]) == 3  # device error
     captured = capsys.readouterr()
     assert "Traceback" not in captured.out + captured.err
     status = _lines(captured.out)
@@ -694,7 +694,7 @@ def test_doctor_json_holds_facts_and_verdicts(tmp_path, capsys):
     from labrig.cli import main
 
     cfg = _absent_rig(tmp_path)
-    assert main(["doctor", "--config", str(cfg), "--out", str(tmp_path), "--json"]) == 1
+    assert main(["doctor", "--config", str(cfg), "--out", str(tmp_path), "--json"]) == 3
     data = json.loads(capsys.readouterr().out)
     assert data["ready"] is False
     assert [v["check"] for v in data["verdicts"]] == [n for n, _ in C.CHECKS]

@@ -14,7 +14,7 @@ from processkit import CAMERA, _shade, extra_methods
 from labrig import process as P
 from labrig.importer import import_dataset, read_dataset
 from rigcore import geometry as g
-from rigcore.errors import ConfigError, LabrigError, SessionError
+from rigcore.errors import DataError, LabrigError, SessionError
 from rigcore.render import render
 from rigcore.target import as_built, load_target
 from sessions import open_session, validate_session
@@ -105,7 +105,7 @@ def test_bad_data_sets_are_refused_listing_every_problem(tmp_path):
     lines.append("../outside.png,0,0,1.5,0,0,0,1,\n")
     lines.append("images/view1.png,,,,,,,,\n")
     p.write_text("".join(lines))
-    with pytest.raises(ConfigError) as e:
+    with pytest.raises(DataError) as e:
         import_dataset(tmp_path / "ds", tmp_path / "sess")
     msg = str(e.value)
     assert "line 2: image missing.png not found" in msg
@@ -116,12 +116,12 @@ def test_bad_data_sets_are_refused_listing_every_problem(tmp_path):
     assert "5 problem(s), nothing was imported" in msg
     assert not (tmp_path / "sess").exists()
     p.write_text("image,x,y\n")
-    with pytest.raises(ConfigError, match="header lacks"):
+    with pytest.raises(DataError, match="header lacks"):
         read_dataset(tmp_path / "ds")
     (tmp_path / "ds" / "camera.yaml").write_text("fx: 100\n")
-    with pytest.raises(ConfigError, match="missing"):
+    with pytest.raises(DataError, match="missing"):
         read_dataset(tmp_path / "ds")
-    with pytest.raises(ConfigError, match="does not exist"):
+    with pytest.raises(DataError, match="does not exist"):
         read_dataset(tmp_path / "nowhere")
 
 

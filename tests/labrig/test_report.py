@@ -127,4 +127,4 @@ def test_command_line(processed, tmp_path):
                  "--max-position-error-cm", "5"]) == 0
     assert (out / "report.html").exists()
     assert "E_T &lt; 5 cm" in (out / "report.html").read_text()
-    assert main(["report", str(processed.path), "--out", str(tmp_path / "x")]) == 2
+    assert main(["report", str(processed.path), "--out", str(tmp_path / "x")]) == 1  # no calibration

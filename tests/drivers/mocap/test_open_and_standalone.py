@@ -129,7 +129,7 @@ def test_run_standalone_serves_until_stopped():
 def test_cli_serves_until_interrupted():
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     p = subprocess.Popen([sys.executable, "-m", "labrig", "sim", "mocap", "--port", "0",
-                          "--data-port", "0", "--rate", "100", "--version", "3.1"],
+                          "--data-port", "0", "--rate", "100", "--natnet-version", "3.1"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         line = p.stdout.readline()
