@@ -28,6 +28,14 @@ import time
 from drivers.stage.apt import AptStage
 from drivers.stage.sim import running, standalone_axis
 from drivers.stage.zaber import ZaberStage
+from rigcore.clock import MONOTONIC, MonotonicClock
+
+
+class _NoSleep(MonotonicClock):
+    """The host clock with a poller that never sleeps: the Zaber link polled as fast as it can."""
+
+    def sleep(self, dt_s: float) -> None:
+        pass
 
 
 def _open(protocol: str, model: str, sim, **kw):
@@ -59,7 +67,7 @@ def update_rate(protocol: str, model: str, rate_hz: float, seconds: float) -> fl
     sim_kw = {"status_rate_hz": rate_hz, "max_real_rate_hz": max(rate_hz, 1.0)}
     with running(protocol, axis, model, **sim_kw) as sim:
         kw = {} if protocol == "apt" else {"status_rate_hz": rate_hz,
-                                           "sleep": (lambda dt: None) if rate_hz > 1000 else time.sleep}
+                                           "clock": _NoSleep() if rate_hz > 1000 else MONOTONIC}
         stage = _open(protocol, model, sim, **kw)
         try:
             stage.enable()

@@ -43,6 +43,7 @@ out, so a simulated source can render lazily.
 from __future__ import annotations
 
 import collections
+import logging
 import math
 import threading
 import time
@@ -64,6 +65,8 @@ from rigcore.errors import (
     ProtocolError,
 )
 from rigcore.optics import CameraModel
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -416,6 +419,11 @@ class ZedCamera(Camera):
             counter = 0 if self._prev_counter is None else self._prev_counter + 1 + dropped
         self._prev_stamp, self._prev_counter, self._prev_hw = stamp, counter, hw
         item = _Grabbed(raw, counter, arrival, driver_s, mid, self.exposure_s, dropped)
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("camera frame %d: arrival %.6f s, driver stamp %s, mid-exposure %.6f s, "
+                      "%d dropped before it (%s counter)", counter, arrival,
+                      "none" if driver_s is None else f"{driver_s:.6f} s", mid, dropped,
+                      "hardware" if hw is not None else "timeline")
         with self._cond:
             if len(self._buffer) >= self.buffer_frames:
                 self._last_evicted_mid = self._buffer.popleft().mid_s
@@ -447,6 +455,8 @@ class ZedCamera(Camera):
                         f"far): check that the ZED is connected to a USB 3 port and streaming"
                     )
                 self._cond.wait(timeout=0.02)
+        log.debug("camera frame %d delivered for t=%.6f s (mid-exposure %.6f s)", item.counter,
+                  host_time_s, item.mid_s)
         return self._materialize(item)
 
     def _find(self, t: float) -> _Grabbed | None:

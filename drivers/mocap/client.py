@@ -434,8 +434,11 @@ class NatNetClient(Mocap):
         self._data = data
 
     def _send(self, msg: natnet.Message) -> None:
-        self._cmd.sendto(natnet.encode(msg, self.version),
-                         (self.server_address, self.command_port))
+        data = natnet.encode(msg, self.version)
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("NatNet > %s:%d %s (%d bytes)", self.server_address, self.command_port,
+                      type(msg).__name__, len(data))
+        self._cmd.sendto(data, (self.server_address, self.command_port))
 
     def _request(self, msg: natnet.Message, reply_types: tuple[type, ...], what: str,
                  tries: int = 3) -> natnet.Message:
@@ -674,6 +677,8 @@ class NatNetClient(Mocap):
                 if self._prev_version is None:
                     raise
                 msg = decode(d, self._prev_version)
+            if log.isEnabledFor(logging.DEBUG):
+                log.debug("NatNet < %s", _summary(msg, len(d)))
             if is_frame:
                 self._on_frame(msg, t_rx)
             else:
@@ -681,6 +686,7 @@ class NatNetClient(Mocap):
         except ProtocolError as e:
             self._malformed += 1
             self._last_protocol_error = str(e)
+            log.debug("NatNet < malformed datagram of %d bytes: %s", len(d), e)
         except Exception:  # a bug must not kill the receiver: count it, log it
             self._malformed += 1
             log.exception("unexpected error handling a NatNet datagram")
@@ -857,3 +863,13 @@ class NatNetClient(Mocap):
                         self.sink_error = e
                         log.error("mocap sample sink failed: %s", e)
             q.task_done()
+
+
+def _summary(msg: natnet.Message, n_bytes: int) -> str:
+    """One line for the DEBUG log: a frame's number, bodies and stamps, or a message's kind."""
+    if isinstance(msg, natnet.FrameOfData):
+        tracked = sum(1 for rb in msg.rigid_bodies if rb.tracking_valid)
+        return (f"frame {msg.frame_number} ({n_bytes} bytes): {len(msg.rigid_bodies)} rigid bodies "
+                f"({tracked} tracked), {len(msg.labeled_markers)} labeled markers, mid-exposure "
+                f"{msg.stamp_camera_mid_exposure} ticks, transmit {msg.stamp_transmit} ticks")
+    return f"{type(msg).__name__} ({n_bytes} bytes)"

@@ -160,10 +160,12 @@ class SerialLink:
             now_host = self._clock.now()
             now = time.monotonic()
             if data:
-                self.bytes_in += len(data)
+                self.bytes_in += len(data)  # (logged per message by the decoder)
                 try:
                     msgs = decoder.feed(data)
                 except ProtocolError as e:
+                    log.debug("%s < garbage (%d bytes pending dropped): %s", self.name,
+                              decoder.pending, e)
                     decoder.reset()
                     self._purge(port)
                     self._deliver_error(ProtocolError(f"{self.name}: {e}"))
@@ -248,6 +250,8 @@ class SerialLink:
         if port is None or not self.connected:
             raise DeviceError(f"{self.name}: not connected; the controller is unplugged or off")
         t = self._clock.now()
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("%s > %s", self.name, data.hex(" "))
         with self._write_lock:
             try:
                 port.write(data)

@@ -61,6 +61,7 @@ from .base import (
     MotionParams,
     PositionReading,
     Stage,
+    StageFaultError,
     StageIdentity,
     StageStatus,
     quantize_step,
@@ -470,6 +471,8 @@ class AptDecoder(BufferedDecoder):
                 if len(self._buf) < n:
                     break
                 msg_id = self._buf[0] | self._buf[1] << 8
+                if log.isEnabledFor(logging.DEBUG):
+                    log.debug("%s < %s", self.name, self._buf[:n].hex(" "))
                 if is_implemented(msg_id):
                     out.append(parse_message(bytes(self._buf[:n])))
                 else:
@@ -691,6 +694,25 @@ class AptStage(Stage):
     status_updates : ask the controller to stream status updates (10 Hz on
         Thorlabs hardware); the DC-form keepalive is then sent every 0.3 s.
     trigger_step_deg : when given, warn at once if it is not a whole number of counts.
+    stall_after_s : host-clock seconds a motion may report moving or homing
+        without its position counter changing before the driver names a stall
+        (longer when the commanded velocity is so slow that a count takes longer).
+
+    Faults users of these stages report, and what the driver does (the
+    simulator has each: :class:`drivers.stage.sim.AptControllerSim`):
+
+    * homing that ends without ``MOT_MOVE_HOMED`` (K10CR1): the end of homing
+      is read from the status bits (HOMED set, HOMING and MOVING clear), never
+      from that message; its absence is logged at INFO.
+    * a channel disabled after power-up (or a power cut mid-run): the
+      controller ignores motion commands without a reply; the status bits read
+      after each command show it, and a :class:`~rigcore.errors.DeviceStateError`
+      says to enable (and home again when the reference was lost).
+    * velocity parameters at which a motion reports moving but never
+      progresses (a maximum or home velocity of 0 in the controller): after
+      ``stall_after_s`` without a count the driver stops the motion and raises
+      :class:`~drivers.stage.base.StageFaultError` naming the parameter and the
+      fix (:meth:`set_velocity`, :meth:`set_home_velocity`).
     """
 
     protocol = "apt"
@@ -699,7 +721,7 @@ class AptStage(Stage):
                  timeout_s: float = 2.0, allow_homing: bool = True, channel: int = 1,
                  dest: int = USB_UNIT, purge_dwell_s: float = 0.05, status_updates: bool = True,
                  query_retries: int = 1, trigger_step_deg: float | None = None,
-                 check_controller: bool = True) -> None:
+                 check_controller: bool = True, stall_after_s: float = 1.0) -> None:
         self.spec = apt_stage(model)
         super().__init__(clock=clock, counts_per_deg=self.spec.counts_per_deg,
                          max_velocity_deg_s=self.spec.max_velocity_deg_s,
@@ -713,6 +735,13 @@ class AptStage(Stage):
         self.check_controller = check_controller
         self._info: AptMessage | None = None
         self._vel_raw: tuple[int, int, int] | None = None
+        self._home_params: AptMessage | None = None
+        self.stall_after_s = float(stall_after_s)
+        self._motion: str | None = None  # the motion last commanded: move, velocity, home
+        self._motion_checked = True  # the status after that command was read
+        self._homed_message = False  # MOT_MOVE_HOMED came for the homing in progress
+        self._progress: tuple[float, int] | None = None  # (host time, count) of the last change
+        self._expect_enabled = False
         self._cmd_lock = threading.RLock()
         self._last_ack = 0.0
         if isinstance(port, str):
@@ -756,9 +785,19 @@ class AptStage(Stage):
                 "actually connected", "stage.model")
         self._info = info
         self._read_velparams()
+        self._read_homeparams()
+        if self._vel_raw is not None and self._vel_raw[2] <= 0:
+            log.warning("%s: the controller's maximum velocity is 0: a move would report moving and "
+                        "never progress; set one with set_velocity() (the %s default is %g deg/s)",
+                        self.port_name, self.spec.name, self.spec.default_velocity_deg_s)
+        if self._home_params is not None and self._home_params["home_velocity"] <= 0:
+            log.warning("%s: the controller's home velocity is 0: homing would report homing and "
+                        "never move; set one with set_home_velocity() (the %s default is %g deg/s)",
+                        self.port_name, self.spec.name, self.spec.home_velocity_deg_s)
         if self.status_updates:
             link.send(hw_start_updatemsgs(self.dest))
-        self._do_request_status()
+        st = self._do_request_status()
+        self._expect_enabled = st.enabled
 
     def _ensure_link(self) -> None:
         if self._link.ensure_open():
@@ -767,13 +806,21 @@ class AptStage(Stage):
     # ------------------------------------------------------------------ messages in
     def _on_message(self, msg: AptMessage, t: float, consumed: bool) -> None:
         mid = msg.msg_id
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("%s: %s %s", self.port_name, msg.name, msg.fields)
         if mid in (MsgId.MOT_GET_STATUSUPDATE, MsgId.MOT_GET_DCSTATUSUPDATE):
-            self._publish(self._status_from(msg, t, "reply" if consumed else "update"))
+            st = self._status_from(msg, t, "reply" if consumed else "update")
+            self._publish(st)
+            self._watch(st, msg["position"])
             if mid == MsgId.MOT_GET_DCSTATUSUPDATE and not consumed:
                 self._keepalive()
         elif mid in (MsgId.MOT_MOVE_COMPLETED, MsgId.MOT_MOVE_STOPPED):
-            self._publish(self._status_from(msg, t, "completed" if mid == MsgId.MOT_MOVE_COMPLETED
-                                            else "stopped"))
+            st = self._status_from(msg, t, "completed" if mid == MsgId.MOT_MOVE_COMPLETED
+                                   else "stopped")
+            self._publish(st)
+            self._watch(st, msg["position"])
+        elif mid == MsgId.MOT_MOVE_HOMED:
+            self._homed_message = True
         elif consumed or mid in _ASYNC:
             return
         elif mid in _ERROR_FRAMES:
@@ -800,6 +847,71 @@ class AptStage(Stage):
             moving=bool(bits & SB_MOVING), homed=bool(bits & SB_HOMED), homing=bool(bits & SB_HOMING),
             enabled=bool(bits & SB_ENABLED), velocity_deg_s=None, limit=limit,
             fault="; ".join(faults) or None, source=source, raw=bits)
+
+    # ------------------------------------------------------------------ watching motions
+    def _watch(self, st: StageStatus, count: int) -> None:
+        """Follow the commanded motion in the status stream (receive thread).
+
+        A motion that reports moving or homing while its position counter stays
+        put for the stall window is stopped and named (velocity parameters); the
+        end of homing is taken from the status bits, with or without MOVE_HOMED.
+        """
+        if self._motion is None or not self._motion_checked:
+            # until the status requested after the command is back, a sample may predate it
+            # (an update streamed before the controller handled the command)
+            return
+        if not (st.moving or st.homing):
+            if self._motion == "home" and st.homed:
+                if not self._homed_message:
+                    log.info("%s: homing ended per the status bits (HOMED) without a MOT_MOVE_HOMED "
+                             "message; some K10CR1 firmware omits it, labrig reads the bits",
+                             self.port_name)
+                self._motion = None
+            self._progress = None
+            return
+        if self._progress is None or self._progress[1] != count:
+            self._progress = (st.host_time_s, count)
+            return
+        if st.host_time_s - self._progress[0] >= self._stall_window_s():
+            kind, self._motion = self._motion, None
+            self._progress = None
+            try:
+                self._link.send(mot_move_stop(True, self.channel, self.dest))
+            except DeviceError:
+                pass
+            self._post_error(StageFaultError(self._stall_text(kind, st), "stalled: no progress"))
+
+    def _commanded_velocity_deg_s(self, kind: str) -> float:
+        if kind == "home":
+            hp = self._home_params
+            return hp["home_velocity"] / self.spec.velocity_scale if hp is not None else 0.0
+        return self._vel_raw[2] / self.spec.velocity_scale if self._vel_raw is not None else 0.0
+
+    def _stall_window_s(self) -> float:
+        v = self._commanded_velocity_deg_s(self._motion or "move")
+        per_count = 1.0 / (v * self.counts_per_deg) if v > 0 else 0.0
+        return max(self.stall_after_s, 3.0 * per_count)
+
+    def _stall_text(self, kind: str, st: StageStatus) -> str:
+        v = self._commanded_velocity_deg_s(kind)
+        sp = self.spec
+        what = "homing" if kind == "home" else "moving"
+        head = (f"the controller reports {what} but the stage has stayed at {st.position_deg:.5f} deg "
+                f"for {self._stall_window_s():.3g} s (host clock); the motion was stopped")
+        if kind == "home":
+            raw = self._home_params["home_velocity"] if self._home_params is not None else "unknown"
+            cause = (f"its home velocity is {v:.3g} deg/s (MOT_GET_HOMEPARAMS home_velocity {raw}): "
+                     f"set one with set_home_velocity({sp.home_velocity_deg_s:g}) (the {sp.name} "
+                     "default) and home again")
+        else:
+            raw = "/".join(str(x) for x in self._vel_raw) if self._vel_raw else "unknown"
+            cause = (f"its maximum velocity is {v:.3g} deg/s (MOT_GET_VELPARAMS min/acc/max {raw}): "
+                     f"set one with set_velocity({sp.default_velocity_deg_s:g}) (the {sp.name} "
+                     "default) and move again")
+        if v > 0:
+            cause = (f"its velocity parameters allow motion ({v:.3g} deg/s), so the axis is blocked "
+                     "or the motor unpowered: check the stage and the cable, then move again")
+        return f"{head}: {cause}"
 
     def _keepalive(self) -> None:
         now = time.monotonic()
@@ -854,6 +966,25 @@ class AptStage(Stage):
             self._ensure_link()
             self._link.send(payload)
 
+    def _read_homeparams(self) -> None:
+        self._home_params = self._query(pack_short(MsgId.MOT_REQ_HOMEPARAMS, self.channel, dest=self.dest),
+                                        MsgId.MOT_GET_HOMEPARAMS, "MOT_REQ_HOMEPARAMS")
+
+    def set_home_velocity(self, velocity_deg_s: float) -> None:
+        """The controller's homing velocity, deg/s (``MOT_SET_HOMEPARAMS``; other home parameters kept)."""
+        v = self._finite(velocity_deg_s, "velocity_deg_s")
+        if not 0 < v <= self.max_velocity_deg_s:
+            raise ValueError(f"home velocity must be in (0, {self.max_velocity_deg_s}] deg/s, got {v}")
+        self._check_open()
+        with self._cmd_lock:
+            self._read_homeparams()
+            hp = self._home_params
+            assert hp is not None
+            self._send(pack_long(MsgId.MOT_SET_HOMEPARAMS, self.channel, hp["home_dir"],
+                                 hp["limit_switch"], max(1, round(v * self.spec.velocity_scale)),
+                                 hp["offset_distance"], dest=self.dest))
+            self._read_homeparams()
+
     def _read_velparams(self) -> None:
         m = self._query(mot_req_velparams(self.channel, self.dest), MsgId.MOT_GET_VELPARAMS,
                         "MOT_REQ_VELPARAMS")
@@ -874,8 +1005,19 @@ class AptStage(Stage):
 
     def _do_enable(self, enabled: bool) -> None:
         self._send(mod_set_chanenablestate(enabled, self.channel, self.dest))
+        self._expect_enabled = enabled
+        if enabled and self.status_updates:
+            # a controller that was power-cycled has stopped streaming: ask again (harmless if on)
+            self._send(hw_start_updatemsgs(self.dest))
+
+    def _commanded(self, kind: str) -> None:
+        self._motion, self._motion_checked = kind, False
+        self._progress = None
+        if kind == "home":
+            self._homed_message = False
 
     def _do_home(self) -> None:
+        self._commanded("home")
         self._send(mot_move_home(self.channel, self.dest))
 
     def _counts(self, angle_deg: float) -> int:
@@ -899,20 +1041,24 @@ class AptStage(Stage):
     def _do_move_to(self, angle_deg: float) -> None:
         c = self._counts(angle_deg)
         self._restore_velocity()
+        self._commanded("move")
         self._send(mot_move_absolute(c, self.channel, self.dest))
 
     def _do_move_by(self, delta_deg: float) -> None:
         c = self._counts(delta_deg)
         self._restore_velocity()
+        self._commanded("move")
         self._send(mot_move_relative(c, self.channel, self.dest))
 
     def _do_move_velocity(self, velocity_deg_s: float) -> None:
         raw = self._vel_raw or (0, round(self.spec.default_acceleration_deg_s2
                                          * self.spec.acceleration_scale), 0)
         self._set_velparams(max(1, round(abs(velocity_deg_s) * self.spec.velocity_scale)), raw[1])
+        self._commanded("velocity")
         self._send(mot_move_velocity(velocity_deg_s > 0, self.channel, self.dest))
 
     def _do_stop(self, immediate: bool) -> None:
+        self._motion, self._progress = None, None
         self._send(mot_move_stop(immediate, self.channel, self.dest))
 
     def _do_set_motion(self, velocity_deg_s: float | None, acceleration_deg_s2: float | None) -> None:
@@ -947,7 +1093,27 @@ class AptStage(Stage):
                         MsgId.MOT_GET_STATUSBITS, "MOT_REQ_STATUSBITS")
             payload, reply = self._status_request()
             msg, t, _ = self._query_t(payload, reply, _msg_name(payload[0] | payload[1] << 8))
-        return self._status_from(msg, t, "reply")
+        st = self._status_from(msg, t, "reply")
+        if not self._motion_checked:
+            # the first status after a motion command: the controller has handled it
+            self._motion_checked = True
+            if not st.enabled and self._motion is not None:
+                kind, self._motion = self._motion, None
+                raise DeviceStateError(self._disabled_text(kind, st))
+        return st
+
+    def _disabled_text(self, kind: str, st: StageStatus) -> str:
+        what = {"home": "home", "move": "move", "velocity": "velocity move"}.get(kind, kind)
+        text = (f"the controller ignored the {what}: its channel is disabled. A Thorlabs controller "
+                "starts with its channel disabled after power-up")
+        if self._expect_enabled:
+            text += (" and this one had been enabled, so it lost power or its enable button was "
+                     "pressed")
+        text += "; call enable()"
+        if not st.homed:
+            text += (", then home() (it does not report the stage homed: after a power cycle the "
+                     "position counter restarts at 0)")
+        return text + ", and repeat the command"
 
     def _do_read_position(self) -> PositionReading:
         msg, t, t0 = self._query_t(mot_req_poscounter(self.channel, self.dest), MsgId.MOT_GET_POSCOUNTER,

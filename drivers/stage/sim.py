@@ -376,6 +376,7 @@ class AptControllerSim(PtyController):
         self.kind: str | None = None  # the motion in progress: move, velocity, home, stop
         self.stuck: str | None = None  # a motion that reports moving but cannot progress
         self.home_lost = False  # sim: a power cycle forgets the reference
+        self.homed_messages = 0  # MOT_MOVE_HOMED messages sent
         # the position and encoder counters are registers of their own: each is the
         # axis position in counts plus an offset the host (or a power cycle) sets
         self.count_offset = 0
@@ -650,6 +651,7 @@ class AptControllerSim(PtyController):
                     self.home_lost = False
                     self.count_offset = self.enc_offset = 0  # the home switch zeroes the counters
                 if not self._fault_active(Fault.NO_HOMED_MESSAGE):
+                    self.homed_messages += 1
                     self._write(A.pack_short(A.MsgId.MOT_MOVE_HOMED, 1, dest=A.HOST, source=A.USB_UNIT))
             elif kind == "move":
                 self._write(self._status_msg(A.MsgId.MOT_MOVE_COMPLETED))

@@ -337,6 +337,8 @@ class LineDecoder(BufferedDecoder):
             del self._buf[: i + 1]
             if not line:
                 continue
+            if log.isEnabledFor(logging.DEBUG):
+                log.debug("%s < %s", self.name, line.hex(" "))
             try:
                 out.append(self._parse(line))
             except ProtocolError as e:

@@ -236,3 +236,15 @@ def test_camera_model_needs_a_matching_calibration():
     m = CameraModel(350, 350, 336, 188, 672, 376)
     src, cam = make([], calibration=m)
     assert cam.camera_model == m
+
+
+def test_frame_counters_are_logged_at_debug(caplog):
+    """The camera's side of the conversation for an operator's -vv log: one record per frame."""
+    src, cam = make(regular_shots(8, period=PERIOD, t0=T0))
+    with caplog.at_level("DEBUG", logger="drivers.camera.zed"), cam:
+        cam.start()
+        f = cam.frame_after(mid(5) + 1e-6, timeout_s=1.0)
+    assert f.counter == 6
+    text = caplog.text
+    assert "camera frame 6: arrival" in text and "0 dropped before it" in text
+    assert f"camera frame 6 delivered for t={mid(5) + 1e-6:.6f} s" in text

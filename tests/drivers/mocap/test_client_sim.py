@@ -412,3 +412,17 @@ def test_no_frames_is_a_timeout_that_names_the_transport():
             multicast_group="239.255.254.254", bodies=("cubesat",), timeout_s=0.5))
         with pytest.raises(DeviceTimeout, match="received no frame.*multicast 239.255.254.254"):
             c.start()
+
+
+def test_packets_are_summarised_at_debug(caplog):
+    """The NatNet side of the conversation for an operator's -vv log: commands out, packets in."""
+    with caplog.at_level("DEBUG", logger="drivers.mocap.client"), running() as (sim, client, rows):
+        deadline = time.monotonic() + 10.0
+        while len(rows) < 5 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert len(rows) >= 5
+    text = caplog.text
+    assert "NatNet > 127.0.0.1" in text and "Connect" in text
+    assert "NatNet < ServerInfo" in text
+    assert "rigid bodies (2 tracked)" in text and "mid-exposure" in text
+

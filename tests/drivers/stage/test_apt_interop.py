@@ -204,3 +204,33 @@ def test_public_apt_client_homes_moves_stops_and_reads_status() -> None:
         finally:
             dev.close()
             dev._thread.join(timeout=5.0)
+
+
+@pytest.mark.timeout(60)
+def test_the_stage_conversation_is_logged_in_hex_at_debug(caplog) -> None:
+    """Every byte both ways, for an operator's -vv log (labrig's own driver, both protocols)."""
+    from drivers.stage.apt import AptStage
+    from drivers.stage.zaber import ZaberStage
+
+    for protocol, model in (("apt", "K10CR1"), ("zaber", "X-RSW60C")):
+        axis = standalone_axis(20.0, homed=True)
+        with running(protocol, axis, model) as sim:
+            caplog.clear()
+            with caplog.at_level("DEBUG", logger="drivers.stage"):
+                if protocol == "apt":
+                    st = AptStage(sim.link_path, model=model, clock=axis.clock, timeout_s=1.0,
+                                  purge_dwell_s=0.0)
+                else:
+                    st = ZaberStage(sim.link_path, model=model, clock=axis.clock, timeout_s=1.0,
+                                    status_rate_hz=0.0)
+                st.position()
+                st.close()
+            text = caplog.text
+            if protocol == "apt":
+                assert "APT K10CR1 > 05 00 00 00 50 01" in text  # HW_REQ_INFO out
+                assert f"APT {sim.link_path} < 06 00 54 00 81 50" in text  # HW_GET_INFO in, whole
+                assert ("< 12 04 06 00 81 50 01 00 00 00 00 00" in text  # MOT_GET_POSCOUNTER
+                        and "MOT_GET_POSCOUNTER {'chan_ident': 1, 'position': 0}" in text)
+            else:
+                assert "Zaber X-RSW60C > " + b"/1 0 00 set comm.checksum 1".hex(" ") in text
+                assert f"Zaber {sim.link_path} < " + b"@01 0 00 OK IDLE".hex(" ") in text
