@@ -37,9 +37,10 @@ Gauss-Newton from the solution), and the spread of the solutions is the
 uncertainty. :func:`bounds` reports the larger of the two.
 
 The normal equations are accumulated from per-observation 2 x 15 Jacobian blocks
-(``_normal``) rather than a dense Jacobian, and solved by Cholesky with one BLAS
-thread: a 30-image adjustment with its covariance and 100 Monte Carlo samples
-takes a few tenths of a second.
+(``_normal``) rather than a dense Jacobian and handed to the least-squares core
+(:func:`rigcore.lsq.levenberg_marquardt`, :func:`rigcore.lsq.covariance_from_normal`),
+with one BLAS thread: a 30-image adjustment with its covariance and 100 Monte Carlo
+samples takes a few tenths of a second.
 
 References
 ----------
@@ -63,11 +64,12 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import cho_factor, cho_solve
-from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
 from rigcore import geometry as g
 from rigcore import pnp
+from rigcore.geometry import skew, so3_exp, so3_log
+from rigcore.lsq import covariance_from_normal, levenberg_marquardt
 from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
@@ -253,23 +255,6 @@ class _State:
         return _State(self.Rs.copy(), self.ts.copy(), self.Ri.copy(), self.ti.copy(), self.X.copy())
 
 
-def _exp(w: Array) -> Array:
-    return Rotation.from_rotvec(np.asarray(w).reshape(-1, 3)).as_matrix()
-
-
-def _log(R: Array) -> Array:
-    return Rotation.from_matrix(np.asarray(R).reshape(-1, 3, 3)).as_rotvec()
-
-
-def _skew(a: Array) -> Array:
-    """Skew matrices (N, 3, 3) of vectors (N, 3): ``_skew(a) @ b == cross(a, b)``."""
-    S = np.zeros(a.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -a[..., 2], a[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = a[..., 2], -a[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -a[..., 1], a[..., 0]
-    return S
-
-
 class _Problem:
     """Residuals and Jacobian of the joint problem (see the module docstring).
 
@@ -330,7 +315,7 @@ class _Problem:
         JpRs = Jp @ RsT
         RiT = np.swapaxes(Ri, 1, 2)
         A_X = JpRs @ RiT
-        J = np.concatenate([-JpRs, JpRs @ _skew(dq), -A_X, A_X @ _skew(dX), A_X], axis=2)
+        J = np.concatenate([-JpRs, JpRs @ skew(dq), -A_X, A_X @ skew(dX), A_X], axis=2)
         return r, J
 
     def jacobian_dense(self, s: _State, active: NDArray[np.bool_]) -> Array:
@@ -352,17 +337,17 @@ class _Problem:
         corrections the priors allow).
         """
         tau = (s.ti - self.t_meas) / self.sig_t
-        phi = _log(s.Ri @ np.swapaxes(self.R_meas, 1, 2)) / self.sig_r
+        phi = so3_log(s.Ri @ np.swapaxes(self.R_meas, 1, 2)) / self.sig_r
         eps = (s.X - self.X_meas) / self.sig_m
         return np.concatenate([np.column_stack([tau, phi]).ravel(), eps.ravel()])
 
     def apply(self, s: _State, dx: Array) -> _State:
         o = s.copy()
         o.ts = s.ts + dx[0:3]
-        o.Rs = _exp(dx[3:6])[0] @ s.Rs
+        o.Rs = so3_exp(dx[3:6]) @ s.Rs
         d = dx[6:6 + 6 * self.n].reshape(self.n, 6)
         o.ti = s.ti + d[:, :3]
-        o.Ri = _exp(d[:, 3:]) @ s.Ri
+        o.Ri = so3_exp(d[:, 3:]) @ s.Ri
         o.X = s.X + dx[6 + 6 * self.n:].reshape(self.m, 3)
         return o
 
@@ -424,40 +409,43 @@ def _cost(prob: _Problem, s: _State, active, sigma_px: float, huber_k: float | N
     return c if np.isfinite(c) else np.inf
 
 
+class _JointLSQ:
+    """The joint problem at one pixel noise and loss, for :func:`rigcore.lsq.levenberg_marquardt`.
+
+    The core's cost is the plain sum of squares (and of the robust ``rho``): twice
+    :func:`_cost`, whose normal equations (:func:`_normal`) are then exactly ``J^T W J`` and
+    ``J^T W r``. Steps are compared with 1e-10 in absolute terms (sub-nanometre, sub-nrad).
+    """
+
+    def __init__(self, prob: _Problem, active, sigma_px: float, huber_k: float | None) -> None:
+        self.prob, self.active, self.sigma_px, self.huber_k = prob, active, sigma_px, huber_k
+
+    def cost(self, s: _State) -> float:
+        return 2.0 * _cost(self.prob, s, self.active, self.sigma_px, self.huber_k)
+
+    def normal_equations(self, s: _State) -> tuple[Array, Array]:
+        ne = _normal(self.prob, s, self.active, self.sigma_px, self.huber_k)
+        return ne.H, ne.g
+
+    def retract(self, s: _State, dx: Array) -> _State:
+        return self.prob.apply(s, dx)
+
+    @staticmethod
+    def step_scale(s: _State) -> float:
+        return 0.0
+
+
 def _lm(prob: _Problem, s: _State, active, sigma_px: float, huber_k: float | None,
         max_iter: int) -> tuple[_State, int]:
-    """Levenberg-Marquardt (Marquardt's diagonal scaling) on the joint problem."""
-    lam = 1e-3
-    it = 0
-    ne = _normal(prob, s, active, sigma_px, huber_k)
-    cost = ne.cost
-    while it < max_iter:
-        it += 1
-        D = np.maximum(np.diag(ne.H), 1e-12)
-        accepted = None
-        for _ in range(10):
-            try:
-                dx = -cho_solve(cho_factor(ne.H + lam * np.diag(D)), ne.g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            s_new = prob.apply(s, dx)
-            c_new = _cost(prob, s_new, active, sigma_px, huber_k)
-            if c_new < cost:
-                accepted = (s_new, c_new, dx)
-                lam = max(lam / 3, 1e-9)
-                break
-            lam *= 10
-        if accepted is None:
-            break
-        s, c_new, dx = accepted
-        # converged: the cost no longer moves (relative 1e-9) or the step is sub-nanometre
-        done = cost - c_new <= 1e-9 * max(cost, 1e-12) or np.max(np.abs(dx)) < 1e-10
-        cost = c_new
-        if done:
-            break
-        ne = _normal(prob, s, active, sigma_px, huber_k)
-    return s, it
+    """Levenberg-Marquardt on the joint problem (:func:`rigcore.lsq.levenberg_marquardt`).
+
+    Converged when the cost no longer moves (relative 1e-9) or the step is below 1e-10
+    (sub-nanometre).
+    """
+    res = levenberg_marquardt(_JointLSQ(prob, active, sigma_px, huber_k), s,
+                              max_iterations=max_iter, gradient_tol=0.0, step_tol=1e-10,
+                              cost_tol=1e-9, initial_damping=1e-3)
+    return res.x, res.iterations
 
 
 @dataclass
@@ -575,9 +563,8 @@ def _estimate_sigma(prob: _Problem, s: _State, active, sigma: float) -> float:
     """
     for _ in range(5):
         ne = _normal(prob, s, active, sigma, None)
-        try:
-            Hi = cho_solve(cho_factor(ne.H), np.eye(prob.P))
-        except np.linalg.LinAlgError:
+        Hi = covariance_from_normal(ne.H)
+        if not np.all(np.isfinite(Hi)):
             return sigma
         red = float(2 * len(ne.r_pix) - np.sum(Hi * ne.H_pix))
         if red <= 0.5:
@@ -592,9 +579,9 @@ def _estimate_sigma(prob: _Problem, s: _State, active, sigma: float) -> float:
 def _covariance(prob: _Problem, s: _State, active, sigma: float) -> tuple[Array, float, float]:
     """Covariance (6, 6) of ``T_support_cam``, condition of its information, pixel redundancy."""
     ne = _normal(prob, s, active, sigma, None)
-    try:
-        Hi = cho_solve(cho_factor(ne.H), np.eye(prob.P))
-    except np.linalg.LinAlgError:
+    # the inverse normal matrix (sigma already in it): inf when H is rank-deficient
+    Hi = covariance_from_normal(ne.H)
+    if not np.all(np.isfinite(Hi)):
         return np.full((6, 6), np.inf), np.inf, 0.0
     red = float(2 * len(ne.r_pix) - np.sum(Hi * ne.H_pix))
     cov = 0.5 * (Hi[:6, :6] + Hi[:6, :6].T)
@@ -643,7 +630,7 @@ def monte_carlo(
     out = np.zeros((n_samples, 6))
     for k in range(n_samples):
         uv_all[active] = uv_pred + r.normal(0, sigma, uv_pred.shape)
-        R_k = _exp(r.normal(0, o.mocap_rotation_sigma_rad, (prob.n, 3))) @ s0.Ri
+        R_k = so3_exp(r.normal(0, o.mocap_rotation_sigma_rad, (prob.n, 3))) @ s0.Ri
         t_k = s0.ti + r.normal(0, o.mocap_position_sigma_m, (prob.n, 3))
         X_k = s0.X + r.normal(0, o.marker_position_sigma_m, s0.X.shape)
         cam_k = None
@@ -665,14 +652,14 @@ def monte_carlo(
             if np.max(np.abs(dx)) < 1e-11:
                 break
         out[k, :3] = s.ts - s0.ts
-        out[k, 3:] = _log(s.Rs @ s0.Rs.T)[0]
+        out[k, 3:] = so3_log(s.Rs @ s0.Rs.T)
     return out
 
 
 def error_vector(T_est: ArrayLike, T_ref: ArrayLike) -> Array:
     """``(v, w)`` with ``T_ref = [exp(w) R_est, t_est + v]``: the 6-vector of the covariance."""
     A, B = np.asarray(T_est, dtype=float), np.asarray(T_ref, dtype=float)
-    return np.r_[B[:3, 3] - A[:3, 3], _log(B[:3, :3] @ A[:3, :3].T)[0]]
+    return np.r_[B[:3, 3] - A[:3, 3], so3_log(B[:3, :3] @ A[:3, :3].T)]
 
 
 def norm_quantiles(samples: Array, probs: tuple[float, ...] = (P_K1, P_K2)) -> list[float]:

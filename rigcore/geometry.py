@@ -16,6 +16,7 @@ Kisantal et al., "Satellite Pose Estimation Challenge", 2020 (SPEED score).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -32,6 +33,33 @@ def _check_T(T: ArrayLike, name: str = "T") -> Array:
     if not np.all(np.isfinite(T)):
         raise ValueError(f"{name} contains non-finite values")
     return T
+
+
+def check_rigid(T: ArrayLike, name: str = "T", tol: float = 1e-6) -> Array:
+    """``T`` as a float (4, 4) array if it is a finite rigid transform, else ValueError.
+
+    Rigid: the rotation block is orthonormal (``max |R^T R - I| <= tol``) with determinant
+    +1 (within ``tol``: no reflection) and the last row is ``(0, 0, 0, 1)``. The message
+    names ``name`` and says which condition fails; callers that know where the matrix came
+    from re-raise it with that context.
+    """
+    M = np.asarray(T, dtype=float)
+    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+        raise ValueError(f"{name} must be a finite 4x4 transform, got shape {M.shape}"
+                         + ("" if M.shape != (4, 4) else " with non-finite values"))
+    R = M[:3, :3]
+    dev = float(np.abs(R.T @ R - np.eye(3)).max())
+    if dev > tol:
+        raise ValueError(f"{name} is not a rigid transform: its rotation block is not "
+                         f"orthonormal (max |R^T R - I| = {dev:.3g})")
+    det = float(np.linalg.det(R))
+    if abs(det - 1.0) > tol:
+        raise ValueError(f"{name} is not a rigid transform: its rotation block has "
+                         f"determinant {det:.6g} (a reflection), not +1")
+    if np.abs(M[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-12:
+        raise ValueError(f"{name} is not a rigid transform: its last row is {M[3].tolist()}, "
+                         "not [0, 0, 0, 1]")
+    return M
 
 
 def make_transform(R: ArrayLike | None = None, t: ArrayLike | None = None) -> Array:
@@ -111,8 +139,69 @@ def to_quat_xyzw(T: ArrayLike) -> tuple[Array, Array]:
     return T[..., :3, 3].copy(), q
 
 
+def skew(a: ArrayLike) -> Array:
+    """Skew matrices (..., 3, 3) of vectors (..., 3): ``skew(a) @ b == cross(a, b)``."""
+    a = np.asarray(a, dtype=float)
+    S = np.zeros(a.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -a[..., 2], a[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = a[..., 2], -a[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -a[..., 1], a[..., 0]
+    return S
+
+
+def so3_exp(omega: ArrayLike) -> Array:
+    """Rotation matrices ``exp([omega]x)`` of rotation vectors (..., 3), radians (Rodrigues).
+
+    ``(3,)`` gives ``(3, 3)``, ``(N, 3)`` gives ``(N, 3, 3)``. Exact to machine precision also
+    for tiny angles (Taylor terms below 1e-4 rad), which matters inside Levenberg-Marquardt,
+    where steps are small. A single vector takes a scalar path (a few microseconds: it runs
+    in every LM step of the resection).
+    """
+    w = np.asarray(omega, dtype=float)
+    if w.shape[-1:] != (3,):
+        raise ValueError(f"omega must have shape (..., 3), got {w.shape}")
+    if w.shape == (3,):
+        wx, wy, wz = float(w[0]), float(w[1]), float(w[2])
+        th2 = wx * wx + wy * wy + wz * wz
+        if th2 < 1e-8:
+            a = 1.0 - th2 / 6.0
+            b = 0.5 - th2 / 24.0
+        else:
+            th = math.sqrt(th2)
+            a = math.sin(th) / th
+            b = (1.0 - math.cos(th)) / th2
+        # I + a K + b K^2 with K = [omega]x, and K^2 = omega omega^T - th2 I
+        return np.array(
+            [
+                [1.0 - b * (wy * wy + wz * wz), b * wx * wy - a * wz, b * wx * wz + a * wy],
+                [b * wx * wy + a * wz, 1.0 - b * (wx * wx + wz * wz), b * wy * wz - a * wx],
+                [b * wx * wz - a * wy, b * wy * wz + a * wx, 1.0 - b * (wx * wx + wy * wy)],
+            ]
+        )
+    th2 = np.einsum("...i,...i->...", w, w)[..., None, None]
+    small = th2 < 1e-8
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    K = skew(w)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def so3_log(R: ArrayLike) -> Array:
+    """Rotation vectors (..., 3), radians, of rotation matrices (..., 3, 3): the inverse of
+    :func:`so3_exp` (angle in [0, pi]; robust near pi)."""
+    R = np.asarray(R, dtype=float)
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"R must have shape (..., 3, 3), got {R.shape}")
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
+
+
 def from_rotvec(rotvec: ArrayLike, t: ArrayLike | None = None) -> Array:
-    """4x4 transform from an axis-angle vector (radians) and a translation (metres)."""
+    """4x4 transform from an axis-angle vector (radians) and a translation (metres).
+
+    scipy's conversion, as before :func:`so3_exp` existed: the simulated worlds draw their
+    perturbations through here, and keep the same bits with it.
+    """
     R = Rotation.from_rotvec(np.asarray(rotvec, dtype=float).reshape(3)).as_matrix()
     return make_transform(R, t if t is not None else np.zeros(3))
 
@@ -120,7 +209,7 @@ def from_rotvec(rotvec: ArrayLike, t: ArrayLike | None = None) -> Array:
 def to_rotvec(T: ArrayLike) -> tuple[Array, Array]:
     """Axis-angle vector (radians) and translation (metres) of a transform."""
     T = _check_T(T)
-    return Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3].copy()
+    return so3_log(T[:3, :3]), T[:3, 3].copy()
 
 
 def rot_x(angle_rad: float) -> Array:

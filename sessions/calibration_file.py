@@ -33,6 +33,7 @@ import yaml
 from numpy.typing import NDArray
 
 from rigcore.errors import CalibrationError
+from rigcore.geometry import check_rigid
 
 FORMAT = "labrig-calibration"
 VERSION = 1
@@ -109,12 +110,10 @@ def _validate(d: dict[str, Any], where: str) -> tuple[NDArray[np.float64], NDArr
         T = np.asarray(d["T_support_cam"]["matrix"], dtype=float)
     except (KeyError, TypeError, ValueError):
         raise fail("T_support_cam.matrix is missing or not a 4x4 list of numbers") from None
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise fail(f"T_support_cam.matrix must be a finite 4x4 matrix, got shape {T.shape}")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(R) - 1) > 1e-6 or \
-            np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-12:
-        raise fail("T_support_cam.matrix is not a rigid transform (rotation not orthonormal)")
+    try:
+        T = check_rigid(T, "T_support_cam.matrix")
+    except ValueError as e:
+        raise fail(str(e)) from None
     try:
         C = np.asarray(d["covariance"]["matrix"], dtype=float)
     except (KeyError, TypeError, ValueError):

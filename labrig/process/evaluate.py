@@ -17,6 +17,7 @@ import numpy as np
 from labrig.process.methods import DEFAULT_METHODS, nominal_model
 from rigcore.errors import CalibrationError, SessionError
 from rigcore.evaluate import SuccessRule, frame_errors, summarize
+from rigcore.geometry import check_rigid
 from sessions import open_session
 from sessions.calibration_file import load_calibration
 from sessions.groundtruth import session_ground_truth
@@ -75,12 +76,10 @@ def _T_from_calibration_mapping(d: Any, where: str) -> np.ndarray:
         T = np.asarray(block["matrix"] if isinstance(block, Mapping) else block, dtype=float)
     except (KeyError, TypeError, ValueError):
         raise CalibrationError(f"{where}: no T_support_cam matrix (a 4x4 list) in it") from None
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise CalibrationError(f"{where}: T_support_cam is not a finite 4x4 matrix")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(R) - 1) > 1e-6:
-        raise CalibrationError(f"{where}: T_support_cam is not a rigid transform")
-    return T
+    try:
+        return check_rigid(T, "T_support_cam")
+    except ValueError as e:
+        raise CalibrationError(f"{where}: {e}") from None
 
 
 def session_T_support_cam(session: Any, calibration: str | Path | np.ndarray | None = None

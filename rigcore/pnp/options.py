@@ -1,0 +1,180 @@
+"""Options and results of the resection (:mod:`rigcore.pnp`): plain dataclasses, units in the
+field docs; and the input checks every entry point shares."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rigcore.geometry import check_rigid
+from rigcore.lsq import LOSSES
+from rigcore.optics import CameraModel
+
+Array = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+#: smallest depth (m) at which a point counts as in front of the camera
+_MIN_DEPTH_M = 1e-9
+
+
+@dataclass(frozen=True)
+class LMOptions:
+    """Options of the Levenberg-Marquardt refinement (:func:`refine_pose`).
+
+    Attributes
+    ----------
+    max_iterations : maximum number of LM iterations (accepted or rejected steps).
+    loss : ``"squared"`` (least squares: the ML estimate under Gaussian pixel noise),
+        ``"huber"`` or ``"cauchy"`` (robust, by iteratively reweighted least squares).
+    loss_scale_px : scale of the robust loss in pixels (residual norm where it bends).
+    gradient_tol : stop when the max-norm of the gradient falls below this (px^2 units).
+    step_tol : stop when the relative step norm falls below this.
+    cost_tol : stop when an accepted step lowers the cost by less than this fraction (the
+        default leaves the pose within ~1 % of its standard deviation from the optimum).
+    initial_damping : initial damping, relative to the diagonal of J^T J (Marquardt).
+    sigma_px : known image-noise standard deviation (px, per coordinate) used for the
+        covariance; ``None`` estimates it from the residuals (``cost / (2n - 6)``).
+    """
+
+    max_iterations: int = 50
+    loss: Literal["squared", "huber", "cauchy"] = "squared"
+    loss_scale_px: float = 2.0
+    gradient_tol: float = 1e-12
+    step_tol: float = 1e-12
+    cost_tol: float = 1e-7
+    initial_damping: float = 1e-4
+    sigma_px: float | None = None
+
+    def __post_init__(self) -> None:
+        if int(self.max_iterations) < 0:
+            raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be 'squared', 'huber' or 'cauchy', got {self.loss!r}")
+        if not (np.isfinite(self.loss_scale_px) and self.loss_scale_px > 0):
+            raise ValueError(f"loss_scale_px must be > 0, got {self.loss_scale_px}")
+        for name in ("gradient_tol", "step_tol", "cost_tol", "initial_damping"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite value >= 0, got {v}")
+        if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
+            raise ValueError(f"sigma_px must be > 0 or None, got {self.sigma_px}")
+
+
+@dataclass(frozen=True)
+class RansacOptions:
+    """Options of :func:`estimate_pose_ransac` (and of the generic :func:`ransac`).
+
+    Attributes
+    ----------
+    max_reproj_error_px : inlier threshold on the reprojection error norm, pixels.
+    confidence : probability that at least one all-inlier sample was drawn when the loop
+        stops (drives the adaptive number of samples).
+    max_iterations : hard cap on the number of minimal samples.
+    min_iterations : samples always drawn, whatever the inlier ratio.
+    batch_size : minimal samples solved and scored together per vectorised batch.
+    min_inliers : fewest inliers of an accepted pose (at least 4: P3P plus one check).
+    local_optimization : refine every new best model on its inliers (LO-RANSAC).
+    lo_iterations : LM iterations per local-optimisation round.
+    final_rounds : LM plus re-classification rounds after RANSAC (stops when the inlier set
+        is stable).
+    lm : options of the final LM refinement (robust loss, tolerances, noise sigma).
+    """
+
+    max_reproj_error_px: float = 4.0
+    confidence: float = 0.999
+    max_iterations: int = 10000
+    min_iterations: int = 16
+    batch_size: int = 64
+    min_inliers: int = 6
+    local_optimization: bool = True
+    lo_iterations: int = 2
+    final_rounds: int = 3
+    lm: LMOptions = field(default_factory=LMOptions)
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.max_reproj_error_px) and self.max_reproj_error_px > 0):
+            raise ValueError(f"max_reproj_error_px must be > 0, got {self.max_reproj_error_px}")
+        if not (0.0 < self.confidence < 1.0):
+            raise ValueError(f"confidence must be in (0, 1), got {self.confidence}")
+        if int(self.max_iterations) < 1 or int(self.min_iterations) < 0:
+            raise ValueError("max_iterations must be >= 1 and min_iterations >= 0")
+        if int(self.batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if int(self.min_inliers) < 4:
+            raise ValueError(f"min_inliers must be >= 4, got {self.min_inliers}")
+        if int(self.lo_iterations) < 0 or int(self.final_rounds) < 1:
+            raise ValueError("lo_iterations must be >= 0 and final_rounds >= 1")
+        if not isinstance(self.lm, LMOptions):
+            raise ValueError(f"lm must be an LMOptions, got {type(self.lm).__name__}")
+
+
+def _nan_pose() -> Array:
+    return np.full((4, 4), np.nan)
+
+
+@dataclass
+class PoseResult:
+    """Outcome of a resection (:func:`estimate_pose_ransac`, :func:`refine_pose`).
+
+    Attributes
+    ----------
+    success : whether a pose was found; when False, ``reason`` says why and the other fields
+        hold the best effort (``T_cam_model`` all NaN if there was none): do not use them.
+    T_cam_model : (4, 4) pose mapping model points into the camera frame.
+    inliers : (N,) bool, correspondences within the inlier threshold at the final pose.
+    residuals_px : (N,) reprojection error norm of every correspondence at the final pose,
+        raw pixels (``inf`` for points behind the camera).
+    rms_px : RMS of the reprojection error norm over the inliers, pixels.
+    covariance : (6, 6) covariance of the pose perturbation ``(omega [rad], v [m])`` (see the
+        module docstring), ``sigma^2 (J^T W J)^-1`` at the solution.
+    num_inliers : number of inliers.
+    ransac_iterations : minimal samples drawn (0 for a refinement alone).
+    lm_iterations : LM iterations of the final refinement (summed over rounds).
+    reason : why the estimate failed ("" on success).
+    sigma_px : the per-coordinate noise sigma used for the covariance (px).
+    """
+
+    success: bool
+    T_cam_model: Array = field(default_factory=_nan_pose)
+    inliers: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    residuals_px: Array = field(default_factory=lambda: np.zeros(0))
+    rms_px: float = float("nan")
+    covariance: Array = field(default_factory=lambda: np.full((6, 6), np.nan))
+    num_inliers: int = 0
+    ransac_iterations: int = 0
+    lm_iterations: int = 0
+    reason: str = ""
+    sigma_px: float = float("nan")
+
+
+def _failure(reason: str, n: int, **kw: Any) -> PoseResult:
+    kw.setdefault("inliers", np.zeros(n, dtype=bool))
+    kw.setdefault("residuals_px", np.full(n, np.inf))
+    return PoseResult(success=False, reason=reason, **kw)
+
+
+def _check_points(points_3d: ArrayLike, points_2d: ArrayLike) -> tuple[Array, Array]:
+    X = np.asarray(points_3d, dtype=float)
+    uv = np.asarray(points_2d, dtype=float)
+    if X.ndim != 2 or X.shape[1] != 3:
+        raise ValueError(f"points_3d must have shape (N, 3), got {X.shape}")
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise ValueError(f"points_2d must have shape (N, 2) (u, v pixels), got {uv.shape}")
+    if len(X) != len(uv):
+        raise ValueError(f"{len(X)} 3D points but {len(uv)} image points: they must pair up")
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(uv))):
+        raise ValueError("points_3d and points_2d must be finite (drop NaN/inf rows first)")
+    return X, uv
+
+
+def _check_camera(camera: Any) -> CameraModel:
+    if not isinstance(camera, CameraModel):
+        raise ValueError(f"camera must be a rigcore.optics.CameraModel, got {type(camera).__name__}")
+    return camera
+
+
+def _check_pose(T: ArrayLike, name: str = "T_init") -> Array:
+    return check_rigid(T, name)
