@@ -325,10 +325,6 @@ class StageAxis:
 # =========================================================================== world
 
 
-def _rng(rng: np.random.Generator | int | None) -> np.random.Generator:
-    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-
-
 @dataclass
 class WorldGeometry:
     """Fixed transforms of the simulated lab (metres)."""
@@ -359,7 +355,7 @@ def reference_geometry(
     ``T_support_cam`` is a plausible bracket offset (a few cm, a degree or two)
     drawn from ``rng``: hidden from processing.
     """
-    r = _rng(rng)
+    r = np.random.default_rng(rng)
     T_world_stage = g.make_transform(np.eye(3), [0.0, 0.0, 0.8])
     centre_height = 0.25
     T_platter_target = g.compose(
@@ -521,7 +517,7 @@ class SimWorld:
         The camera is moved within +-0.3 m and turned within +-10 deg, always
         looking at the marker field's centre: a well-conditioned calibration set.
         """
-        r = _rng(self.seed + 1 if rng is None else rng)
+        r = np.random.default_rng(self.seed + 1 if rng is None else rng)
         G = self.geometry
         centre = G.marker_field_world.mean(axis=0)
         T_world_cam0 = G.T_world_support @ G.T_support_cam

@@ -6,7 +6,7 @@ and rejects an unknown key, a wrong type or an out-of-range value with a
 (``acquisition.speed_deg_s``) and what is allowed. Ranges and choices are
 declared next to the field::
 
-    speed_deg_s: float = field(default=1.5, metadata=rng(gt=0, le=20, unit="deg/s"))
+    speed_deg_s: float = field(default=1.5, metadata=limits(gt=0, le=20, unit="deg/s"))
 
 Units at this edge are the people's units (mm, deg), named in the key; the code
 converts them once when it uses them.
@@ -28,7 +28,7 @@ from rigcore.errors import ConfigError
 C = TypeVar("C")
 
 
-def rng(
+def limits(
     ge: float | None = None,
     gt: float | None = None,
     le: float | None = None,
@@ -36,7 +36,10 @@ def rng(
     unit: str = "",
     doc: str = "",
 ) -> dict[str, Any]:
-    """Field metadata declaring an allowed numeric range (and unit, for messages)."""
+    """Field metadata declaring an allowed numeric range (and unit, for messages).
+
+    (Called ``rng`` before; in this code base ``rng`` is a numpy Generator.)
+    """
     return {"ge": ge, "gt": gt, "le": le, "lt": lt, "unit": unit, "doc": doc}
 
 
@@ -238,11 +241,11 @@ class StageConfig:
     protocol: Literal["apt", "zaber"] = "apt"
     port: str | None = None
     model: str = "K10CR1"
-    timeout_s: float = field(default=2.0, metadata=rng(gt=0, le=60, unit="s"))
+    timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s"))
     allow_homing: bool = True
-    zaber_device: int = field(default=1, metadata=rng(ge=1, le=99))
-    zaber_axis: int = field(default=1, metadata=rng(ge=1, le=9))
-    status_rate_hz: float = field(default=10.0, metadata=rng(gt=0, le=1000, unit="Hz"))
+    zaber_device: int = field(default=1, metadata=limits(ge=1, le=99))
+    zaber_axis: int = field(default=1, metadata=limits(ge=1, le=9))
+    status_rate_hz: float = field(default=10.0, metadata=limits(gt=0, le=1000, unit="Hz"))
 
 
 @dataclass(frozen=True)
@@ -252,15 +255,15 @@ class CameraConfig:
     driver: Literal["zed", "simulated"] = "simulated"
     device: int | str = 0
     mode: Literal["HD2K", "HD1080", "HD720", "VGA"] = "HD1080"
-    fps: int = field(default=30, metadata=rng(ge=1, le=100, unit="fps"))
+    fps: int = field(default=30, metadata=limits(ge=1, le=100, unit="fps"))
     eye: Literal["left", "right"] = "left"
     calibration_file: str | None = None
     calibration_dir: str | None = None
     image_format: Literal["png", "tiff"] = "png"
-    frame_timeout_s: float = field(default=2.0, metadata=rng(gt=0, le=60, unit="s"))
-    exposure_ms: float | None = field(default=None, metadata=rng(gt=0, le=1000, unit="ms",
+    frame_timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s"))
+    exposure_ms: float | None = field(default=None, metadata=limits(gt=0, le=1000, unit="ms",
                                       doc="exposure time; null: the camera's (else half a frame period)"))
-    buffer_frames: int = field(default=8, metadata=rng(ge=1, le=1000, doc="ring buffer of a real camera"))
+    buffer_frames: int = field(default=8, metadata=limits(ge=1, le=1000, doc="ring buffer of a real camera"))
 
 
 @dataclass(frozen=True)
@@ -272,27 +275,27 @@ class MocapConfig:
     local_address: str = "127.0.0.1"
     multicast: bool = False
     multicast_group: str = "239.255.42.99"
-    command_port: int = field(default=1510, metadata=rng(ge=0, le=65535))
-    data_port: int = field(default=1511, metadata=rng(ge=0, le=65535))
+    command_port: int = field(default=1510, metadata=limits(ge=0, le=65535))
+    data_port: int = field(default=1511, metadata=limits(ge=0, le=65535))
     version: str = "4.1"
     target_body: str = "cubesat"
     support_body: str = "camera_support"
-    rate_hz: float = field(default=120.0, metadata=rng(gt=0, le=1000, unit="Hz"))
-    max_gap_s: float = field(default=0.05, metadata=rng(gt=0, le=10, unit="s"))
-    timeout_s: float = field(default=2.0, metadata=rng(gt=0, le=60, unit="s"))
+    rate_hz: float = field(default=120.0, metadata=limits(gt=0, le=1000, unit="Hz"))
+    max_gap_s: float = field(default=0.05, metadata=limits(gt=0, le=10, unit="s"))
+    timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s"))
 
 
 @dataclass(frozen=True)
 class AcquisitionConfig:
     """The sweep: continuous rotation, one frame each ``step_deg``."""
 
-    speed_deg_s: float = field(default=1.5, metadata=rng(gt=0, le=30, unit="deg/s"))
-    step_deg: float = field(default=0.84, metadata=rng(gt=0, le=90, unit="deg"))
-    sweep_deg: float = field(default=360.0, metadata=rng(gt=0, le=3600, unit="deg"))
-    start_deg: float = field(default=0.0, metadata=rng(ge=-360, le=360, unit="deg"))
-    acceleration_deg_s2: float = field(default=10.0, metadata=rng(gt=0, le=1000, unit="deg/s^2"))
-    settle_s: float = field(default=0.0, metadata=rng(ge=0, le=60, unit="s"))
-    range_prior_mm: float | None = field(default=1630.0, metadata=rng(
+    speed_deg_s: float = field(default=1.5, metadata=limits(gt=0, le=30, unit="deg/s"))
+    step_deg: float = field(default=0.84, metadata=limits(gt=0, le=90, unit="deg"))
+    sweep_deg: float = field(default=360.0, metadata=limits(gt=0, le=3600, unit="deg"))
+    start_deg: float = field(default=0.0, metadata=limits(ge=-360, le=360, unit="deg"))
+    acceleration_deg_s2: float = field(default=10.0, metadata=limits(gt=0, le=1000, unit="deg/s^2"))
+    settle_s: float = field(default=0.0, metadata=limits(ge=0, le=60, unit="s"))
+    range_prior_mm: float | None = field(default=1630.0, metadata=limits(
         gt=0, le=100000, unit="mm",
         doc="coarse camera-to-target range given to the pose initializers, a hint they take "
             "within +-25 % (the rig's nominal set-up, a tape measure); null: none, the "
@@ -308,42 +311,42 @@ class SimulationConfig:
     held-out benchmark (``bench/generalization.py``) seeds 100 and up.
     """
 
-    seed: int = field(default=0, metadata=rng(ge=0, doc=(
+    seed: int = field(default=0, metadata=limits(ge=0, doc=(
         "seeds the whole simulated lab; tune on 0-4, report on 100 and up")))
-    time_scale: float = field(default=1.0, metadata=rng(gt=0, le=10000, doc=(
+    time_scale: float = field(default=1.0, metadata=limits(gt=0, le=10000, doc=(
         "simulated seconds per real second")))
-    target_distance_mm: float = field(default=1630.0, metadata=rng(gt=100, le=20000, unit="mm", doc=(
+    target_distance_mm: float = field(default=1630.0, metadata=limits(gt=100, le=20000, unit="mm", doc=(
         "range: camera to the target's centre")))
-    axis_tilt_deg: float = field(default=30.0, metadata=rng(ge=-90, le=90, unit="deg", doc=(
+    axis_tilt_deg: float = field(default=30.0, metadata=limits(ge=-90, le=90, unit="deg", doc=(
         "tilt of the target's long axis from the stage's rotation axis")))
-    camera_height_mm: float = field(default=0.0, metadata=rng(ge=-2000, le=2000, unit="mm", doc=(
+    camera_height_mm: float = field(default=0.0, metadata=limits(ge=-2000, le=2000, unit="mm", doc=(
         "camera raised above the target's centre (still looking at it)")))
-    camera_elevation_deg: float = field(default=0.0, metadata=rng(ge=-60, le=60, unit="deg", doc=(
+    camera_elevation_deg: float = field(default=0.0, metadata=limits(ge=-60, le=60, unit="deg", doc=(
         "camera elevation: it looks down at the target from this angle above the "
         "horizontal, at target_distance_mm")))
-    lighting: Literal["lamp", "sun", "dim"] = field(default="lamp", metadata=rng(doc=(
+    lighting: Literal["lamp", "sun", "dim"] = field(default="lamp", metadata=limits(doc=(
         "lamp: a lamp beside the camera, soft shadows; sun: a hard, sun-like light, sharp "
         "shadows, specular glints on the solar panels; dim: the lamp at 30 % power, room "
         "lights off")))
-    lamp_azimuth_deg: float | None = field(default=None, metadata=rng(ge=-90, le=90, unit="deg", doc=(
+    lamp_azimuth_deg: float | None = field(default=None, metadata=limits(ge=-90, le=90, unit="deg", doc=(
         "key light's direction seen from the target, right of the line to the camera; "
         "null: the lighting's own (lamp: its place beside the camera; sun: 30)")))
-    lamp_elevation_deg: float | None = field(default=None, metadata=rng(ge=-90, le=90, unit="deg", doc=(
+    lamp_elevation_deg: float | None = field(default=None, metadata=limits(ge=-90, le=90, unit="deg", doc=(
         "key light's direction seen from the target, above the line to the camera; "
         "null: the lighting's own (sun: 10)")))
-    lamp_power: float | None = field(default=None, metadata=rng(ge=0, le=100, doc=(
+    lamp_power: float | None = field(default=None, metadata=limits(ge=0, le=100, doc=(
         "key light's power relative to the lighting's own; null: 1")))
-    background: Literal["clutter", "curtain", "wall"] = field(default="clutter", metadata=rng(doc=(
+    background: Literal["clutter", "curtain", "wall"] = field(default="clutter", metadata=limits(doc=(
         "clutter: a cluttered dark lab; curtain: a black velvet curtain (as behind the "
         "reference experiment); wall: a bright painted wall")))
-    exposure_ev: float = field(default=0.0, metadata=rng(ge=-6, le=6, unit="EV", doc=(
+    exposure_ev: float = field(default=0.0, metadata=limits(ge=-6, le=6, unit="EV", doc=(
         "camera exposure relative to the nominal, stops: -1 under-exposed (half the "
         "signal), +1 over-exposed (twice, saturating)")))
-    pixel_noise: float = field(default=2.0, metadata=rng(ge=0, le=50, unit="DN", doc=(
+    pixel_noise: float = field(default=2.0, metadata=limits(ge=0, le=50, unit="DN", doc=(
         "sensor read noise (shot noise comes on top)")))
-    mocap_position_noise_mm: float = field(default=0.1, metadata=rng(ge=0, le=10, unit="mm"))
-    mocap_rotation_noise_deg: float = field(default=0.03, metadata=rng(ge=0, le=5, unit="deg"))
-    clutter: bool = field(default=True, metadata=rng(doc=(
+    mocap_position_noise_mm: float = field(default=0.1, metadata=limits(ge=0, le=10, unit="mm"))
+    mocap_rotation_noise_deg: float = field(default=0.03, metadata=limits(ge=0, le=5, unit="deg"))
+    clutter: bool = field(default=True, metadata=limits(doc=(
         "draw the lab's clutter (background: clutter); false: a plain dark wall")))
     motion_blur: bool = True
     stage_homed: bool = False

@@ -45,7 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from rigcore import geometry
-from rigcore.config import from_dict, load_yaml, rng
+from rigcore.config import from_dict, limits, load_yaml
 from rigcore.errors import ConfigError
 
 Array = NDArray[np.float64]
@@ -105,12 +105,12 @@ class AntennaSpec:
     name: str
     root_mm: Vec3
     azimuth_deg: float
-    length_mm: float = field(metadata=rng(gt=0, le=2000, unit="mm"))
-    elevation_deg: float = field(default=0.0, metadata=rng(ge=-90, le=90, unit="deg"))
-    width_mm: float = field(default=4.0, metadata=rng(gt=0, le=100, unit="mm"))
-    thickness_mm: float = field(default=0.3, metadata=rng(gt=0, le=20, unit="mm"))
-    bend_deg: float = field(default=0.0, metadata=rng(ge=-90, le=90, unit="deg"))
-    bend_at: float = field(default=0.5, metadata=rng(gt=0, lt=1))
+    length_mm: float = field(metadata=limits(gt=0, le=2000, unit="mm"))
+    elevation_deg: float = field(default=0.0, metadata=limits(ge=-90, le=90, unit="deg"))
+    width_mm: float = field(default=4.0, metadata=limits(gt=0, le=100, unit="mm"))
+    thickness_mm: float = field(default=0.3, metadata=limits(gt=0, le=20, unit="mm"))
+    bend_deg: float = field(default=0.0, metadata=limits(ge=-90, le=90, unit="deg"))
+    bend_at: float = field(default=0.5, metadata=limits(gt=0, lt=1))
     material: str = "antenna"
 
 
@@ -131,8 +131,8 @@ class MarkerSpec:
 class MarkersSpec:
     """The mocap markers and their posts (posts are square rods ``post_width_mm`` wide)."""
 
-    radius_mm: float = field(default=7.0, metadata=rng(gt=0, le=50, unit="mm"))
-    post_width_mm: float = field(default=3.0, metadata=rng(gt=0, le=50, unit="mm"))
+    radius_mm: float = field(default=7.0, metadata=limits(gt=0, le=50, unit="mm"))
+    post_width_mm: float = field(default=3.0, metadata=limits(gt=0, le=50, unit="mm"))
     markers: tuple[MarkerSpec, ...] = ()
 
 

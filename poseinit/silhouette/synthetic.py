@@ -67,14 +67,10 @@ class SceneStyle:
     vignetting: float = 0.25
 
 
-def _rng(rng: np.random.Generator | int | None) -> np.random.Generator:
-    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-
-
 def lab_background(height: int, width: int, rng: np.random.Generator | int | None = None,
                    level: float = 18.0, clutter: int = 30) -> NDArray[np.float32]:
     """A dim lab scene (H, W) float32 DN: smooth illumination, dark furniture, cables, posts."""
-    r = _rng(rng)
+    r = np.random.default_rng(rng)
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
     gx, gy = r.uniform(-8, 8, 2)
     img = (level + gx * (xx / width - 0.5) + gy * (yy / height - 0.5)).astype(np.float32)
@@ -172,7 +168,7 @@ def render_target_image(
         of grey (H, W).
     """
     st = style or SceneStyle()
-    r = _rng(rng)
+    r = np.random.default_rng(rng)
     W, H = camera.size
     img = (lab_background(H, W, r, st.background_level, st.clutter) if background is None
            else np.array(background, dtype=np.float32))
