@@ -1016,14 +1016,17 @@ def running(protocol: str, axis: Any, model: str | None = None, **kw: Any) -> It
 def serve(protocol: str, model: str | None = None, *, time_scale: float = 1.0,
           status_rate_hz: float = 10.0, initial_deg: float = 0.0, homed: bool = False,
           on_ready: Any = None, stop: threading.Event | None = None,
-          duration_s: float | None = None) -> PtyController:
+          duration_s: float | None = None, faults: tuple[str, ...] = ()) -> PtyController:
     """Run one simulator standalone until ``stop`` is set (or ``duration_s`` real seconds pass).
 
-    ``on_ready(sim)`` is called once the pty exists. Returns the stopped simulator
-    (its counters tell what was served).
+    ``faults`` are injected at start (:class:`Fault` names). ``on_ready(sim)`` is
+    called once the pty exists. Returns the stopped simulator (its counters tell
+    what was served).
     """
     axis = standalone_axis(time_scale, initial_deg=initial_deg, homed=homed)
     sim = start_simulator(protocol, axis, model, status_rate_hz=status_rate_hz)
+    for f in faults:
+        sim.inject(f)
     stop = stop or threading.Event()
     try:
         if on_ready is not None:

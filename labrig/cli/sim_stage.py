@@ -30,10 +30,19 @@ import click
               help="Mechanical angle of the platter at start, deg.")
 @click.option("--homed/--not-homed", default=False, show_default=True,
               help="Start with a valid home reference.")
+@click.option("--fault", "faults", multiple=True,
+              type=click.Choice(["no_homed_message", "zero_velocity", "stall", "no_reply"]),
+              help="Start with a fault (repeatable; APT only: no_homed_message, zero_velocity). "
+                   "See the operator guide, 'Stage faults'.")
 def stage(protocol: str, model: str | None, time_scale: float, status_rate_hz: float,
-          initial_deg: float, homed: bool) -> None:
+          initial_deg: float, homed: bool, faults: tuple[str, ...]) -> None:
     """Serve a simulated Thorlabs APT or Zaber ASCII stage controller on a pty."""
     from drivers.stage.sim import serve
+
+    apt_only = {"no_homed_message", "zero_velocity"} & set(faults)
+    if apt_only and protocol != "apt":
+        raise click.UsageError(f"--fault {', '.join(sorted(apt_only))} is a fault of the APT "
+                               "simulator; use --protocol apt")
 
     stop = threading.Event()
 
@@ -51,6 +60,6 @@ def stage(protocol: str, model: str | None, time_scale: float, status_rate_hz: f
                    err=True)
 
     sim = serve(protocol, model, time_scale=time_scale, status_rate_hz=status_rate_hz,
-                initial_deg=initial_deg, homed=homed, on_ready=ready, stop=stop)
+                initial_deg=initial_deg, homed=homed, on_ready=ready, stop=stop, faults=faults)
     click.echo(f"stopped: {sim.commands} commands, {sim.bytes_in} bytes in, {sim.bytes_out} "
                f"bytes out", err=True)

@@ -290,3 +290,26 @@ def test_zaber_simulator_rejects_what_it_does_not_implement(command: bytes, repl
             assert sim.host_errors == 1
         finally:
             port.close()
+
+
+def test_serve_starts_with_the_faults_asked_for() -> None:
+    from drivers.stage.sim import serve
+
+    seen = {}
+
+    def ready(sim) -> None:
+        seen["velparams"], seen["home"] = sim.velparams, sim.home_params
+        seen["no_homed"] = sim._fault_active(Fault.NO_HOMED_MESSAGE)
+
+    serve("apt", "K10CR1", faults=("zero_velocity", "no_homed_message"), on_ready=ready,
+          duration_s=0.05)
+    assert seen["velparams"][2] == 0 and seen["home"][2] == 0 and seen["no_homed"]
+
+
+def test_cli_sim_stage_refuses_an_apt_fault_for_zaber() -> None:
+    from click.testing import CliRunner
+
+    from labrig.cli import cli
+
+    r = CliRunner().invoke(cli, ["sim", "stage", "--protocol", "zaber", "--fault", "zero_velocity"])
+    assert r.exit_code == 2 and "fault of the APT simulator" in r.output
