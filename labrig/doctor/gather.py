@@ -527,8 +527,7 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
             world = make_world(cfg)
         except Exception as e:  # noqa: BLE001
             world_error = Failure.of(e)
-    host: Clock = world.clock if world is not None else MONOTONIC
-    clock, sleep = host.now, host.sleep
+    clock: Clock = world.clock if world is not None else MONOTONIC
 
     def sim_failed(section: str) -> Failure | None:
         if world_error is not None and getattr(cfg, section).driver == "simulated":
@@ -537,7 +536,7 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
 
     say("asking the stage")
     stage = (StageFacts(simulated=True, error=sim_failed("stage"), attempted=True)
-             if sim_failed("stage") else gather_stage(cfg, world, host))
+             if sim_failed("stage") else gather_stage(cfg, world, clock))
 
     say("connecting to the mocap")
     m = cfg.mocap
@@ -547,7 +546,7 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
         mocap_base = dataclasses.replace(mocap_base, interface_addresses=interface_addresses(),
                                          local_address_error=bind_error(m.local_address))
     client, model, mocap_error, close_mocap = (None, None, sim_failed("mocap"), None) \
-        if sim_failed("mocap") else open_mocap_for_doctor(cfg, world, host)
+        if sim_failed("mocap") else open_mocap_for_doctor(cfg, world, clock)
 
     say("starting the camera")
     serial = None
@@ -569,7 +568,7 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
         if camera is not None or client is not None:
             say(f"counting frames for {window_s:g} s")
         cam, mocap_counts = _count_frames(camera, client if mocap_error is None else None,
-                                          clock, sleep, window_s, cam)
+                                          clock, window_s, cam)
         mocap = _mocap_facts(cfg, client, model, mocap_error, mocap_base)
         mocap = dataclasses.replace(mocap, **mocap_counts)
         if client is not None and mocap_error is None:
@@ -584,13 +583,13 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
     return RigFacts(user, ports, ports_error, usb, stage, cam, mocap, disk)
 
 
-def _tracked_now(client: Any, body: str, clock: Callable[[], float], timeout_s: float) -> bool:
+def _tracked_now(client: Any, body: str, clock: Clock, timeout_s: float) -> bool:
     """Whether ``body`` has a valid pose at the present host time, asked as the acquisition
     asks before a sweep: again every 20 ms for up to ``timeout_s`` real seconds."""
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            if client.pose_at(body, clock()).valid:
+            if client.pose_at(body, clock.now()).valid:
                 return True
         except Exception:  # noqa: BLE001 - a body the client does not record
             return False
@@ -599,7 +598,7 @@ def _tracked_now(client: Any, body: str, clock: Callable[[], float], timeout_s: 
         time.sleep(0.02)
 
 
-def _first_frame(cfg: RigConfig, camera: Any, clock: Callable[[], float],
+def _first_frame(cfg: RigConfig, camera: Any, clock: Clock,
                  cam: CameraFacts) -> CameraFacts:
     from sessions.images import encode_image
 
@@ -607,7 +606,7 @@ def _first_frame(cfg: RigConfig, camera: Any, clock: Callable[[], float],
         info = camera.identify()
         cam = dataclasses.replace(cam, identity=_plain(vars(info)))
         camera.start()  # a new simulated camera shows the target scene, as a sweep does
-        frame = camera.frame_after(clock(), timeout_s=cfg.camera.frame_timeout_s)
+        frame = camera.frame_after(clock.now(), timeout_s=cfg.camera.frame_timeout_s)
     except Exception as e:  # noqa: BLE001
         return dataclasses.replace(cam, frame_error=Failure.of(e))
     size = None
@@ -617,20 +616,19 @@ def _first_frame(cfg: RigConfig, camera: Any, clock: Callable[[], float],
                                encoded_frame_bytes=size)
 
 
-def _count_frames(camera: Any, client: Any, clock: Callable[[], float],
-                  sleep: Callable[[float], None], window_s: float,
+def _count_frames(camera: Any, client: Any, clock: Clock, window_s: float,
                   cam: CameraFacts) -> tuple[CameraFacts, dict[str, Any]]:
     """Frames the camera grabbed and the mocap accepted over ``window_s`` host seconds."""
     streaming = camera is not None and cam.frame_error is None
     if not streaming and client is None:
         return cam, {}
-    t0 = clock()
+    t0 = clock.now()
     c0 = camera.frames_grabbed if streaming else 0
     d0 = camera.dropped if streaming else 0
     m0 = client.stats().frames if client is not None else 0
     n0 = _server_frame(client)
-    sleep(window_s)
-    t1 = clock()
+    clock.sleep(window_s)
+    t1 = clock.now()
     n1 = _server_frame(client)
     dt = t1 - t0 if math.isfinite(t1 - t0) else 0.0
     if streaming:
