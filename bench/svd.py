@@ -13,7 +13,11 @@ experiment's figures and this project's targets beside them, the failure reasons
 peak memory.
 
 Run: ``python bench/svd.py`` (all 429 frames, a few minutes), ``--every 4`` for a quick
-look, ``--no-prior`` to run without the range prior (the ROI's range estimate instead).
+look, ``--no-prior`` to run without the range prior (the ROI's range estimate instead),
+``--prior-off 20`` for a prior 20 % longer than the true range (-20: shorter). Other labs:
+``--distance-mm 2500 --lighting sun --background curtain`` (the ``simulation:`` keys; the
+prior is then the set distance, off by ``--prior-off``). Tune on seeds 0-4 only: the
+held-out seeds 100+ are for ``bench/generalization.py``.
 """
 
 from __future__ import annotations
@@ -63,19 +67,42 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--step-deg", type=float, default=0.84)
     ap.add_argument("--every", type=int, default=1, help="use every n-th frame only")
     ap.add_argument("--no-prior", action="store_true", help="no range prior (ROI range instead)")
+    ap.add_argument("--prior-off", type=float, default=0.0,
+                    help="the prior is the set distance times (1 + this / 100)")
+    ap.add_argument("--distance-mm", type=float, default=None,
+                    help="simulation.target_distance_mm (default: the built-in sweep's 1630)")
+    ap.add_argument("--lighting", choices=["lamp", "sun", "dim"], default=None)
+    ap.add_argument("--background", choices=["clutter", "curtain", "wall"], default=None)
     ap.add_argument("--debug-dir", type=Path, default=None,
                     help="write the debug images of the failed frames here")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
 
-    sweep = SimSweep(seed=args.seed, sweep_deg=args.sweep_deg, step_deg=args.step_deg)
+    sim = None
+    if args.distance_mm is not None or args.lighting or args.background:
+        from rigcore.config import SimulationConfig
+
+        kw = {"seed": args.seed}
+        if args.distance_mm is not None:
+            kw["target_distance_mm"] = args.distance_mm
+        if args.lighting:
+            kw["lighting"] = args.lighting
+        if args.background:
+            kw["background"] = args.background
+        sim = SimulationConfig(**kw)
+    sweep = SimSweep(seed=args.seed, sweep_deg=args.sweep_deg, step_deg=args.step_deg,
+                     simulation=sim)
     camera = sweep.camera  # the factory calibration, as on the rig
     init = SvdInitializer(sweep.model, camera)
-    prior = None if args.no_prior else sweep.nominal_range_m
+    nominal = sweep.nominal_range_m if sim is None else sim.target_distance_mm / 1000.0
+    prior = None if args.no_prior else nominal * (1.0 + args.prior_off / 100.0)
     indices = range(0, frame_count(args.sweep_deg, args.step_deg), max(1, args.every))
     n = len(indices)
+    lab = "built-in lab" if sim is None else (
+        f"{sim.target_distance_mm:g} mm, {sim.lighting}, {sim.background}")
     print(f"SVD pose initializer, simulated sweep: {args.sweep_deg:g} deg, a frame every "
-          f"{args.step_deg:g} deg, {n} frames (seed {args.seed}), range prior "
+          f"{args.step_deg:g} deg, {n} frames (seed {args.seed}, "
+          f"{'tuning' if args.seed < 100 else 'held-out'}; {lab}), range prior "
           f"{'none' if prior is None else f'{prior:.2f} m'}", flush=True)
 
     # peak memory of one estimate (traced once, untimed: tracing slows numpy down)

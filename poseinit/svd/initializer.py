@@ -46,6 +46,7 @@ Navigation Between Non-Cooperative Satellites", Sec. II-A and Fig. 1a, 2b.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -59,6 +60,7 @@ from poseinit.base import (
     pose_quality,
     try_candidates,
 )
+from poseinit.edges import project_pinhole
 from poseinit.result import PoseInitResult
 from poseinit.svd.features import FeatureOptions, FeatureResult, detect_segments
 from poseinit.svd.grouping import GroupingOptions, GroupingResult, group_segments
@@ -103,6 +105,12 @@ class SvdOptions:
         (:class:`poseinit.base.RangeHint`; default +-25 %).
     prior_margin : with a prior, the plausible ranges are the hint's window widened by this
         factor on each side (so no gate is tighter than the tolerance).
+    aspect_tolerance : without a prior, ROI clusters whose box is more elongated than the
+        model's image can be (:attr:`SvdModel.max_aspect` times this) are searched last.
+    roi_consistency : without a prior, a pose whose range exceeds this many times its
+        cluster's range estimate explains only a part of the cluster: it ranks below
+        consistent fits, and the search is repeated in a crop of the pose's size around
+        it, its range a hint (the target merged with clutter).
     """
 
     preprocess: PreprocessOptions = field(default_factory=PreprocessOptions)
@@ -122,6 +130,8 @@ class SvdOptions:
     candidate_support: float = 0.68
     prior_tolerance: float = DEFAULT_PRIOR_TOLERANCE
     prior_margin: float = 1.1
+    aspect_tolerance: float = 1.4
+    roi_consistency: float = 1.8
 
     def __post_init__(self) -> None:
         if int(self.refine_top) < 1 or int(self.final_top) < 1:
@@ -134,6 +144,8 @@ class SvdOptions:
             raise ValueError(f"max_roi_candidates must be >= 1, got {self.max_roi_candidates}")
         if not (0 < self.prior_tolerance < 1 and self.prior_margin >= 1):
             raise ValueError("prior_tolerance must be in (0, 1) and prior_margin >= 1")
+        if not (self.aspect_tolerance >= 1 and self.roi_consistency > 1):
+            raise ValueError("aspect_tolerance must be >= 1 and roi_consistency > 1")
         if not (0 <= self.candidate_support <= 1):
             raise ValueError(f"candidate_support must be in [0, 1], got {self.candidate_support}")
 
@@ -227,16 +239,33 @@ class SvdInitializer(InitializerBase):
 
         # the ROI step's best cluster may be clutter of the target's size: the next
         # candidates are tried until one gives a good fit; the best fit wins
-        def attempt(i: int) -> _Attempt:
-            pre_i = pre if i == 0 else crop_candidate(
-                pre.gray, pre.roi, i, self.camera, self.model.size_per_range, hint,
+        pre0 = pre
+        cands = pre0.roi.candidates
+        order = self._candidate_order(cands, hint)
+
+        def attempt(k: int) -> _Attempt:
+            i = order[k]
+            pre_i = pre0 if i == 0 else crop_candidate(
+                pre0.gray, pre0.roi, i, self.camera, self.model.size_per_range, hint,
                 o.preprocess)
             return self._attempt(pre_i, hint, timings)
 
+        def score(a: _Attempt) -> float:
+            # a pose much smaller than its cluster explains a part of it only (clutter, or
+            # the target merged with clutter): it ranks below every consistent fit
+            return a.support if self._consistent(a, hint) else a.support - 1.0
+
         best_a, attempts = try_candidates(
-            pre.roi.candidates, attempt, lambda a: a.support,
+            [cands[i] for i in order], attempt, score,
             max_candidates=o.max_roi_candidates, good_enough=o.candidate_support,
             searched_box=lambda a: a.pre.box)
+        if best_a.best is not None and not self._consistent(best_a, hint):
+            # the pose says where the target is and how large: search a crop of its size
+            # there, its range a hint with the default tolerance
+            again = self._attempt_at_pose(pre0, best_a.best.T, timings)
+            if again is not None:
+                attempts.append(again)
+                best_a = max(attempts, key=score)
         pre, feats, grouping, best = best_a.pre, best_a.feats, best_a.grouping, best_a.best
         quality: dict[str, float] = {
             "segments": float(len(feats.merged)),
@@ -341,6 +370,49 @@ class SvdInitializer(InitializerBase):
         others = [c for c in cands + final if _distinct(c.T, [best.T])]
         best.runner_up = max((c.support for c in others), default=0.0)
         return best, all_hyps, ""
+
+    def _candidate_order(self, cands: list[tuple[int, int, int, int]],
+                         hint: RangeHint | None) -> list[int]:
+        """The order the ROI candidates are searched in. With a hint, the ROI step's (it
+        ranked them by the expected size); without one, clusters more elongated than the
+        target's image can be (``max_aspect``, times ``aspect_tolerance``) go last: a
+        shelf or a cable run, or the target merged with one."""
+        n = min(len(cands), int(self.options.max_roi_candidates) + 1)
+        if hint is not None or self.model is None:
+            return list(range(n))
+        lim = self.model.max_aspect * self.options.aspect_tolerance
+        elongated = [max(c[2], c[3]) > lim * max(1, min(c[2], c[3])) for c in cands[:n]]
+        return sorted(range(n), key=lambda i: (elongated[i], i))
+
+    def _consistent(self, a: _Attempt, hint: RangeHint | None) -> bool:
+        """Whether an attempt's pose is about the size of the cluster it was found in
+        (without a hint; with one the crop is of the target's size anyway)."""
+        if hint is not None or a.best is None or not a.pre.range_roi_m:
+            return True
+        return float(a.best.T[2, 3]) <= self.options.roi_consistency * a.pre.range_roi_m
+
+    def _attempt_at_pose(self, pre: Preprocessed, T: Array,
+                         timings: dict[str, float]) -> _Attempt | None:
+        """The search again in a crop around the image of pose ``T``, its range a hint."""
+        assert self.model is not None
+        seg = self.model.segments.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+        uv = project_pinhole(seg, self.pinhole)
+        uv = uv[np.isfinite(uv).all(axis=1)]
+        if len(uv) < 2 or not (T[2, 3] > 0):
+            return None
+        H, W = pre.gray.shape
+        lo = np.clip(np.floor(uv.min(axis=0)), 0, [W - 1, H - 1]).astype(int)
+        hi = np.clip(np.ceil(uv.max(axis=0)), 0, [W - 1, H - 1]).astype(int)
+        if np.any(hi - lo < 8):
+            return None
+        box = (int(lo[0]), int(lo[1]), int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1))
+        roi = dataclasses.replace(pre.roi, candidates=[*pre.roi.candidates, box])
+        hint = RangeHint(float(T[2, 3]), self.options.prior_tolerance)
+        pre_p = crop_candidate(pre.gray, roi, len(roi.candidates) - 1, self.camera,
+                               self.model.size_per_range, hint, self.options.preprocess)
+        if not pre_p.ok:
+            return None
+        return self._attempt(pre_p, hint, timings)
 
     def _window(self, pre: Preprocessed, hint: RangeHint | None) -> tuple[float, float]:
         """Plausible ranges (m) of a pose: the hint's window widened by ``prior_margin``

@@ -16,7 +16,9 @@ from the NOMINAL :class:`rigcore.target.TargetModel`:
   before reaching it. Exact for a convex body such as the CubeSat, an approximation for
   others;
 * the target's typical image extent per unit range (the median, over viewing directions,
-  of the larger side of its projected bounding box), for the ROI's range estimate.
+  of the larger side of its projected bounding box), for the ROI's range estimate, and
+  how elongated its image box can be (``max_aspect``, scale-free: ranks ROI clusters
+  when there is no range prior).
 
 References
 ----------
@@ -304,7 +306,7 @@ class SvdModel:
         self.samples = self._sample(sample_spacing_m)
         #: coarse samples (ranking many unrefined hypotheses)
         self.coarse_samples = self._sample(3.0 * sample_spacing_m)
-        self.size_per_range = self._typical_extent()
+        self.size_per_range, self.max_aspect = self._box_statistics()
         self.symmetries = self._symmetries()
 
     def _symmetries(self, tol_m: float = 1e-3) -> Array:
@@ -355,14 +357,18 @@ class SvdModel:
         return Samples(np.concatenate(pts), seg, np.where(ant, self.antenna_weight, 1.0), ant)
 
     # ------------------------------------------------------------------ geometry
-    def _typical_extent(self, n: int = 200) -> float:
-        """Median larger side (m at 1 m range, i.e. radians) of the projected box of the
-        used segments' end points over ``n`` seeded random orientations, orthographic."""
+    def _box_statistics(self, n: int = 200) -> tuple[float, float]:
+        """``(size_per_range, max_aspect)`` of the projected box of the used segments' end
+        points over ``n`` seeded random orientations, orthographic: the median larger side
+        (m at 1 m range, i.e. radians) and the 95th percentile of the ratio of its sides
+        (how elongated the target's image can be, whatever the range)."""
         P = self.segments[self.used].reshape(-1, 3)
         R = Rotation.random(n, random_state=12345).as_matrix()
         Q = np.einsum("nij,pj->npi", R, P - P.mean(axis=0))
-        ext = np.maximum(np.ptp(Q[..., 0], axis=1), np.ptp(Q[..., 1], axis=1))
-        return float(np.median(ext))
+        a, b = np.ptp(Q[..., 0], axis=1), np.ptp(Q[..., 1], axis=1)
+        ext = np.maximum(a, b)
+        aspect = ext / np.maximum(np.minimum(a, b), 1e-9)
+        return float(np.median(ext)), float(np.percentile(aspect, 95))
 
     def facing(self, R: Array, t: Array) -> NDArray[np.bool_]:
         """Which segments can be seen at pose(s) (R, t), before occlusion: an edge when

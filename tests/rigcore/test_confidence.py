@@ -187,3 +187,21 @@ def test_method_agreement_counts_the_other_methods_that_found_the_same_pose():
     b = method_agreement(T, np.ones(4, bool), [0, 1, 2, 3], [(other[[3, 0]], [True, True], [3, 0])])
     assert b.tolist() == [1.0, 0.0, 0.0, 1.0]
     assert method_agreement(T, ret, [0, 1, 2, 3], []).tolist() == [0.0] * 4
+
+
+def test_default_features_are_the_shared_quality_keys_when_present():
+    from rigcore.confidence import NEIGHBOUR_FEATURE, QUALITY_KEYS, default_features
+
+    rng = np.random.default_rng(0)
+    n = 40
+    q = pd.DataFrame({"q_support": rng.uniform(0, 1, n), "q_contrast": rng.uniform(0, 2, n),
+                      "range_m": rng.uniform(1, 3, n), "segments": rng.integers(3, 90, n),
+                      NEIGHBOUR_FEATURE: rng.uniform(0, 1, n), "q_margin": np.zeros(n)})
+    # the scene-specific columns (range, counts) and a constant key are left out
+    assert default_features(q) == ["q_support", "q_contrast", NEIGHBOUR_FEATURE]
+    assert set(default_features(q)) - {NEIGHBOUR_FEATURE} <= set(QUALITY_KEYS)
+    # results of an older version (no shared key): every usable column, as before
+    old = q.drop(columns=["q_support", "q_contrast", "q_margin"])
+    assert default_features(old) == ["range_m", "segments", NEIGHBOUR_FEATURE]
+    m = fit_confidence(q, np.ones(n, bool), q["q_support"].to_numpy() > 0.5)
+    assert m.features == ("q_support", "q_contrast", NEIGHBOUR_FEATURE)

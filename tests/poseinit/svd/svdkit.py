@@ -42,3 +42,18 @@ def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
     """(position error m, rotation error deg)."""
     return (float(g.position_error(T_est[:3, 3], T_true[:3, 3])),
             float(np.degrees(g.rotation_error_rad(T_est[:3, :3], T_true[:3, :3]))))
+
+
+def lab_image(target: TargetModel, T_cam_model: np.ndarray, camera: CameraModel,
+              lighting: str = "lamp", background: str = "clutter", seed: int = 0,
+              clutter: float = 0.5) -> np.ndarray:
+    """A raw image of ``target`` (as built) at ``T_cam_model`` drawn by the simulated
+    camera's synthesizer (:class:`rigcore.synth.SceneRenderer`) under the given lighting
+    and background (no motion blur: one pose)."""
+    from rigcore.synth import SceneLook, SceneRenderer, SceneView
+
+    look = SceneLook(lighting=lighting, background=background, clutter=clutter,
+                     motion_blur=False)
+    r = SceneRenderer(camera, target, look, seed=seed)
+    T_cam_target = T_cam_model @ g.invert(target.T_target_model)
+    return r.render(SceneView(np.eye(4), (T_cam_target,), counter=seed)).image
