@@ -237,30 +237,48 @@ def dump_yaml(obj: Any) -> str:
 class StageConfig:
     """The rotary stage. ``driver: simulated`` runs the real ``protocol`` driver against its pty simulator."""
 
-    driver: Literal["apt", "zaber", "simulated"] = "simulated"
-    protocol: Literal["apt", "zaber"] = "apt"
-    port: str | None = None
-    model: str = "K10CR1"
-    timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s"))
-    allow_homing: bool = True
-    zaber_device: int = field(default=1, metadata=limits(ge=1, le=99))
-    zaber_axis: int = field(default=1, metadata=limits(ge=1, le=9))
-    status_rate_hz: float = field(default=10.0, metadata=limits(gt=0, le=1000, unit="Hz"))
+    driver: Literal["apt", "zaber", "simulated"] = field(default="simulated", metadata=limits(doc=(
+        "apt or zaber: a real controller on stage.port; simulated: the stage.protocol simulator on a pty, behind the real driver")))
+    protocol: Literal["apt", "zaber"] = field(default="apt", metadata=limits(doc=(
+        "wire protocol of the simulated controller (with driver: simulated)")))
+    port: str | None = field(default=None, metadata=limits(doc=(
+        "serial port of a real controller (/dev/ttyUSB0); 'labrig devices' lists them")))
+    model: str = field(default="K10CR1", metadata=limits(doc=(
+        "stage model, for its scaling: APT K10CR1, HDR50, DDR100, PRM1-Z8; Zaber X-RSW60C, X-RSW60A")))
+    timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s",
+        doc="longest wait for a reply or a status update of the controller"))
+    allow_homing: bool = field(default=True, metadata=limits(doc=(
+        "labrig acquire may home a stage that is not homed (the platter turns)")))
+    zaber_device: int = field(default=1, metadata=limits(ge=1, le=99,
+        doc="Zaber device number on the daisy chain"))
+    zaber_axis: int = field(default=1, metadata=limits(ge=1, le=9,
+        doc="axis number within the Zaber device"))
+    status_rate_hz: float = field(default=10.0, metadata=limits(gt=0, le=1000, unit="Hz",
+        doc="rate of the controller's status updates (Thorlabs APT hardware: 10 Hz)"))
 
 
 @dataclass(frozen=True)
 class CameraConfig:
     """The camera. ``driver: simulated`` renders the simulated world."""
 
-    driver: Literal["zed", "simulated"] = "simulated"
-    device: int | str = 0
-    mode: Literal["HD2K", "HD1080", "HD720", "VGA"] = "HD1080"
-    fps: int = field(default=30, metadata=limits(ge=1, le=100, unit="fps"))
-    eye: Literal["left", "right"] = "left"
-    calibration_file: str | None = None
-    calibration_dir: str | None = None
-    image_format: Literal["png", "tiff"] = "png"
-    frame_timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s"))
+    driver: Literal["zed", "simulated"] = field(default="simulated", metadata=limits(doc=(
+        "zed: a ZED over UVC (OpenCV/V4L2, no SDK); simulated: the simulated ZED rendering the simulated lab")))
+    device: int | str = field(default=0, metadata=limits(doc=(
+        "V4L2 device of the ZED: an index (0) or a path (/dev/video0)")))
+    mode: Literal["HD2K", "HD1080", "HD720", "VGA"] = field(default="HD1080", metadata=limits(doc=(
+        "ZED resolution per eye: HD2K 2208x1242, HD1080 1920x1080, HD720 1280x720, VGA 672x376")))
+    fps: int = field(default=30, metadata=limits(ge=1, le=100, unit="fps",
+        doc="frame rate asked of the camera"))
+    eye: Literal["left", "right"] = field(default="left", metadata=limits(doc=(
+        "eye of the side-by-side frame that is recorded")))
+    calibration_file: str | None = field(default=None, metadata=limits(doc=(
+        "the camera's factory calibration SN<serial>.conf (intrinsics)")))
+    calibration_dir: str | None = field(default=None, metadata=limits(doc=(
+        "folder of SN<serial>.conf files: the one of the ZED found on USB is used")))
+    image_format: Literal["png", "tiff"] = field(default="png", metadata=limits(doc=(
+        "lossless format of the recorded images")))
+    frame_timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s",
+        doc="longest wait for a camera frame"))
     exposure_ms: float | None = field(default=None, metadata=limits(gt=0, le=1000, unit="ms",
                                       doc="exposure time; null: the camera's (else half a frame period)"))
     buffer_frames: int = field(default=8, metadata=limits(ge=1, le=1000, doc="ring buffer of a real camera"))
@@ -270,31 +288,50 @@ class CameraConfig:
 class MocapConfig:
     """The motion-capture stream (NatNet)."""
 
-    driver: Literal["natnet", "simulated"] = "simulated"
-    server_address: str = "127.0.0.1"
-    local_address: str = "127.0.0.1"
-    multicast: bool = False
-    multicast_group: str = "239.255.42.99"
-    command_port: int = field(default=1510, metadata=limits(ge=0, le=65535))
-    data_port: int = field(default=1511, metadata=limits(ge=0, le=65535))
-    version: str = "4.1"
-    target_body: str = "cubesat"
-    support_body: str = "camera_support"
-    rate_hz: float = field(default=120.0, metadata=limits(gt=0, le=1000, unit="Hz"))
-    max_gap_s: float = field(default=0.05, metadata=limits(gt=0, le=10, unit="s"))
-    timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s"))
+    driver: Literal["natnet", "simulated"] = field(default="simulated", metadata=limits(doc=(
+        "natnet: an OptiTrack Motive server; simulated: the NatNet simulator of the simulated lab over loopback UDP")))
+    server_address: str = field(default="127.0.0.1", metadata=limits(doc=(
+        "address of the NatNet server (Motive)")))
+    local_address: str = field(default="127.0.0.1", metadata=limits(doc=(
+        "this computer's address on the motion-capture network (where the stream arrives)")))
+    multicast: bool = field(default=False, metadata=limits(doc=(
+        "receive the data stream by multicast (false: unicast)")))
+    multicast_group: str = field(default="239.255.42.99", metadata=limits(doc=(
+        "multicast group of the data stream (Motive's default)")))
+    command_port: int = field(default=1510, metadata=limits(ge=0, le=65535,
+        doc="NatNet command port (Motive's default 1510)"))
+    data_port: int = field(default=1511, metadata=limits(ge=0, le=65535,
+        doc="NatNet data port (Motive's default 1511)"))
+    version: str = field(default="4.1", metadata=limits(doc=(
+        "NatNet protocol version asked of the server (3.0, 3.1, 4.0, 4.1)")))
+    target_body: str = field(default="cubesat", metadata=limits(doc=(
+        "name of the target's rigid body in Motive")))
+    support_body: str = field(default="camera_support", metadata=limits(doc=(
+        "name of the camera support's rigid body in Motive")))
+    rate_hz: float = field(default=120.0, metadata=limits(gt=0, le=1000, unit="Hz",
+        doc="frame rate of the stream (Motive's setting; the simulator's rate)"))
+    max_gap_s: float = field(default=0.05, metadata=limits(gt=0, le=10, unit="s",
+        doc="longest gap between samples across which a pose is interpolated; beyond it the pose is invalid"))
+    timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s",
+        doc="longest wait for the server's answers and for tracked bodies"))
 
 
 @dataclass(frozen=True)
 class AcquisitionConfig:
     """The sweep: continuous rotation, one frame each ``step_deg``."""
 
-    speed_deg_s: float = field(default=1.5, metadata=limits(gt=0, le=30, unit="deg/s"))
-    step_deg: float = field(default=0.84, metadata=limits(gt=0, le=90, unit="deg"))
-    sweep_deg: float = field(default=360.0, metadata=limits(gt=0, le=3600, unit="deg"))
-    start_deg: float = field(default=0.0, metadata=limits(ge=-360, le=360, unit="deg"))
-    acceleration_deg_s2: float = field(default=10.0, metadata=limits(gt=0, le=1000, unit="deg/s^2"))
-    settle_s: float = field(default=0.0, metadata=limits(ge=0, le=60, unit="s"))
+    speed_deg_s: float = field(default=1.5, metadata=limits(gt=0, le=30, unit="deg/s",
+        doc="stage speed during the sweep"))
+    step_deg: float = field(default=0.84, metadata=limits(gt=0, le=90, unit="deg",
+        doc="stage angle between two frames (the reference: 0.84)"))
+    sweep_deg: float = field(default=360.0, metadata=limits(gt=0, le=3600, unit="deg",
+        doc="angle swept"))
+    start_deg: float = field(default=0.0, metadata=limits(ge=-360, le=360, unit="deg",
+        doc="stage angle of the first frame"))
+    acceleration_deg_s2: float = field(default=10.0, metadata=limits(gt=0, le=1000, unit="deg/s^2",
+        doc="stage acceleration"))
+    settle_s: float = field(default=0.0, metadata=limits(ge=0, le=60, unit="s",
+        doc="wait at the run-up angle before the sweep starts"))
     range_prior_mm: float | None = field(default=1630.0, metadata=limits(
         gt=0, le=100000, unit="mm",
         doc="coarse camera-to-target range given to the pose initializers, a hint they take "
@@ -344,20 +381,26 @@ class SimulationConfig:
         "signal), +1 over-exposed (twice, saturating)")))
     pixel_noise: float = field(default=2.0, metadata=limits(ge=0, le=50, unit="DN", doc=(
         "sensor read noise (shot noise comes on top)")))
-    mocap_position_noise_mm: float = field(default=0.1, metadata=limits(ge=0, le=10, unit="mm"))
-    mocap_rotation_noise_deg: float = field(default=0.03, metadata=limits(ge=0, le=5, unit="deg"))
+    mocap_position_noise_mm: float = field(default=0.1, metadata=limits(ge=0, le=10, unit="mm",
+        doc="noise of the simulated mocap positions, 1 sigma"))
+    mocap_rotation_noise_deg: float = field(default=0.03, metadata=limits(ge=0, le=5, unit="deg",
+        doc="noise of the simulated mocap rotations, 1 sigma"))
     clutter: bool = field(default=True, metadata=limits(doc=(
         "draw the lab's clutter (background: clutter); false: a plain dark wall")))
-    motion_blur: bool = True
-    stage_homed: bool = False
+    motion_blur: bool = field(default=True, metadata=limits(doc=(
+        "blur the simulated frames by the target's motion during the exposure")))
+    stage_homed: bool = field(default=False, metadata=limits(doc=(
+        "the simulated stage starts homed")))
 
 
 @dataclass(frozen=True)
 class RigConfig:
     """The whole rig: one section per device, the sweep, and the simulated lab."""
 
-    name: str = "simulated-rig"
-    target: str = "cubesat_2u"
+    name: str = field(default="simulated-rig", metadata=limits(doc=(
+        "the rig's name, recorded in every session")))
+    target: str = field(default="cubesat_2u", metadata=limits(doc=(
+        "target model: a bundled name (targets/<name>.yaml) or a YAML or mesh (STL/OBJ/PLY) file")))
     stage: StageConfig = field(default_factory=StageConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     mocap: MocapConfig = field(default_factory=MocapConfig)

@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "acquire": "labrig.cli.acquire:acquire",
     "calibrate": "labrig.cli.calibrate:calibrate",
     "check": "labrig.cli.check:check",
+    "config": "labrig.cli.config:config",
     "demo": "labrig.cli.demo:demo",
     "import": "labrig.cli.import_:import_",
     "process": "labrig.cli.process:process",

@@ -54,6 +54,7 @@ CASES = {
     "calibrate": [(lambda t: ["calibrate"], 2),
                   (lambda t: ["calibrate", str(t / "absent")], 1)],
     "check": [(lambda t: ["check", str(t)], 1), (lambda t: ["check", "--bogus", str(t)], 2)],
+    "config": [(lambda t: ["config", "--schema"], 0), (lambda t: ["config", "--bogus"], 2)],
     "demo": [(lambda t: ["demo", "--out", _busy(t), "--quiet"], 2)],
     "devices": [(lambda t: ["devices", "--bogus"], 2)],
     "doctor": [(lambda t: ["doctor", "--config", _bad_config(t)], 2)],
