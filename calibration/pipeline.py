@@ -171,6 +171,9 @@ def calibrate(
     -------
     CalibrationResult; never raises for bad data (it lists the problems), raises
     ``ValueError`` for inconsistent shapes.
+
+    Steps: detection, :func:`_associate` (2), :func:`_resect` (3a),
+    :func:`_consistent_images`, :func:`_adjust` (3b), :func:`_uncertainty` (4).
     """
     o = options or CalibrationOptions()
     r = np.random.default_rng(rng)
@@ -190,14 +193,42 @@ def calibrate(
         if len(d) == 0:
             rep.reason = "no markers found in the image"
             rep.marker_index = np.zeros(0, dtype=np.intp)
-    # (2) association: a rough pose per image from the prior and the mocap; or a search
     prior = None if T_support_cam_prior is None else np.asarray(T_support_cam_prior, dtype=float)
+    assoc = _associate(detections, Tws, X, camera, prior, o.association, r)
+    poses = _resect(res, detections, assoc, X, camera, o.solve, r)
+    if not poses:
+        res.problems.append(_image_problems(res) or "no image could be used")
+        return res
+    T_init, used = _consistent_images(res, Tws, poses, o.solve)
+    bad = _image_problems(res)
+    if bad:
+        res.problems.append(bad)
+    if len(used) < o.solve.min_images:
+        res.problems.append(f"too few usable images: {len(used)} of {n}, need at least "
+                            f"{o.solve.min_images}; record more images with the markers in view")
+        return res
+    sol = _adjust(res, detections, used, Tws, X, camera, T_init, o.solve)
+    _uncertainty(res, sol, o.solve, r)
+    res.success = not res.problems
+    return res
+
+
+def _associate(detections: list[MarkerDetections], Tws: Array, X: Array, camera: CameraModel,
+               prior: Array | None, options: AssociationOptions, r: np.random.Generator
+               ) -> list[Association | None]:
+    """Step (2): the markers of each image associated through a rough pose.
+
+    The rough pose of an image is ``inv(T_world_support_i @ T_support_cam_prior)``; without
+    a prior, P3P hypotheses are searched image by image until one associates, and its
+    transform becomes the prior of the others. None for images without detections.
+    """
+    n = len(detections)
     assoc: list[Association | None] = [None] * n
     if prior is None:
         for i, d in enumerate(detections):
             if len(d) == 0:
                 continue
-            a = associate_without_prior(d.centres_uv, X, camera, o.association, r)
+            a = associate_without_prior(d.centres_uv, X, camera, options, r)
             assoc[i] = a
             if a.ok:
                 prior = g.invert(Tws[i]) @ g.invert(a.T_cam_world)
@@ -210,8 +241,18 @@ def calibrate(
                 assoc[i] = Association(False, "no_pose", "no image could be associated without a prior")
             continue
         T0 = g.invert(Tws[i] @ prior)
-        assoc[i] = associate_with_prior(d.centres_uv, X, T0, camera, o.association, r)
-    # (3a) per-image resection
+        assoc[i] = associate_with_prior(d.centres_uv, X, T0, camera, options, r)
+    return assoc
+
+
+def _resect(res: CalibrationResult, detections: list[MarkerDetections],
+            assoc: list[Association | None], X: Array, camera: CameraModel,
+            options: SolveOptions, r: np.random.Generator) -> list[int]:
+    """Step (3a): ``T_cam_world`` of each associated image by P3P-RANSAC + LM.
+
+    Fills each image's report (associated markers, RANSAC inliers, reason when it fails);
+    returns the indices of the images with a pose.
+    """
     poses = []
     for i, (rep, a) in enumerate(zip(res.images, assoc, strict=True)):
         if a is None:
@@ -224,7 +265,7 @@ def calibrate(
             rep.reason = a.reason
             continue
         uv = detections[i].centres_uv[a.detection_index]
-        pr = solve_image_pose(uv, X[a.marker_index], camera, o.solve, r)
+        pr = solve_image_pose(uv, X[a.marker_index], camera, options, r)
         if not pr.success:
             rep.reason = f"no camera pose: {pr.reason}"
             continue
@@ -234,12 +275,18 @@ def calibrate(
         mi[a.detection_index[~keep]] = -1
         rep.marker_index = mi
         poses.append(i)
-    if not poses:
-        res.problems.append(_image_problems(res) or "no image could be used")
-        return res
-    # consistency of the per-image transforms
+    return poses
+
+
+def _consistent_images(res: CalibrationResult, Tws: Array, poses: list[int],
+                       options: SolveOptions) -> tuple[Array, list[int]]:
+    """The robust mean of the images' own ``T_support_cam`` and the images consistent with it.
+
+    Marks those images used and says why the others are not; returns ``(T_init, used)``.
+    """
     Tsc_i = support_cam_per_image(Tws[poses], np.stack([res.images[i].T_cam_world for i in poses]))
-    T_init, keep = robust_mean_transform(Tsc_i, o.solve.image_consistency_m, o.solve.image_consistency_rad)
+    T_init, keep = robust_mean_transform(Tsc_i, options.image_consistency_m,
+                                         options.image_consistency_rad)
     for i, k in zip(poses, keep, strict=True):
         if not k:
             rep = res.images[i]
@@ -249,14 +296,17 @@ def calibrate(
     used = [i for i, k in zip(poses, keep, strict=True) if k]
     for i in used:
         res.images[i].used = True
-    bad = _image_problems(res)
-    if bad:
-        res.problems.append(bad)
-    if len(used) < o.solve.min_images:
-        res.problems.append(f"too few usable images: {len(used)} of {n}, need at least "
-                            f"{o.solve.min_images}; record more images with the markers in view")
-        return res
-    # (3b) joint adjustment over the used images
+    return T_init, used
+
+
+def _adjust(res: CalibrationResult, detections: list[MarkerDetections], used: list[int],
+            Tws: Array, X: Array, camera: CameraModel, T_init: Array,
+            options: SolveOptions) -> JointSolution:
+    """Step (3b): the joint adjustment over the used images' kept markers.
+
+    Puts the transform, its covariance and the pixel noise in ``res``, each used image's
+    inliers and RMS, and the residual statistics.
+    """
     uv_l, mk_l = [], []
     for i in used:
         mi = res.images[i].marker_index
@@ -264,7 +314,7 @@ def calibrate(
         uv_l.append(detections[i].centres_uv[det])
         mk_l.append(mi[det])
     obs = Observations.from_lists(uv_l, mk_l)
-    sol = solve_joint(obs, Tws[used], X, camera, T_init, o.solve)
+    sol = solve_joint(obs, Tws[used], X, camera, T_init, options)
     res.joint = sol
     res.T_support_cam = sol.T_support_cam
     res.covariance = sol.covariance
@@ -286,23 +336,27 @@ def calibrate(
         "n_observations": int(len(e_all)), "n_rejected": int((~sol.active).sum()),
         "sigma_px": float(sol.sigma_px),
     }
-    # (4) uncertainty
-    res.mc_samples = monte_carlo(sol, o.solve.monte_carlo_samples, o.solve, r)
+    return sol
+
+
+def _uncertainty(res: CalibrationResult, sol: JointSolution, options: SolveOptions,
+                 r: np.random.Generator) -> None:
+    """Step (4): Monte Carlo spread and bounds in ``res``; a problem when the geometry does
+    not determine the transform (singular information, or bounds beyond the limits)."""
+    res.mc_samples = monte_carlo(sol, options.monte_carlo_samples, options, r)
     res.bounds = bounds(sol.covariance, res.mc_samples if len(res.mc_samples) else None, r)
     rep_b = res.bounds["reported"]
     if not np.all(np.isfinite(sol.covariance)) or sol.condition > 1e12:
         res.problems.append("degenerate geometry: the images do not determine all six degrees of "
                             "freedom of the transform (singular normal equations)")
-    elif (rep_b["position_norm"][1] > o.solve.max_position_bound_m
-          or rep_b["angle_norm"][1] > o.solve.max_angle_bound_rad):
+    elif (rep_b["position_norm"][1] > options.max_position_bound_m
+          or rep_b["angle_norm"][1] > options.max_angle_bound_rad):
         res.problems.append(
             "degenerate geometry: the 95.45 % bounds ({:.2f} mm, {:.3f} deg) exceed the limits "
             "({:.2f} mm, {:.3f} deg); move the camera more between images and fill the field "
             "with markers".format(rep_b["position_norm"][1] * 1e3, np.degrees(rep_b["angle_norm"][1]),
-                                  o.solve.max_position_bound_m * 1e3,
-                                  np.degrees(o.solve.max_angle_bound_rad)))
-    res.success = not res.problems
-    return res
+                                  options.max_position_bound_m * 1e3,
+                                  np.degrees(options.max_angle_bound_rad)))
 
 
 def _image_problems(res: CalibrationResult) -> str:

@@ -236,47 +236,34 @@ def _check_inputs(vertices_model, faces, T_cam_model, camera, outputs, roi):
     return V, F.astype(np.int64), T, tuple(outputs), (u0, v0, w, h)
 
 
-def render(
-    vertices_model: ArrayLike,
-    faces: ArrayLike,
-    T_cam_model: ArrayLike,
-    camera: CameraModel,
-    *,
-    outputs: Sequence[str] = OUTPUTS,
-    roi: tuple[int, int, int, int] | None = None,
-    distort: bool = True,
-    cull_backfaces: bool = False,
-    near_m: float = 1e-3,
-) -> RenderResult:
-    """Rasterize a triangle mesh with a z-buffer.
+@dataclass
+class _Triangles:
+    """The mesh in the camera frame: vertices ``tri`` (F, 3, 3), ``A, B, C`` (F, 3) of each face, ``det`` =
+    ``A . (B x C)`` (F,) (its sign is the winding seen from the camera), face normals
+    ``nf`` (F, 3) (unnormalised), and the faces to draw (``keep``, F bool)."""
 
-    Parameters
-    ----------
-    vertices_model : (V, 3) vertices in the model frame, metres.
-    faces : (F, 3) integer vertex indices.
-    T_cam_model : (4, 4) pose of the model in the camera frame (``p_cam = T @ p_model``).
-    camera : the camera; ``distort=False`` renders its pinhole part
-        (:meth:`CameraModel.without_distortion`).
-    outputs : any of ``"depth"``, ``"face_id"``, ``"normal"``, ``"mask"``; the mask is
-        always computed. Asking for the mask only skips the depth test (a silhouette is
-        the union of the triangles), the fastest mode.
-    roi : ``(u0, v0, w, h)``: render only this crop of the image (must lie inside it);
-        the result equals the same crop of the full render.
-    cull_backfaces : skip triangles facing away from the camera (counter-clockwise
-        outward winding assumed). Exact, and about twice as fast, for closed meshes
-        (every :class:`rigcore.target.TargetModel` built from a YAML description); leave
-        it off for open meshes.
-    near_m : triangles with a vertex at z < ``near_m`` are not drawn.
+    tri: Array  # (F, 3, 3)
+    det: Array
+    nf: Array
+    keep: NDArray[np.bool_]
 
-    Returns
-    -------
-    RenderResult
-    """
-    V, F, T, outputs, (u0, v0, w, h) = _check_inputs(vertices_model, faces, T_cam_model,
-                                                      camera, outputs, roi)
-    need_depth = any(o in outputs for o in ("depth", "face_id", "normal"))
-    distorted = bool(distort and camera.has_distortion)
+    @property
+    def A(self) -> Array:
+        return self.tri[:, 0]
 
+    @property
+    def B(self) -> Array:
+        return self.tri[:, 1]
+
+    @property
+    def C(self) -> Array:
+        return self.tri[:, 2]
+
+
+def _camera_triangles(V: Array, F: NDArray[np.int64], T: Array, near_m: float,
+                      cull_backfaces: bool) -> _Triangles:
+    """Faces in the camera frame; those behind ``near_m``, degenerate or (if culling)
+    facing away are not kept."""
     Vc = V @ T[:3, :3].T + T[:3, 3]
     tri = Vc[F]  # (F, 3, 3)
     A, B, C = tri[:, 0], tri[:, 1], tri[:, 2]
@@ -286,9 +273,15 @@ def render(
     keep = (tri[:, :, 2] >= near_m).all(axis=1) & (np.abs(det) > 1e-12 * np.maximum(scale, 1e-300))
     if cull_backfaces:
         keep &= det < 0
+    return _Triangles(tri, det, nf, keep)
 
-    # pixel bounding boxes (inclusive), clipped to the ROI
-    idx = np.nonzero(keep)[0]
+
+def _pixel_boxes(tri: Array, idx: NDArray[np.intp], camera: CameraModel, distorted: bool,
+                 roi: tuple[int, int, int, int]) -> tuple[NDArray[np.intp], NDArray[np.int64],
+                                                          NDArray[np.int64]]:
+    """Inclusive pixel bounding boxes ``lo, hi`` (n, 2) (u, v) of faces ``idx``, clipped to
+    the ROI; faces whose box is empty there are dropped. Returns ``idx, lo, hi``."""
+    u0, v0, w, h = roi
     if distorted:
         s = np.linspace(0.0, 1.0, _EDGE_SAMPLES)[None, None, :, None]
         P0 = tri[idx][:, :, None, :]
@@ -325,7 +318,178 @@ def render(
     lo = np.maximum(lo, [u0, v0])
     hi = np.minimum(hi, [u0 + w - 1, v0 + h - 1])
     ok = (hi >= lo).all(axis=1)
-    idx, lo, hi = idx[ok], lo[ok], hi[ok]
+    return idx[ok], lo[ok], hi[ok]
+
+
+@dataclass
+class _Raster:
+    """Working buffers over the union box of the faces to draw (``bv0:bv0+bh, bu0:bu0+bw``).
+
+    ``X, Y``: the pixels' rays (full box arrays when distorted, else a row and a column);
+    ``E`` (n, 3, 3) edge-plane normals signed so that inside means all three are >= 0;
+    ``N`` (n, 3) face normals and ``D`` (n,) their ``det`` (depth ``z = D / (N . r)``);
+    ``lo, hi`` (n, 2) the faces' boxes in box coordinates (``hi`` exclusive); ``cov`` the
+    coverage, and with depth ``zbuf`` (nearest z) and ``fbuf`` (its face index, -1 none).
+    """
+
+    idx: NDArray[np.intp]
+    X: Array
+    Y: Array
+    E: Array
+    N: Array
+    D: Array
+    lo: NDArray[np.int64]
+    hi: NDArray[np.int64]
+    bu0: int
+    bv0: int
+    bw: int
+    bh: int
+    distorted: bool
+    need_depth: bool
+    cov: NDArray[np.bool_]
+    zbuf: Array | None
+    fbuf: NDArray[np.int32] | None
+
+
+def _raster_setup(t: _Triangles, idx: NDArray[np.intp], lo: NDArray[np.int64],
+                  hi: NDArray[np.int64], camera: CameraModel, distorted: bool,
+                  need_depth: bool) -> _Raster:
+    """The union box of the faces, its rays, the faces' edge planes and the empty buffers."""
+    bu0, bv0 = lo.min(axis=0)
+    bu1, bv1 = hi.max(axis=0) + 1
+    if distorted:
+        X, Y = ray_map(camera)
+        X = X[bv0:bv1, bu0:bu1]
+        Y = Y[bv0:bv1, bu0:bu1]
+    else:
+        X = ((np.arange(bu0, bu1, dtype=float) - camera.cx) / camera.fx)[None, :]
+        Y = ((np.arange(bv0, bv1, dtype=float) - camera.cy) / camera.fy)[:, None]
+    A, B, C = t.A[idx], t.B[idx], t.C[idx]
+    # edge-plane normals, signed so that inside means all three are >= 0
+    sgn = np.sign(t.det[idx])[:, None]
+    E = np.stack([np.cross(A, B), np.cross(B, C), np.cross(C, A)], axis=1) * sgn[:, :, None]
+    bh, bw = bv1 - bv0, bu1 - bu0
+    return _Raster(
+        idx=idx, X=X, Y=Y, E=E, N=t.nf[idx], D=t.det[idx],
+        lo=lo - [bu0, bv0], hi=hi - [bu0, bv0] + 1, bu0=int(bu0), bv0=int(bv0),
+        bw=int(bw), bh=int(bh), distorted=distorted, need_depth=need_depth,
+        cov=np.zeros((bh, bw), dtype=bool),
+        zbuf=np.full((bh, bw), np.inf) if need_depth else None,
+        fbuf=np.full((bh, bw), -1, dtype=np.int32) if need_depth else None)
+
+
+def _draw_each(r: _Raster, ks: NDArray[np.intp]) -> None:
+    """Draw faces ``ks`` one at a time over their own boxes (large faces)."""
+    for k in ks:
+        cu0, cv0 = r.lo[k]
+        cu1, cv1 = r.hi[k]
+        if r.distorted:
+            x = r.X[cv0:cv1, cu0:cu1]
+            y = r.Y[cv0:cv1, cu0:cu1]
+        else:
+            x = r.X[:, cu0:cu1]
+            y = r.Y[cv0:cv1, :]
+        e = r.E[k]
+        inside = (e[0, 0] * x + e[0, 1] * y + e[0, 2]) >= 0
+        inside &= (e[1, 0] * x + e[1, 1] * y + e[1, 2]) >= 0
+        inside &= (e[2, 0] * x + e[2, 1] * y + e[2, 2]) >= 0
+        if not r.need_depth:
+            r.cov[cv0:cv1, cu0:cu1] |= inside
+            continue
+        n = r.N[k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = r.D[k] / (n[0] * x + n[1] * y + n[2])
+        zsub = r.zbuf[cv0:cv1, cu0:cu1]
+        upd = inside & (z < zsub)
+        zsub[upd] = z[upd]
+        r.fbuf[cv0:cv1, cu0:cu1][upd] = r.idx[k]
+
+
+def _draw_together(r: _Raster, ks: NDArray[np.intp]) -> None:
+    """Draw faces ``ks`` in one vectorised pass over all their candidate pixels, then a
+    per-pixel nearest-depth reduction (many small faces: markers, fine meshes)."""
+    size = r.hi - r.lo
+    bwk, bhk = size[ks, 0], size[ks, 1]
+    area = bwk * bhk
+    t_of = np.repeat(np.arange(len(ks)), area)
+    off = np.arange(len(t_of)) - np.repeat(np.cumsum(area) - area, area)
+    pr = r.lo[ks, 1][t_of] + off // bwk[t_of]
+    pc = r.lo[ks, 0][t_of] + off % bwk[t_of]
+    if r.distorted:
+        x, y = r.X[pr, pc], r.Y[pr, pc]
+    else:
+        x, y = r.X[0, pc], r.Y[pr, 0]
+    Ek = r.E[ks][t_of]
+    inside = np.ones(len(t_of), dtype=bool)
+    for j in range(3):
+        inside &= (Ek[:, j, 0] * x + Ek[:, j, 1] * y + Ek[:, j, 2]) >= 0
+    t_of, pr, pc, x, y = t_of[inside], pr[inside], pc[inside], x[inside], y[inside]
+    if not r.need_depth:
+        r.cov[pr, pc] = True
+        return
+    Nk = r.N[ks][t_of]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = r.D[ks][t_of] / (Nk[:, 0] * x + Nk[:, 1] * y + Nk[:, 2])
+    flat = pr * r.bw + pc
+    order = np.lexsort((z, flat))
+    flat, z, t_of = flat[order], z[order], t_of[order]
+    first = np.ones(len(flat), dtype=bool)
+    first[1:] = flat[1:] != flat[:-1]
+    flat, z, t_of = flat[first], z[first], t_of[first]
+    zf = r.zbuf.reshape(-1)
+    upd = z < zf[flat]
+    zf[flat[upd]] = z[upd]
+    r.fbuf.reshape(-1)[flat[upd]] = r.idx[ks[t_of[upd]]]
+
+
+def render(
+    vertices_model: ArrayLike,
+    faces: ArrayLike,
+    T_cam_model: ArrayLike,
+    camera: CameraModel,
+    *,
+    outputs: Sequence[str] = OUTPUTS,
+    roi: tuple[int, int, int, int] | None = None,
+    distort: bool = True,
+    cull_backfaces: bool = False,
+    near_m: float = 1e-3,
+) -> RenderResult:
+    """Rasterize a triangle mesh with a z-buffer.
+
+    Parameters
+    ----------
+    vertices_model : (V, 3) vertices in the model frame, metres.
+    faces : (F, 3) integer vertex indices.
+    T_cam_model : (4, 4) pose of the model in the camera frame (``p_cam = T @ p_model``).
+    camera : the camera; ``distort=False`` renders its pinhole part
+        (:meth:`CameraModel.without_distortion`).
+    outputs : any of ``"depth"``, ``"face_id"``, ``"normal"``, ``"mask"``; the mask is
+        always computed. Asking for the mask only skips the depth test (a silhouette is
+        the union of the triangles), the fastest mode.
+    roi : ``(u0, v0, w, h)``: render only this crop of the image (must lie inside it);
+        the result equals the same crop of the full render.
+    cull_backfaces : skip triangles facing away from the camera (counter-clockwise
+        outward winding assumed). Exact, and about twice as fast, for closed meshes
+        (every :class:`rigcore.target.TargetModel` built from a YAML description); leave
+        it off for open meshes.
+    near_m : triangles with a vertex at z < ``near_m`` are not drawn.
+
+    Returns
+    -------
+    RenderResult
+
+    Steps: the faces in the camera frame (:func:`_camera_triangles`), their pixel boxes
+    (:func:`_pixel_boxes`), the buffers over the union box (:func:`_raster_setup`), large
+    faces one by one (:func:`_draw_each`) and small ones together (:func:`_draw_together`),
+    then the full-size outputs.
+    """
+    V, F, T, outputs, (u0, v0, w, h) = _check_inputs(vertices_model, faces, T_cam_model,
+                                                      camera, outputs, roi)
+    need_depth = any(o in outputs for o in ("depth", "face_id", "normal"))
+    distorted = bool(distort and camera.has_distortion)
+
+    t = _camera_triangles(V, F, T, near_m, cull_backfaces)
+    idx, lo, hi = _pixel_boxes(t.tri, np.nonzero(t.keep)[0], camera, distorted, (u0, v0, w, h))
 
     depth = np.full((h, w), np.inf, dtype=np.float32) if "depth" in outputs else None
     face_id = np.full((h, w), -1, dtype=np.int32) if ("face_id" in outputs or "normal" in outputs) else None
@@ -333,100 +497,24 @@ def render(
     normal = np.zeros((h, w, 3), dtype=np.float32) if "normal" in outputs else None
 
     if len(idx):
-        # the union box of all triangles: the working buffers cover only this
-        bu0, bv0 = lo.min(axis=0)
-        bu1, bv1 = hi.max(axis=0) + 1
-        if distorted:
-            X, Y = ray_map(camera)
-            X = X[bv0:bv1, bu0:bu1]
-            Y = Y[bv0:bv1, bu0:bu1]
-        else:
-            X = ((np.arange(bu0, bu1, dtype=float) - camera.cx) / camera.fx)[None, :]
-            Y = ((np.arange(bv0, bv1, dtype=float) - camera.cy) / camera.fy)[:, None]
-        # edge-plane normals, signed so that inside means all three are >= 0
-        sgn = np.sign(det[idx])[:, None]
-        E = np.stack([np.cross(A[idx], B[idx]), np.cross(B[idx], C[idx]),
-                      np.cross(C[idx], A[idx])], axis=1) * sgn[:, :, None]  # (n, 3, 3)
-        N = nf[idx]
-        D = det[idx]
-        bh, bw = bv1 - bv0, bu1 - bu0
-        cov = np.zeros((bh, bw), dtype=bool)
-        if need_depth:
-            zbuf = np.full((bh, bw), np.inf)
-            fbuf = np.full((bh, bw), -1, dtype=np.int32)
-        lo_l = lo - [bu0, bv0]
-        hi_l = hi - [bu0, bv0] + 1
-        size = hi_l - lo_l
+        r = _raster_setup(t, idx, lo, hi, camera, distorted, need_depth)
+        size = r.hi - r.lo
         small = size[:, 0] * size[:, 1] <= _SMALL_BOX_PX
-        for k in np.nonzero(~small)[0]:
-            cu0, cv0 = lo_l[k]
-            cu1, cv1 = hi_l[k]
-            if distorted:
-                x = X[cv0:cv1, cu0:cu1]
-                y = Y[cv0:cv1, cu0:cu1]
-            else:
-                x = X[:, cu0:cu1]
-                y = Y[cv0:cv1, :]
-            e = E[k]
-            inside = (e[0, 0] * x + e[0, 1] * y + e[0, 2]) >= 0
-            inside &= (e[1, 0] * x + e[1, 1] * y + e[1, 2]) >= 0
-            inside &= (e[2, 0] * x + e[2, 1] * y + e[2, 2]) >= 0
-            if not need_depth:
-                cov[cv0:cv1, cu0:cu1] |= inside
-                continue
-            n = N[k]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                z = D[k] / (n[0] * x + n[1] * y + n[2])
-            zsub = zbuf[cv0:cv1, cu0:cu1]
-            upd = inside & (z < zsub)
-            zsub[upd] = z[upd]
-            fbuf[cv0:cv1, cu0:cu1][upd] = idx[k]
+        _draw_each(r, np.nonzero(~small)[0])
         if small.any():
-            # many small triangles (markers, fine meshes): one vectorised pass over all
-            # their candidate pixels, then a per-pixel nearest-depth reduction
-            ks = np.nonzero(small)[0]
-            bwk, bhk = size[ks, 0], size[ks, 1]
-            area = bwk * bhk
-            t_of = np.repeat(np.arange(len(ks)), area)
-            off = np.arange(len(t_of)) - np.repeat(np.cumsum(area) - area, area)
-            pr = lo_l[ks, 1][t_of] + off // bwk[t_of]
-            pc = lo_l[ks, 0][t_of] + off % bwk[t_of]
-            if distorted:
-                x, y = X[pr, pc], Y[pr, pc]
-            else:
-                x, y = X[0, pc], Y[pr, 0]
-            Ek = E[ks][t_of]
-            inside = np.ones(len(t_of), dtype=bool)
-            for j in range(3):
-                inside &= (Ek[:, j, 0] * x + Ek[:, j, 1] * y + Ek[:, j, 2]) >= 0
-            t_of, pr, pc, x, y = t_of[inside], pr[inside], pc[inside], x[inside], y[inside]
-            if not need_depth:
-                cov[pr, pc] = True
-            else:
-                Nk = N[ks][t_of]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    z = D[ks][t_of] / (Nk[:, 0] * x + Nk[:, 1] * y + Nk[:, 2])
-                flat = pr * bw + pc
-                order = np.lexsort((z, flat))
-                flat, z, t_of = flat[order], z[order], t_of[order]
-                first = np.ones(len(flat), dtype=bool)
-                first[1:] = flat[1:] != flat[:-1]
-                flat, z, t_of = flat[first], z[first], t_of[first]
-                zf = zbuf.reshape(-1)
-                upd = z < zf[flat]
-                zf[flat[upd]] = z[upd]
-                fbuf.reshape(-1)[flat[upd]] = idx[ks[t_of[upd]]]
-        r0, c0 = bv0 - v0, bu0 - u0
-        box = (slice(r0, r0 + bh), slice(c0, c0 + bw))
+            _draw_together(r, np.nonzero(small)[0])
+        r0, c0 = r.bv0 - v0, r.bu0 - u0
+        box = (slice(r0, r0 + r.bh), slice(c0, c0 + r.bw))
+        cov = r.cov
         if need_depth:
-            cov = fbuf >= 0
+            cov = r.fbuf >= 0
             if depth is not None:
-                depth[box] = zbuf.astype(np.float32)
+                depth[box] = r.zbuf.astype(np.float32)
             if face_id is not None:
-                face_id[box] = fbuf
+                face_id[box] = r.fbuf
             if normal is not None:
-                nn = nf / np.maximum(np.linalg.norm(nf, axis=1, keepdims=True), 1e-300)
-                normal[box][cov] = nn[fbuf[cov]].astype(np.float32)
+                nn = t.nf / np.maximum(np.linalg.norm(t.nf, axis=1, keepdims=True), 1e-300)
+                normal[box][cov] = nn[r.fbuf[cov]].astype(np.float32)
         mask[box] = cov
 
     if face_id is not None and "face_id" not in outputs:
