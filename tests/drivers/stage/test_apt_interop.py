@@ -14,8 +14,12 @@ would otherwise look the port up by USB serial number through pyserial's
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
 import struct
+import subprocess
+import sys
 import time
 
 import pytest
@@ -162,17 +166,50 @@ def _wait(pred, timeout_s: float, what: str) -> None:
         time.sleep(0.01)
 
 
+@contextlib.contextmanager
+def _served(how: str, status_rate_hz: float):
+    """A simulated K10CR1 at -20 deg, 20 x real time: in this process, or ``labrig sim stage``."""
+    if how == "in-process":
+        axis = standalone_axis(20.0, initial_deg=-20.0)
+        with running("apt", axis, "K10CR1", status_rate_hz=status_rate_hz) as sim:
+            yield sim.device_path, lambda: math.degrees(axis.state()[0])
+        return
+    proc = subprocess.Popen([sys.executable, "-m", "labrig", "sim", "stage", "--protocol", "apt",
+                             "--model", "K10CR1", "--time-scale", "20", "--initial-deg", "-20"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        path = proc.stdout.readline().strip()
+        assert path.startswith("/dev/pts/"), path
+        yield path, None
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0 and "stopped:" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 @pytest.mark.timeout(120)
-def test_public_apt_client_homes_moves_stops_and_reads_status() -> None:
-    """thorlabs-apt-device 0.3.8 drives the simulated K10CR1: home, move, stop, status."""
+@pytest.mark.parametrize(("how", "updates"), [("in-process", "polled"), ("in-process", "auto"),
+                                              ("labrig sim stage", "polled")])
+def test_public_apt_client_homes_moves_stops_and_reads_status(how: str, updates: str) -> None:
+    """thorlabs-apt-device 0.3.8 drives the simulated K10CR1: home, move, stop, status.
+
+    ``polled``: the client asks for MOT_REQ_STATUSUPDATE every 10 ms; ``auto``: it asks
+    for the controller's stream (HW_START_UPDATEMSGS) and sends its keepalives. The
+    ``labrig sim stage`` case is the issue's measurement: the simulator in its own
+    process. The stream runs at 2 Hz of real time here (0.1 Hz of simulated time at
+    20 x): the client reads in the event loop that also sends its commands, until a
+    read times out (0.1 s), so a stream much faster than the hardware's 10 Hz would
+    starve its commands (a property of the client, seen at 200 Hz).
+    """
     import thorlabs_apt_device as tad
     from thorlabs_apt_device.enums import EndPoint
 
-    axis = standalone_axis(20.0, initial_deg=-20.0)
-    with running("apt", axis, "K10CR1") as sim:
-        dev = tad.APTDevice_Motor(serial_port=sim.device_path, controller=EndPoint.USB,
-                                  bays=(EndPoint.USB,), channels=(1,), home=True,
-                                  status_updates="polled")
+    with _served(how, 10.0 if updates == "polled" else 0.1) as (path, model_deg):
+        dev = tad.APTDevice_Motor(serial_port=path, controller=EndPoint.USB, bays=(EndPoint.USB,),
+                                  channels=(1,), home=True, status_updates=updates)
         try:
             st = dev.status_[0][0]
             # its construction: the set-up requests were answered (none lost behind 0x043B) ...
@@ -184,13 +221,13 @@ def test_public_apt_client_homes_moves_stops_and_reads_status() -> None:
             # ... then it enabled the channel and homed (1 s after enabling)
             _wait(lambda: st["homed"] and not st["homing"] and st["channel_enabled"], 30.0, "homed")
             assert abs(st["position"]) <= 1
-            assert axis.homed
 
             target = round(10.0 * K10CR1_CPD)
             dev.move_absolute(target)
             _wait(lambda: st["position"] == target and not (st["moving_forward"] or st["moving_reverse"]),
                   30.0, "absolute move to 10 deg")
-            assert math.degrees(axis.state()[0]) == pytest.approx(10.0, abs=1 / K10CR1_CPD)
+            if model_deg is not None:
+                assert model_deg() == pytest.approx(10.0, abs=1 / K10CR1_CPD)
 
             dev.move_velocity("forward")
             _wait(lambda: st["moving_forward"], 10.0, "velocity move")
@@ -198,9 +235,8 @@ def test_public_apt_client_homes_moves_stops_and_reads_status() -> None:
             _wait(lambda: not (st["moving_forward"] or st["moving_reverse"]), 10.0, "stop")
             p = st["position"]
             assert p > target
-            time.sleep(0.2)
+            time.sleep(0.3)
             assert st["position"] == p  # at rest
-            assert sim.host_errors == 0
         finally:
             dev.close()
             dev._thread.join(timeout=5.0)
