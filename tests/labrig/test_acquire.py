@@ -173,15 +173,18 @@ def test_stage_stops_answering_ends_cleanly(tmp_path: Path) -> None:
         if p.done == 3:
             acq.rig.simulators["stage"].inject("no_reply")
 
+    # Status samples queue up while the host writes frames; on a loaded machine the queue held
+    # 13 frames' worth at the moment of the fault, so a short sweep could finish from the queue
+    # alone. 200 frames (112 s of simulated sweep) is far more than any queue holds.
     t0 = time.monotonic()
-    acq = Acquisition(cfg, tmp_path / "s", max_frames=20, on_progress=on_progress)
+    acq = Acquisition(cfg, tmp_path / "s", max_frames=200, on_progress=on_progress)
     summary = acq.run()
     assert time.monotonic() - t0 < 60
-    assert summary.status == "interrupted"
+    assert summary.status == "interrupted", summary.reason
     assert "stage" in summary.reason.lower()
     s = open_session(tmp_path / "s")
     assert s.status == "interrupted" and s.meta.reason
-    assert len(s.frames) >= 3
+    assert 3 <= len(s.frames) < 200
     assert validate_session(tmp_path / "s").ok
 
 
