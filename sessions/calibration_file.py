@@ -24,6 +24,8 @@ bit-identical to the one computed.
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,7 +37,11 @@ from numpy.typing import NDArray
 from rigcore.errors import CalibrationError
 from rigcore.geometry import check_rigid
 
+log = logging.getLogger(__name__)
+
 FORMAT = "labrig-calibration"
+#: the calibration a processing run used, recorded in the session (relative to its folder)
+SESSION_CALIBRATION = "results/calibration.yaml"
 VERSION = 1
 HEADER = (
     "# labrig calibration: the camera's optical frame in its tracked support frame.\n"
@@ -149,3 +155,54 @@ def load_calibration(path: str | Path) -> CalibrationFile:
     T, C = _validate(d, str(p))
     return CalibrationFile(T, C, d.get("bounds") or {}, str(d.get("status", "ok")),
                            list(d.get("problems") or []), d)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def record_session_calibration(session: str | Path, calibration: str | Path) -> Path:
+    """Record in ``session`` the calibration file that processing used (``results/calibration.yaml``).
+
+    A copy of the file (so the session keeps it when moved, and ``labrig report --train``
+    evaluates it as it is) with where it came from: ``recorded_from: {path, sha256,
+    created_utc, recorded_utc}``. A calibration recorded before is replaced. The file is
+    read and validated first: a bad one records nothing (CalibrationError).
+    """
+    src = Path(calibration).resolve()
+    cal = load_calibration(src)
+    root = Path(session)
+    target = root / SESSION_CALIBRATION
+    data = {k: v for k, v in cal.data.items() if k not in ("format", "version", "recorded_from")}
+    data["recorded_from"] = {
+        "path": str(src), "sha256": _sha256(src), "created_utc": cal.data.get("created_utc", ""),
+        "recorded_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    old = target.exists()
+    write_calibration(target, data)
+    log.debug("%s calibration %s in %s", "replaced the" if old else "recorded the", src, target)
+    return target
+
+
+def session_calibration(session: str | Path) -> CalibrationFile | None:
+    """The calibration recorded in ``session`` by processing, or None (CalibrationError if damaged)."""
+    p = Path(session) / SESSION_CALIBRATION
+    return load_calibration(p) if p.exists() else None
+
+
+def calibration_source_changed(cal: CalibrationFile) -> str:
+    """Why the file a recorded calibration was copied from differs from the copy now ('' if not).
+
+    A source that no longer exists is not a problem (the session holds the copy).
+    """
+    src = (cal.data.get("recorded_from") or {}).get("path")
+    sha = (cal.data.get("recorded_from") or {}).get("sha256")
+    if not src or not sha:
+        return ""
+    p = Path(src)
+    try:
+        now = _sha256(p)
+    except OSError:
+        return ""
+    return "" if now == sha else (f"{src} has changed since it was recorded in this session: "
+                                  "process again with --calibration to record the new one")

@@ -96,6 +96,8 @@ RULES: dict[str, str] = {
     "unexpected_file": "a file that is not part of the format",
     "bad_yaml": "a truth document that is not YAML",
     "bad_results": "results that cannot be read",
+    "bad_calibration": "a recorded calibration that cannot be read or is not a rigid transform",
+    "calibration_changed": "the calibration file a recorded calibration came from has changed",
     "unknown_frame": "a result for a frame that is not recorded",
 }
 """Every rule's code, with what it finds (documented in docs/session-format.md)."""
@@ -172,6 +174,7 @@ def validate_session(path: str | Path, decode_images: bool = True) -> Validation
     truth_rows = _check_tables(s, TRUTH_DIR, s.meta.truth_tables, TRUTH_COLUMNS, c, closed_complete)
     _check_truth_docs(root, c)
     _check_results(s, c)
+    _check_calibration(s, c)
     _check_tree(root, c)
     if closed_complete:
         _check_counts(s, lines, n_images, rows, truth_rows, c)
@@ -564,6 +567,34 @@ def _check_results(s: Session, c: _Collector) -> None:
             if int(i) not in known:
                 c.add("error", t.file, int(L[k]), f"result for frame {i}, which frames.csv does not hold",
                       "unknown_frame")
+
+
+def _check_calibration(s: Session, c: _Collector) -> None:
+    """The calibration processing recorded (results/calibration.yaml) and one recorded at creation."""
+    from rigcore.errors import CalibrationError
+    from rigcore.geometry import check_rigid
+    from sessions.calibration_file import (
+        SESSION_CALIBRATION,
+        calibration_source_changed,
+        session_calibration,
+    )
+
+    try:
+        cal = session_calibration(s.path)
+    except CalibrationError as e:
+        c.add("error", SESSION_CALIBRATION, None, str(e), "bad_calibration")
+    else:
+        if cal is not None and (why := calibration_source_changed(cal)):
+            c.add("warning", SESSION_CALIBRATION, None, why, "calibration_changed")
+    rec = (s.meta.metadata or {}).get("calibration")
+    if rec is not None:
+        try:
+            block = rec["T_support_cam"]
+            check_rigid(np.asarray(block["matrix"] if isinstance(block, dict) else block,
+                                   dtype=float), "T_support_cam")
+        except (KeyError, TypeError, ValueError) as e:
+            c.add("error", META_FILE, None, f"metadata.calibration: not a usable T_support_cam "
+                  f"({e})", "bad_calibration")
 
 
 def _check_tree(root: Path, c: _Collector) -> None:

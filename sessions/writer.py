@@ -24,6 +24,7 @@ Typical use::
 
 from __future__ import annotations
 
+import logging
 import os
 import secrets
 import shutil
@@ -67,6 +68,8 @@ from sessions.schema import (
     declare_columns,
     image_name,
 )
+
+log = logging.getLogger(__name__)
 
 ColumnsDecl = Sequence[str] | Mapping[str, str] | Sequence[Column] | None
 
@@ -182,6 +185,7 @@ class SessionWriter(ClosesOnExit):
         except OSError as e:
             shutil.rmtree(tmp, ignore_errors=True)
             raise SessionError(f"cannot create session {path}: {e}") from None
+        log.debug("created session %s (%s)", path, m.kind)
         return cls(path, m, durable=durable, png_compression=png_compression)
 
     @classmethod
@@ -240,6 +244,7 @@ class SessionWriter(ClosesOnExit):
                 frames_before=len(t.df), images_before=images, last_index=last,
                 rows_before=rows_before)
         w._write_meta()
+        log.debug("resumed session %s after frame %d (%d frames kept)", path, last, len(t.df))
         return w
 
     # ------------------------------------------------------------------ recording
@@ -349,6 +354,7 @@ class SessionWriter(ClosesOnExit):
             self.meta.reason = "" if status == "complete" else (reason or "interrupted")
             self.meta.ended_utc = utc_now_iso()
             self._write_meta()
+            log.debug("closed session %s: %s %s", self.path, status, self.meta.reason)
 
     @property
     def closed(self) -> bool:

@@ -43,6 +43,12 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
         if r.dropped_quality:
             echo(f"  note: quality signals not declared in the existing results were not stored: "
                  f"{', '.join(sorted(r.dropped_quality))} (use --force to redo with them)")
+    if calibration is not None:
+        from sessions.calibration_file import record_session_calibration
+
+        # the session remembers it: `labrig report` and `--train` evaluate it as it is
+        rec = record_session_calibration(session, calibration)
+        echo(f"calibration {calibration} recorded in {rec}")
     try:
         ev = evaluate_session(session, calibration, methods=list(runs))
     except CalibrationError as e:
@@ -60,7 +66,8 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
 @click.option("--method", default="all", show_default=True,
               help="svd, silhouette, all, or a comma-separated list.")
 @click.option("--calibration", type=click.Path(dir_okay=False, exists=True, path_type=Path),
-              help="calibration.yaml (labrig calibrate) to evaluate against the mocap ground truth.")
+              help="calibration.yaml (labrig calibrate) to evaluate against the mocap ground "
+                   "truth; recorded in the session (results/calibration.yaml) for later reports.")
 @click.option("--workers", type=click.IntRange(1, 512), default=None,
               help="Worker processes of the local executor (default: the CPU count).")
 @click.option("--force", is_flag=True, help="Redo every frame (replaces these methods' results).")

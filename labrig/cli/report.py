@@ -12,7 +12,8 @@ import click
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Report folder (default: SESSION-report beside the session).")
 @click.option("--calibration", type=click.Path(dir_okay=False, exists=True, path_type=Path),
-              help="calibration.yaml (labrig calibrate); default: the one recorded in the session.")
+              help="calibration.yaml (labrig calibrate); default: the one recorded in the session "
+                   "(by labrig process --calibration, or at import).")
 @click.option("--method", "methods", multiple=True, help="Only these methods (repeatable).")
 @click.option("--train", "train", multiple=True,
               type=click.Path(file_okay=False, exists=True, path_type=Path),

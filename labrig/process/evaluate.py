@@ -19,7 +19,7 @@ from rigcore.errors import CalibrationError, SessionError
 from rigcore.evaluate import SuccessRule, frame_errors, summarize
 from rigcore.geometry import check_rigid
 from sessions import open_session
-from sessions.calibration_file import load_calibration
+from sessions.calibration_file import load_calibration, session_calibration
 from sessions.groundtruth import session_ground_truth
 from sessions.results import list_results, poses_from_table, read_results
 from sessions.schema import RESULT_COLUMNS
@@ -87,8 +87,9 @@ def session_T_support_cam(session: Any, calibration: str | Path | np.ndarray | N
     """``T_support_cam`` for evaluating a session, and where it came from.
 
     ``calibration`` may be a calibration file (``labrig calibrate``) or a 4x4 array; without
-    it, the calibration recorded in the session (``session.yaml: metadata.calibration``,
-    the calibration file's mapping, as ``labrig import`` writes it).
+    it, the calibration recorded in the session: the one ``labrig process --calibration``
+    used (``results/calibration.yaml``), else the one recorded at creation
+    (``session.yaml: metadata.calibration``, as ``labrig import`` writes it).
 
     Raises
     ------
@@ -101,6 +102,12 @@ def session_T_support_cam(session: Any, calibration: str | Path | np.ndarray | N
     if calibration is not None:
         cal = load_calibration(calibration)
         return np.asarray(cal.T_support_cam, dtype=float), f"calibration file {calibration}"
+    used = session_calibration(session.path)
+    if used is not None:
+        src = (used.data.get("recorded_from") or {}).get("path", "")
+        return np.asarray(used.T_support_cam, dtype=float), \
+            f"recorded in the session by processing (from {src})" if src else \
+            "recorded in the session by processing"
     rec = (session.meta.metadata or {}).get("calibration")
     if rec is not None:
         return _T_from_calibration_mapping(rec, f"{session.path}/session.yaml: metadata.calibration"), \

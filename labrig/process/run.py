@@ -8,7 +8,9 @@ results come back in any order and are written in frame order, one
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import json
+import logging
 import math
 import os
 import re
@@ -24,9 +26,12 @@ from tqdm import tqdm
 from labrig.process.executors import _make_pool
 from labrig.process.methods import METHODS, _import, nominal_model, resolve_methods
 from labrig.process.worker import _STATES, FrameTask, run_frame
+from labrig.runlog import run_log
 from rigcore.errors import LabrigError, SessionError
 from sessions import open_session
 from sessions.results import ResultsWriter, list_results, read_results_table
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -284,6 +289,12 @@ def process_session(
                                          "reason": "no image (see the frame's flags)",
                                          "time_s": 0.0})
     total = len(todo) + sum(len(v) for v in no_image_rows.values())
+    logs = contextlib.ExitStack()
+    with contextlib.suppress(OSError):  # a log that cannot be written stops nothing
+        logs.enter_context(run_log(root, "process"))
+    log.info("processing %s: %s, %d frames to do of %d, executor %s (%d workers), range prior %s",
+             root, ", ".join(names), total, len(indices) * len(names), executor, workers,
+             "none" if prior is None else f"{prior:.3f} m")
     bar, report = _progress(progress, total)
     status, reason = "complete", ""
     pool = None
@@ -327,6 +338,7 @@ def process_session(
         raise
     except BaseException as e:
         status, reason = "interrupted", f"{type(e).__name__}: {e}"
+        log.exception("processing stopped")
         raise
     finally:
         if pool is not None:
@@ -344,8 +356,10 @@ def process_session(
             elif run.errors:
                 run.status, run.reason = "interrupted", rs
             run.wall_time_s = time.perf_counter() - t0[m]
+            log.info("%s (%s, %.1f s)", run.describe(), run.status, run.wall_time_s)
         if bar is not None:
             bar.close()
+        logs.close()
         if executor == "serial":
             _STATES.clear()  # the next call may see a resumed, longer session
     return runs

@@ -41,9 +41,10 @@ def _copy(sweep, tmp_path: Path) -> Path:
 
 
 def _digest(root: Path) -> dict[str, str]:
-    """Hashes of every recorded file (everything but results/)."""
+    """Hashes of every recorded file (everything but results/ and the run logs in logs/)."""
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file() and "results" not in p.parts}
+            for p in sorted(root.rglob("*"))
+            if p.is_file() and "results" not in p.parts and "logs" not in p.parts}
 
 
 def _table(path: Path, method: str = "markers"):
