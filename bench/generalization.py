@@ -276,23 +276,28 @@ def prior_label(cell: Cell, prior_m: float | None) -> str:
     return f"{cell.prior}%"
 
 
-def run_all(jobs: list[tuple], n_jobs: int, what: str) -> list[dict]:
-    """Run cell jobs (in ``n_jobs`` processes when > 1), printing one line per cell."""
+def run_all(jobs: list[tuple], n_jobs: int, what: str, done=None) -> list[dict]:
+    """Run cell jobs (in ``n_jobs`` processes when > 1), in order; ``done(result)`` is called
+    as each cell finishes (default: a progress line)."""
     out: list[dict] = []
     t0 = time.perf_counter()
+
+    def report(r: dict) -> None:
+        out.append(r)
+        if done is None:
+            print(f"  {what} cell {r['cell']['number']} (seed {r['cell']['seed']}) done, "
+                  f"{time.perf_counter() - t0:.0f} s", flush=True)
+        else:
+            done(r)
+
     if n_jobs > 1:
         ctx = multiprocessing.get_context("fork")
         with ctx.Pool(n_jobs, maxtasksperchild=1) as pool:
             for r in pool.imap(_job, jobs):
-                out.append(r)
-                print(f"  {what} cell {r['cell']['number']} (seed {r['cell']['seed']}) done, "
-                      f"{time.perf_counter() - t0:.0f} s", flush=True)
+                report(r)
     else:
         for j in jobs:
-            r = _job(j)
-            out.append(r)
-            print(f"  {what} cell {r['cell']['number']} (seed {r['cell']['seed']}) done, "
-                  f"{time.perf_counter() - t0:.0f} s", flush=True)
+            report(_job(j))
     return out
 
 
@@ -338,17 +343,15 @@ def main(argv: list[str] | None = None) -> int:
         t = models[m].train
         print(f"  {m}: fitted on {t['frames']} tuning frames ({t['successes']} successes), "
               f"features {', '.join(models[m].features) or '(none)'}", flush=True)
-    results = run_all([(c, methods, args.step, quick, i == 0) for i, c in enumerate(cells)],
-                      args.jobs, "held-out")
-
     figures: dict[str, list[dict]] = {m: [] for m in methods}
     print()
     head = (f"{'cell':>4s} {'seed':>4s}  {'scenario':34s} {'prior':>6s} {'method':10s}"
             f"{'n':>4s} {'success':>8s} {'E_T cm':>7s} {'E_R deg':>8s} {'conf.wrong':>11s} "
             f"{'precision':>9s} {'recall':>7s} {'med s':>6s} {'p95 s':>6s}")
     print(head)
-    print("-" * len(head))
-    for res in results:
+    print("-" * len(head), flush=True)
+
+    def cell_done(res: dict) -> None:  # each cell's rows as soon as it is scored
         cell = Cell(**res["cell"])
         for m in methods:
             f = summarise(res, m, models[m])
@@ -358,7 +361,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"{prior_label(cell, f['prior_m']):>6s} {m:10s}{f['n']:4d} {pct(f['success']):>8s} "
                   f"{100 * f['e_t_m']:7.2f} {f['e_r_deg']:8.2f} "
                   f"{f['false_pos']:4d} {pct(f['confident_wrong']):>6s} {pct(f['precision']):>9s} "
-                  f"{pct(f['recall']):>7s} {f['median_s']:6.3f} {f['p95_s']:6.3f}")
+                  f"{pct(f['recall']):>7s} {f['median_s']:6.3f} {f['p95_s']:6.3f}", flush=True)
+
+    results = run_all([(c, methods, args.step, quick, i == 0) for i, c in enumerate(cells)],
+                      args.jobs, "held-out", cell_done)
     if any(f["prior_m"] is not None and CELLS[f["cell"] - 1].prior == "none"
            for fs in figures.values() for f in fs):
         print(f"none*: the method's estimate needs a prior: it got the rig's configured "
@@ -381,6 +387,17 @@ def main(argv: list[str] | None = None) -> int:
               f"precision {pct(mean['precision'])}, recall {pct(mean['recall'])}, "
               f"confident wrong {pct(mean['confident_wrong'])} of frames; time median "
               f"{np.median(cpu):.3f} s, p95 {np.percentile(cpu, 95):.3f} s over {len(cpu)} frames")
+
+        why: dict[str, int] = {}
+        for r in results:
+            for row in r["methods"][m]["rows"]:
+                ok = row["returned"] and bool(RULE.is_success(row["e_t"], row["e_r"]))
+                if not ok:
+                    k = "pose returned but wrong" if row["returned"] else (row["reason"] or "?")
+                    why[k] = why.get(k, 0) + 1
+        if why:
+            print(f"  {m:10s} failures: " + "; ".join(
+                f"{n} {k}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])[:4]))
 
         def cells_where(bad, fs=fs) -> list[int]:
             return [f["cell"] for f in fs if bad(f)]

@@ -5,15 +5,14 @@ pipeline where the answer is known. Pure numpy/OpenCV (no files, no devices):
 the caller supplies the geometry (for the simulated rig, from
 ``drivers.world``).
 
-Image model
------------
-Each marker is a sphere of radius ``radius_m`` (a retro-reflective mocap
-marker). A pixel's brightness is the fraction of its area (supersampled
-``s x s``) whose viewing ray, after undoing the lens distortion, enters the
-sphere's silhouette cone, times the marker brightness; the disc is then blurred
-by a Gaussian point-spread function, laid over a cluttered background, noised
-and quantised to 8 bits. The true image centre of a marker is the (distorted)
-projection of its sphere centre, :meth:`rigcore.optics.CameraModel.project`.
+The images come from the one image synthesizer, :mod:`rigcore.synth` (the
+simulated camera's): its calibration scene draws each marker as a
+retro-reflective sphere of radius ``radius_m`` (exact ray-sphere coverage,
+supersampled, with occlusion, through the camera's lens distortion) over the
+lab's background at a short exposure, blurred, noised and quantised. The true
+image centre of a marker is the (distorted) projection of its sphere centre,
+:meth:`rigcore.optics.CameraModel.project`. Boards are drawn by
+:func:`rigcore.synth.render_plane_image` from :func:`board_texture`.
 
 Pixels are ``(u, v)`` = (column, row), pixel centres at integer coordinates;
 images are indexed ``[row, col]``.
@@ -21,7 +20,6 @@ images are indexed ``[row, col]``.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -30,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rigcore import geometry as g
 from rigcore.optics import CameraModel
+from rigcore.synth import LabProps, SceneLook, SceneRenderer, SceneView
 
 Array = NDArray[np.float64]
 
@@ -38,106 +37,7 @@ def _rng(rng: np.random.Generator | int | None) -> np.random.Generator:
     return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
 
 
-# =========================================================================== backgrounds
-
-
-def cluttered_background(
-    height: int,
-    width: int,
-    rng: np.random.Generator | int | None = None,
-    level: float = 40.0,
-    clutter: bool = True,
-) -> Array:
-    """A float image (DN) of a dim lab scene: gradient, shapes, lines, dim rings, specular streaks.
-
-    The clutter is meant to fool a naive detector: dim circles (rings and filled)
-    that Hough will propose, bright straight streaks and rectangles that are not
-    discs, and a smooth illumination gradient under every marker.
-    """
-    r = _rng(rng)
-    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-    gx, gy = r.uniform(-25, 25, 2)
-    img = level + gx * (xx / width - 0.5) + gy * (yy / height - 0.5)
-    img = img.astype(np.float32)
-    if clutter:
-        scale = max(height, width) / 1920.0
-        for _ in range(25):  # furniture: filled polygons of moderate brightness
-            c = r.uniform([0, 0], [width, height])
-            pts = (c + r.normal(0, 120 * scale, (4, 2))).astype(np.int32)
-            cv2.fillConvexPoly(img, pts, float(r.uniform(10, 110)), lineType=cv2.LINE_AA)
-        for _ in range(15):  # cables and edges
-            p1 = r.uniform([0, 0], [width, height]).astype(int)
-            p2 = (p1 + r.normal(0, 300 * scale, 2)).astype(int)
-            cv2.line(img, tuple(map(int, p1)), tuple(map(int, p2)), float(r.uniform(60, 160)),
-                     int(r.integers(1, 4)), cv2.LINE_AA)
-        for _ in range(8):  # dim rings and dim filled circles (screws, holes)
-            c = tuple(map(int, r.uniform([0, 0], [width, height])))
-            rad = int(r.integers(4, 30))
-            thick = -1 if r.random() < 0.5 else int(r.integers(1, 3))
-            cv2.circle(img, c, rad, float(r.uniform(60, 120)), thick, cv2.LINE_AA)
-        for _ in range(4):  # specular streaks: bright, elongated, not discs
-            c = r.uniform([0, 0], [width, height])
-            axes = (int(r.integers(15, 40)), int(r.integers(2, 4)))
-            cv2.ellipse(img, (int(c[0]), int(c[1])), axes, float(r.uniform(0, 180)), 0, 360,
-                        float(r.uniform(180, 250)), -1, cv2.LINE_AA)
-        img = cv2.GaussianBlur(img, (0, 0), 1.0)
-    return img.astype(np.float64)
-
-
-def finish_image(img: Array, noise_dn: float, rng: np.random.Generator | int | None = None) -> NDArray[np.uint8]:
-    """Add Gaussian read noise (DN, 1 sigma) and quantise to uint8 with saturation."""
-    r = _rng(rng)
-    out = img + r.normal(0.0, noise_dn, img.shape) if noise_dn > 0 else img
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
-
-
-# =========================================================================== marker rendering
-
-
-def _add_blob(img: Array, u0: int, v0: int, coverage: Array, brightness: float, blur_px: float) -> None:
-    """Blend a coverage patch (rows, cols) into ``img`` at top-left (u0, v0), blurred."""
-    if blur_px > 0:
-        coverage = cv2.GaussianBlur(coverage, (0, 0), blur_px, borderType=cv2.BORDER_CONSTANT)
-    h, w = coverage.shape
-    H, W = img.shape
-    r0, c0 = max(v0, 0), max(u0, 0)
-    r1, c1 = min(v0 + h, H), min(u0 + w, W)
-    if r1 <= r0 or c1 <= c0:
-        return
-    cov = coverage[r0 - v0:r1 - v0, c0 - u0:c1 - u0]
-    patch = img[r0:r1, c0:c1]
-    img[r0:r1, c0:c1] = patch * (1.0 - cov) + brightness * cov
-
-
-def draw_disc(
-    img: Array, centre_uv: ArrayLike, radius_px: float, brightness: float = 230.0,
-    blur_px: float = 0.6, supersample: int = 8,
-) -> None:
-    """Draw an anti-aliased bright disc at a sub-pixel centre (u, v) in place (float image, DN)."""
-    u, v = (float(x) for x in np.asarray(centre_uv, dtype=float).reshape(2))
-    m = int(np.ceil(radius_px + 3 * blur_px + 2))
-    u0, v0 = int(np.floor(u)) - m, int(np.floor(v)) - m
-    n = 2 * m + 1
-    s = supersample
-    off = (np.arange(s) + 0.5) / s - 0.5
-    cu = u0 + np.arange(n)[:, None] + off[None, :]  # (n, s) sub-sample u of each column
-    cv = v0 + np.arange(n)[:, None] + off[None, :]
-    du2 = (cu - u) ** 2
-    dv2 = (cv - v) ** 2
-    inside = (dv2[:, None, :, None] + du2[None, :, None, :]) <= radius_px**2  # rows, cols, s, s
-    coverage = inside.mean(axis=(2, 3)).astype(np.float32)
-    _add_blob(img, u0, v0, coverage, brightness, blur_px)
-
-
-def sphere_silhouette_mask(
-    camera: CameraModel, centre_cam: ArrayLike, radius_m: float, uv: ArrayLike
-) -> NDArray[np.bool_]:
-    """Whether distorted pixels ``uv`` (N, 2) see the sphere (centre in the camera frame, metres)."""
-    C = np.asarray(centre_cam, dtype=float).reshape(3)
-    D = np.linalg.norm(C)
-    rays = camera.bearing(uv)
-    cos_alpha = np.sqrt(max(0.0, 1.0 - (radius_m / D) ** 2))
-    return rays @ (C / D) >= cos_alpha
+# =========================================================================== marker images
 
 
 def sphere_outline(camera: CameraModel, centre_cam: ArrayLike, radius_m: float, n: int = 64) -> Array:
@@ -156,40 +56,6 @@ def sphere_outline(camera: CameraModel, centre_cam: ArrayLike, radius_m: float, 
     phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
     rays = np.cos(alpha) * c + np.sin(alpha) * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b)
     return camera.project(rays)
-
-
-def draw_sphere(
-    img: Array, camera: CameraModel, centre_cam: ArrayLike, radius_m: float,
-    brightness: float = 230.0, blur_px: float = 0.6, supersample: int = 4,
-) -> bool:
-    """Draw the silhouette of a bright sphere (camera-frame centre, metres) in place.
-
-    Returns whether any of it falls in the image.
-    """
-    C = np.asarray(centre_cam, dtype=float).reshape(3)
-    if C[2] <= radius_m:
-        return False
-    outline = sphere_outline(camera, C, radius_m)
-    if not np.all(np.isfinite(outline)):
-        return False
-    m = int(np.ceil(3 * blur_px + 2))
-    u0, v0 = (np.floor(outline.min(axis=0)).astype(int) - m)
-    u1, v1 = (np.ceil(outline.max(axis=0)).astype(int) + m)
-    H, W = img.shape
-    if u1 < 0 or v1 < 0 or u0 >= W or v0 >= H:
-        return False
-    s = supersample
-    off = (np.arange(s) + 0.5) / s - 0.5
-    rows = v0 + np.arange(v1 - v0 + 1)
-    cols = u0 + np.arange(u1 - u0 + 1)
-    sv = (rows[:, None] + off[None, :]).reshape(-1)
-    su = (cols[:, None] + off[None, :]).reshape(-1)
-    UU, VV = np.meshgrid(su, sv)
-    inside = sphere_silhouette_mask(camera, C, radius_m, np.column_stack([UU.ravel(), VV.ravel()]))
-    inside = inside.reshape(len(rows), s, len(cols), s)
-    coverage = inside.mean(axis=(1, 3)).astype(np.float32)
-    _add_blob(img, int(u0), int(v0), coverage, brightness, blur_px)
-    return True
 
 
 @dataclass
@@ -216,11 +82,10 @@ def render_marker_image(
     markers_world: ArrayLike,
     radius_m: float = 0.007,
     *,
-    brightness: float | tuple[float, float] = (200.0, 250.0),
     noise_dn: float = 2.0,
     clutter: bool = True,
     blur_px: float = 0.6,
-    supersample: int = 4,
+    look: SceneLook | None = None,
     rng: np.random.Generator | int | None = None,
 ) -> MarkerImage:
     """Render the marker field as the camera at ``T_cam_world`` sees it (see the module docstring).
@@ -230,28 +95,35 @@ def render_marker_image(
     camera : the camera's true model (image size, intrinsics, distortion).
     T_cam_world : (4, 4) true camera pose.
     markers_world : (M, 3) true marker sphere centres, metres.
-    brightness : marker brightness in DN, or a (low, high) range drawn per marker.
-    noise_dn : read noise, DN (1 sigma).
+    noise_dn : read noise, DN (1 sigma; shot noise on top).
+    clutter : draw the lab's clutter behind the markers (else a plain dark wall).
+    blur_px : the optics' blur, pixels.
+    look : the scene's look instead (lighting, background, exposure, noise); overrides
+        ``noise_dn``, ``clutter`` and ``blur_px``.
+    rng : seeds the background's layout and the noise.
     """
     r = _rng(rng)
     X = np.asarray(markers_world, dtype=float).reshape(-1, 3)
-    Pc = g.transform_points(T_cam_world, X)
-    img = cluttered_background(camera.height, camera.width, r, clutter=clutter)
+    T = np.asarray(T_cam_world, dtype=float)
+    Pc = g.transform_points(T, X).reshape(-1, 3)
+    look = look or SceneLook(clutter=1.0 if clutter else 0.0, pixel_noise_dn=noise_dn,
+                             psf_sigma_px=blur_px, motion_blur=False)
+    synth = SceneRenderer(camera, None, look, int(r.integers(0, 2**31 - 1)),
+                          LabProps(marker_field_world=X, marker_radius_m=radius_m))
+    shot = synth.render(SceneView(g.invert(T), (np.eye(4),), scene="calibration",
+                                  counter=int(r.integers(0, 2**31 - 1))))
     centres = camera.project(Pc)
     radii = np.full(len(X), np.nan)
     visible = np.zeros(len(X), dtype=bool)
-    # draw far markers first so near ones occlude them
-    for j in np.argsort(-Pc[:, 2]):
+    for j in range(len(X)):
         if Pc[j, 2] <= radius_m:
             continue
-        b = float(r.uniform(*brightness)) if isinstance(brightness, tuple) else float(brightness)
         outline = sphere_outline(camera, Pc[j], radius_m)
         if not np.all(np.isfinite(outline)):
             continue
         radii[j] = float(np.sqrt(_polygon_area(outline) / np.pi))
         visible[j] = bool(np.all(camera.in_image(outline, margin_px=2.0)))
-        draw_sphere(img, camera, Pc[j], radius_m, b, blur_px, supersample)
-    return MarkerImage(finish_image(img, noise_dn, r), centres, visible, radii)
+    return MarkerImage(cv2.cvtColor(shot.image, cv2.COLOR_BGR2GRAY), centres, visible, radii)
 
 
 def _polygon_area(p: Array) -> float:
@@ -386,54 +258,3 @@ def board_texture(board, px_per_m: float = 4000.0) -> tuple[NDArray[np.uint8], A
     tex = np.where(tex > 127, 235, 20).astype(np.uint8)
     off = -margin_px / px_per_m + 0.5 / px_per_m
     return tex, np.array([off, off])
-
-
-@functools.lru_cache(maxsize=4)
-def _subpixel_rays(camera: CameraModel, s: int) -> Array:
-    """Unit rays (H s * W s, 3), float32, of the s x s sub-pixel centres, row by row."""
-    W, H = camera.size
-    off = (np.arange(s) + 0.5) / s - 0.5
-    uu = (np.arange(W)[:, None] + off[None, :]).reshape(-1)
-    vv = (np.arange(H)[:, None] + off[None, :]).reshape(-1)
-    U, V = np.meshgrid(uu, vv)
-    rays = camera.bearing(np.column_stack([U.ravel(), V.ravel()])).astype(np.float32)
-    rays.flags.writeable = False
-    return rays
-
-
-def render_board_image(
-    camera: CameraModel, T_cam_board: ArrayLike, texture: NDArray[np.uint8], origin_m: ArrayLike,
-    px_per_m: float, *, background: float = 90.0, noise_dn: float = 1.5, blur_px: float = 0.6,
-    supersample: int = 2, rng: np.random.Generator | int | None = None,
-) -> NDArray[np.uint8]:
-    """A planar board (``texture``, see :func:`board_texture`) seen by a distorted camera.
-
-    Every (sub-)pixel's ray (``camera.bearing``, distortion undone) is intersected
-    with the board plane z = 0 of the board frame, and the texture is sampled there
-    (bilinear); rays that miss the board see a flat ``background``. Then optics
-    blur, read noise and 8-bit quantisation.
-    """
-    r = _rng(rng)
-    T = np.asarray(T_cam_board, dtype=float)
-    T_board_cam = g.invert(T)
-    W, H = camera.size
-    s = supersample
-    rays = _subpixel_rays(camera, s)
-    # ray-plane intersection in the board frame, float32 (sub-micrometre at these ranges)
-    R = T_board_cam[:3, :3].astype(np.float32)
-    o = T_board_cam[:3, 3]
-    dx, dy, dz = ((rays @ R[k]).reshape(H * s, W * s) for k in range(3))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam = np.float32(-o[2]) / dz
-    org = np.asarray(origin_m, dtype=float)
-    miss = ~(lam > 0)
-    map_x = (np.float32(o[0] - org[0]) + lam * dx) * np.float32(px_per_m)
-    map_y = (np.float32(o[1] - org[1]) + lam * dy) * np.float32(px_per_m)
-    map_x[miss] = -1e6
-    map_y[miss] = -1e6
-    samp = cv2.remap(texture.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=float(background))
-    img = cv2.resize(samp, (W, H), interpolation=cv2.INTER_AREA).astype(np.float64)
-    if blur_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), blur_px)
-    return finish_image(img, noise_dn, r)

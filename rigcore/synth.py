@@ -60,6 +60,7 @@ Chiodini et al., Sec. III (the reference experiment: a black curtain behind the 
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 from collections import OrderedDict
@@ -78,7 +79,8 @@ from rigcore.target import TargetModel
 Array = NDArray[np.float64]
 
 __all__ = ["LIGHTINGS", "BACKGROUNDS", "SCENES", "SceneLook", "LabProps", "SceneView",
-           "SceneImage", "MarkerView", "SceneRenderer", "render_target_image"]
+           "SceneImage", "MarkerView", "SceneRenderer", "render_target_image", "backdrop_image",
+           "draw_disc", "finish_image", "render_plane_image"]
 
 #: Lightings, backgrounds and scenes the synthesizer draws.
 LIGHTINGS = ("lamp", "sun", "dim")
@@ -335,6 +337,20 @@ def _sphere_hit(x: NDArray, y: NDArray, C: Array, R: float) -> tuple[NDArray, ND
     return hit, s
 
 
+def _sphere_rim(C: Array, R: float, n: int = 32) -> Array | None:
+    """Rays (n, 3) of the tangent cone from the camera centre to the sphere (centre C, radius R)."""
+    D = float(np.linalg.norm(C))
+    if D <= R:
+        return None
+    c = C / D
+    a = np.cross(c, [0.0, 1.0, 0.0] if abs(c[1]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(c, a)
+    alpha = math.asin(R / D)
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return math.cos(alpha) * c + math.sin(alpha) * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b)
+
+
 def _mm(x: float) -> float:
     return x * 1e-3
 
@@ -350,7 +366,8 @@ class SceneRenderer:
     Parameters
     ----------
     camera : the camera's TRUE model (size, intrinsics, distortion).
-    target : the target to draw (normally :func:`rigcore.target.as_built`'s mock-up).
+    target : the target to draw (normally :func:`rigcore.target.as_built`'s mock-up), or
+        None for the lab alone (the calibration tests' marker field).
     look : how the scene looks.
     seed : seeds the lab's clutter (static for a renderer) and the noise (per frame,
         with the frame's counter).
@@ -359,10 +376,10 @@ class SceneRenderer:
     Thread-safe: one lock serializes renders.
     """
 
-    def __init__(self, camera: CameraModel, target: TargetModel, look: SceneLook | None = None,
+    def __init__(self, camera: CameraModel, target: TargetModel | None, look: SceneLook | None = None,
                  seed: int = 0, lab: LabProps | None = None) -> None:
-        if target is None:
-            raise ValueError("no target to render")
+        if not isinstance(camera, CameraModel):
+            raise ValueError(f"camera must be a CameraModel, got {type(camera).__name__}")
         self.camera = camera
         self.target = target
         self.look = look or SceneLook()
@@ -373,17 +390,19 @@ class SceneRenderer:
         self._seed = int(seed)
         # exposure: stops of signal on everything the camera sees
         self._gain = s.gain * 2.0 ** s.exposure_ev
-        built = target
-        marker_parts = set(built.marker_names)
-        keep = np.array([built.part_names[p] not in marker_parts for p in built.face_part], bool)
-        self._face_index = np.nonzero(keep)[0]
-        self._faces = built.faces[keep]
-        self._face_mat = built.face_material[keep]
-        self._face_part = built.face_part[keep]
-        self._mat_table = self._material_table()
-        self._panel_frames = self._panel_parts()
-        self._markers_target = built.markers_target.copy()
-        self._marker_radius = float(built.marker_radius_m)
+        if target is not None:
+            built = target
+            marker_parts = set(built.marker_names)
+            keep = np.array([built.part_names[p] not in marker_parts for p in built.face_part], bool)
+            self._faces = built.faces[keep]
+            self._face_mat = built.face_material[keep]
+            self._face_part = built.face_part[keep]
+            self._mat_table = self._material_table()
+            self._panel_frames = self._panel_parts()
+            self._marker_radius = float(built.marker_radius_m)
+        else:  # the lab only (the calibration tests' marker field)
+            self._faces = np.zeros((0, 3), np.int64)
+            self._marker_radius = float(self.lab.marker_radius_m)
         self._clutter: NDArray[np.float32] | None = None
         self._bg_cache: OrderedDict = OrderedDict()
         self._noise_bank: NDArray[np.float32] | None = None
@@ -463,20 +482,22 @@ class SceneRenderer:
                         led = (40, 230, 60) if r.random() < 0.7 else (40, 60, 240)
                         cv2.circle(img, (x0 + int(r.uniform(8, max(9, w_ - 8))), yk + step // 2), max(1, int(2 * s)), led, -1)
         # structures right behind the target's place (the image centre), so that its
-        # outline crosses background edges of similar brightness
-        x0 = int((0.5 - r.uniform(0.02, 0.12)) * W)
-        y0 = int(r.uniform(0.2, 0.3) * H)
-        c = col(35, 60)
-        cv2.rectangle(img, (x0, y0), (x0 + int(r.uniform(150, 260) * s), y0 + int(r.uniform(200, 320) * s)), c, -1)
-        cv2.rectangle(img, (x0, y0), (x0 + int(r.uniform(150, 260) * s), y0 + int(r.uniform(200, 320) * s)),
-                      tuple(v * 2.2 for v in c), max(1, int(3 * s)))
-        px = int((0.5 + r.choice([-1, 1]) * r.uniform(0.03, 0.09)) * W)
-        pw = int(r.uniform(18, 30) * s)
-        for i in range(pw):  # a vertical pipe, shaded like a cylinder
-            shade = 0.55 + 0.45 * math.sin(math.pi * (i + 0.5) / pw)
-            cv2.line(img, (px + i, int(0.08 * H)), (px + i, int(0.78 * H)), (95 * shade, 97 * shade, 100 * shade), 1)
-        ty = int(r.uniform(0.36, 0.48) * H)
-        cv2.rectangle(img, (int(0.28 * W), ty), (int(0.76 * W), ty + int(r.uniform(6, 11) * s)), col(75, 115), -1)
+        # outline crosses background edges of similar brightness (not in a lab with
+        # half its clutter or less)
+        if density >= 0.5:
+            x0 = int((0.5 - r.uniform(0.02, 0.12)) * W)
+            y0 = int(r.uniform(0.2, 0.3) * H)
+            c = col(35, 60)
+            cv2.rectangle(img, (x0, y0), (x0 + int(r.uniform(150, 260) * s), y0 + int(r.uniform(200, 320) * s)), c, -1)
+            cv2.rectangle(img, (x0, y0), (x0 + int(r.uniform(150, 260) * s), y0 + int(r.uniform(200, 320) * s)),
+                          tuple(v * 2.2 for v in c), max(1, int(3 * s)))
+            px = int((0.5 + r.choice([-1, 1]) * r.uniform(0.03, 0.09)) * W)
+            pw = int(r.uniform(18, 30) * s)
+            for i in range(pw):  # a vertical pipe, shaded like a cylinder
+                shade = 0.55 + 0.45 * math.sin(math.pi * (i + 0.5) / pw)
+                cv2.line(img, (px + i, int(0.08 * H)), (px + i, int(0.78 * H)), (95 * shade, 97 * shade, 100 * shade), 1)
+            ty = int(r.uniform(0.36, 0.48) * H)
+            cv2.rectangle(img, (int(0.28 * W), ty), (int(0.76 * W), ty + int(r.uniform(6, 11) * s)), col(75, 115), -1)
         # shelves with boxes
         for _ in range(count(2, 4)):
             y = int(r.uniform(0.08, 0.6) * H)
@@ -821,10 +842,20 @@ class SceneRenderer:
             if not np.all(np.isfinite(uvc)):
                 continue
             rho = cam.fx * radius / math.sqrt(max(C @ C - radius * radius, 1e-12)) * 1.05 + 3
-            u0 = max(lu0, int(math.floor(uvc[0] - rho)))
-            v0 = max(lv0, int(math.floor(uvc[1] - rho)))
-            u1 = min(lu1, int(math.ceil(uvc[0] + rho)) + 1)
-            v1 = min(lv1, int(math.ceil(uvc[1] + rho)) + 1)
+            bu0, bv0 = uvc - rho
+            bu1, bv1 = uvc + rho
+            # off axis a sphere's image is stretched (perspective) and squeezed (distortion):
+            # the box also holds the projected outline of its tangent cone
+            rim = _sphere_rim(C, radius)
+            if rim is not None:
+                uvr = cam.project(rim)
+                if np.all(np.isfinite(uvr)):
+                    bu0, bv0 = np.minimum([bu0, bv0], uvr.min(axis=0) - 3)
+                    bu1, bv1 = np.maximum([bu1, bv1], uvr.max(axis=0) + 3)
+            u0 = max(lu0, int(math.floor(bu0)))
+            v0 = max(lv0, int(math.floor(bv0)))
+            u1 = min(lu1, int(math.ceil(bu1)) + 1)
+            v1 = min(lv1, int(math.ceil(bv1)) + 1)
             if u1 <= u0 or v1 <= v0:
                 continue
             vv, uu = np.mgrid[v0:v1, u0:u1]
@@ -1033,7 +1064,8 @@ class SceneRenderer:
         out = bg.copy()
         mask = np.zeros((H, W), bool)
         calib = view.scene == "calibration"
-        layer = self._target_layer(view, dim=0.3 if calib else 1.0, draw_markers=not calib)
+        layer = None if self.target is None else \
+            self._target_layer(view, dim=0.3 if calib else 1.0, draw_markers=not calib)
         roi = None
         target_views: list[MarkerView] = []
         if layer is not None:
@@ -1054,6 +1086,104 @@ class SceneRenderer:
         img = self._add_noise(out, view.counter) if noise else _to_uint8(out.copy())
         return SceneImage(img, bg, mask, roi, views or target_views, full_scale)
 
+
+
+# =========================================================================== 2D primitives
+# for the detector tests that need a disc of a given pixel radius at a given sub-pixel
+# centre, and a plane seen through the lens (calibration boards)
+
+
+def _add_blob(img: Array, u0: int, v0: int, coverage: Array, brightness: float, blur_px: float) -> None:
+    """Blend a coverage patch (rows, cols) into ``img`` at top-left (u0, v0), blurred."""
+    if blur_px > 0:
+        coverage = cv2.GaussianBlur(coverage, (0, 0), blur_px, borderType=cv2.BORDER_CONSTANT)
+    h, w = coverage.shape
+    H, W = img.shape
+    r0, c0 = max(v0, 0), max(u0, 0)
+    r1, c1 = min(v0 + h, H), min(u0 + w, W)
+    if r1 <= r0 or c1 <= c0:
+        return
+    cov = coverage[r0 - v0:r1 - v0, c0 - u0:c1 - u0]
+    patch = img[r0:r1, c0:c1]
+    img[r0:r1, c0:c1] = patch * (1.0 - cov) + brightness * cov
+
+
+def draw_disc(
+    img: Array, centre_uv: ArrayLike, radius_px: float, brightness: float = 230.0,
+    blur_px: float = 0.6, supersample: int = 8,
+) -> None:
+    """Draw an anti-aliased bright disc at a sub-pixel centre (u, v) in place (float image, DN)."""
+    u, v = (float(x) for x in np.asarray(centre_uv, dtype=float).reshape(2))
+    m = int(np.ceil(radius_px + 3 * blur_px + 2))
+    u0, v0 = int(np.floor(u)) - m, int(np.floor(v)) - m
+    n = 2 * m + 1
+    s = supersample
+    off = (np.arange(s) + 0.5) / s - 0.5
+    cu = u0 + np.arange(n)[:, None] + off[None, :]  # (n, s) sub-sample u of each column
+    cv = v0 + np.arange(n)[:, None] + off[None, :]
+    du2 = (cu - u) ** 2
+    dv2 = (cv - v) ** 2
+    inside = (dv2[:, None, :, None] + du2[None, :, None, :]) <= radius_px**2  # rows, cols, s, s
+    coverage = inside.mean(axis=(2, 3)).astype(np.float32)
+    _add_blob(img, u0, v0, coverage, brightness, blur_px)
+
+
+def finish_image(img: Array, noise_dn: float, rng: np.random.Generator | int | None = None) -> NDArray[np.uint8]:
+    """Add Gaussian read noise (DN, 1 sigma) and quantise to uint8 with saturation."""
+    r = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    out = img + r.normal(0.0, noise_dn, img.shape) if noise_dn > 0 else img
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=4)
+def _subpixel_rays(camera: CameraModel, s: int) -> Array:
+    """Unit rays (H s * W s, 3), float32, of the s x s sub-pixel centres, row by row."""
+    W, H = camera.size
+    off = (np.arange(s) + 0.5) / s - 0.5
+    uu = (np.arange(W)[:, None] + off[None, :]).reshape(-1)
+    vv = (np.arange(H)[:, None] + off[None, :]).reshape(-1)
+    U, V = np.meshgrid(uu, vv)
+    rays = camera.bearing(np.column_stack([U.ravel(), V.ravel()])).astype(np.float32)
+    rays.flags.writeable = False
+    return rays
+
+
+def render_plane_image(
+    camera: CameraModel, T_cam_board: ArrayLike, texture: NDArray[np.uint8], origin_m: ArrayLike,
+    px_per_m: float, *, background: float = 90.0, noise_dn: float = 1.5, blur_px: float = 0.6,
+    supersample: int = 2, rng: np.random.Generator | int | None = None,
+) -> NDArray[np.uint8]:
+    """A textured plane (a calibration board's print, for example) seen by a distorted camera.
+
+    Every (sub-)pixel's ray (``camera.bearing``, distortion undone) is intersected
+    with the board plane z = 0 of the board frame, and the texture is sampled there
+    (bilinear); rays that miss the board see a flat ``background``. Then optics
+    blur, read noise and 8-bit quantisation.
+    """
+    r = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    T = np.asarray(T_cam_board, dtype=float)
+    T_board_cam = g.invert(T)
+    W, H = camera.size
+    s = supersample
+    rays = _subpixel_rays(camera, s)
+    # ray-plane intersection in the board frame, float32 (sub-micrometre at these ranges)
+    R = T_board_cam[:3, :3].astype(np.float32)
+    o = T_board_cam[:3, 3]
+    dx, dy, dz = ((rays @ R[k]).reshape(H * s, W * s) for k in range(3))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = np.float32(-o[2]) / dz
+    org = np.asarray(origin_m, dtype=float)
+    miss = ~(lam > 0)
+    map_x = (np.float32(o[0] - org[0]) + lam * dx) * np.float32(px_per_m)
+    map_y = (np.float32(o[1] - org[1]) + lam * dy) * np.float32(px_per_m)
+    map_x[miss] = -1e6
+    map_y[miss] = -1e6
+    samp = cv2.remap(texture.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=float(background))
+    img = cv2.resize(samp, (W, H), interpolation=cv2.INTER_AREA).astype(np.float64)
+    if blur_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_px)
+    return finish_image(img, noise_dn, r)
 
 
 def render_target_image(
@@ -1086,3 +1216,10 @@ def render_target_image(
     r = SceneRenderer(camera, target, look, seed)
     img = r.render(SceneView(np.eye(4), (T,)), noise=noise).image
     return img if color else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+
+
+def backdrop_image(camera: CameraModel, look: SceneLook | None = None, seed: int = 0) -> Array:
+    """The look's background alone, grey, (H, W) float64 DN (distorted and vignetted as the
+    camera sees it; no stage, no target): the backdrop for the detector tests' discs."""
+    bg = SceneRenderer(camera, None, look, seed).background(np.eye(4))
+    return bg.mean(axis=2).astype(np.float64)

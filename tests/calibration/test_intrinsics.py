@@ -7,9 +7,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calibration.intrinsics import BoardSpec, calibrate_intrinsics, find_board
-from calibration.synthetic import board_texture, render_board_image
+from calibration.synthetic import board_texture
 from rigcore import geometry as g
 from rigcore.optics import CameraModel
+from rigcore.synth import render_plane_image
 
 TRUE = CameraModel(fx=610.0, fy=606.0, cx=403.2, cy=296.7, width=800, height=600,
                    k1=-0.21, k2=0.06, p1=4e-4, p2=-3e-4)
@@ -40,7 +41,7 @@ def _views(board: BoardSpec, n: int, rng: int) -> list[np.ndarray]:
         ray = TRUE.bearing([[fu * W, fv * H]])[0]
         R, _ = Rotation.align_vectors([ray], [[0.0, 0.0, 1.0]])
         T_cam_board = g.make_transform(R.as_matrix(), np.zeros(3)) @ T_look
-        images.append(render_board_image(TRUE, T_cam_board, tex, origin, PX_PER_M, rng=r))
+        images.append(render_plane_image(TRUE, T_cam_board, tex, origin, PX_PER_M, rng=r))
     return images
 
 

@@ -6,18 +6,22 @@ import numpy as np
 import pytest
 
 from calibration.markers import MarkerDetectorOptions, detect_markers, match_to_truth
-from calibration.synthetic import (
-    cluttered_background,
-    draw_disc,
-    finish_image,
-    render_marker_image,
-)
+from calibration.synthetic import render_marker_image
 from rigcore import geometry as g
 from rigcore.optics import CameraModel
+from rigcore.synth import draw_disc, finish_image
 
 
-def _disc_image(radius, centres, rng, clutter=True, size=(480, 640)):
-    img = cluttered_background(*size, rng=rng, clutter=clutter)
+def _backdrop(h, w, rng):
+    """A dim wall with a smooth illumination ramp (DN): the plain background of the disc tests
+    (the lab's clutter is in the marker-image tests, from the image synthesizer)."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    gx, gy = rng.uniform(-25, 25, 2)
+    return (40.0 + gx * (xx / w - 0.5) + gy * (yy / h - 0.5)).astype(np.float64)
+
+
+def _disc_image(radius, centres, rng, size=(480, 640)):
+    img = _backdrop(*size, rng)
     for c in centres:
         draw_disc(img, c, radius, brightness=float(rng.uniform(200, 250)))
     return finish_image(img, 2.0, rng)
@@ -34,7 +38,7 @@ def test_subpixel_centres_over_the_radius_range(radius):
     opts = MarkerDetectorOptions(min_radius_px=3, max_radius_px=30)
     err_ref, err_hough = [], []
     for _ in range(3):
-        img = _disc_image(radius, centres, rng, clutter=False, size=(480, max(640, int(xs[-1] + step))))
+        img = _disc_image(radius, centres, rng, size=(480, max(640, int(xs[-1] + step))))
         det = detect_markers(img, None, opts)
         i, j = match_to_truth(det.centres_uv, centres, 2.0)
         # the random clutter may merge with one disc (then rightly rejected as elongated)
@@ -94,7 +98,7 @@ def test_rendered_calibration_images_and_clutter(rendered_rig):
 
 def test_no_markers_and_bad_input():
     rng = np.random.default_rng(0)
-    img = finish_image(cluttered_background(480, 640, rng=rng, clutter=False), 2.0, rng)
+    img = finish_image(_backdrop(480, 640, rng), 2.0, rng)
     det = detect_markers(img)
     assert len(det) == 0
     assert det.n_candidates >= 0 and isinstance(det.rejected, dict)
@@ -112,7 +116,7 @@ def test_no_markers_and_bad_input():
 def test_centroid_method_and_bgr_input():
     rng = np.random.default_rng(1)
     c = np.array([[200.3, 150.7], [420.8, 300.2]])
-    img = _disc_image(8.0, c, rng, clutter=False)
+    img = _disc_image(8.0, c, rng)
     bgr = np.dstack([img] * 3)
     det = detect_markers(bgr, None, MarkerDetectorOptions(refine="centroid"))
     i, j = match_to_truth(det.centres_uv, c, 1.0)

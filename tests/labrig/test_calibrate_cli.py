@@ -162,8 +162,9 @@ def test_session_without_a_marker_field_or_with_a_bad_prior(tmp_path, rig, capsy
 
 def test_intrinsics_from_a_folder_of_chessboard_images(tmp_path, capsys):
     from calibration.intrinsics import BoardSpec
-    from calibration.synthetic import board_texture, render_board_image
+    from calibration.synthetic import board_texture
     from rigcore.optics import CameraModel
+    from rigcore.synth import render_plane_image
     from sessions.images import write_image_file
 
     cam = CameraModel(fx=500.0, fy=500.0, cx=320.4, cy=240.3, width=640, height=480, k1=-0.15, k2=0.03)
@@ -177,7 +178,7 @@ def test_intrinsics_from_a_folder_of_chessboard_images(tmp_path, capsys):
         tilt = np.radians(r.uniform(-30, 30, 2))
         eye = centre + g.transform_points(g.rot_y(tilt[0]) @ g.rot_x(tilt[1]), [0, 0, -0.5])
         T = g.rot_z(r.uniform(-0.3, 0.3)) @ g.look_at(eye, centre, up_w=(0, -1, 0))
-        write_image_file(folder / f"b{k}.png", render_board_image(cam, T, tex, origin, 3000.0, rng=r),
+        write_image_file(folder / f"b{k}.png", render_plane_image(cam, T, tex, origin, 3000.0, rng=r),
                          "png", 3, False)
     out_file = tmp_path / "intrinsics.yaml"
     code, out, err = run(["--intrinsics", folder, "--board-size", "9x6", "--square-mm", "25",
