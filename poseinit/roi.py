@@ -79,6 +79,10 @@ class RoiOptions:
         candidates by up to ``max_windows`` windows of ``window_factor`` times it around
         its densest places (the target merged with clutter of the same density);
         ``max_extent_factor`` 0: clusters only.
+    core_levels, core_shrink : for each level, the cells around a cluster's peak with a
+        density of at least ``level`` times the peak's also make a candidate (after the
+        cluster) when their box is at most ``core_shrink`` of the cluster's: the target
+        merged with less dense clutter, found without knowing its size.
     downsample : work on the image reduced by this factor (area averaging): the ROI is
         a coarse box, and a 1920 x 1080 frame costs four times less at half size. Boxes
         are returned in full-resolution pixels, ``gradient`` and ``mask`` at the working
@@ -100,6 +104,8 @@ class RoiOptions:
     max_extent_factor: float = 2.0
     window_factor: float = 1.5
     max_windows: int = 2
+    core_levels: tuple[float, ...] = ()
+    core_shrink: float = 0.75
 
     def __post_init__(self) -> None:
         if not (0.0 < self.keep_percent < 100.0):
@@ -120,6 +126,9 @@ class RoiOptions:
         if self.max_extent_factor < 0 or not self.window_factor > 0 or self.max_windows < 0:
             raise ValueError("max_extent_factor and max_windows must be >= 0, "
                              "window_factor > 0")
+        if any(not (self.core_fraction < lv <= 1.0) for lv in self.core_levels) or not (
+                0 < self.core_shrink <= 1):
+            raise ValueError("core_levels must be in (core_fraction, 1], core_shrink in (0, 1]")
         if int(self.downsample) < 1:
             raise ValueError(f"downsample must be >= 1, got {self.downsample}")
 
@@ -135,6 +144,10 @@ class RoiResult:
     tight_box : the unpadded box of the chosen cluster's strong gradients.
     candidates : tight boxes of every cluster found, best first (``candidates[0]`` is
         ``tight_box``), for callers that want to try the next one.
+    kinds : what each candidate is: ``cluster`` (a whole cluster), ``window`` (a window of
+        the expected size inside an oversized cluster) or ``core`` (a cluster's dense core,
+        ``RoiOptions.core_levels``: usually a part of the target, so its size is a lower
+        bound of the target's); empty when not known.
     gradient : (H/scale, W/scale) float32 gradient magnitude with the eliminated (weak)
         gradients set to 0: the filtered gradient image, at the working resolution.
     mask : (H/scale, W/scale) bool, the strong (kept) gradients.
@@ -152,6 +165,7 @@ class RoiResult:
     box: Box | None = None
     tight_box: Box | None = None
     candidates: list[Box] = field(default_factory=list)
+    kinds: list[str] = field(default_factory=list)
     gradient: NDArray[np.float32] | None = None
     mask: NDArray[np.bool_] | None = None
     threshold: float = float("nan")
@@ -189,6 +203,12 @@ def _percentile_threshold(mag: NDArray[np.float32], keep_percent: float) -> floa
     # a regular subsample is as good as all pixels for a percentile and 16x cheaper
     sub = mag[::4, ::4].ravel()
     return float(np.percentile(sub, 100.0 - keep_percent))
+
+
+def _cell_extent(region: NDArray[np.bool_]) -> int:
+    """Larger side, in cells, of the box of a region of density cells."""
+    rows, cols = np.nonzero(region)
+    return int(max(rows.max() - rows.min() + 1, cols.max() - cols.min() + 1)) if len(rows) else 0
 
 
 def _strong_box(region: NDArray[np.bool_], strong: NDArray[np.bool_], c: int, d: int,
@@ -289,7 +309,7 @@ def weak_gradient_roi(
     density = cv2.boxFilter(counts, -1, (B, B), normalize=False,
                             borderType=cv2.BORDER_CONSTANT)
     min_peak = opts.min_density * (B * c) ** 2
-    cands: list[tuple[float, Box]] = []
+    cands: list[tuple[float, Box, str]] = []
     taken = np.zeros((Hc, Wc), dtype=bool)
     work = density.copy()
     for _ in range(int(opts.max_candidates)):
@@ -301,6 +321,17 @@ def weak_gradient_roi(
         pr, pc = np.unravel_index(int(np.argmax(work)), work.shape)
         region = lab == lab[pr, pc]
         regions = [region]
+        cores: list[NDArray[np.bool_]] = []
+        # scale-free sub-clusters: the cells of a higher density around the peak (the
+        # target is the densest thing in view; what merged with it is less dense), for a
+        # search without any idea of the target's size
+        ext_all = _cell_extent(region)
+        for level in opts.core_levels:
+            _, lab2 = cv2.connectedComponents(
+                ((density >= level * peak) & region).astype(np.uint8), connectivity=8)
+            sub = lab2 == lab2[pr, pc]
+            if sub.any() and _cell_extent(sub) <= opts.core_shrink * ext_all:
+                cores.append(sub)
         if expected_extent_px and expected_extent_px > 0 and opts.max_extent_factor > 0:
             # a cluster much larger than the target may be the target merged with clutter
             # of the same density (shelves, cables behind it): a window of about the
@@ -324,29 +355,34 @@ def weak_gradient_roi(
         taken |= cv2.dilate(region.astype(np.uint8), np.ones((B, B), np.uint8)).astype(bool)
         work[taken] = 0.0
         score = None
-        for reg in regions:
+        for k, reg in enumerate(regions + cores):
             box = _strong_box(reg, strong, c, d, (Hs, Ws), (W, H))
             if box is None or max(box[2], box[3]) < opts.min_extent_px:
                 continue
-            if score is not None:
-                # the window comes right after its whole cluster: a cluster that ranks
-                # first as a whole is usually the target alone
-                cands.append((score * (1 - 1e-9), box))
+            if score is not None and (k < len(regions) or not expected_extent_px):
+                # the window (or, without a size, the dense core) comes right after its
+                # whole cluster: a cluster that ranks first as a whole is usually the
+                # target alone
+                cands.append((score * (1 - 1e-9), box, "window" if k < len(regions) else "core"))
                 continue
-            score = peak
+            s_k = peak
             if expected_extent_px is not None and expected_extent_px > 0:
+                # with a size, a core is ranked on its own size like any cluster
                 ratio = max(box[2], box[3]) / float(expected_extent_px)
-                score *= float(np.exp(-0.5 * (np.log(ratio) / np.log(1.6)) ** 2))
-            cands.append((score, box))
+                s_k *= float(np.exp(-0.5 * (np.log(ratio) / np.log(1.6)) ** 2))
+            if score is None:
+                score = s_k
+            cands.append((s_k * (1 - 1e-9) if k else s_k, box,
+                          "cluster" if k == 0 else ("window" if k < len(regions) else "core")))
     if not cands:
         return RoiResult(ok=False, gradient=filtered, mask=strong, threshold=thr, scale=d,
                          reason=(
             "strong gradients are scattered (noise, texture or thin lines), no compact "
             "cluster: the target is not in view or the image is too noisy"))
     cands.sort(key=lambda sb: -sb[0])
-    boxes = [b for _, b in cands]
-    base = RoiResult(ok=True, candidates=boxes, gradient=filtered, mask=strong, threshold=thr,
-                     scale=d)
+    boxes = [b for _, b, _ in cands]
+    base = RoiResult(ok=True, candidates=boxes, kinds=[k for _, _, k in cands],
+                     gradient=filtered, mask=strong, threshold=thr, scale=d)
     return roi_of_candidate(base, 0, opts, (W, H), focal_px=focal_px,
                             target_size_m=target_size_m, valid=valid)
 
@@ -381,7 +417,7 @@ def roi_of_candidate(roi: RoiResult, index: int, options: RoiOptions | None,
         rng_m = float(focal_px) * float(target_size_m) / ext
     return RoiResult(
         ok=True, box=(U0, V0, U1 - U0, V1 - V0), tight_box=roi.candidates[index],
-        candidates=roi.candidates, gradient=roi.gradient, mask=roi.mask,
+        candidates=roi.candidates, kinds=roi.kinds, gradient=roi.gradient, mask=roi.mask,
         threshold=roi.threshold, extent_px=ext, range_m=rng_m, touches_border=bool(touches),
         scale=d,
     )

@@ -105,8 +105,11 @@ class SvdOptions:
         (:class:`poseinit.base.RangeHint`; default +-25 %).
     prior_margin : with a prior, the plausible ranges are the hint's window widened by this
         factor on each side (so no gate is tighter than the tolerance).
-    aspect_tolerance : without a prior, ROI clusters whose box is more elongated than the
-        model's image can be (:attr:`SvdModel.max_aspect` times this) are searched last.
+    aspect_tolerance : ROI clusters whose box is more elongated than the model's image can
+        be (:attr:`SvdModel.max_aspect` times this) are searched last.
+    core_range_below : without a prior, the plausible ranges of a dense-core ROI candidate
+        (a part of the target, :attr:`poseinit.roi.RoiResult.kinds`) are ``[r /
+        core_range_below, r * roi_range_below]``.
     roi_consistency : without a prior, a pose whose range exceeds this many times its
         cluster's range estimate explains only a part of the cluster: it ranks below
         consistent fits, and the search is repeated in a crop of the pose's size around
@@ -130,7 +133,8 @@ class SvdOptions:
     candidate_support: float = 0.68
     prior_tolerance: float = DEFAULT_PRIOR_TOLERANCE
     prior_margin: float = 1.1
-    aspect_tolerance: float = 1.4
+    aspect_tolerance: float = 1.6
+    core_range_below: float = 2.5
     roi_consistency: float = 1.8
 
     def __post_init__(self) -> None:
@@ -373,12 +377,12 @@ class SvdInitializer(InitializerBase):
 
     def _candidate_order(self, cands: list[tuple[int, int, int, int]],
                          hint: RangeHint | None) -> list[int]:
-        """The order the ROI candidates are searched in. With a hint, the ROI step's (it
-        ranked them by the expected size); without one, clusters more elongated than the
-        target's image can be (``max_aspect``, times ``aspect_tolerance``) go last: a
-        shelf or a cable run, or the target merged with one."""
+        """The order the ROI candidates are searched in: the ROI step's (with a hint it
+        ranked them by the expected size too), but clusters more elongated than the
+        target's image can be (``max_aspect`` times ``aspect_tolerance``: a shelf, a cable
+        run, or the target merged with one) go last."""
         n = min(len(cands), int(self.options.max_roi_candidates) + 1)
-        if hint is not None or self.model is None:
+        if self.model is None:
             return list(range(n))
         lim = self.model.max_aspect * self.options.aspect_tolerance
         elongated = [max(c[2], c[3]) > lim * max(1, min(c[2], c[3])) for c in cands[:n]]
@@ -421,7 +425,12 @@ class SvdInitializer(InitializerBase):
         if hint is not None:
             return hint.window(o.prior_margin)
         r = pre.range_roi_m
-        return (r / o.roi_range_below, r * o.roi_range_above) if r else (0.0, float("inf"))
+        if not r:
+            return 0.0, float("inf")
+        if pre.kind == "core":
+            # a dense core is a part of the target: the target is nearer than its size says
+            return r / o.core_range_below, r * o.roi_range_below
+        return r / o.roi_range_below, r * o.roi_range_above
 
     def _disambiguate(self, R: Array, t: Array, cam: CameraModel,
                       ev: EdgeEvidence) -> tuple[Array, Array, float, float]:

@@ -42,7 +42,8 @@ class PreprocessOptions:
     ----------
     denoise_sigma_px : Gaussian smoothing of the undistorted crop before its gradients
         (pixel noise would otherwise break the edges into short pieces).
-    roi : options of the weak gradient elimination (:class:`poseinit.roi.RoiOptions`).
+    roi : options of the weak gradient elimination (:class:`poseinit.roi.RoiOptions`); the
+        dense core of a cluster (65 % of its peak density) is a candidate too.
     reference_extent_px : ROI extent at which the pixel thresholds of the later steps hold
         as given; they scale with ``extent / reference_extent_px`` (the default is the
         2U CubeSat with its antennas at 1.63 m seen by a ZED at 1080p).
@@ -52,15 +53,18 @@ class PreprocessOptions:
     min_scale, max_scale : bounds of that scale factor.
     max_crop_px : the crop is at most this large per side (centred on the ROI) so the time
         per frame stays bounded when clutter inflates the ROI.
+    core_pad_fraction : without a range hint, the padding of a dense-core candidate (a part
+        of the target) as a fraction of its larger side.
     """
 
     denoise_sigma_px: float = 1.0
-    roi: RoiOptions = field(default_factory=RoiOptions)
+    roi: RoiOptions = field(default_factory=lambda: RoiOptions(core_levels=(0.65,)))
     reference_extent_px: float = 290.0
     crop_factor: float = 1.6
     min_scale: float = 0.35
     max_scale: float = 3.0
     max_crop_px: int = 720
+    core_pad_fraction: float = 0.6
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.denoise_sigma_px) and self.denoise_sigma_px >= 0):
@@ -90,6 +94,7 @@ class Preprocessed:
         to the range hint's window when there is one).
     scale : pixel-threshold scale factor ``extent_px / reference_extent_px`` (clipped).
     candidate : which of the ROI step's candidates the crop is around.
+    kind : that candidate's kind (:attr:`poseinit.roi.RoiResult.kinds`).
     reason : why there is no ROI.
     """
 
@@ -106,6 +111,7 @@ class Preprocessed:
     extent_px: float = float("nan")
     scale: float = 1.0
     candidate: int = 0
+    kind: str = "cluster"
     reason: str = ""
 
 
@@ -218,6 +224,7 @@ def crop_candidate(gray: NDArray[np.float32], roi: RoiResult, index: int, camera
         raise ValueError(f"ROI candidate {index} does not exist ({len(roi.candidates)} found)")
     f = focal_px(camera)
     tu, tv, tw, th = roi.candidates[index]
+    kind = roi.kinds[index] if index < len(roi.kinds) else "cluster"
     ext_i = float(max(tw, th))
     m = int(opts.max_crop_px)
     if hint is not None:
@@ -235,10 +242,14 @@ def crop_candidate(gray: NDArray[np.float32], roi: RoiResult, index: int, camera
     scale = float(np.clip(extent / opts.reference_extent_px, opts.min_scale, opts.max_scale))
     cu, cv = tu + tw / 2, tv + th / 2
     if hint is not None:
-        side = int(min(m, round(opts.crop_factor * extent)))
+        # a dense core is a part of the target, off its centre: room for the largest target
+        # the hint allows
+        side = int(min(m, round(opts.crop_factor * (e_max if kind == "core" else extent))))
         w, h = min(side, W), min(side, H)
     else:
-        pad = opts.roi.pad_fraction * ext_i + opts.roi.pad_px
+        # a dense core is usually a part of the target: padded more
+        frac = opts.core_pad_fraction if kind == "core" else opts.roi.pad_fraction
+        pad = frac * ext_i + opts.roi.pad_px
         w, h = int(min(m, W, round(tw + 2 * pad))), int(min(m, H, round(th + 2 * pad)))
     u0 = int(np.clip(round(cu - w / 2), 0, W - w))
     v0 = int(np.clip(round(cv - h / 2), 0, H - h))
@@ -253,7 +264,7 @@ def crop_candidate(gray: NDArray[np.float32], roi: RoiResult, index: int, camera
     return Preprocessed(
         ok=True, gray=gray, roi=roi, box=box, crop=crop, gx=gx, gy=gy,
         magnitude=cv2.magnitude(gx, gy), wge_mask=_wge_mask(roi, box),
-        range_roi_m=range_m, extent_px=extent, scale=scale, candidate=index,
+        range_roi_m=range_m, extent_px=extent, scale=scale, candidate=index, kind=kind,
     )
 
 

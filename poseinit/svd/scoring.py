@@ -13,9 +13,10 @@ frame's pixel scale.
 * :func:`refine_edges` refines one pose against the image edges (the moving-edges scheme
   of model-based trackers): along the projected normals of every visible model segment
   it finds the image line of the right orientation near the prediction, then each
-  sample's sub-pixel edge position on it, and a damped Gauss-Newton step with a Huber
-  loss minimises the point-to-edge distances along the normals over the 6-dof pose, with
-  a shrinking search range. It uses only the image, the intrinsics and the model.
+  sample's sub-pixel edge position on it, and Levenberg-Marquardt with a Huber loss (the
+  shared core :func:`rigcore.lsq.levenberg_marquardt`) minimises the point-to-line
+  distances along the normals over the 6-dof pose; the search is repeated with a
+  shrinking range. It uses only the image, the intrinsics and the model.
 
 All pixels are undistorted (pinhole ``camera``); arrays are indexed ``[row, col]`` of the
 crop whose offset is ``box[:2]``.
@@ -42,8 +43,8 @@ from numpy.typing import NDArray
 
 from poseinit.edges import NearestEdgeMap, project_pinhole, segment_normals
 from poseinit.svd.model import Samples, SvdModel
+from rigcore.lsq import levenberg_marquardt, robust_loss, so3_exp
 from rigcore.optics import CameraModel
-from rigcore.pnp import rotvec_exp
 
 Array = NDArray[np.float64]
 
@@ -77,6 +78,8 @@ class ScoreOptions:
         ``_shared_lines``).
     refine_relative : along one search line, only gradients of at least this fraction of
         the line's strongest count as edges; the nearest of them is taken.
+    refine_lm_iterations : Levenberg-Marquardt iterations (:func:`rigcore.lsq.
+        levenberg_marquardt`, Huber loss) on one step's correspondences.
     """
 
     support_px: float = 3.0
@@ -94,6 +97,7 @@ class ScoreOptions:
     refine_antenna_weight: float = 1.0
     refine_exclusive: bool = True
     refine_relative: float = 0.3
+    refine_lm_iterations: int = 2
 
     def __post_init__(self) -> None:
         for name in ("support_px", "support_angle_deg", "chamfer_cap_px", "refine_huber_px",
@@ -303,7 +307,6 @@ def _edge_step(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: Edg
     X = smp.points
     seg_all = smp.segment
     u0, v0, W, H = ev.box
-    fx, fy = camera.fx, camera.fy
     visw = model.visible(R[None], t[None], smp)[0]
     vis = visw > 0
     q = X[vis] @ R.T  # rotated model points
@@ -372,29 +375,69 @@ def _edge_step(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: Edg
     found = np.isfinite(offset)
     if found.sum() < 6:
         return None
-    res = -offset[found]
     n_f = nrm[found]
-    Pf, qf = P[found], q[found]
-    z = Pf[:, 2]
-    a0, a2 = fx / z, -fx * Pf[:, 0] / z**2
-    b1, b2 = fy / z, -fy * Pf[:, 1] / z**2
-    jp = np.column_stack([n_f[:, 0] * a0, n_f[:, 1] * b1, n_f[:, 0] * a2 + n_f[:, 1] * b2])
-    J = np.column_stack([np.cross(qf, jp), jp])  # dP/domega = -[q]x  ->  q x jp
-    hub = o.refine_huber_px
-    absr = np.abs(res)
-    wt = wv[found] * seg_w[found] * np.where(absr <= hub, 1.0, hub / np.maximum(absr, 1e-12))
-    Hm = J.T @ (J * wt[:, None])
-    gv = J.T @ (wt * res)
-    Hm += 1e-3 * np.diag(np.diag(Hm)) + 1e-9 * np.eye(6)
-    try:
-        delta = -np.linalg.solve(Hm, gv)
-    except np.linalg.LinAlgError:
-        return None
-    R = rotvec_exp(delta[:3]) @ R
-    t = t + delta[3:]
+    edge_uv = uv[found] + offset[found, None] * n_f  # the image edge point of each sample
+    wts = wv[found] * seg_w[found]
+    prob = _PointToLine(X[vis][found], edge_uv, n_f, wts, camera, o.refine_huber_px)
+    x0 = _Pose(R, t)
+    cost0 = prob.cost(x0)
+    res, rob = x0.r, x0.w
+    # a few LM iterations on these correspondences; the next step searches them anew
+    fit = levenberg_marquardt(prob, x0, max_iterations=int(o.refine_lm_iterations),
+                              cost0=cost0)
+    wt = wts * rob
     rms = float(np.sqrt(np.sum(wt * res**2) / max(wt.sum(), 1e-12)))
     matched = float(wv[found].sum() / max(wv.sum(), 1e-12))
-    return R, t, rms, matched
+    return fit.x.R, fit.x.t, rms, matched
+
+
+@dataclass
+class _Pose:
+    """LM state: ``T_cam_model`` as (R, t), with what the cost computed there."""
+
+    R: Array
+    t: Array
+    r: Array | None = None  # signed point-to-line residuals, px
+    w: Array | None = None  # robust weights rho'(r^2)
+    P: Array | None = None  # camera-frame points
+
+
+class _PointToLine:
+    """Weighted, robust point-to-line distances of projected model points to image edge
+    lines (through ``edge_uv`` along normal ``n``): the problem of one refinement step for
+    :func:`rigcore.lsq.levenberg_marquardt`. The pose update is ``R <- exp([w]x) R,
+    t <- t + dt``."""
+
+    def __init__(self, X: Array, edge_uv: Array, n: Array, weights: Array,
+                 camera: CameraModel, huber_px: float) -> None:
+        self.X, self.edge, self.n, self.wts = X, edge_uv, n, weights
+        self.cam, self.huber = camera, float(huber_px)
+
+    def cost(self, x: _Pose) -> float:
+        P = self.X @ x.R.T + x.t
+        if np.any(P[:, 2] <= 1e-6):
+            return float("inf")
+        uv = project_pinhole(P, self.cam)
+        x.r = np.einsum("ij,ij->i", self.n, uv - self.edge)
+        rho, x.w = robust_loss(x.r**2, "huber", self.huber)
+        x.P = P
+        return float(np.sum(self.wts * rho))
+
+    def normal_equations(self, x: _Pose) -> tuple[Array, Array]:
+        P, q, n = x.P, x.P - x.t, self.n
+        z = P[:, 2]
+        fx, fy = self.cam.fx, self.cam.fy
+        jp = np.column_stack([n[:, 0] * fx / z, n[:, 1] * fy / z,
+                              -(n[:, 0] * fx * P[:, 0] + n[:, 1] * fy * P[:, 1]) / z**2])
+        J = np.column_stack([np.cross(q, jp), jp])  # dP/domega = -[q]x  ->  q x jp
+        w = self.wts * x.w
+        return J.T @ (J * w[:, None]), J.T @ (w * x.r)
+
+    def retract(self, x: _Pose, step: Array) -> _Pose:
+        return _Pose(so3_exp(step[:3]) @ x.R, x.t + step[3:])
+
+    def step_scale(self, x: _Pose) -> float:
+        return float(np.linalg.norm(x.t))
 
 
 __all__ = ["ScoreOptions", "EdgeEvidence", "EdgeFit", "score_poses", "refine_edges"]
