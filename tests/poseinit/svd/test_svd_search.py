@@ -112,3 +112,31 @@ def test_range_window_prunes_absurd_ranges(frame, svd_model, camera):
     assert len(near) > len(seeds)
     with pytest.raises(ValueError):
         HypothesisOptions(seed_kinds=("proximity_pair",))
+
+
+def test_point_to_line_jacobian_matches_finite_differences(camera):
+    from poseinit.svd.scoring import _PointToLine, _Pose
+    from rigcore.lsq import so3_exp
+
+    rng = np.random.default_rng(3)
+    cam = camera.without_distortion()
+    X = rng.uniform(-0.1, 0.1, (30, 3))
+    n = rng.normal(size=(30, 2))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    R, t = so3_exp(np.array([0.3, -0.2, 0.1])), np.array([0.02, -0.01, 1.7])
+    edge = cam.project(X @ R.T + t, distort=False) + rng.normal(0, 2.0, (30, 2))
+    # squared loss (a large Huber scale): the normal equations are those of the residuals
+    prob = _PointToLine(X, edge, n, rng.uniform(0.5, 1.0, 30), cam, huber_px=1e6)
+    x = _Pose(R, t)
+    prob.cost(x)
+    H, g = prob.normal_equations(x)
+    r0, w = x.r.copy(), prob.wts
+    J = np.zeros((30, 6))
+    for k in range(6):
+        step = np.zeros(6)
+        step[k] = 1e-6
+        xp = prob.retract(x, step)
+        prob.cost(xp)
+        J[:, k] = (xp.r - r0) / 1e-6
+    assert np.allclose(g, J.T @ (w * r0), rtol=1e-4, atol=1e-6)
+    assert np.allclose(H, J.T @ (J * w[:, None]), rtol=1e-4, atol=1e-3)
