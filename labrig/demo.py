@@ -17,6 +17,7 @@ target model and the coarse range prior.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -25,6 +26,8 @@ from typing import Any
 
 from rigcore.config import RigConfig
 from rigcore.errors import LabrigError
+
+log = logging.getLogger(__name__)
 
 DEFAULT_TIME_SCALE = 3.0
 """Simulated seconds per real second of the demo's rig (the sweep takes 240 s simulated)."""
@@ -137,6 +140,7 @@ def run_demo(
     t_all = time.perf_counter()
 
     def step(n: int, text: str) -> float:
+        log.info("demo step %d of 5: %s", n, text)
         echo(f"[{n}/5] {text}")
         return time.perf_counter()
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -43,6 +44,8 @@ from rigcore.evaluate import (
     empirical_cdf,
     reference_for,
 )
+
+log = logging.getLogger(__name__)
 
 COLOURS = {"svd": "#1f77b4", "silhouette": "#d62728"}
 _CYCLE = ["#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"]
@@ -519,6 +522,8 @@ def build_report(
             train.append(evaluate_session(t, calibration, None, rule))
     conf = session_confidence(ev, train, target_precision)
     out = Path(out_dir) if out_dir is not None else default_report_dir(session_path)
+    log.info("report of %s (%s; T_support_cam %s, %d training session(s)) -> %s", session_path,
+             ", ".join(ev.methods), ev.calibration_source, len(train), out)
     out.mkdir(parents=True, exist_ok=True)
     model = nominal_model(ev.session)
     camera = ev.session.camera_model()
