@@ -29,8 +29,7 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
-def garbage_stage(monkeypatch):
+def _corrupt_every_stage(monkeypatch) -> None:
     """Every simulated stage controller corrupts every reply (the simulator's CORRUPT fault)."""
     real = stage_sim.start_simulator
 
@@ -40,6 +39,11 @@ def garbage_stage(monkeypatch):
         return sim
 
     monkeypatch.setattr(stage_sim, "start_simulator", corrupted)
+
+
+@pytest.fixture
+def garbage_stage(monkeypatch):
+    _corrupt_every_stage(monkeypatch)
 
 
 def _with(cfg: cfgmod.RigConfig, **sections) -> cfgmod.RigConfig:
@@ -107,14 +111,7 @@ def test_a_resume_that_fails_its_pre_flight_leaves_the_session_as_it_was(tmp_pat
     out = tmp_path / "s"
     Acquisition(cfg, out, stop=stop, on_progress=on_progress).run()
     before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    real = stage_sim.start_simulator
-
-    def corrupted(*a, **kw):
-        sim = real(*a, **kw)
-        sim.inject(stage_sim.Fault.CORRUPT)
-        return sim
-
-    monkeypatch.setattr(stage_sim, "start_simulator", corrupted)
+    _corrupt_every_stage(monkeypatch)
     with pytest.raises(PreflightError):
         Acquisition(cfg, out, resume=True).run()
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
