@@ -856,12 +856,13 @@ class AptStage(Stage):
         put for the stall window is stopped and named (velocity parameters); the
         end of homing is taken from the status bits, with or without MOVE_HOMED.
         """
-        if self._motion is None or not self._motion_checked:
+        kind = self._motion
+        if kind is None or not self._motion_checked:
             # until the status requested after the command is back, a sample may predate it
             # (an update streamed before the controller handled the command)
             return
         if not (st.moving or st.homing):
-            if self._motion == "home" and st.homed:
+            if kind == "home" and st.homed:
                 if not self._homed_message:
                     log.info("%s: homing ended per the status bits (HOMED) without a MOT_MOVE_HOMED "
                              "message; some K10CR1 firmware omits it, labrig reads the bits",
@@ -872,8 +873,8 @@ class AptStage(Stage):
         if self._progress is None or self._progress[1] != count:
             self._progress = (st.host_time_s, count)
             return
-        if st.host_time_s - self._progress[0] >= self._stall_window_s():
-            kind, self._motion = self._motion, None
+        if st.host_time_s - self._progress[0] >= self._stall_window_s(kind):
+            self._motion = None
             self._progress = None
             try:
                 self._link.send(mot_move_stop(True, self.channel, self.dest))
@@ -887,8 +888,8 @@ class AptStage(Stage):
             return hp["home_velocity"] / self.spec.velocity_scale if hp is not None else 0.0
         return self._vel_raw[2] / self.spec.velocity_scale if self._vel_raw is not None else 0.0
 
-    def _stall_window_s(self) -> float:
-        v = self._commanded_velocity_deg_s(self._motion or "move")
+    def _stall_window_s(self, kind: str) -> float:
+        v = self._commanded_velocity_deg_s(kind)
         per_count = 1.0 / (v * self.counts_per_deg) if v > 0 else 0.0
         return max(self.stall_after_s, 3.0 * per_count)
 
@@ -897,7 +898,7 @@ class AptStage(Stage):
         sp = self.spec
         what = "homing" if kind == "home" else "moving"
         head = (f"the controller reports {what} but the stage has stayed at {st.position_deg:.5f} deg "
-                f"for {self._stall_window_s():.3g} s (host clock); the motion was stopped")
+                f"for {self._stall_window_s(kind):.3g} s (host clock); the motion was stopped")
         if kind == "home":
             raw = self._home_params["home_velocity"] if self._home_params is not None else "unknown"
             cause = (f"its home velocity is {v:.3g} deg/s (MOT_GET_HOMEPARAMS home_velocity {raw}): "
@@ -1011,10 +1012,12 @@ class AptStage(Stage):
             self._send(hw_start_updatemsgs(self.dest))
 
     def _commanded(self, kind: str) -> None:
-        self._motion, self._motion_checked = kind, False
+        # (the receive thread reads these without a lock: unchecked first, the kind last)
+        self._motion_checked = False
         self._progress = None
         if kind == "home":
             self._homed_message = False
+        self._motion = kind
 
     def _do_home(self) -> None:
         self._commanded("home")
