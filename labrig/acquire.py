@@ -29,6 +29,7 @@ Units at this edge: degrees and seconds (``*_deg``, ``*_s``); poses in metres.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import threading
@@ -37,23 +38,25 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from drivers.camera import open_camera
+from drivers.camera.base import Camera
+from drivers.mocap import open_mocap
+from drivers.mocap.base import Mocap
+from drivers.opened import Opened
+from drivers.stage import open_stage
+from drivers.stage.base import Stage
+from drivers.world import SimClock, SimWorld
 from labrig.runlog import run_log
 from rigcore import geometry as g
 from rigcore.clock import MONOTONIC, Clock
 from rigcore.config import RigConfig, to_dict
 from rigcore.errors import ConfigError, DeviceError, DeviceTimeout, LabrigError, SessionError
 from rigcore.streams import POSE_SUFFIXES
-
-if TYPE_CHECKING:  # the drivers are imported when a rig is opened, not by `labrig --help`
-    from drivers.camera.base import Camera
-    from drivers.mocap.base import Mocap
-    from drivers.opened import Opened
-    from drivers.stage.base import Stage
-    from drivers.world import SimWorld
+from sessions import SessionWriter, open_session
 
 log = logging.getLogger(__name__)
 
@@ -238,8 +241,6 @@ def _bounded_sim_mocap(cfg: RigConfig) -> RigConfig:
     ``K * rate_hz`` packets per real second. The rate is capped (never below 25 Hz) and
     ``max_gap_s`` widened to two frame periods if needed, so interpolation still works.
     """
-    import dataclasses
-
     m, k = cfg.mocap, cfg.simulation.time_scale
     if m.driver != "simulated" or k * m.rate_hz <= MAX_SIM_MOCAP_PACKETS_PER_S:
         return cfg
@@ -254,18 +255,12 @@ def uses_simulation(cfg: RigConfig) -> bool:
 
 def make_world(cfg: RigConfig):
     """The simulated lab of a rig configuration."""
-    from drivers.world import SimWorld
-
     return SimWorld.from_config(cfg)
 
 
 def open_rig(cfg: RigConfig, *, mocap_sink: Callable[[dict], object] | None = None,
              world: Any = None) -> Rig:
     """Open the three devices of ``cfg``; simulated ones share one world and its clock."""
-    from drivers.camera import open_camera
-    from drivers.mocap import open_mocap
-    from drivers.stage import open_stage
-
     if world is None and uses_simulation(cfg):
         world = make_world(cfg)
     clock: Clock = world.clock if world is not None else MONOTONIC
@@ -464,8 +459,6 @@ class Acquisition:
 
     # ------------------------------------------------------------------ session
     def _open_session(self) -> tuple[Any, int]:
-        from sessions import SessionWriter
-
         if self.resume:
             if self.world is None and uses_simulation(self.cfg):
                 self.world = _resumed_world(self.cfg, self.out)
@@ -854,9 +847,6 @@ def _resumed_world(cfg: RigConfig, session_path: Path) -> Any:
     A new world's clock would start at zero, and the resumed session's host times
     would go backwards; a real rig's monotonic clock does not (within one boot).
     """
-    from drivers.world import SimClock, SimWorld
-    from sessions import open_session
-
     s = open_session(session_path)
     t_last = 0.0
     for col in ("trigger_host_time_s", "exposure_host_time_s"):

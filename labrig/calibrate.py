@@ -28,13 +28,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
+import yaml
 from numpy.typing import NDArray
 
+from calibration.intrinsics import calibrate_intrinsics
+from calibration.pipeline import CalibrationOptions, calibrate
 from labrig.runlog import run_log
 from rigcore import geometry as g
 from rigcore.errors import CalibrationError, LabrigError
 from rigcore.optics import CameraModel
+from sessions import open_session
+from sessions.calibration_file import load_calibration, write_calibration
+from sessions.images import read_image_file, write_image_file
+from sessions.schema import pose_column_names
 
 log = logging.getLogger(__name__)
 
@@ -64,9 +72,6 @@ def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) 
     CalibrationError : the session lacks the marker field or intrinsics, or no frame is usable.
     SessionError : the session cannot be read.
     """
-    from sessions import open_session
-    from sessions.schema import pose_column_names
-
     s = open_session(session_path)
     notes = []
     if s.meta.kind != "calibration":
@@ -87,8 +92,6 @@ def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) 
         raise CalibrationError(f"{session_path}: metadata.markers_world_m has non-finite values")
     prior = None
     if prior_path is not None:
-        from sessions.calibration_file import load_calibration
-
         prior = load_calibration(prior_path).T_support_cam
     elif (s.meta.metadata or {}).get("T_support_cam_prior") is not None:
         try:
@@ -139,8 +142,6 @@ def _deg(v: Any) -> list[float]:
 def result_data(res: Any, inputs: CalibrationInputs, session_path: str | Path, forced: bool,
                 options: Any = None) -> dict:
     """The calibration file's mapping (:mod:`sessions.calibration_file`) for a result."""
-    from calibration.pipeline import CalibrationOptions
-
     so = (options or CalibrationOptions()).solve
     T = res.T_support_cam
     t, q = g.to_quat_xyzw(T)
@@ -250,9 +251,6 @@ def run_calibration(
     CalibrationError : problems found and not ``force`` (nothing is written), or no
         transform could be computed at all.
     """
-    from calibration.pipeline import calibrate
-    from sessions.calibration_file import write_calibration
-
     inputs = load_inputs(session_path, prior_path)
     with contextlib.ExitStack() as logs:
         with contextlib.suppress(OSError):  # a log that cannot be written stops nothing
@@ -289,10 +287,6 @@ def write_report(res: Any, inputs: CalibrationInputs, folder: str | Path) -> Pat
     unmatched detections; small blue crosses are the markers' predictions at the
     final calibration.
     """
-    import cv2
-
-    from sessions.images import write_image_file
-
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     T_sc = res.T_support_cam
@@ -329,6 +323,7 @@ def write_report(res: Any, inputs: CalibrationInputs, folder: str | Path) -> Pat
 
 
 def _residual_plots(res: Any, inputs: CalibrationInputs, path: Path) -> None:
+    # imported here: choosing the Agg backend is process-wide, so only when plots are written
     import matplotlib
 
     matplotlib.use("Agg")
@@ -367,11 +362,6 @@ def run_intrinsics(paths: list[str | Path], out: str | Path, board: Any) -> Any:
     ------
     CalibrationError : no images, or the board was found in too few.
     """
-    import yaml
-
-    from calibration.intrinsics import calibrate_intrinsics
-    from sessions.images import read_image_file
-
     files: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():

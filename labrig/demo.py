@@ -24,6 +24,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
+from labrig.acquire import Acquisition
+from labrig.calibrate import run_calibration
+from labrig.process import process_session
+from labrig.report import build_report
 from rigcore.config import RigConfig
 from rigcore.errors import LabrigError
 
@@ -60,8 +66,6 @@ def _bar_progress(desc: str, quiet: bool) -> tuple[Callable[[Any], None], Callab
     """An acquisition progress callback drawing a tqdm bar, and its closer."""
     if quiet:
         return (lambda p: None), (lambda: None)
-    from tqdm import tqdm
-
     bar = tqdm(total=0, unit="frame", desc=desc, dynamic_ncols=True, leave=True)
 
     def on_progress(p: Any) -> None:
@@ -74,8 +78,6 @@ def _bar_progress(desc: str, quiet: bool) -> tuple[Callable[[Any], None], Callab
 
 def _acquire(cfg: RigConfig, out: Path, plan: str, *, images: int, max_frames: int | None,
              quiet: bool) -> Any:
-    from labrig.acquire import Acquisition
-
     on_progress, close = _bar_progress(plan, quiet)
     try:
         summary = Acquisition(cfg, out, plan=plan, images=images, on_progress=on_progress,
@@ -125,10 +127,6 @@ def run_demo(
     ------
     LabrigError : a step failed (the message says which; what was done is kept).
     """
-    from labrig.calibrate import run_calibration
-    from labrig.process import process_session
-    from labrig.report import build_report
-
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise LabrigError(f"demo folder {out} is not empty: choose a new --out folder")

@@ -50,10 +50,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from rigcore import geometry as g
+from rigcore.config import AcquisitionConfig, RigConfig, load_yaml
 from rigcore.errors import ConfigError, DataError, LabrigError
+from rigcore.optics import CameraModel
+from rigcore.target import load_target
+from sessions import SessionWriter
 
 CAMERA_FILE = "camera.yaml"
 POSES_FILE = "poses.csv"
@@ -93,9 +98,6 @@ class ImportSummary:
 
 def read_camera(path: Path) -> Any:
     """The camera model of ``camera.yaml`` (DataError naming the file and the problem)."""
-    from rigcore.config import load_yaml
-    from rigcore.optics import CameraModel
-
     data = load_yaml(path)
     if isinstance(data, dict) and isinstance(data.get("camera"), dict):
         data = data["camera"]
@@ -219,12 +221,6 @@ def import_dataset(src: str | Path, out: str | Path, *, target: str = "cubesat_2
     LabrigError : an image that cannot be decoded or has the wrong size; the session is
         closed ``interrupted`` with the frames before it.
     """
-    import cv2
-
-    from rigcore.config import AcquisitionConfig, RigConfig
-    from rigcore.target import load_target
-    from sessions import SessionWriter
-
     ds = read_dataset(src)
     model = load_target(target)
     T_model_target = g.invert(model.T_target_model)

@@ -33,9 +33,27 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
+import pandas as pd
+import yaml
+from matplotlib.figure import Figure
 
+from labrig.process import evaluate_session, nominal_model
 from rigcore import geometry as g
+from rigcore.confidence import (
+    NEIGHBOUR_FEATURE,
+    OTHERS_FEATURE,
+    angular_folds,
+    cross_fit,
+    fit_confidence,
+    method_agreement,
+    neighbour_agreement,
+    percent_down,
+    precision_recall,
+    precision_recall_curve,
+)
+from rigcore.errors import CalibrationError, SessionError
 from rigcore.evaluate import (
     REFERENCE_CITATION,
     SuccessRule,
@@ -44,6 +62,7 @@ from rigcore.evaluate import (
     empirical_cdf,
     reference_for,
 )
+from sessions._files import plain
 
 log = logging.getLogger(__name__)
 
@@ -105,13 +124,6 @@ class Report:
 def _labelled(evaluation: Any, m: str, signals: str) -> tuple[Any, np.ndarray, np.ndarray,
                                                                np.ndarray]:
     """Signals, returned, success and angle of method ``m``'s frames with ground truth."""
-    from rigcore.confidence import (
-        NEIGHBOUR_FEATURE,
-        OTHERS_FEATURE,
-        method_agreement,
-        neighbour_agreement,
-    )
-
     me = evaluation.methods[m]
     fe = me.errors
     ev = fe.evaluated
@@ -138,10 +150,6 @@ def session_confidence(evaluation: Any, train: Sequence[Any] = (), target_precis
 
     Returns ``{label: outcome}``: ``svd``, ``svd + neighbours``, ...
     """
-    import pandas as pd
-
-    from rigcore.confidence import angular_folds, cross_fit, fit_confidence, precision_recall
-
     variants = [SINGLE]
     if sequence:
         variants.append(SEQUENCE)
@@ -181,8 +189,6 @@ def session_confidence(evaluation: Any, train: Sequence[Any] = (), target_precis
 
 
 def _figure(w: float, h: float) -> Any:
-    from matplotlib.figure import Figure
-
     # "tight" rather than "constrained": the same look here at a fraction of the cost
     fig = Figure(figsize=(w, h), dpi=100)
     fig.set_layout_engine("tight", pad=0.6)
@@ -275,8 +281,6 @@ def cdf_figure(evaluation: Any) -> Any:
 def confidence_figure(conf: dict[str, ConfidenceOutcome], target_precision: float = 0.95,
                       target_recall: float = 0.5) -> Any:
     """Precision against recall of ``score >= t`` (out of sample), with the chosen point."""
-    from rigcore.confidence import precision_recall_curve
-
     fig = _figure(6.5, 4.5)
     ax = fig.subplots()
     ax.axhspan(target_precision, 1.0, xmin=target_recall, xmax=1.0, color="#2ca02c", alpha=0.12,
@@ -312,8 +316,6 @@ def draw_wireframe(image: np.ndarray, model: Any, T_cam_model: np.ndarray, camer
     Segments are sampled so that the lens distortion bends them as in the image; points
     behind the camera are skipped.
     """
-    import cv2
-
     seg = np.asarray(model.segments, dtype=float)
     if not len(seg):
         return image
@@ -360,8 +362,6 @@ def _projected_box(model: Any, T: np.ndarray, camera: Any) -> np.ndarray:
 def overlay_image(image: np.ndarray, model: Any, camera: Any, T_est: np.ndarray | None,
                   T_true: np.ndarray | None) -> np.ndarray:
     """A crop of ``image`` (BGR) around the target, wireframes at the truth and the estimate."""
-    import cv2
-
     img = np.asarray(image)
     if img.dtype != np.uint8:
         img = (img.astype(float) / max(1.0, float(img.max())) * 255).astype(np.uint8)
@@ -407,8 +407,6 @@ def pick_typical(me: Any, n: int = 2) -> tuple[list[int], list[int]]:
 
 def overlays_figure(evaluation: Any, me: Any, model: Any, camera: Any, n: int = 2) -> Any | None:
     """Typical good (top row) and failed (bottom row) frames of one method."""
-    import cv2
-
     good, bad = pick_typical(me, n)
     if not good and not bad:
         return None
@@ -504,9 +502,6 @@ def build_report(
     CalibrationError : no calibration given or recorded.
     SessionError : no results.
     """
-    from labrig.process import evaluate_session, nominal_model
-    from rigcore.errors import CalibrationError, SessionError
-
     rule = rule or SuccessRule()
     ev = evaluate_session(session_path, calibration, methods, rule)
     if not ev.methods:
@@ -558,10 +553,6 @@ def build_report(
 
 
 def _write_yaml(path: Path, data: Any) -> None:
-    import yaml
-
-    from sessions._files import plain
-
     path.write_text(yaml.safe_dump(plain(data), sort_keys=False, width=100), encoding="utf-8")
 
 
@@ -589,8 +580,6 @@ def _write_summary(path: Path, ev: Any, conf: dict[str, ConfidenceOutcome]) -> N
 
 def _html(ev: Any, conf: dict[str, ConfidenceOutcome], summaries: list[Any],
           pngs: dict[str, bytes], target_precision: float) -> str:
-    from rigcore.confidence import percent_down
-
     s = ev.session
     esc = html.escape
     parts = [

@@ -12,6 +12,8 @@ import logging
 from collections.abc import Iterator
 from pathlib import Path
 
+from sessions.logs import session_log
+
 #: every package whose module loggers (``logging.getLogger(__name__)``) go to the run log
 PACKAGES = ("labrig", "drivers", "sessions", "calibration", "poseinit", "rigcore")
 
@@ -19,8 +21,6 @@ PACKAGES = ("labrig", "drivers", "sessions", "calibration", "poseinit", "rigcore
 @contextlib.contextmanager
 def run_log(session: str | Path, run: str) -> Iterator[Path]:
     """Log this block to ``session/logs/<run>-<UTC time>.log``: INFO and up, DEBUG after ``-vv``."""
-    from sessions.logs import session_log
-
     level = min(logging.INFO, logging.getLogger().getEffectiveLevel())
     with session_log(session, run, loggers=PACKAGES, level=level) as path:
         yield path

@@ -14,9 +14,13 @@ from pathlib import Path
 import click
 
 from labrig import __version__
+from labrig.cli._logging import configure, reset
 from rigcore.errors import ConfigError, DeviceError, LabrigError
 
 # name -> "module:attribute" of a click command; imported only when used or listed.
+# Measured (2 loaded cores, best of 5): `import labrig.cli` 0.6 s, every command module
+# 1.2 s (what `labrig --help` pays); with their runners imported too, 11 s. So the runners
+# (and sessions, drivers, calibration) are imported inside the commands.
 # Each sub-command module adds one line here.
 COMMANDS: dict[str, str] = {
     "acquire": "labrig.cli.acquire:acquire",
@@ -85,8 +89,6 @@ def cli(verbose: int, log_file: Path | None) -> None:
     Acquisition and processing runs also write their log into the session folder
     (SESSION/logs/).
     """
-    from labrig.cli._logging import configure
-
     configure(verbose, log_file)
 
 
@@ -108,8 +110,6 @@ def main(argv: list[str] | None = None) -> int:
         click.echo(f"labrig: error: {e}", err=True)
         return exit_status(e)
     finally:
-        from labrig.cli._logging import reset
-
         reset()
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
 

@@ -42,6 +42,7 @@ _saved_level: list[int] = []
 
 def configure(verbose: int = 0, log_file: Path | None = None) -> None:
     """Set up the root logger for one command; :func:`reset` undoes it (calling again replaces)."""
+    # imported when run: sessions imports pandas (~0.6 s), and labrig.cli serves `labrig --help`
     from sessions.logs import formatter
 
     reset()

@@ -30,6 +30,7 @@ def _with_time_scale(cfg: cfgmod.RigConfig, time_scale: float | None) -> cfgmod.
 
 def load_resume_config(session: Path) -> cfgmod.RigConfig:
     """The rig configuration recorded in an interrupted session."""
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from sessions import open_session
 
     s = open_session(session)
@@ -70,6 +71,7 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
     Exit status 0 complete, 3 a device fault ended the run, 130 stopped by Ctrl-C or
     SIGTERM (the session is readable and says why; continue with --resume).
     """
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from labrig.acquire import Acquisition, StopRequest
 
     if resume is not None:
@@ -90,6 +92,7 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
             f"interrupted session with --resume {target}"
         )
     if resume is not None:
+        # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
         from sessions import open_session
 
         plan = open_session(resume).meta.kind
@@ -104,6 +107,7 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
     bar = None
     try:
         if not quiet:
+            # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
             from tqdm import tqdm
 
             bar = tqdm(total=0, unit="frame", dynamic_ncols=True, file=sys.stderr)

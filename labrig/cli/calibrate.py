@@ -16,6 +16,7 @@ import click
 
 
 def _board(kind: str, size: str, square_mm: float, marker_mm: float, dictionary: str):
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from calibration.intrinsics import BoardSpec
 
     try:
@@ -32,6 +33,7 @@ def _options(intrinsics_sigma: str | None):
     """Calibration options from the command line (None: the defaults)."""
     if intrinsics_sigma is None:
         return None
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from calibration.pipeline import CalibrationOptions
     from calibration.solve import ZED_FACTORY_SIGMA, SolveOptions
 
@@ -76,6 +78,7 @@ def calibrate(paths: tuple[Path, ...], out: Path | None, prior: Path | None, for
 
     With --intrinsics, PATHS are chessboard/ChArUco images (files or folders) instead.
     """
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from labrig.calibrate import run_calibration, run_intrinsics
 
     if intrinsics:
@@ -97,6 +100,7 @@ def calibrate(paths: tuple[Path, ...], out: Path | None, prior: Path | None, for
                           _options(intrinsics_sigma))
     res = run.result
     T = res.T_support_cam
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from rigcore import geometry as g
 
     rv, t = g.to_rotvec(T)

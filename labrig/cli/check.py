@@ -13,6 +13,7 @@ import click
 
 def check_session(path: str | Path, decode_images: bool = True, warnings: bool = True) -> tuple[bool, str]:
     """Validate ``path``; return (valid, report text) as ``labrig check`` prints it."""
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from sessions.validate import validate_session
 
     report = validate_session(path, decode_images=decode_images)

@@ -19,6 +19,7 @@ def config(what: str) -> None:
     schema (VS Code's YAML extension), put this first line in rig.yaml:
     `# yaml-language-server: $schema=PATH/TO/docs/rig-config.schema.json`.
     """
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from rigcore.configdoc import json_schema_text, reference_markdown
 
     click.echo(reference_markdown() if what == "reference" else json_schema_text(), nl=False)

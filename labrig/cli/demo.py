@@ -36,6 +36,7 @@ def demo(out: Path | None, method: str, sweep_frames: int | None, calibration_im
     360 deg sweep, processes it with both pose initializers, evaluates them against the
     mocap ground truth and writes the report (OUT/report/report.html).
     """
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from labrig.cli.process import _load_options
     from labrig.demo import DEFAULT_TIME_SCALE, run_demo
 

@@ -60,6 +60,7 @@ def _is_zaber(port: Any) -> bool:
 
 
 def _list_serial_ports() -> list[Any]:
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from serial.tools import list_ports
 
     return list(list_ports.comports())
@@ -94,6 +95,7 @@ def discover(list_ports: Callable[[], Iterable[Any]] | None = None,
         elif vid is not None:
             report.other_ports.append(f"{dev} (USB {vid:04x}:{pid or 0:04x} {getattr(p, 'description', '')})")
     try:
+        # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
         from drivers.camera.discovery import discover_zed_cameras
 
         for cam in discover_zed_cameras(find_cameras):

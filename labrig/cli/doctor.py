@@ -36,6 +36,7 @@ def doctor(ctx: click.Context, config_path: Path | None, out_dir: Path, window_s
     driver). The stage is only asked who it is and how it is: never enabled,
     homed or moved. Exit status 0 when the rig is ready, 3 when it is not.
     """
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from labrig.doctor import diagnose, format_report, ready, to_plain
     from rigcore import config as cfgmod
 

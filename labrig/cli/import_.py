@@ -36,6 +36,7 @@ def import_(dataset: Path, out: Path, target: str, range_prior_mm: float | None,
     The ground truth is stored so that 'labrig process' and 'labrig report' evaluate the
     session without a calibration file (the calibration is recorded: identity).
     """
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from labrig.importer import import_dataset
 
     refuse_busy_folder(out)

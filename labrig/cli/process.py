@@ -12,6 +12,7 @@ from rigcore.errors import CalibrationError, ConfigError
 def _load_options(path: Path | None) -> dict:
     if path is None:
         return {}
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from rigcore.config import load_yaml
 
     data = load_yaml(path)
@@ -33,6 +34,7 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
 
     Returns True when every frame was processed without an error.
     """
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from labrig.process import evaluate_session, process_session
 
     runs = process_session(session, method, workers=workers, force=force, executor=executor,
@@ -54,6 +56,7 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
     except CalibrationError as e:
         echo(f"not evaluated: {e}")
     else:
+        # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
         from rigcore.evaluate import comparison_table
 
         echo(f"ground truth: mocap poses, T_support_cam {ev.calibration_source}")

@@ -36,6 +36,7 @@ def report(session: Path, out: Path | None, calibration: Path | None, methods: t
     stage angle, error CDFs, confidence precision/recall and overlays of typical frames, as
     one self-contained report.html and PNG files.
     """
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from labrig.report import build_report
     from rigcore.evaluate import SuccessRule
 

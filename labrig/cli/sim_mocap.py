@@ -39,6 +39,7 @@ def mocap(version: str, rate_hz: float, command_port: int, data_port: int, host:
           multicast: bool, multicast_group: str, seed: int, spin_deg_s: float,
           duration_s: float | None) -> None:
     """Serve a simulated NatNet (OptiTrack) stream of the simulated lab."""
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from drivers.mocap import natnet
     from drivers.mocap.sim import run_standalone
 

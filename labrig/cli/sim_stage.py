@@ -37,6 +37,7 @@ import click
 def stage(protocol: str, model: str | None, time_scale: float, status_rate_hz: float,
           initial_deg: float, homed: bool, faults: tuple[str, ...]) -> None:
     """Serve a simulated Thorlabs APT or Zaber ASCII stage controller on a pty."""
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from drivers.stage.sim import serve
 
     apt_only = {"no_homed_message", "zero_velocity"} & set(faults)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 from labrig.doctor.checks import CHECKS, STATUSES, Verdict, ready, run_checks
 from labrig.doctor.facts import RigFacts, to_plain
+from labrig.doctor.gather import gather_facts
 from rigcore.config import RigConfig
 
 __all__ = ["CHECKS", "DoctorReport", "RigFacts", "Verdict", "diagnose", "format_report",
@@ -51,8 +52,6 @@ def diagnose(cfg: RigConfig, out_dir: str | os.PathLike = ".", **gather_options)
     ``gather_options`` go to :func:`labrig.doctor.gather.gather_facts`
     (``window_s``, ``sysfs_root``, ``progress``).
     """
-    from labrig.doctor.gather import gather_facts
-
     facts = gather_facts(cfg, out_dir, **gather_options)
     return DoctorReport(facts, run_checks(cfg, facts))
 

@@ -39,6 +39,11 @@ from typing import Literal
 
 import numpy as np
 
+from drivers.camera.discovery import STEREOLABS_PRODUCTS, discover_zed_cameras
+from drivers.camera.zed import ZED_MODES
+from drivers.stage.base import quantize_step
+from labrig.acquire import frame_count
+from labrig.cli.devices import discover
 from labrig.doctor.facts import PathAccess, RigFacts, SerialPortFact, UsbDeviceFact, UserFacts
 from rigcore.config import RigConfig
 
@@ -175,8 +180,6 @@ def _usb_id(vid: int | None, pid: int | None) -> str:
 
 def stage_candidates(facts: RigFacts) -> list[str]:
     """Recognised stage controllers among the serial ports, as 'labrig devices' lists them."""
-    from labrig.cli.devices import discover
-
     report = discover(list_ports=lambda: facts.serial_ports, find_cameras=lambda: [])
     return [f"{d.port} ({d.vendor} {d.model}, serial {d.serial_number or 'unknown'}, "
             f"{d.note})" for d in report.devices if d.kind == "stage"]
@@ -184,23 +187,17 @@ def stage_candidates(facts: RigFacts) -> list[str]:
 
 def zed_cameras(facts: RigFacts) -> list:
     """The Stereolabs cameras in the USB listing (:class:`drivers.camera.discovery.UsbCamera`)."""
-    from drivers.camera.discovery import discover_zed_cameras
-
     devs = [d for d in facts.usb.devices if d.vendor_id == STEREOLABS_VENDOR_ID]
     return discover_zed_cameras(lambda: devs)
 
 
 def _zed_video_devices(facts: RigFacts) -> list[UsbDeviceFact]:
-    from drivers.camera.discovery import STEREOLABS_PRODUCTS
-
     return [d for d in facts.usb.devices if d.vendor_id == STEREOLABS_VENDOR_ID
             and STEREOLABS_PRODUCTS.get(d.product_id, ("", ""))[1] == "video"]
 
 
 def zed_bandwidth_mbps(mode: str, fps: int) -> float:
     """USB bandwidth of a ZED stream, Mb/s: side-by-side YUYV (2 bytes per pixel)."""
-    from drivers.camera.zed import ZED_MODES
-
     w, h = ZED_MODES[mode].stream_size
     return w * h * 2 * fps * 8 / 1e6
 
@@ -396,8 +393,6 @@ def check_stage_state(cfg: RigConfig, facts: RigFacts) -> Verdict:
 
 def check_stage_trigger(cfg: RigConfig, facts: RigFacts) -> Verdict:
     """The frame step is a whole number of encoder counts of the configured stage."""
-    from drivers.stage.base import quantize_step
-
     name = "stage.trigger"
     cpd = facts.stage.counts_per_deg
     step = cfg.acquisition.step_deg
@@ -531,8 +526,6 @@ def check_camera_calibration(cfg: RigConfig, facts: RigFacts) -> Verdict:
 
 def check_camera_stream(cfg: RigConfig, facts: RigFacts) -> Verdict:
     """The camera delivers frames of the configured mode at the configured rate."""
-    from drivers.camera.zed import ZED_MODES
-
     name = "camera.stream"
     cam = facts.camera
     if cam.open_error is not None:
@@ -805,8 +798,6 @@ def check_mocap_clock(cfg: RigConfig, facts: RigFacts) -> Verdict:
 
 
 def _frames(cfg: RigConfig) -> int:
-    from labrig.acquire import frame_count
-
     return frame_count(cfg.acquisition.sweep_deg, cfg.acquisition.step_deg)
 
 
@@ -818,8 +809,6 @@ def sweep_bytes(cfg: RigConfig, encoded_frame_bytes: int | None = None) -> tuple
     (:data:`NOMINAL_COMPRESSION`); plus the mocap and stage streams over the
     sweep's duration and ``frames.csv``.
     """
-    from drivers.camera.zed import ZED_MODES
-
     a = cfg.acquisition
     frames = _frames(cfg)
     mode = ZED_MODES[cfg.camera.mode]

@@ -37,6 +37,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import cv2
+
+from drivers.camera import open_camera
+from drivers.camera.zed_calibration import load_zed_conf
+from drivers.mocap import open_mocap
+from drivers.mocap.client import NatNetClient
+from drivers.mocap.clock import ClockModel
+from drivers.stage import open_stage
+from labrig.acquire import make_world, uses_simulation
+from labrig.doctor.checks import zed_cameras
 from labrig.doctor.facts import (
     CalibrationFacts,
     CameraFacts,
@@ -54,6 +64,8 @@ from labrig.doctor.facts import (
 )
 from rigcore.clock import MONOTONIC, Clock
 from rigcore.config import RigConfig
+from rigcore.errors import CalibrationError
+from sessions.images import encode_image
 
 try:  # POSIX only; elsewhere user and group facts stay unknown
     import grp
@@ -309,8 +321,6 @@ def _counts_per_deg(cfg: RigConfig) -> tuple[float | None, str]:
 
 def gather_stage(cfg: RigConfig, world: Any, clock: Clock) -> StageFacts:
     """Open the stage, ask its identity and status, close it. Never moves, never raises."""
-    from drivers.stage import open_stage
-
     sc = cfg.stage
     cpd, model_error = _counts_per_deg(cfg)
     base = StageFacts(simulated=sc.driver == "simulated", counts_per_deg=cpd,
@@ -365,8 +375,6 @@ def gather_calibration(cfg: RigConfig, serial: str | None) -> CalibrationFacts:
         str(Path(c.calibration_dir) / f"SN{serial}.conf") if c.calibration_dir and serial else None)
     if path is None or (not c.calibration_file and not Path(path).is_file()):
         return facts
-    from drivers.camera.zed_calibration import load_zed_conf
-
     try:
         cal = load_zed_conf(path)
     except Exception as e:  # noqa: BLE001
@@ -389,8 +397,6 @@ def _video_node(device: int | str) -> str:
 @contextlib.contextmanager
 def _quiet_opencv():
     """OpenCV's own warnings (a V4L2 device that will not open) say nothing the checks do not."""
-    import cv2
-
     log = cv2.utils.logging
     old = log.getLogLevel()
     log.setLogLevel(log.LOG_LEVEL_ERROR)
@@ -406,9 +412,6 @@ def open_camera_for_doctor(cfg: RigConfig, world: Any) -> tuple[Any, Failure | N
     The calibration has a check of its own: a missing file must not hide whether
     the camera streams. Returns ``(camera or None, open failure or None)``.
     """
-    from drivers.camera import open_camera
-    from rigcore.errors import CalibrationError
-
     clock = world.clock if world is not None else None
     with _quiet_opencv():
         try:
@@ -431,8 +434,6 @@ def open_camera_for_doctor(cfg: RigConfig, world: Any) -> tuple[Any, Failure | N
 
 def _recording_clock_model():
     """A mocap clock model that also keeps every echo round trip (for the jitter)."""
-    from drivers.mocap.clock import ClockModel
-
     class RecordingClockModel(ClockModel):
         def __init__(self) -> None:
             super().__init__()
@@ -453,9 +454,6 @@ def open_mocap_for_doctor(cfg: RigConfig, world: Any, clock: Clock
     On failure the client is returned too (closed): it still holds what the
     server answered before the failure (server info, model definitions).
     """
-    from drivers.mocap import open_mocap
-    from drivers.mocap.client import NatNetClient
-
     model = _recording_clock_model()
     if cfg.mocap.driver == "simulated":
         try:
@@ -513,8 +511,6 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
     ``cfg`` when a device is simulated). Bounded in time by the devices'
     configured timeouts; never raises for an absent or faulty device.
     """
-    from labrig.acquire import make_world, uses_simulation
-
     say = progress or (lambda msg: None)
     say("listing ports and USB devices")
     user = gather_user()
@@ -551,8 +547,6 @@ def gather_facts(cfg: RigConfig, out_dir: str | os.PathLike = ".", *,
     say("starting the camera")
     serial = None
     if cfg.camera.driver != "simulated":
-        from labrig.doctor.checks import zed_cameras
-
         with contextlib.suppress(Exception):
             serial = next((c.serial for c in zed_cameras(RigFacts(usb=usb)) if c.serial), None)
     cam = CameraFacts(simulated=cfg.camera.driver == "simulated",
@@ -600,8 +594,6 @@ def _tracked_now(client: Any, body: str, clock: Clock, timeout_s: float) -> bool
 
 def _first_frame(cfg: RigConfig, camera: Any, clock: Clock,
                  cam: CameraFacts) -> CameraFacts:
-    from sessions.images import encode_image
-
     try:
         info = camera.identify()
         cam = dataclasses.replace(cam, identity=_plain(vars(info)))
