@@ -156,6 +156,12 @@ def _failure(reason: str, n: int, **kw: Any) -> PoseResult:
     return PoseResult(success=False, reason=reason, **kw)
 
 
+def _check_correspondences(points_3d: ArrayLike, points_2d: ArrayLike,
+                           camera: Any) -> tuple[Array, Array, CameraModel]:
+    """The checked inputs of every resection entry point: ``X`` (N, 3), ``uv`` (N, 2), camera."""
+    return (*_check_points(points_3d, points_2d), _check_camera(camera))
+
+
 def _check_points(points_3d: ArrayLike, points_2d: ArrayLike) -> tuple[Array, Array]:
     X = np.asarray(points_3d, dtype=float)
     uv = np.asarray(points_2d, dtype=float)

@@ -7,7 +7,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rigcore.optics import CameraModel
-from rigcore.pnp.options import _MIN_DEPTH_M, _check_camera, _check_points, _check_pose
+from rigcore.pnp.options import _MIN_DEPTH_M, _check_camera, _check_correspondences, _check_pose
 
 Array = NDArray[np.float64]
 
@@ -103,18 +103,14 @@ def _residuals(
     q0, q1, q2 = q[:, 0], q[:, 1], q[:, 2]
     J = np.empty((len(X), 2, 6))
     # dP/domega = -[q]x, so a row a of d(uv)/dP becomes a @ -[q]x = q x a
-    J[:, 0, 0] = q1 * a2 - q2 * a1
-    J[:, 0, 1] = q2 * a0 - q0 * a2
-    J[:, 0, 2] = q0 * a1 - q1 * a0
-    J[:, 0, 3] = a0
-    J[:, 0, 4] = a1
-    J[:, 0, 5] = a2
-    J[:, 1, 0] = q1 * b2 - q2 * b1
-    J[:, 1, 1] = q2 * b0 - q0 * b2
-    J[:, 1, 2] = q0 * b1 - q1 * b0
-    J[:, 1, 3] = b0
-    J[:, 1, 4] = b1
-    J[:, 1, 5] = b2
+    for row, (c0, c1, c2) in enumerate(((a0, a1, a2), (b0, b1, b2))):
+        Jr = J[:, row]
+        Jr[:, 0] = q1 * c2 - q2 * c1
+        Jr[:, 1] = q2 * c0 - q0 * c2
+        Jr[:, 2] = q0 * c1 - q1 * c0
+        Jr[:, 3] = c0
+        Jr[:, 4] = c1
+        Jr[:, 5] = c2
     return r, P[:, 2], J
 
 
@@ -139,8 +135,7 @@ def reprojection_residuals(
     Chiodini et al., Sec. III, eq. (1): the terms ``x_ij - pi(X_j, T_i)`` (sign flipped).
     """
     T = _check_pose(T_cam_model, "T_cam_model")
-    X, uv = _check_points(points_3d, points_2d)
-    camera = _check_camera(camera)
+    X, uv, camera = _check_correspondences(points_3d, points_2d, camera)
     r, _, _ = _residuals(T[:3, :3], T[:3, 3], X, uv, camera, jac=False)
     return r
 
@@ -161,8 +156,7 @@ def reprojection_jacobian(
         ``R <- exp([omega]x) R``, ``t <- t + v`` (see the module docstring), px/rad and px/m.
     """
     T = _check_pose(T_cam_model, "T_cam_model")
-    X, uv = _check_points(points_3d, points_2d)
-    camera = _check_camera(camera)
+    X, uv, camera = _check_correspondences(points_3d, points_2d, camera)
     r, _, J = _residuals(T[:3, :3], T[:3, 3], X, uv, camera, jac=True)
     return r, J
 

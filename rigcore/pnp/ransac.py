@@ -25,8 +25,7 @@ from rigcore.pnp.options import (
     LMOptions,
     PoseResult,
     RansacOptions,
-    _check_camera,
-    _check_points,
+    _check_correspondences,
     _failure,
 )
 from rigcore.pnp.p3p import p3p_batch
@@ -352,8 +351,7 @@ def estimate_pose_ransac(
     Chiodini et al., Sec. III, eq. (1) and the text after it: P3P in RANSAC initialises the
     LM, which runs on the inliers only.
     """
-    X, uv = _check_points(points_3d, points_2d)
-    camera = _check_camera(camera)
+    X, uv, camera = _check_correspondences(points_3d, points_2d, camera)
     opts = RansacOptions() if options is None else options
     if not isinstance(opts, RansacOptions):
         raise ValueError(f"options must be a RansacOptions, got {type(opts).__name__}")

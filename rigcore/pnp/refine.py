@@ -24,8 +24,7 @@ from rigcore.pnp.options import (
     _MIN_DEPTH_M,
     LMOptions,
     PoseResult,
-    _check_camera,
-    _check_points,
+    _check_correspondences,
     _check_pose,
     _failure,
 )
@@ -162,8 +161,7 @@ def refine_pose(
     Chiodini et al., Sec. III, eq. (1); Madsen, Nielsen and Tingleff (2004), Sec. 3.2.
     """
     T = _check_pose(T_init)
-    X, uv = _check_points(points_3d, points_2d)
-    camera = _check_camera(camera)
+    X, uv, camera = _check_correspondences(points_3d, points_2d, camera)
     opts = LMOptions() if options is None else options
     if not isinstance(opts, LMOptions):
         raise ValueError(f"options must be an LMOptions, got {type(opts).__name__}")
