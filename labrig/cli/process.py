@@ -46,6 +46,7 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
             echo(f"  note: quality signals not declared in the existing results were not stored: "
                  f"{', '.join(sorted(r.dropped_quality))} (use --force to redo with them)")
     if calibration is not None:
+        # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
         from sessions.calibration_file import record_session_calibration
 
         # the session remembers it: `labrig report` and `--train` evaluate it as it is

@@ -130,6 +130,7 @@ def list_serial_ports(
     """pyserial's port listing (no port is opened), and the reason if it could not be made."""
     try:
         if list_ports is None:
+            # in the try: a listing that cannot even be imported is a reported fact
             from serial.tools import list_ports as lp
 
             ports = list(lp.comports())
@@ -216,6 +217,7 @@ def list_usb_pyusb(find: Callable[[], Any] | None = None) -> UsbListing:
     """USB devices from pyusb (libusb): the fallback where sysfs is missing."""
     try:
         if find is None:
+            # in the try: pyusb without a libusb backend is a reported fact
             import usb.core
 
             devs = list(usb.core.find(find_all=True))
@@ -309,6 +311,7 @@ def _counts_per_deg(cfg: RigConfig) -> tuple[float | None, str]:
     protocol = sc.protocol if sc.driver == "simulated" else sc.driver
     try:
         if protocol == "apt":
+            # in the try: an unknown model is a fact (either protocol's table, as configured)
             from drivers.stage.apt import apt_stage
 
             return float(apt_stage(sc.model).counts_per_deg), ""
