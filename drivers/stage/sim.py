@@ -426,9 +426,15 @@ class AptControllerSim(PtyController):
         return self._raw_counts(now) + self.enc_offset
 
     def status_bits(self, now: float | None = None) -> int:
-        """The status word at one instant ``now`` (world time; default: the clock now)."""
+        """The status word at one instant ``now`` (world time; default: the clock now).
+
+        A motion that ended by ``now`` is retired first (its end-of-move message sent,
+        the reference taken), so the word never says "at rest, not homed" for a homing
+        that has just finished: the firmware has one state, not two taken apart.
+        """
         ax = self.axis
         now = self.clock.now() if now is None else now
+        self._retire_motion(now)
         _, v = ax.state(now)
         bits = A.SB_CONNECTED | self.fault_bits
         moving = ax.is_moving(now) or self.stuck is not None  # is_moving counts homing
@@ -449,9 +455,10 @@ class AptControllerSim(PtyController):
     def _status_msg(self, msg_id: int, dc_form: bool | None = None) -> bytes:
         dc = self.spec.dc_status if dc_form is None else dc_form
         now = self.clock.now()
+        bits = self.status_bits(now)  # first: it may retire a motion that just ended
         _, v = self.axis.state(now)
         vel = max(-32768, min(32767, round(v * self.counts_per_rad)))  # sim: counts/s, clipped
-        return A.status_block(msg_id, self.position_counts(now), self.status_bits(now),
+        return A.status_block(msg_id, self.position_counts(now), bits,
                               enc_count=self.encoder_counts(now), velocity=vel, dc_form=dc)
 
     # ------------------------------------------------------------------ input
@@ -643,6 +650,15 @@ class AptControllerSim(PtyController):
         return [end] if math.isfinite(end) else []
 
     def _periodic(self, now: float) -> None:
+        self._retire_motion(now)
+        if self.updates and self._due_status(now):
+            if self.spec.dc_status and time.monotonic() - self._last_ack > self.keepalive_timeout_s:
+                return  # the host stopped acknowledging: pause the stream
+            self._write(self._status_msg(A.MsgId.MOT_GET_DCSTATUSUPDATE if self.spec.dc_status
+                                         else A.MsgId.MOT_GET_STATUSUPDATE))
+
+    def _retire_motion(self, now: float) -> None:
+        """End a motion that has come to rest by ``now``: its end-of-move message, the reference."""
         ax = self.axis
         if self.kind is not None and self.stuck is None and not ax.is_moving(now):
             kind, self.kind = self.kind, None
@@ -657,11 +673,6 @@ class AptControllerSim(PtyController):
                 self._write(self._status_msg(A.MsgId.MOT_MOVE_COMPLETED))
             else:
                 self._write(self._status_msg(A.MsgId.MOT_MOVE_STOPPED))
-        if self.updates and self._due_status(now):
-            if self.spec.dc_status and time.monotonic() - self._last_ack > self.keepalive_timeout_s:
-                return  # the host stopped acknowledging: pause the stream
-            self._write(self._status_msg(A.MsgId.MOT_GET_DCSTATUSUPDATE if self.spec.dc_status
-                                         else A.MsgId.MOT_GET_STATUSUPDATE))
 
 
 # =========================================================================== Zaber ASCII

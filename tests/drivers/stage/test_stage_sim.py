@@ -313,3 +313,34 @@ def test_cli_sim_stage_refuses_an_apt_fault_for_zaber() -> None:
 
     r = CliRunner().invoke(cli, ["sim", "stage", "--protocol", "zaber", "--fault", "zero_velocity"])
     assert r.exit_code == 2 and "fault of the APT simulator" in r.output
+
+
+def test_apt_status_at_the_end_of_homing_is_consistent() -> None:
+    """An APT status word describes one instant: a homing that ended is retired first.
+
+    As for Zaber above: the clock jumps past the end of homing between the service
+    pass and the reply. After a power cycle (reference lost) the word must then say
+    homed, never "at rest, not homed" (which failed ``home()`` once in a few runs).
+    """
+    from drivers.stage.sim import AptControllerSim
+
+    axis = StageAxis(ManualClock(), homed=True, initial_rad=math.radians(5.0))
+    sim = AptControllerSim(axis, "K10CR1")  # not started: messages fed by hand
+    try:
+        sim.inject(Fault.POWER_CYCLE)
+        sim._feed(A.mod_set_chanenablestate(True) + A.mot_move_home())
+        service = sim._periodic
+
+        def preempted(now: float) -> None:
+            service(now)
+            axis.clock.advance(1000.0)  # homing from 5 deg ends well within this
+
+        sim._periodic = preempted
+        sim._feed(A.mot_req_statusupdate())
+        got = A.AptDecoder().feed(os.read(sim._slave, 65536))
+        assert [m.name for m in got] == ["MOT_MOVE_HOMED", "MOT_GET_STATUSUPDATE"]
+        bits = got[-1]["status_bits"]
+        assert bits & A.SB_HOMED and not bits & (A.SB_MOVING | A.SB_HOMING)
+        assert got[-1]["position"] == 0
+    finally:
+        sim.stop()
