@@ -72,7 +72,13 @@ from poseinit.svd.hypotheses import (
 )
 from poseinit.svd.model import SvdModel
 from poseinit.svd.preprocess import Preprocessed, PreprocessOptions, crop_candidate, preprocess
-from poseinit.svd.scoring import EdgeEvidence, ScoreOptions, refine_edges, score_poses
+from poseinit.svd.scoring import (
+    EdgeEvidence,
+    ScoreOptions,
+    marker_support,
+    refine_edges,
+    score_poses,
+)
 from rigcore.geometry import make_transform, rotation_error_rad
 from rigcore.optics import CameraModel
 from rigcore.target import TargetModel
@@ -107,6 +113,9 @@ class SvdOptions:
         factor on each side (so no gate is tighter than the tolerance).
     aspect_tolerance : ROI clusters whose box is more elongated than the model's image can
         be (:attr:`SvdModel.max_aspect` times this) are searched last.
+    marker_weight : weight of the marker spheres' support (:func:`~poseinit.svd.scoring.
+        marker_support`) beside the edge support when the body's symmetric poses are told
+        apart (0: the antennas alone).
     core_range_below : without a prior, the plausible ranges of a dense-core ROI candidate
         (a part of the target, :attr:`poseinit.roi.RoiResult.kinds`) are ``[r /
         core_range_below, r * roi_range_below]``.
@@ -134,6 +143,7 @@ class SvdOptions:
     prior_tolerance: float = DEFAULT_PRIOR_TOLERANCE
     prior_margin: float = 1.1
     aspect_tolerance: float = 1.6
+    marker_weight: float = 0.3
     core_range_below: float = 2.5
     roi_consistency: float = 1.8
 
@@ -221,6 +231,13 @@ class SvdInitializer(InitializerBase):
                 self.model = SvdModel(model)
             except ValueError as e:  # a wireframe the groups cannot be made of
                 self.problem = f"the target model cannot serve the SVD method: {e}"
+        # the marker spheres (model frame, m) and their radius: they break the symmetry
+        self._markers: tuple[Array, float] | None = None
+        mk = getattr(model, "markers_target", None)
+        if self.model is not None and mk is not None and len(mk):
+            T_model_target = np.linalg.inv(model.T_target_model)
+            self._markers = (mk @ T_model_target[:3, :3].T + T_model_target[:3, 3],
+                             float(model.marker_radius_m))
         if self.model is not None:
             d = self.model.segments[:, 1] - self.model.segments[:, 0]
             d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
@@ -435,12 +452,18 @@ class SvdInitializer(InitializerBase):
     def _disambiguate(self, R: Array, t: Array, cam: CameraModel,
                       ev: EdgeEvidence) -> tuple[Array, Array, float, float]:
         """The best of the body's symmetric poses ``T @ S`` (they differ only in the
-        antennas): (R, t, support, chamfer)."""
+        antennas and the marker spheres): (R, t, support, chamfer). The edge support ranks
+        them, plus ``marker_weight`` times the markers' support where markers are seen."""
         T = make_transform(R, t)
         Ts = T[None] @ self.model.symmetries
         sup, cham, _ = score_poses(Ts[:, :3, :3], Ts[:, :3, 3], self.model, cam, ev,
                                    self.options.score)
-        j = int(np.argmax(sup))
+        rank = sup
+        if self._markers is not None and self.options.marker_weight > 0:
+            ms = marker_support(Ts[:, :3, :3], Ts[:, :3, 3], self._markers[0],
+                                self._markers[1], self.model, cam, ev)
+            rank = sup + self.options.marker_weight * np.nan_to_num(ms, nan=0.0)
+        j = int(np.argmax(rank))
         return Ts[j, :3, :3], Ts[j, :3, 3], float(sup[j]), float(cham[j])
 
     def _refine_top(self, hyps: list[Hypothesis], cam: CameraModel, ev: EdgeEvidence,

@@ -234,6 +234,49 @@ def _bilinear(img: NDArray[np.float32], u: Array, v: Array) -> Array:
     return out.reshape(shape).astype(float)
 
 
+def marker_support(R: Array, t: Array, markers_model: Array, radius_m: float,
+                   model: SvdModel, camera: CameraModel, ev: EdgeEvidence,
+                   min_gradient: float = 4.0, n_ring: int = 16,
+                   angle_deg: float = 30.0) -> Array:
+    """How well the target's marker spheres are seen at K poses: (K,) in [0, 1], NaN when
+    none is visible.
+
+    A marker (a sphere of ``radius_m`` on a post, off the body: the one thing besides the
+    antennas that is not symmetric under the body's symmetries) images as a disc; at each
+    pose, each visible marker (in front of the camera, not behind the body's hull) is
+    sampled on ``n_ring`` points of its outline, and the fraction of them with a gradient
+    of at least ``min_gradient`` within ``angle_deg`` of the radial direction is its
+    support; the mean over visible markers is returned.
+    """
+    R = np.asarray(R, dtype=float).reshape(-1, 3, 3)
+    t = np.asarray(t, dtype=float).reshape(-1, 3)
+    K = len(R)
+    out = np.full(K, np.nan)
+    if len(markers_model) == 0 or K == 0:
+        return out
+    P = np.einsum("kij,mj->kmi", R, markers_model) + t[:, None, :]  # (K, M, 3)
+    vis = (P[..., 2] > 1e-3) & ~model.occluded(markers_model, R, t)
+    z = np.maximum(P[..., 2], 1e-3)
+    uv = project_pinhole(P, camera)  # (K, M, 2)
+    r_px = np.sqrt(camera.fx * camera.fy) * radius_m / z  # (K, M)
+    a = np.linspace(0.0, 2 * np.pi, int(n_ring), endpoint=False)
+    d = np.stack([np.cos(a), np.sin(a)], axis=1)  # (n, 2)
+    q = uv[:, :, None, :] + r_px[..., None, None] * d[None, None]  # (K, M, n, 2)
+    u0, v0 = ev.box[0], ev.box[1]
+    gx = _bilinear(ev.gx, q[..., 0] - u0, q[..., 1] - v0)
+    gy = _bilinear(ev.gy, q[..., 0] - u0, q[..., 1] - v0)
+    mag = np.hypot(gx, gy)
+    radial = np.abs(gx * d[None, None, :, 0] + gy * d[None, None, :, 1])
+    ok = (mag >= min_gradient) & (radial >= np.cos(np.radians(angle_deg)) * mag)
+    frac = ok.mean(axis=2)  # (K, M)
+    # a marker too small to have an outline, or outside the crop, says nothing
+    vis &= (r_px >= 1.5) & np.isfinite(uv).all(axis=-1)
+    n = vis.sum(axis=1)
+    has = n > 0
+    out[has] = (frac * vis).sum(axis=1)[has] / n[has]
+    return out
+
+
 @dataclass
 class EdgeFit:
     """Outcome of :func:`refine_edges`.
@@ -440,4 +483,5 @@ class _PointToLine:
         return float(np.linalg.norm(x.t))
 
 
-__all__ = ["ScoreOptions", "EdgeEvidence", "EdgeFit", "score_poses", "refine_edges"]
+__all__ = ["ScoreOptions", "EdgeEvidence", "EdgeFit", "score_poses", "refine_edges",
+           "marker_support"]

@@ -140,3 +140,17 @@ def test_point_to_line_jacobian_matches_finite_differences(camera):
         J[:, k] = (xp.r - r0) / 1e-6
     assert np.allclose(g, J.T @ (w * r0), rtol=1e-4, atol=1e-6)
     assert np.allclose(H, J.T @ (J * w[:, None]), rtol=1e-4, atol=1e-3)
+
+
+def test_markers_tell_the_symmetric_poses_apart(frame, svd_model, camera, nominal):
+    from poseinit.svd.scoring import marker_support
+
+    T, ev, _ = frame
+    cam = camera.without_distortion()
+    T_mt = np.linalg.inv(nominal.T_target_model)
+    markers = nominal.markers_target @ T_mt[:3, :3].T + T_mt[:3, 3]
+    Ts = T[None] @ svd_model.symmetries  # identity first: the true pose
+    ms = marker_support(Ts[:, :3, :3], Ts[:, :3, 3], markers, nominal.marker_radius_m,
+                        svd_model, cam, ev)
+    assert np.isfinite(ms[0]) and ms[0] > 0.5
+    assert ms[0] > np.nanmax(ms[1:]) + 0.1
