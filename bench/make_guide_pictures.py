@@ -17,7 +17,6 @@ Run: ``python bench/make_guide_pictures.py [--seed 0] [--out docs/images]``.
 
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
 
@@ -27,15 +26,11 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from _pictures import label, picture_args, reference_world  # noqa: E402 - bench/ is the script's folder
 
-from drivers.camera.sim import SimCameraSettings, SimRenderer  # noqa: E402
-from drivers.world import ManualClock, SimWorld  # noqa: E402
+from drivers.camera.sim import SimRenderer  # noqa: E402
+from drivers.world import SimWorld  # noqa: E402
 from rigcore import geometry as g  # noqa: E402
-
-
-def label(img: np.ndarray, text: str, at: tuple[int, int] = (12, 30), scale: float = 0.8):
-    cv2.putText(img, text, at, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 4, cv2.LINE_AA)
-    cv2.putText(img, text, at, cv2.FONT_HERSHEY_SIMPLEX, scale, (235, 235, 235), 1, cv2.LINE_AA)
 
 
 def layout(world: SimWorld, path: Path) -> None:
@@ -136,14 +131,8 @@ def calibration_views(world: SimWorld, renderer: SimRenderer, path: Path) -> Non
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs" / "images"))
-    args = ap.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    world = SimWorld.create(clock=ManualClock(0.0), seed=args.seed)
-    renderer = SimRenderer(world, SimCameraSettings(seed=args.seed))
+    args, out = picture_args(__doc__, argv)
+    world, renderer = reference_world(args.seed)
     layout(world, out / "guide_rig_layout.png")
     target_markers(world, renderer, out / "guide_target_markers.png")
     calibration_views(world, renderer, out / "guide_calibration_views.png")

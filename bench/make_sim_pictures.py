@@ -13,15 +13,13 @@ Run: ``python bench/make_sim_pictures.py [--seed 0] [--out docs/images]``.
 
 from __future__ import annotations
 
-import argparse
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
+from _pictures import crop, label, picture_args, reference_world  # bench/ is the script's folder
 
-from drivers.camera.sim import SimCameraSettings, SimRenderer
-from drivers.world import ManualClock, SimWorld
+from drivers.world import SimWorld
 
 
 def at_angle(world: SimWorld, angle_deg: float) -> float:
@@ -34,36 +32,16 @@ def at_angle(world: SimWorld, angle_deg: float) -> float:
     return world.clock.now() + 0.2
 
 
-def label(img: np.ndarray, text: str) -> np.ndarray:
-    out = img.copy()
-    cv2.putText(out, text, (12, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 0), 4, cv2.LINE_AA)
-    cv2.putText(out, text, (12, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (235, 235, 235), 1, cv2.LINE_AA)
-    return out
-
-
-def crop(img: np.ndarray, centre_uv: tuple[float, float], w: int = 640, h: int = 480) -> np.ndarray:
-    H, W = img.shape[:2]
-    u0 = int(np.clip(centre_uv[0] - w / 2, 0, W - w))
-    v0 = int(np.clip(centre_uv[1] - h / 2, 0, H - h))
-    return img[v0:v0 + h, u0:u0 + w]
-
-
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs" / "images"))
-    args = ap.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    world = SimWorld.create(clock=ManualClock(0.0), seed=args.seed)
-    renderer = SimRenderer(world, SimCameraSettings(seed=args.seed))
+    args, out = picture_args(__doc__, argv)
+    world, renderer = reference_world(args.seed)
     tiles = []
     full = None
     for k, angle in enumerate((0.0, 75.0, 160.0, 250.0)):
         t = at_angle(world, angle)
         eye = renderer.render_eye(renderer.snapshot(t, counter=k + 1))
         centre = renderer.camera.project(renderer.T_cam_built(renderer.snapshot(t))[:3, 3][None])[0]
-        tiles.append(label(crop(eye.image, centre), f"stage {angle:.0f} deg"))
+        tiles.append(label(crop(eye.image, centre).copy(), f"stage {angle:.0f} deg"))
         if full is None:
             full = eye.image
     montage = np.vstack([np.hstack(tiles[:2]), np.hstack(tiles[2:])])
