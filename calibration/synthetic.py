@@ -33,10 +33,6 @@ from rigcore.synth import LabProps, SceneLook, SceneRenderer, SceneView
 Array = NDArray[np.float64]
 
 
-def _rng(rng: np.random.Generator | int | None) -> np.random.Generator:
-    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-
-
 # =========================================================================== marker images
 
 
@@ -102,7 +98,7 @@ def render_marker_image(
         ``noise_dn``, ``clutter`` and ``blur_px``.
     rng : seeds the background's layout and the noise.
     """
-    r = _rng(rng)
+    r = np.random.default_rng(rng)
     X = np.asarray(markers_world, dtype=float).reshape(-1, 3)
     T = np.asarray(T_cam_world, dtype=float)
     Pc = g.transform_points(T, X).reshape(-1, 3)
@@ -198,7 +194,7 @@ def simulate_calibration(
     markers_world_true : (M, 3) true marker centres, metres.
     render : when False, no images are drawn (the centres are still returned).
     """
-    r = _rng(rng)
+    r = np.random.default_rng(rng)
     noise = noise or NoiseModel()
     Tws = np.asarray(T_world_support_true, dtype=float).reshape(-1, 4, 4)
     X = np.asarray(markers_world_true, dtype=float).reshape(-1, 3)
