@@ -22,6 +22,8 @@ from rigcore.geometry import make_transform
 from rigcore.optics import CameraModel
 from rigcore.pnp.options import (
     _MIN_DEPTH_M,
+    Array,
+    BoolArray,
     LMOptions,
     PoseResult,
     RansacOptions,
@@ -32,8 +34,6 @@ from rigcore.pnp.p3p import p3p_batch
 from rigcore.pnp.projection import _pose_errors
 from rigcore.pnp.refine import _finish, _levenberg_marquardt
 
-Array = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 def num_ransac_iterations(inlier_ratio: float, sample_size: int, confidence: float) -> float:
     """Samples needed so that one is all-inlier with probability ``confidence``.
