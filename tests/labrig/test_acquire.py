@@ -130,7 +130,10 @@ def test_faults_are_recorded_per_frame(tmp_path: Path) -> None:
             # frames being written: lose the target for 1.5 s (about 3 frame intervals)
             injected["lost"] = rig.simulators["mocap"].lose_tracking(cfg.mocap.target_body, 1.5)
 
-    acq = Acquisition(cfg, tmp_path / "s", max_frames=12, on_progress=on_progress)
+    # on a loaded 2-core machine the frames are written up to ~5 s of world time after
+    # their exposure (9 frame intervals), so the outage, which starts at the world's "now",
+    # must be followed by enough frames: 22 after the injection cover 12 s
+    acq = Acquisition(cfg, tmp_path / "s", max_frames=24, on_progress=on_progress)
     summary = acq.run()
     assert summary.status == "complete", summary.reason
     f = open_session(tmp_path / "s").frames
