@@ -1,7 +1,7 @@
 """The configuration documented from its own model: a key reference and a JSON Schema.
 
 Both are generated from the dataclasses of :mod:`rigcore.config` that validate a
-``rig.yaml`` (their types, defaults and the ``rng(...)`` metadata of each field:
+``rig.yaml`` (their types, defaults and the ``limits(...)`` metadata of each field:
 range, unit, doc), so they cannot drift from what :func:`rigcore.config.from_dict`
 accepts. ``labrig config --reference`` prints the Markdown reference
 (``docs/configuration.md``) and ``labrig config --schema`` the JSON Schema
