@@ -70,20 +70,6 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", list(CASES))
-def test_a_failed_pre_flight_writes_nothing(case, tmp_path, request):
-    device, make = CASES[case]
-    if device == "stage":
-        request.getfixturevalue("garbage_stage")
-    cfg = make(rig_config(), tmp_path)
-    out = tmp_path / "s"
-    with pytest.raises(PreflightError) as e:
-        Acquisition(cfg, out, max_frames=2).run()
-    assert e.value.check == device, str(e.value)
-    assert "labrig doctor" in str(e.value) and "no session folder" in str(e.value)
-    assert not out.exists()
-
-
-@pytest.mark.parametrize("case", list(CASES))
 def test_the_command_exits_3_and_points_to_the_doctor(case, tmp_path, request, capsys):
     device, make = CASES[case]
     if device == "stage":
@@ -95,6 +81,8 @@ def test_the_command_exits_3_and_points_to_the_doctor(case, tmp_path, request, c
                "--frames", "2"])
     err = capsys.readouterr()
     assert rc == 3, err
+    assert f"pre-flight check failed ({device})" in err.err, err.err
+    assert "no session folder was created" in err.err
     assert "labrig doctor" in err.err and "--resume" not in err.out + err.err
     assert "Traceback" not in err.out + err.err
     assert not out.exists()
