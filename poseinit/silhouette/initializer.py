@@ -116,8 +116,21 @@ class SilhouetteOptions:
         linear size (sqrt of its area): the correspondences of a view up to 5 deg away
         are a few pixels off.
     fixed_pnp_threshold : use ``ransac.max_reproj_error_px`` as given.
-    pnp_range_tolerance : with a range prior, a resection whose range differs from it by
-        more than this fraction is rejected (the match's similarity pose is used).
+    range_tolerance : relative tolerance of a range prior: the prior is a hint, off by at
+        most this fraction of the true range, so the range is searched in
+        ``[prior / (1 + tol), prior / (1 - tol)]`` (no gate or candidate filter is
+        tighter), and a pose outside that window is not a success.
+    roi_range_spread : without a prior, the range window is the ROI-size estimate times and
+        divided by this factor (the ROI box holds antennas, shadows and padding), within
+        ``range_limits_m``.
+    range_limits_m : the ranges the initializer searches at all (the rig's 1-4 m and a
+        margin), metres.
+    range_step, range_search_span : the edge ranking places each (view, roll) at the range
+        its silhouette area implies, at the window's centre, and at the window's ranges in
+        geometric steps of ``1 + range_step`` within ``1 +- range_search_span`` of the
+        implied one; the best range of each goes on.
+    pnp_range_tolerance : a resection whose range differs from its match's similarity pose
+        by more than this fraction is rejected (the similarity pose is used).
     n_pose_hypotheses : shape-context matches turned into pose hypotheses (resected and
         searched).
     n_edge_hypotheses : more hypotheses from the edge ranking: every pre-selected view at
@@ -178,6 +191,11 @@ class SilhouetteOptions:
         max_reproj_error_px=8.0, min_inliers=8, max_iterations=100, lo_iterations=2))
     pnp_threshold_fraction: float = 0.05
     fixed_pnp_threshold: bool = False
+    range_tolerance: float = 0.25
+    roi_range_spread: float = 1.6
+    range_limits_m: tuple[float, float] = (0.8, 5.0)
+    range_step: float = 0.05
+    range_search_span: float = 0.2
     pnp_range_tolerance: float = 0.1
     n_pose_hypotheses: int = 2
     n_edge_hypotheses: int = 14
@@ -197,7 +215,7 @@ class SilhouetteOptions:
     polish_steps_deg: tuple[float, ...] = (2.0,)
     reveal_steps_deg: tuple[float, ...] = (6.0,)
     refine_enabled: bool = True
-    roi_range_tolerance: float = 0.5
+    roi_range_tolerance: float = 0.6
     max_chamfer_px: float = 1.45
     min_support: float = 0.6
     min_appendage_support: float = 0.6
@@ -229,6 +247,61 @@ class SilhouetteOptions:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if int(self.max_roi_candidates) < 1 or int(self.max_roi_verified) < 1:
             raise ValueError("max_roi_candidates and max_roi_verified must be >= 1")
+        if not (0 < self.range_tolerance < 1) or not self.roi_range_spread >= 1:
+            raise ValueError("range_tolerance must be in (0, 1) and roi_range_spread >= 1")
+        lo, hi = self.range_limits_m
+        if not (0 < lo < hi):
+            raise ValueError(f"range_limits_m must be 0 < lo < hi, got {self.range_limits_m}")
+
+
+@dataclass(frozen=True)
+class RangeWindow:
+    """The ranges (metres) a region is searched over: from a prior and its tolerance, or
+    from the ROI size (Chiodini et al., Sec. IV) when there is none.
+
+    Attributes
+    ----------
+    lo_m, hi_m : the window, metres.
+    centre_m : the best single guess (the prior, or the ROI estimate), metres.
+    from_prior : whether a prior set it (only then is the window a success gate).
+    """
+
+    lo_m: float
+    hi_m: float
+    centre_m: float
+    from_prior: bool
+
+    @classmethod
+    def fixed(cls, range_m: float) -> RangeWindow:
+        """One range (an attempt that takes the range as known)."""
+        return cls(float(range_m), float(range_m), float(range_m), False)
+
+    @classmethod
+    def make(cls, options: SilhouetteOptions, range_prior_m: float | None,
+             roi_range_m: float | None) -> RangeWindow:
+        lim_lo, lim_hi = (float(x) for x in options.range_limits_m)
+        if range_prior_m is not None:
+            # the prior is off by at most ``tol`` of the true range r: p = r (1 + e),
+            # |e| <= tol, so r lies in [p / (1 + tol), p / (1 - tol)]
+            p, t = float(range_prior_m), float(options.range_tolerance)
+            return cls(p / (1 + t), p / (1 - t), p, True)
+        if roi_range_m is not None and math.isfinite(roi_range_m) and roi_range_m > 0:
+            c = min(max(float(roi_range_m), lim_lo), lim_hi)
+            k = float(options.roi_range_spread)
+            return cls(max(lim_lo, c / k), min(lim_hi, c * k), c, False)
+        return cls(lim_lo, lim_hi, math.sqrt(lim_lo * lim_hi), False)
+
+    def clamp(self, range_m: NDArray | float) -> NDArray:
+        """Ranges brought into the window (metres)."""
+        return np.clip(np.asarray(range_m, dtype=float), self.lo_m, self.hi_m)
+
+    def grid(self, step: float) -> NDArray[np.float64]:
+        """Ranges from ``lo_m`` to ``hi_m`` in geometric steps of ``1 + step`` (metres)."""
+        n = max(1, int(math.ceil(math.log(self.hi_m / self.lo_m) / math.log1p(step))))
+        return self.lo_m * (self.hi_m / self.lo_m) ** (np.arange(n + 1) / n)
+
+    def contains(self, range_m: float) -> bool:
+        return bool(self.lo_m <= range_m <= self.hi_m)
 
 
 def _check_range_prior(range_prior_m: float | None) -> None:
@@ -305,6 +378,7 @@ class _Stages:
     match_options: MatchOptions | None = None
     chamfer: DirectionalChamfer | None = None
     measured: MeasuredEdges | None = None
+    window: RangeWindow | None = None
 
 
 class SilhouetteInitializer:
@@ -442,7 +516,15 @@ class SilhouetteInitializer:
         ranked.sort(key=lambda r: (r[0], r[1]))
         return [(r[0], r[2], r[3]) for r in ranked]
 
-    def _edge_evidence(self, desc, dc: DirectionalChamfer, range_m: float | None,
+    def _view_scales(self, V: NDArray, area_px: NDArray | float,
+                     window: RangeWindow) -> NDArray[np.float64]:
+        """Scale of views ``V`` to a measured silhouette of ``area_px``: the range its area
+        implies for each view, brought into the range window, over the view's range."""
+        rho = self.database.params[V, 0]
+        implied = rho * np.sqrt(self.database.area[V] / np.asarray(area_px, dtype=float))
+        return rho / window.clamp(implied)
+
+    def _edge_evidence(self, desc, dc: DirectionalChamfer, window: RangeWindow,
                        mopts: MatchOptions) -> tuple[float, list]:
         """How well the best views of a candidate silhouette, at their rolls, lie on the
         image edges near it: the smallest mean capped directional chamfer of the
@@ -450,17 +532,14 @@ class SilhouetteInitializer:
         ``+-edge_rank_shift_px`` (lower is better), and the candidate's roll hypotheses."""
         o = self.options
         db = self.database
-        pairs = roll_hypotheses(desc, db, mopts, range_m,
+        pairs = roll_hypotheses(desc, db, mopts, window.centre_m,
                                 peaks=max(int(mopts.roll_peaks), int(o.edge_rank_peaks)))
         top = pairs[: int(o.choice_templates)]
         if not top:
             return float("inf"), pairs
         V = np.array([p[1] for p in top])
         R = np.array([p[2] for p in top])
-        if range_m and math.isfinite(range_m):
-            scale = db.params[V, 0] / float(range_m)
-        else:
-            scale = np.sqrt(float(desc.moments.area) / db.area[V])
+        scale = self._view_scales(V, float(desc.moments.area), window)
         centre = np.repeat(np.asarray(desc.moments.centroid, dtype=float)[None], len(V), 0)
         pts, nn, bins = self._placed_templates(V, R, centre, scale, dc, 6)
         sh = np.arange(-int(o.edge_rank_shift_px), int(o.edge_rank_shift_px) + 1, 10,
@@ -471,7 +550,7 @@ class SilhouetteInitializer:
 
     def _hypothesis(self, match: ViewMatch, meas_uv: NDArray, centroid: NDArray,
                     area: float, rng: np.random.Generator,
-                    range_m: float | None = None) -> _Hypothesis:
+                    window: RangeWindow) -> _Hypothesis:
         """A pose for one match: the resection of its correspondences, or its similarity."""
         db = self.database
         o = self.options
@@ -483,16 +562,19 @@ class SilhouetteInitializer:
         if not o.fixed_pnp_threshold:
             thr = max(2.0, o.pnp_threshold_fraction * math.sqrt(area))
             ropts = replace(ropts, max_reproj_error_px=thr)
-        T_sim = similarity_pose(db, match, centroid, self.pinhole, range_m)
+        T_sim = similarity_pose(db, match, centroid, self.pinhole,
+                                float(window.clamp(match.implied_range_m)))
         pnp = estimate_pose_ransac(X, uv, self.pinhole, ropts, rng=rng)
         ok = bool(pnp.success)
         if ok:
             # a resection that flips the model far from the match, or puts it far from the
-            # range prior, is not this view's
+            # match's range or outside the range window, is not this view's
             d = g.rotation_error_rad(pnp.T_cam_model, T_sim)
-            lo, hi = (0.5, 2.0) if range_m is None else (1 - o.pnp_range_tolerance,
-                                                         1 + o.pnp_range_tolerance)
-            ok = d < math.radians(35.0) and lo < pnp.T_cam_model[2, 3] / T_sim[2, 3] < hi
+            tol = 1 + float(o.pnp_range_tolerance)
+            z = float(pnp.T_cam_model[2, 3])
+            r = float(np.linalg.norm(pnp.T_cam_model[:3, 3]))
+            ok = (d < math.radians(35.0) and 1 / tol < z / T_sim[2, 3] < tol
+                  and window.lo_m / tol <= r <= window.hi_m * tol)
         n_in = int(pnp.num_inliers) if ok else 0
         return _Hypothesis(match=match, T=pnp.T_cam_model if ok else T_sim, pnp_ok=ok,
                            inliers=n_in, inlier_ratio=n_in / max(len(X), 1),
@@ -514,7 +596,7 @@ class SilhouetteInitializer:
         nn = np.stack([c * nr[..., 0] - s_ * nr[..., 1], s_ * nr[..., 0] + c * nr[..., 1]], -1)
         return pts, nn, dc.bins(nn)[:, None]
 
-    def _edge_ranked(self, descs: list, dc: DirectionalChamfer, range_m: float | None,
+    def _edge_ranked(self, descs: list, dc: DirectionalChamfer, window: RangeWindow,
                      mopts: MatchOptions, first_pairs: list | None = None
                      ) -> list[_Hypothesis]:
         """Hypotheses from the views whose contour, placed by the roll and the range, lies
@@ -535,7 +617,7 @@ class SilhouetteInitializer:
         V_, R_, S_, C_, A_ = [], [], [], [], []
         for i, desc in enumerate(descs):
             pairs = first_pairs if (i == 0 and first_pairs is not None) else roll_hypotheses(
-                desc, db, mopts, range_m, peaks=int(o.edge_rank_peaks))
+                desc, db, mopts, window.centre_m, peaks=int(o.edge_rank_peaks))
             V_ += [p[1] for p in pairs]
             R_ += [p[2] for p in pairs]
             S_ += [p[0] for p in pairs]
@@ -545,10 +627,19 @@ class SilhouetteInitializer:
             return []
         V, R, sig = np.array(V_), np.array(R_), np.array(S_)
         centre = np.array(C_, dtype=float)
-        if range_m and math.isfinite(range_m):
-            scale = db.params[V, 0] / float(range_m)
-        else:
-            scale = np.sqrt(np.array(A_) / db.area[V])
+        # the range is searched too: each (view, roll) at the range its silhouette area
+        # implies, at the window's centre, and at the window's grid ranges near the implied
+        # one (a silhouette merged with clutter, or missing a part, misleads its area)
+        rho = db.params[V, 0]
+        implied = window.clamp(rho * np.sqrt(db.area[V] / np.array(A_)))
+        ranges = window.grid(float(o.range_step))
+        near = np.abs(np.log(ranges[None] / implied[:, None])) <= math.log(
+            1.0 + float(o.range_search_span))
+        cand = np.column_stack([implied, np.full(len(V), window.centre_m),
+                                np.where(near, ranges[None], np.nan)])
+        pair, col = np.nonzero(np.isfinite(cand))
+        V, R, sig, centre = V[pair], R[pair], sig[pair], centre[pair]
+        scale = db.params[V, 0] / cand[pair, col]
 
         def placed(sel: NDArray, every: int) -> tuple[NDArray, NDArray, NDArray]:
             return self._placed_templates(V[sel], R[sel], centre[sel], scale[sel], dc, every)
@@ -579,8 +670,13 @@ class SilhouetteInitializer:
         best[sel] = sc[np.arange(len(sel)), gi]
         shift = np.zeros((len(V), 2))
         shift[sel] = offs[np.arange(len(sel)), gi]
+        # one range per (view, roll): its best
+        order = np.lexsort((best, pair))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = pair[order[1:]] != pair[order[:-1]]
+        uniq = order[first]
         out = []
-        for m in np.argsort(best)[: int(o.n_edge_hypotheses)]:
+        for m in uniq[np.argsort(best[uniq], kind="stable")][: int(o.n_edge_hypotheses)]:
             v = int(V[m])
             mt = ViewMatch(view=v, roll_rad=float(R[m]), scale=float(scale[m]),
                            implied_range_m=float(db.params[v, 0] / scale[m]),
@@ -624,14 +720,14 @@ class SilhouetteInitializer:
         return self._rolls_cache["value"]
 
     def _exhaustive(self, T_ref: NDArray, dc: DirectionalChamfer,
-                    range_m: float | None) -> list[_Hypothesis]:
+                    window: RangeWindow) -> list[_Hypothesis]:
         """Hypotheses from every view at every roll with the model origin where ``T_ref``
-        projects it, at the range ``range_m`` (or T_ref's): the best
+        projects it, at T_ref's range (brought into the window): the best
         ``n_exhaustive_hypotheses`` by the directional chamfer of their contours over small
         shifts. For an image whose silhouette misled the view and roll search."""
         o = self.options
         db = self.database
-        rng = float(range_m) if range_m else float(np.linalg.norm(T_ref[:3, 3]))
+        rng = float(window.clamp(np.linalg.norm(T_ref[:3, 3])))
         V, rolls, pts, nn = self._roll_templates(rng)
         o_ref = self.pinhole.project(T_ref[:3, 3][None], distort=False)[0]
         scale = (db.params[V, 0] / rng)[:, None, None, None]
@@ -726,7 +822,8 @@ class SilhouetteInitializer:
 
     def _silhouette_and_matches(self, image: NDArray, range_prior_m: float | None,
                                 timings: dict[str, float], roi: RoiResult | None = None,
-                                gray: NDArray | None = None) -> _Stages:
+                                gray: NDArray | None = None,
+                                fixed_range_m: float | None = None) -> _Stages:
         """Stages 1 and 2: ROI (or the given one), undistorted crop, silhouette, its
         description, matches."""
         o = self.options
@@ -740,23 +837,27 @@ class SilhouetteInitializer:
             return _Stages(reason=f"no region of interest: {roi.reason}", roi=roi)
         box = self.undistorted_box(roi.box)
         crop, valid = self.undistort_crop(gray, box)
-        rng_ref = range_prior_m if range_prior_m else roi.range_m
-        exp_area = self.expected_area_px(rng_ref) if rng_ref else None
+        window = (RangeWindow.fixed(fixed_range_m) if fixed_range_m is not None
+                  else RangeWindow.make(o, range_prior_m, roi.range_m))
+        rng_ref = window.centre_m
+        exp_area = self.expected_area_px(rng_ref)
         sil = extract_in_roi(crop, box, self.camera.size, o.extraction, valid=valid,
                              expected_area_px=exp_area, roi=roi)
         timings["extract"] = time.perf_counter() - t0
         if not sil.ok:
-            return _Stages(reason=sil.reason, roi=roi, box=box, crop=crop, silhouette=sil)
+            return _Stages(reason=sil.reason, roi=roi, box=box, crop=crop, silhouette=sil,
+                           window=window)
         t0 = time.perf_counter()
         ranked = self._choose_silhouette(sil, exp_area)
         if not ranked:
             timings["match"] = time.perf_counter() - t0
             return _Stages(reason="no candidate silhouette has a contour that can be described "
                                   "(too few points or degenerate): no target outline in the ROI",
-                           roi=roi, box=box, crop=crop, silhouette=sil)
+                           roi=roi, box=box, crop=crop, silhouette=sil, window=window)
         mopts = o.matching
-        if range_prior_m is None:
-            mopts = replace(mopts, range_tolerance=o.roi_range_tolerance)
+        # the view pre-selection is never tighter than the range window
+        tol = o.roi_range_tolerance if range_prior_m is None else o.range_tolerance
+        mopts = replace(mopts, range_tolerance=max(float(mopts.range_tolerance), float(tol)))
         ie = sil.image_edges
         me = MeasuredEdges(points=ie.points, normals=ie.normals, mask=sil.mask, box=sil.box,
                            contour=sil.edges)
@@ -767,7 +868,7 @@ class SilhouetteInitializer:
         edge_scores: list[float] = []
         pairs = None
         if dc is not None and len(ranked) > 1 and o.choice_templates > 0:
-            ev = [self._edge_evidence(r[2], dc, rng_ref, mopts) for r in ranked]
+            ev = [self._edge_evidence(r[2], dc, window, mopts) for r in ranked]
             edge_scores = [e[0] for e in ev]
             k = int(np.argmin(edge_scores))
             ranked = [ranked[k]] + ranked[:k] + ranked[k + 1:]
@@ -792,7 +893,7 @@ class SilhouetteInitializer:
         return _Stages(reason=reason, roi=roi, box=box, crop=crop, silhouette=sil,
                        description=desc, matches=matches, quality=quality,
                        descriptions=descs, pairs=pairs, match_options=mopts, chamfer=dc,
-                       measured=me)
+                       measured=me, window=window)
 
     def match(self, image: NDArray, range_prior_m: float | None = None
               ) -> tuple[object, list[ViewMatch], str]:
@@ -844,8 +945,38 @@ class SilhouetteInitializer:
 
         gray = to_gray(image)
         roi = self._roi(gray, range_prior_m)
+        prior_window = (RangeWindow.make(o, range_prior_m, None) if range_prior_m is not None
+                        else None)
+        # a prior is tried as the range (when it is right, the fit needs nothing else), and
+        # the range is searched over the prior's window, as over the ROI's without one
+        modes: list[float | None] = [range_prior_m, None] if range_prior_m else [None]
+        result = None
+        for k, fixed in enumerate(modes):
+            r = self._regions(image, gray, roi, range_prior_m, fixed, timings, dbg_imgs,
+                              debug and k == 0, failed, t_start)
+            rng_fit = r.quality.get("range_fit_m", float("nan"))
+            if r.success and prior_window is not None and not prior_window.contains(rng_fit):
+                r = failed(f"the best pose is at {rng_fit:.2f} m, outside the range prior's "
+                           f"window {prior_window.lo_m:.2f}-{prior_window.hi_m:.2f} m "
+                           f"(tolerance {o.range_tolerance:.0%}): the prior is off by more, "
+                           "or the fit is wrong", r.quality)
+            r.quality["range_mode"] = float(k)
+            # both modes run: a prior that is off still lets the fit at its range pass the
+            # gates at times (the panels' grid lines parallel the outline); the fit that
+            # lies closer to the image edges wins
+            if r.success and result is not None and result.success:
+                return r if r.quality["chamfer_px"] < result.quality["chamfer_px"] else result
+            if result is None or (r.success and not result.success):
+                result = r
+        return result
+
+    def _regions(self, image: NDArray, gray: NDArray, roi: RoiResult,
+                 range_prior_m: float | None, fixed_range_m: float | None, timings: dict,
+                 dbg_imgs: dict, debug: bool, failed, t_start: float) -> PoseInitResult:
+        """Stages 1 to 5 on the best ROI cluster, then on the next ones when it fails."""
+        o = self.options
         first = self._attempt(image, gray, roi, range_prior_m, timings, dbg_imgs, debug,
-                              failed)
+                              failed, fixed_range_m=fixed_range_m)
         # a fit that fails may have looked at clutter: the next clusters of strong
         # gradients get their turn (the target's own cluster can rank below a dense patch
         # of clutter of about its size)
@@ -867,14 +998,13 @@ class SilhouetteInitializer:
                 if roi_i.touches_border:
                     continue
                 st = self._silhouette_and_matches(image, range_prior_m, rt, roi=roi_i,
-                                                  gray=gray)
+                                                  gray=gray, fixed_range_m=fixed_range_m)
                 add_times()
                 if st.reason or st.chamfer is None:
                     continue
                 ev = st.quality.get("silhouette_edge_score", float("nan"))
                 if not math.isfinite(ev):
-                    ev = self._edge_evidence(st.description, st.chamfer,
-                                             range_prior_m or roi_i.range_m,
+                    ev = self._edge_evidence(st.description, st.chamfer, st.window,
                                              st.match_options or o.matching)[0]
                 staged.append((ev, i, roi_i, st))
             # the regions whose silhouettes have the target's edges around them first;
@@ -883,7 +1013,7 @@ class SilhouetteInitializer:
             for _, i, roi_i, st in staged[: max(1, int(o.max_roi_verified))]:
                 tried += 1
                 r = self._attempt(image, gray, roi_i, range_prior_m, rt, {}, False,
-                                  failed, stages=st)
+                                  failed, stages=st, fixed_range_m=fixed_range_m)
                 add_times()
                 if r.success:
                     r.timings_s = timings
@@ -899,12 +1029,13 @@ class SilhouetteInitializer:
 
     def _attempt(self, image: NDArray, gray: NDArray, roi: RoiResult,
                  range_prior_m: float | None, timings: dict, dbg_imgs: dict, debug: bool,
-                 failed, stages: _Stages | None = None) -> PoseInitResult:
+                 failed, stages: _Stages | None = None,
+                 fixed_range_m: float | None = None) -> PoseInitResult:
         """Stages 1 to 5 on one region of interest (``stages``: 1 and 2 already done)."""
         o = self.options
         db = self.database
         st = stages or self._silhouette_and_matches(image, range_prior_m, timings, roi=roi,
-                                                    gray=gray)
+                                                    gray=gray, fixed_range_m=fixed_range_m)
         sil, crop, box, roi = st.silhouette, st.crop, st.box, st.roi
         if debug and roi is not None and roi.ok:
             dbg_imgs["roi"] = dbg.draw_roi(gray, roi.box, roi.candidates)
@@ -914,6 +1045,7 @@ class SilhouetteInitializer:
         if st.reason:
             return failed(st.reason, st.quality)
         desc, matches, quality = st.description, st.matches, st.quality
+        window = st.window
         area = float(desc.moments.area)
 
         # 3. resection of the best matches
@@ -922,13 +1054,13 @@ class SilhouetteInitializer:
         hyps = []
         for m in matches[: int(o.n_pose_hypotheses)]:
             h = self._hypothesis(m, desc.samples, desc.moments.centroid, area, gen,
-                                 range_prior_m)
+                                 window)
             hyps.append(h)
             if h.pnp_ok:
                 # the match's own pose competes with its resection (wrong correspondences
                 # can pull a resection off)
                 T_sim = similarity_pose(db, m, desc.moments.centroid, self.pinhole,
-                                        range_prior_m)
+                                        float(window.clamp(m.implied_range_m)))
                 hyps.append(replace(h, T=T_sim, pnp_ok=False, inliers=0, inlier_ratio=0.0,
                                     rms_px=float("nan"),
                                     inlier_mask=np.zeros_like(h.inlier_mask)))
@@ -941,15 +1073,12 @@ class SilhouetteInitializer:
                                             mask=sil.mask, box=sil.box, contour=sil.edges)
         if o.refine_enabled and len(ie) >= 20:
             dc = st.chamfer or DirectionalChamfer(meas, cap_px=o.body_fit.cap_px + 2.0)
-            rng = range_prior_m or st.quality.get("range_roi_m")
-            if rng is not None and not math.isfinite(rng):
-                rng = None
             hyps += self._edge_ranked(st.descriptions[: max(1, int(o.n_edge_silhouettes))], dc,
-                                      rng, st.match_options or o.matching, st.pairs)
+                                      window, st.match_options or o.matching, st.pairs)
             best = self._verify(hyps, meas, dc)
             if o.n_exhaustive_hypotheses > 0 and not self._passes(best):
                 # every view at every roll, placed where the best pose put the target
-                alt = self._exhaustive(best.T, dc, rng)
+                alt = self._exhaustive(best.T, dc, window)
                 if alt:
                     b2 = self._verify(alt, meas, dc)
                     hyps += alt
@@ -968,9 +1097,11 @@ class SilhouetteInitializer:
             "signature_score": m.signature_score, "view_index": float(m.view),
             "roll_deg": math.degrees(m.roll_rad), "implied_range_m": m.implied_range_m,
             "hypothesis_rank": float(next(i for i, h in enumerate(hyps) if h is best)), "resection_ok": float(best.pnp_ok),
-            "chamfer_px": best.chamfer_px, "edge_support": best.support,
+            "chamfer_px": best.chamfer_px, "edge_support": best.support, "explained": best.explained,
             "appendage_support": best.appendage_support, "search_score": best.search_score,
             "iou": float(sc.get("iou", 0.0)), "contour_coverage": float(sc.get("coverage", 0.0)),
+            "range_fit_m": float(np.linalg.norm(T[:3, 3])),
+            "range_window_lo_m": window.lo_m, "range_window_hi_m": window.hi_m,
         })
         if debug:
             self._debug_matches(dbg_imgs, crop, box, sil, desc, best, rc, T)
