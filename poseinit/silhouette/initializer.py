@@ -145,6 +145,9 @@ class SilhouetteOptions:
     n_refined_max, good_chamfer_px : more are aligned, up to ``n_refined_max``, while none
         reaches an oriented chamfer distance of ``good_chamfer_px`` (effort where needed).
     search_step_deg, search_shift_px : the local search's rotation step and shift range.
+    search_range_steps : the local search's relative range changes when the range is
+        searched (the edge ranking's range grid is a few per cent apart; the alignment's
+        gates need the range closer); none when a prior is tried as the range.
     body_fit, final_fit : wireframe alignments before and after the symmetric variant is
         chosen (:class:`poseinit.silhouette.wireframe.WireframeOptions`).
     final_fit_margin : after the body alignment and the choice of the symmetric variant,
@@ -207,6 +210,7 @@ class SilhouetteOptions:
     good_chamfer_px: float = 1.0
     search_step_deg: float = 5.0
     search_shift_px: int = 12
+    search_range_steps: tuple[float, ...] = (-0.06, -0.03, 0.03, 0.06)
     body_fit: WireframeOptions = field(default_factory=lambda: WireframeOptions(
         gates_px=(6.0, 4.0, 2.5), iterations_per_gate=1))
     final_fit: WireframeOptions = field(default_factory=lambda: WireframeOptions(
@@ -756,7 +760,7 @@ class SilhouetteInitializer:
         return out
 
     def _verify(self, hyps: list[_Hypothesis], meas: MeasuredEdges,
-                dc: DirectionalChamfer) -> _Hypothesis:
+                dc: DirectionalChamfer, window: RangeWindow) -> _Hypothesis:
         """Stage 4: search, align, choose the symmetric variant, align again; the best."""
         o = self.options
         wf = self._wireframe
@@ -765,7 +769,10 @@ class SilhouetteInitializer:
         for h in hyps:
             h.T, h.search_score = local_search(h.T, sw, self.pinhole, dc, use=~sw.antenna,
                                                step_deg=o.search_step_deg,
-                                               shift_px=int(o.search_shift_px))
+                                               shift_px=int(o.search_shift_px),
+                                               range_steps=(o.search_range_steps
+                                                            if window.hi_m > window.lo_m
+                                                            else ()))
         ranked = sorted(hyps, key=lambda h: h.search_score)
         done: list[_Hypothesis] = []
         for h in ranked:
@@ -1075,12 +1082,12 @@ class SilhouetteInitializer:
             dc = st.chamfer or DirectionalChamfer(meas, cap_px=o.body_fit.cap_px + 2.0)
             hyps += self._edge_ranked(st.descriptions[: max(1, int(o.n_edge_silhouettes))], dc,
                                       window, st.match_options or o.matching, st.pairs)
-            best = self._verify(hyps, meas, dc)
+            best = self._verify(hyps, meas, dc, window)
             if o.n_exhaustive_hypotheses > 0 and not self._passes(best):
                 # every view at every roll, placed where the best pose put the target
                 alt = self._exhaustive(best.T, dc, window)
                 if alt:
-                    b2 = self._verify(alt, meas, dc)
+                    b2 = self._verify(alt, meas, dc, window)
                     hyps += alt
                     if self._passes(b2) or b2.explained > best.explained:
                         best = b2

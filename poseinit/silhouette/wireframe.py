@@ -261,11 +261,15 @@ def _step_rotations(step_deg: float) -> NDArray[np.float64]:
 
 def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: DirectionalChamfer,
                  use: NDArray[np.bool_] | None = None, step_deg: float = 5.0,
-                 shift_px: int = 12, shift_step_px: int = 3) -> tuple[NDArray, float]:
-    """Best pose near T by directional chamfer: image shifts, then small rotations.
+                 shift_px: int = 12, shift_step_px: int = 3,
+                 range_steps: tuple[float, ...] = ()) -> tuple[NDArray, float]:
+    """Best pose near T by directional chamfer: image shifts, range, then small rotations.
 
     First the 2D shift (a translation across the line of sight) in ``+-shift_px`` with the
-    given step; then the 26 rotations by ``{-1, 0, 1} * step_deg`` about the camera axes
+    given step; then the range: the model moved along the line of sight of its origin by
+    each relative change in ``range_steps`` (the image of the model scales about its
+    origin's image, to first order), each with a shift refinement of one step; then the
+    26 rotations by ``{-1, 0, 1} * step_deg`` about the camera axes
     (about the model origin), each with a shift refinement of one step around the best.
     Returns the best pose and its mean capped distance.
     """
@@ -281,6 +285,22 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
     sc0 = chamfer.score(x[13][None] + grid[:, None], n[13]).mean(axis=1)
     g0 = grid[int(np.argmin(sc0))]
     fine = np.stack(np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0]), -1).reshape(-1, 2)
+    if range_steps:
+        o = np.array([camera.fx * T[0, 3] / T[2, 3] + camera.cx,
+                      camera.fy * T[1, 3] / T[2, 3] + camera.cy])
+        ks = np.asarray(range_steps, dtype=float)
+        xs = o + (x[13][None] - o) / (1.0 + ks)[:, None, None]  # (S, P, 2)
+        offs = g0 + fine * shift_step_px
+        scs = chamfer.score(xs[:, None] + offs[None, :, None], n[13]).mean(axis=2)  # (S, 9)
+        si, ki = np.unravel_index(int(np.argmin(scs)), scs.shape)
+        if float(scs[si, ki]) < float(sc0.min()):
+            # the range that fits better: move along the line of sight, search from there
+            T = np.array(T, dtype=float)
+            T[:3, 3] *= 1.0 + float(ks[si])
+            _, x, n = project_with_normals(Rs, T[:3, 3], X, D, camera)
+            sc0 = np.append(sc0, float(scs[si, ki]))
+            g0 = offs[ki]
+            grid = np.vstack([grid, g0])
     offs = g0 + fine * shift_step_px  # (9, 2)
     sc = chamfer.score(x[:, None] + offs[None, :, None], n[:, None]).mean(axis=2)  # (27, 9)
     r, k = np.unravel_index(int(np.argmin(sc)), sc.shape)

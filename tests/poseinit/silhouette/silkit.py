@@ -31,3 +31,17 @@ def rig_pose(elevation_deg: float, azimuth_deg: float, roll_deg: float,
     return T
 
 
+
+
+def lab_image(target, T_cam_model: np.ndarray, camera, lighting: str = "lamp",
+              background: str = "clutter", seed: int = 0, clutter: float = 0.5) -> np.ndarray:
+    """A raw image of ``target`` (as built) at ``T_cam_model`` by the simulated camera's
+    synthesizer (:class:`rigcore.synth.SceneRenderer`), under the given lighting and
+    background, without motion blur."""
+    from rigcore.synth import SceneLook, SceneRenderer, SceneView
+
+    look = SceneLook(lighting=lighting, background=background, clutter=clutter,
+                     motion_blur=False)
+    r = SceneRenderer(camera, target, look, seed=seed)
+    T_cam_target = T_cam_model @ g.invert(target.T_target_model)
+    return r.render(SceneView(np.eye(4), (T_cam_target,), counter=seed)).image

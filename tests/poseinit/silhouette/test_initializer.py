@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from silkit import TEST_GRID
 
-from poseinit.silhouette.initializer import SilhouetteInitializer, SilhouetteOptions
+from poseinit.silhouette.initializer import RangeWindow, SilhouetteInitializer, SilhouetteOptions
 from poseinit.silhouette.synthetic import SceneStyle
 from rigcore import geometry as g
 
@@ -119,7 +119,7 @@ def test_second_round_finds_the_view_where_the_target_is(init, scene):
     assert st.chamfer is not None
     T_off = g.make_transform(g.from_rotvec([0.9, -0.6, 0.4])[:3, :3] @ T[:3, :3], T[:3, 3])
     assert _sym_error_deg(init, T_off, T) > 30
-    hyps = init._exhaustive(T_off, st.chamfer, 1.63)
+    hyps = init._exhaustive(T_off, st.chamfer, RangeWindow.fixed(1.63))
     assert len(hyps) == init.options.n_exhaustive_hypotheses
     assert min(_sym_error_deg(init, h.T, T) for h in hyps) < 12.0
     # every hypothesis is at the range and where T_off put the target
