@@ -61,6 +61,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from poseinit.base import InitializerBase, check_image, parse_range_prior, pose_quality
+from poseinit.edges import NearestEdgeMap, sobel_gradients
 from poseinit.result import PoseInitResult
 from poseinit.roi import RoiResult, roi_of_candidate, to_gray, weak_gradient_roi
 from poseinit.silhouette import debug as dbg
@@ -308,12 +310,6 @@ class RangeWindow:
         return bool(self.lo_m <= range_m <= self.hi_m)
 
 
-def _check_range_prior(range_prior_m: float | None) -> None:
-    if range_prior_m is not None and not (math.isfinite(range_prior_m) and range_prior_m > 0):
-        raise ValueError(f"range_prior_m must be a positive number of metres, got "
-                         f"{range_prior_m}")
-
-
 def similarity_pose(db: ViewDatabase, match: ViewMatch, centroid_uv: NDArray,
                     camera: CameraModel, range_m: float | None = None) -> NDArray[np.float64]:
     """The pose a (view, roll) hypothesis implies without resection.
@@ -385,8 +381,12 @@ class _Stages:
     window: RangeWindow | None = None
 
 
-class SilhouetteInitializer:
+class SilhouetteInitializer(InitializerBase):
     """Pose initialization by silhouette matching (see the module docstring).
+
+    The input checks (image, range prior, model) are the shared ones
+    (:class:`poseinit.base.InitializerBase`): a bad frame or prior gives a failed result with
+    its reason, never an exception; a model without a wireframe gives that reason per frame.
 
     Parameters
     ----------
@@ -400,22 +400,23 @@ class SilhouetteInitializer:
     incompatible options (rebuild it; its key says what it was made from).
     """
 
+    method = METHOD
+
     def __init__(self, model: TargetModel, camera: CameraModel, database: ViewDatabase,
                  options: SilhouetteOptions | None = None) -> None:
-        if not isinstance(camera, CameraModel):
-            raise ValueError(f"camera must be a CameraModel, got {type(camera).__name__}")
+        self.options = options or SilhouetteOptions()
+        super().__init__(model, camera, self.options.range_tolerance)
         if not isinstance(database, ViewDatabase):
             raise ValueError(f"database must be a ViewDatabase, got {type(database).__name__}")
+        self.model = model
+        self.database = database
+        if self.problem:
+            return  # reported per frame by estimate()
         key = database_key(model, camera, database.grid, database.options)
         if database.key != key:
             raise ValueError(
                 f"the view database (key {database.key}) was not built for this model and "
                 f"camera (key {key}): rebuild it with build_database(model, camera, ...)")
-        self.model = model
-        self.camera = camera
-        self.pinhole = camera.without_distortion()
-        self.database = database
-        self.options = options or SilhouetteOptions()
         self._render_model = model_for_database(model, database.options)
         self._typical_extent_m = database.typical_extent_m()
         self._symmetries = body_symmetries(model.body_size_m)
@@ -481,19 +482,6 @@ class SilhouetteInitializer:
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         valid = (sx >= 0) & (sx <= W - 1) & (sy >= 0) & (sy <= H - 1)
         return crop, valid
-
-    def _check_image(self, image: NDArray | None) -> str:
-        if image is None:
-            return "empty image: no image was given"
-        arr = np.asarray(image)
-        if arr.size == 0:
-            return "empty image: it has no pixels"
-        W, H = self.camera.size
-        if arr.ndim < 2 or arr.shape[:2] != (H, W):
-            raise ValueError(f"image has shape {arr.shape} but the camera model is {W}x{H}: "
-                             "pass the left-eye image of the calibrated mode "
-                             "(CameraModel.scaled for another mode)")
-        return ""
 
     def _choose_silhouette(self, sil: Silhouette, expected_area: float | None):
         """The candidate silhouettes ranked by how much they look like a view of the target
@@ -910,37 +898,34 @@ class SilhouetteInitializer:
         (None on failure) and its best (view, roll) matches, best first; ``reason`` says why
         there are none. For benchmarks and diagnostics (the shape-context comparison).
         """
-        _check_range_prior(range_prior_m)
-        why = self._check_image(image)
+        hint, why = parse_range_prior(range_prior_m, self.prior_tolerance)
+        why = self.problem or why or check_image(image, self.camera)
         if why:
             return None, [], why
-        st = self._silhouette_and_matches(image, range_prior_m, {})
+        st = self._silhouette_and_matches(image, None if hint is None else hint.range_m, {})
         return st.description, st.matches, st.reason
 
     # ------------------------------------------------------------------ the method
-    def estimate(self, image: NDArray | None, range_prior_m: float | None = None,
-                 debug: bool = False) -> PoseInitResult:
-        """Estimate ``T_cam_model`` from one raw (distorted) grey or BGR image.
+    def _estimate(self, image: NDArray, hint, debug: bool = False) -> PoseInitResult:
+        """Estimate ``T_cam_model`` from one raw (distorted) grey or BGR image (checked by
+        :meth:`poseinit.base.InitializerBase.estimate`, which calls this).
 
         Parameters
         ----------
         image : (H, W) grey or (H, W, 3) BGR image of the camera's size, any numeric dtype.
-        range_prior_m : coarse range of the target, metres (None: from the ROI size).
+        hint : :class:`poseinit.base.RangeHint` (the coarse range, metres, within
+            ``options.range_tolerance`` of the true one) or None (from the ROI size).
         debug : fill ``result.debug`` with the debug images.
 
         Returns
         -------
         PoseInitResult (``method="silhouette"``). ``success=False`` with a reason for an
         empty or black image, no target in view, a target cut by the image border, no
-        view that matches, or a fit below the quality gates. Raises ``ValueError`` for an
-        image of another size than the camera's, non-finite pixels or a bad range prior.
+        view that matches, or a fit below the quality gates.
         """
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
-        _check_range_prior(range_prior_m)
-        why = self._check_image(image)
-        if why:
-            return PoseInitResult.failure(METHOD, why)
+        range_prior_m = None if hint is None else float(hint.range_m)
         o = self.options
         dbg_imgs: dict[str, NDArray] = {}
 
@@ -1110,6 +1095,7 @@ class SilhouetteInitializer:
             "range_fit_m": float(np.linalg.norm(T[:3, 3])),
             "range_window_lo_m": window.lo_m, "range_window_hi_m": window.hi_m,
         })
+        quality.update(self._shared_quality(T, best, hyps, crop, box, sil, roi))
         if debug:
             self._debug_matches(dbg_imgs, crop, box, sil, desc, best, rc, T)
         reason = ""
@@ -1134,6 +1120,30 @@ class SilhouetteInitializer:
         return PoseInitResult(method=METHOD, success=not reason,
                               T_cam_model=None if reason else T, reason=reason,
                               quality=quality, debug=dbg_imgs, timings_s=timings)
+
+    def _shared_quality(self, T: NDArray, best: _Hypothesis, hyps: list[_Hypothesis],
+                        crop: NDArray, box: Box, sil: Silhouette, roi: RoiResult
+                        ) -> dict[str, float]:
+        """The scene-independent quality keys (:func:`poseinit.base.pose_quality`) of the
+        final pose: the wireframe samples visible at T against the ROI's thin image edges.
+        The margin is the best pose's edge support minus the best support of a verified
+        hypothesis more than 10 deg away from it (up to the body's symmetries)."""
+        ie = sil.image_edges
+        gx, gy = sobel_gradients(np.asarray(crop, np.float32), self.options.extraction.edge_sigma_px)
+        em = np.zeros(crop.shape[:2], np.uint8)
+        if len(ie):
+            c = np.clip(np.rint(ie.points[:, 0] - box[0]).astype(np.intp), 0, crop.shape[1] - 1)
+            r = np.clip(np.rint(ie.points[:, 1] - box[1]).astype(np.intp), 0, crop.shape[0] - 1)
+            em[r, c] = 255
+        nem = NearestEdgeMap.build(box, em, gx, gy)
+        wf = self._wireframe
+        others = [h.support for h in hyps if h is not best and h.support > 0
+                  and min(g.rotation_error_rad(h.T @ g.make_transform(S), T)
+                          for S in self._symmetries) > math.radians(10.0)]
+        margin = best.support - (max(others) if others else 0.0)
+        return pose_quality(T, wf.points, wf.dirs, wf.visible(T).astype(float), self.pinhole,
+                            nem, fit_rms_px=float("nan"), margin=margin,
+                            range_roi_m=roi.range_m if roi is not None else None)
 
     def _debug_matches(self, out: dict, crop: NDArray, box: Box, sil: Silhouette, desc,
                        best: _Hypothesis, rc, T: NDArray) -> None:

@@ -86,14 +86,21 @@ def test_bad_input_gives_a_reason(init, camera, scene):
     assert not r.success and "cut" in r.reason
 
 
-def test_misuse_raises(init, nominal, built, camera, database):
+def test_bad_input_is_a_reason_per_frame(init, nominal, built, camera, database):
     W, H = camera.size
-    with pytest.raises(ValueError, match="camera model is"):
-        init.estimate(np.zeros((H // 2, W // 2), np.uint8))
-    with pytest.raises(ValueError, match="non-finite"):
-        init.estimate(np.full((H, W), np.nan, np.float32))
-    with pytest.raises(ValueError, match="range_prior_m"):
-        init.estimate(np.zeros((H, W), np.uint8), range_prior_m=-1.0)
+    bad = [(np.zeros((H // 2, W // 2), np.uint8), None, "camera model is"),
+           (np.full((H, W), np.nan, np.float32), None, "non-finite"),
+           (np.zeros((H, W), np.uint8), -1.0, "not a positive distance"),
+           (np.zeros((H, W), np.uint8), "far", "not a number"),
+           (np.zeros((H, W), object), None, "dtype")]
+    for img, prior, why in bad:
+        r = init.estimate(img, range_prior_m=prior)
+        assert not r.success and why in r.reason, (why, r.reason)
+    # a model without a wireframe: a reason per frame, not a crash at construction
+    bare = replace(nominal, segments=np.zeros((0, 2, 3)), segment_kind=(), segment_name=(),
+                   segment_normals=np.zeros((0, 2, 3)))
+    r = SilhouetteInitializer(bare, camera, database).estimate(np.zeros((H, W), np.uint8))
+    assert not r.success and "no wireframe" in r.reason
     with pytest.raises(ValueError, match="not built for this model"):
         SilhouetteInitializer(built, camera, database)
     with pytest.raises(ValueError, match="not built for this model"):
