@@ -12,6 +12,7 @@ Nothing here reads files or prints: the result lists every problem in words
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,6 +39,8 @@ from calibration.solve import (
 )
 from rigcore import geometry as g
 from rigcore.optics import CameraModel
+
+log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
@@ -182,6 +185,7 @@ def calibrate(
             raise ValueError("give images or detections")
         detections = [detect_markers(im, camera, o.detector) for im in images]
     n = len(detections)
+    log.debug("markers detected per image: %s", [len(d) for d in detections])
     Tws, X = _check_inputs(T_world_support, markers_world, n)
     res = CalibrationResult(False, images=[ImageReport(i, False, detections=d, n_detections=len(d))
                                            for i, d in enumerate(detections)])
@@ -200,6 +204,7 @@ def calibrate(
         res.problems.append(_image_problems(res) or "no image could be used")
         return res
     T_init, used = _consistent_images(res, Tws, poses, o.solve)
+    log.debug("%d of %d images resected, %d consistent with each other", len(poses), n, len(used))
     bad = _image_problems(res)
     if bad:
         res.problems.append(bad)
