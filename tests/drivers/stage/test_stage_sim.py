@@ -248,9 +248,15 @@ def test_zaber_reply_at_the_end_of_homing_is_consistent() -> None:
     axis = StageAxis(ManualClock(), homed=False, initial_rad=math.radians(-20.0))
     sim = ZaberControllerSim(axis)  # not started: commands are fed by hand, replies read from the pty
     try:
+        dec = Z.LineDecoder()
+
         def replies() -> list:
-            out = os.read(sim._slave, 65536).decode("ascii").splitlines()
-            return [Z.parse_reply(line.encode()) for line in out if line]
+            # until a reply line is complete: a pty read may return part of what was written
+            got: list = []
+            deadline = time.monotonic() + 5.0
+            while not any(m.kind == "reply" for m in got) and time.monotonic() < deadline:
+                got += dec.feed(os.read(sim._slave, 65536))
+            return got
 
         sim._feed(Z.format_command(1, 1, "home", 1))
         assert replies()[-1].busy
@@ -337,7 +343,10 @@ def test_apt_status_at_the_end_of_homing_is_consistent() -> None:
 
         sim._periodic = preempted
         sim._feed(A.mot_req_statusupdate())
-        got = A.AptDecoder().feed(os.read(sim._slave, 65536))
+        dec, got = A.AptDecoder(), []
+        deadline = time.monotonic() + 5.0
+        while len(got) < 2 and time.monotonic() < deadline:  # a pty read may return part of it
+            got += dec.feed(os.read(sim._slave, 65536))
         assert [m.name for m in got] == ["MOT_MOVE_HOMED", "MOT_GET_STATUSUPDATE"]
         bits = got[-1]["status_bits"]
         assert bits & A.SB_HOMED and not bits & (A.SB_MOVING | A.SB_HOMING)
