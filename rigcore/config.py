@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin
@@ -199,15 +200,23 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
+def read_text_file(path: str | Path, what: str, error: Callable[[str], Exception] = ConfigError,
+                   hint: str = "") -> str:
+    """The UTF-8 text of the file ``path``, or ``error`` saying that the ``what`` (e.g.
+    "configuration file") is not found (followed by ``hint``) or cannot be read."""
+    p = Path(path)
+    try:
+        return p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{what} not found: {p}{hint}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise error(f"cannot read {what} {p}: {e}") from None
+
+
 def load_yaml(path: str | Path) -> Any:
     """Read YAML with ``yaml.safe_load``; a syntax error is a ConfigError with line and column."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"configuration file not found: {p}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"cannot read configuration file {p}: {e}") from None
+    text = read_text_file(p, "configuration file")
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as e:

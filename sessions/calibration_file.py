@@ -34,6 +34,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from rigcore.config import read_text_file
 from rigcore.errors import CalibrationError
 from rigcore.geometry import check_rigid
 
@@ -137,12 +138,7 @@ def load_calibration(path: str | Path) -> CalibrationFile:
     CalibrationError : a missing, unreadable or malformed file (the message says which key).
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CalibrationError(f"calibration file not found: {p}; run 'labrig calibrate SESSION'") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise CalibrationError(f"cannot read calibration file {p}: {e}") from None
+    text = read_text_file(p, "calibration file", CalibrationError, "; run 'labrig calibrate SESSION'")
     try:
         d = yaml.safe_load(text)
     except yaml.YAMLError as e:
