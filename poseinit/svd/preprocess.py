@@ -53,6 +53,10 @@ class PreprocessOptions:
     min_scale, max_scale : bounds of that scale factor.
     max_crop_px : the crop is at most this large per side (centred on the ROI) so the time
         per frame stays bounded when clutter inflates the ROI.
+    rank_by_prior : a range hint sizes the ROI step's density window and ranks its clusters
+        by the expected size. Off by default: the ROI step works as without a hint and the
+        hint bounds the crop and the search only (on the tuning seeds a prior 20 % off
+        then ranked clutter of the wrong size first: 67 % against 93 % success).
     core_pad_fraction : without a range hint, the padding of a dense-core candidate (a part
         of the target) as a fraction of its larger side.
     """
@@ -65,6 +69,7 @@ class PreprocessOptions:
     max_scale: float = 3.0
     max_crop_px: int = 720
     core_pad_fraction: float = 0.6
+    rank_by_prior: bool = False
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.denoise_sigma_px) and self.denoise_sigma_px >= 0):
@@ -174,8 +179,8 @@ def preprocess(
     target_size_m : the target's typical image extent per unit range, metres (the larger
         side of its image box times range / focal length, a median over views).
     hint : coarse range prior with its tolerance (:class:`poseinit.base.RangeHint`), or
-        None. It ranks the ROI step's clusters (softly) and bounds the crop's size to the
-        target's size anywhere in the hint's window, never tighter.
+        None. It bounds the crop's size to the target's size anywhere in the hint's
+        window, never tighter (and ranks the ROI step's clusters with ``rank_by_prior``).
     options : :class:`PreprocessOptions`.
 
     Returns
@@ -190,7 +195,8 @@ def preprocess(
     opts = options or PreprocessOptions()
     gray = undistort_gray(image, camera)
     f = focal_px(camera)
-    expected = None if hint is None else f * target_size_m / hint.range_m
+    expected = (None if hint is None or not opts.rank_by_prior
+                else f * target_size_m / hint.range_m)
     # the undistorted image has no data where the distorted one is not sampled
     valid = valid_mask(camera)
     roi = weak_gradient_roi(gray, opts.roi, focal_px=f, target_size_m=target_size_m,
