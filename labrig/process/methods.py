@@ -117,7 +117,8 @@ def silhouette_initializer(model: Any, camera: Any, *, grid: Mapping[str, Any] |
     ----------
     grid : the view grid in people's units, the arguments of
         :meth:`poseinit.silhouette.database.ViewGrid.from_deg` (``ranges_mm``,
-        ``elevations_deg``, ``azimuth_step_deg``); default the reference's 756 views.
+        ``elevations_deg``, ``azimuth_step_deg``); default :class:`ViewGrid`'s scale-normalised
+        396 views (one range, elevations -50..50 deg).
     database : fields of :class:`poseinit.silhouette.database.DatabaseOptions`.
     cache_dir : where :mod:`labrig.dbcache` keeps built databases.
     options : fields of :class:`poseinit.silhouette.initializer.SilhouetteOptions`.

@@ -74,11 +74,15 @@ class ViewGrid:
     elevations_rad : camera elevations above the model's xy plane.
     azimuths_rad : camera azimuths about the model's z axis (from +x towards +y).
 
-    The default is the reference grid (Chiodini et al., Sec. IV): 3 x 7 x 36 = 756 views.
+    The default is scale-normalised: one range (the silhouettes of the 1-4 m the rig sees
+    differ from these by their scale, which the matching takes from the silhouette's area
+    and searches), elevations -50..50 deg every 10 deg, azimuth every 10 deg: 11 x 36 = 396
+    views. The reference grid (Chiodini et al., Sec. IV: 1500/1600/1700 mm, -30..30 deg,
+    756 views) is ``ViewGrid.from_deg()`` with its defaults.
     """
 
-    ranges_m: tuple[float, ...] = (1.5, 1.6, 1.7)
-    elevations_rad: tuple[float, ...] = tuple(math.radians(b) for b in range(-30, 31, 10))
+    ranges_m: tuple[float, ...] = (1.6,)
+    elevations_rad: tuple[float, ...] = tuple(math.radians(b) for b in range(-50, 51, 10))
     azimuths_rad: tuple[float, ...] = tuple(math.radians(a) for a in range(0, 360, 10))
 
     def __post_init__(self) -> None:
@@ -402,7 +406,7 @@ def build_database(model: TargetModel, camera: CameraModel, grid: ViewGrid | Non
     ----------
     model : the NOMINAL target model (metres, model frame).
     camera : the camera; its pinhole part is used (measured images are undistorted).
-    grid : the viewpoints (:class:`ViewGrid`, the reference 756 views by default).
+    grid : the viewpoints (:class:`ViewGrid`, its scale-normalised 396 views by default).
     options : :class:`DatabaseOptions`.
 
     Raises ``ValueError`` when a view sees nothing of the model (a grid whose ranges put

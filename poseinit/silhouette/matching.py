@@ -58,7 +58,7 @@ class MatchOptions:
     range_tolerance : relative disagreement between a view's implied range and the range
         prior above which the view is dropped (only when a prior is given).
     n_moment_candidates : views kept by the moment pre-selection. The default keeps every
-        direction of the default grid (252): a silhouette merged with clutter has moments
+        direction of the default grid (396): a silhouette merged with clutter has moments
         far from its view's, and a tighter cut lost the true view on the simulated sweep
         (69 % success with 120, 76 % with all); the moments still order the views, and cut
         on denser grids.
@@ -67,7 +67,7 @@ class MatchOptions:
     """
 
     range_tolerance: float = 0.3
-    n_moment_candidates: int = 256
+    n_moment_candidates: int = 400
     roll_peaks: int = 2
     n_sc_candidates: int = 10
 

@@ -20,9 +20,12 @@ from rigcore import geometry as g
 SMALL = ViewGrid.from_deg(ranges_mm=(1600.0,), elevations_deg=(-20, 20), azimuth_step_deg=90.0)
 
 
-def test_reference_grid_has_756_views():
+def test_default_grid_is_scale_normalised_and_the_reference_grid_has_756_views():
     grid = ViewGrid()
-    assert grid.size == 756 == len(grid.parameters())
+    # one range (scale-normalised), elevations +-50 deg: the +-45 deg the rig can see
+    assert grid.size == 396 == len(grid.parameters()) and len(grid.ranges_m) == 1
+    assert max(grid.elevations_rad) >= math.radians(45) and min(grid.elevations_rad) <= -math.radians(45)
+    assert ViewGrid.from_deg().size == 756
     assert ViewGrid.from_deg() == grid
     p = grid.parameters()
     assert set(np.round(p[:, 0], 6)) == {1.5, 1.6, 1.7}
