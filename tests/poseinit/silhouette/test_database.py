@@ -25,9 +25,9 @@ def test_default_grid_is_scale_normalised_and_the_reference_grid_has_756_views()
     # one range (scale-normalised), elevations +-50 deg: the +-45 deg the rig can see
     assert grid.size == 396 == len(grid.parameters()) and len(grid.ranges_m) == 1
     assert max(grid.elevations_rad) >= math.radians(45) and min(grid.elevations_rad) <= -math.radians(45)
-    assert ViewGrid.from_deg().size == 756
-    assert ViewGrid.from_deg() == grid
-    p = grid.parameters()
+    ref = ViewGrid.from_deg()
+    assert ref.size == 756
+    p = ref.parameters()
     assert set(np.round(p[:, 0], 6)) == {1.5, 1.6, 1.7}
     assert np.allclose(sorted(set(np.round(np.degrees(p[:, 1]), 6))), range(-30, 31, 10))
     with pytest.raises(ValueError):
