@@ -22,7 +22,9 @@ there is none. The chain (each step in its module):
    images (both streams' lines, the selected groups, the model at the estimate).
 
 Inputs are what the rig has: the raw (distorted) left-eye image, the camera model, the
-NOMINAL target model and a coarse range prior. Never ground truth.
+NOMINAL target model and, optionally, a coarse range prior. Never ground truth. Bad input
+(image size or type, prior, a model without wireframe) is a failed result with a reason
+(:class:`poseinit.base.InitializerBase`), never an exception.
 
 Quality signals (``PoseInitResult.quality``)
 --------------------------------------------
@@ -34,7 +36,20 @@ edge RMS of the final refinement), ``edge_matched_fraction``, ``reprojection_rms
 minus the best support of a refined candidate more than 10 deg / 2 cm away: small or
 negative means ambiguous; equal to ``edge_support`` when no other candidate was refined), ``range_m``,
 ``range_roi_m``, ``roi_extent_px``, ``roi_candidate`` (which ROI candidate the pose is
-in) and ``roi_candidates_tried``.
+in) and ``roi_candidates_tried``: method-specific, for diagnosis. Beside them the shared,
+scene-independent keys of :func:`poseinit.base.pose_quality` (``q_support``,
+``q_chamfer_rel``, ``q_fit_rms_rel``, ``q_margin``, ``q_edge_density``, ``q_contrast``,
+``q_range_ratio``), which the confidence model reads.
+
+Range prior
+-----------
+Optional: a hint within ``prior_tolerance`` (+-25 %, :class:`poseinit.base.RangeHint`). It
+bounds the crop (room for the largest target the hint allows) and the search window (the
+hint's window widened by ``prior_margin``); the ROI step works without it. Without a
+prior the window comes from the ROI candidate's size; clusters more elongated than the
+target's image can be are searched last, a cluster's dense core is a candidate too (the
+target merged with clutter), and a pose much smaller than its cluster is searched again
+in a crop of its own size.
 
 References
 ----------
