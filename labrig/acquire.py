@@ -50,6 +50,7 @@ from drivers.opened import Opened
 from drivers.stage import open_stage
 from drivers.stage.base import Stage
 from drivers.world import SimClock, SimWorld
+from labrig.live import LiveOptions, LiveWorker
 from labrig.runlog import run_log
 from rigcore import geometry as g
 from rigcore.clock import MONOTONIC, Clock
@@ -306,6 +307,8 @@ class Progress:
     target_tracked: bool = True
     support_tracked: bool = True
     message: str = ""
+    #: the live worker's part of the line (``labrig acquire --live``), empty without one
+    live: str = ""
 
 
 class StopRequest:
@@ -340,6 +343,8 @@ class AcquisitionSummary:
     recorded_frames: int = 0
     #: the run was stopped by the operator (Ctrl-C, SIGTERM), not by a device fault
     stopped_by_user: bool = False
+    #: what the live worker did (``--live``; :class:`labrig.live.LiveSummary`), else None
+    live: Any = None
 
 
 class PreflightError(DeviceError):
@@ -435,7 +440,8 @@ class Acquisition:
                  resume: bool = False, stop: StopRequest | None = None,
                  on_progress: Callable[[Progress], None] | None = None,
                  prompt: Callable[[str], None] | None = None, world: Any = None,
-                 max_frames: int | None = None) -> None:
+                 max_frames: int | None = None, live: LiveOptions | None = None,
+                 live_bar: bool = False) -> None:
         if plan not in ("sweep", "calibration"):
             raise ValueError(f"plan must be 'sweep' or 'calibration', got {plan!r}")
         # the session records the mocap rate actually simulated (see _bounded_sim_mocap)
@@ -449,6 +455,13 @@ class Acquisition:
         self.prompt = prompt
         self.world = world
         self.max_frames = max_frames
+        # live pose (a sweep only): the options given, else the rig configuration's live:
+        self.live_options = live if live is not None else LiveOptions.from_config(cfg.live)
+        if live is None and resume and not self.live_options.enabled:
+            # --resume goes on with the live methods the interrupted run had
+            self.live_options = LiveOptions.recorded(Path(out)) or self.live_options
+        self.live_bar = live_bar
+        self.live: LiveWorker | None = None
         self.progress = Progress()
         self.rig: Rig | None = None
         self.writer: Any = None
@@ -482,6 +495,8 @@ class Acquisition:
         refuse: in both cases nothing was written.
         """
         t_wall = time.perf_counter()
+        live_methods = self.live_options.check() \
+            if self.plan == "sweep" and self.live_options.enabled else []
         rec = _Recorder()
         self.rig = self.preflight(rec)
         if self.stop.is_set():  # Ctrl-C during the pre-flight: nothing to record
@@ -518,6 +533,8 @@ class Acquisition:
                 rec.truth = self.writer.truth_table("frames")
                 self.writer.write_truth("world", rig.world.truths())
             self._record_identities(rig)
+            if live_methods:
+                self._start_live(live_methods)
             if first < total:
                 if self.plan == "sweep":
                     self._sweep(rig, rec, first, total)
@@ -548,12 +565,32 @@ class Acquisition:
                 self.writer.close(status, reason)
             log.info("session %s closed %s%s: %d frames of %d", self.out, status,
                      f" ({reason})" if reason else "", self.progress.done, total)
+            live = self._finish_live(status != "complete")
             logs.close()
         return AcquisitionSummary(
             self.out, status, reason, self.progress.done - frames_before, total - frames_before,
             self.progress.dropped, self._flagged, time.perf_counter() - t_wall,
-            recorded_frames=self.progress.done, stopped_by_user=by_user,
+            recorded_frames=self.progress.done, stopped_by_user=by_user, live=live,
         )
+
+    # ------------------------------------------------------------------ live pose
+    def _start_live(self, methods: list[str]) -> None:
+        """Start the live worker (after the session records the camera): a failure is a warning."""
+        try:
+            self.live = LiveWorker(self.out, methods, self.live_options)
+        except (OSError, RuntimeError) as e:
+            log.warning("the live worker could not be started (%s): recording without it", e)
+            return
+        self.writer.update_meta(metadata={"live": self.live_options.to_dict()})
+
+    def _finish_live(self, interrupted: bool) -> Any:
+        """After the session is closed: the worker finishes the backlog (or stops, if the run did)."""
+        if self.live is None:
+            return None
+        summary = self.live.finish(stop=self.stop.is_set, interrupted=interrupted,
+                                   bar=self.live_bar)
+        self.progress.live = self.live.status_text()
+        return summary
 
     # ------------------------------------------------------------------ pre-flight
     def preflight(self, rec: _Recorder | None = None) -> Rig:
@@ -800,6 +837,9 @@ class Acquisition:
         if flags:
             self._flagged += 1
         rec.frame(index, frame.image, row, _truth_row(rig.world, frame))
+        if self.live is not None:
+            self.live.offer(index)  # never blocks: a full queue leaves it for the backlog
+            self.progress.live = self.live.status_text()
         if np.isfinite(row["angle_deg"]):
             self.progress.angle_deg = row["angle_deg"]
 

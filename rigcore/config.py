@@ -403,6 +403,33 @@ class SimulationConfig:
 
 
 @dataclass(frozen=True)
+class LiveConfig:
+    """Pose initializers run while the sweep is recorded (``labrig acquire --live``).
+
+    A separate worker process runs them on each frame once its row and image are written,
+    into ``results/<method>/`` exactly as ``labrig process`` would; triggering never waits
+    for it (frames it cannot take now are done after the sweep).
+    """
+
+    methods: tuple[Literal["svd", "silhouette", "all"], ...] = field(default=(), metadata=limits(doc=(
+        "initializers run live on every frame of a sweep: a list of svd, silhouette or all; "
+        "[] (default): none (--live on the command line overrides it)")))
+    calibration: str | None = field(default=None, metadata=limits(doc=(
+        "camera-to-support calibration file (labrig calibrate): with it the progress line "
+        "shows the running success rate and the last frame's errors against the mocap "
+        "ground truth; null: none (--calibration overrides it)")))
+    confidence: str | None = field(default=None, metadata=limits(doc=(
+        "folder with confidence_<method>.yaml models (labrig report --train): with it the "
+        "progress line shows the share of confident poses; null: none")))
+    queue_frames: int = field(default=32, metadata=limits(ge=1, le=10000, unit="frames", doc=(
+        "frames that may wait for the live worker; a frame recorded while the queue is full "
+        "goes to the backlog, which the worker finishes when idle and after the sweep")))
+    nice: int = field(default=10, metadata=limits(ge=0, le=19, doc=(
+        "niceness added to the live worker's process, so that the acquisition keeps the "
+        "CPU it needs for triggering")))
+
+
+@dataclass(frozen=True)
 class RigConfig:
     """The whole rig: one section per device, the sweep, and the simulated lab."""
 
@@ -415,6 +442,7 @@ class RigConfig:
     mocap: MocapConfig = field(default_factory=MocapConfig)
     acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
 
 
 def load_rig(path: str | Path | None) -> RigConfig:

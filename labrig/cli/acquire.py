@@ -55,11 +55,17 @@ def load_resume_config(session: Path) -> cfgmod.RigConfig:
               help="Run the simulated rig K times faster than real time.")
 @click.option("--frames", "max_frames", type=click.IntRange(1), default=None,
               help="Stop after this many frames (a short test sweep).")
+@click.option("--live", "live", default=None, metavar="METHOD",
+              help="Run pose initializers on every frame while recording: svd, silhouette, all, "
+                   "a comma-separated list, or none (default: the configuration's live.methods).")
+@click.option("--calibration", "calibration", type=click.Path(dir_okay=False, path_type=Path),
+              default=None, help="With --live: calibration file (labrig calibrate) to show the "
+                                 "errors against the mocap ground truth as the sweep goes.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @click.pass_context
 def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, out: Path | None, resume: Path | None,
             plan: str, images: int, time_scale: float | None, max_frames: int | None,
-            quiet: bool) -> None:
+            live: str | None, calibration: Path | None, quiet: bool) -> None:
     """Record a position-triggered sweep (or a calibration set) into a session folder.
 
     With no --config, the built-in simulated rig is used: the reference geometry
@@ -68,11 +74,18 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
 
     Every device is opened and checked first (the stage's identity and state, both
     mocap bodies tracked, a camera frame): a failed check writes nothing and exits 3.
+
+    With --live (or live.methods in the configuration) a worker process runs the pose
+    initializers on each frame as it is recorded and writes results/<method>/ as
+    'labrig process' would; the progress line shows their figures (with --calibration, the
+    errors against the mocap ground truth), and the backlog is finished before the
+    command returns.
     Exit status 0 complete, 3 a device fault ended the run, 130 stopped by Ctrl-C or
     SIGTERM (the session is readable and says why; continue with --resume).
     """
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from labrig.acquire import Acquisition, StopRequest
+    from labrig.live import LiveOptions
 
     if resume is not None:
         if config_path is not None:
@@ -97,6 +110,12 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
 
         plan = open_session(resume).meta.kind
         plan = "calibration" if plan == "calibration" else "sweep"
+    live_opts = _live_options(cfg, live, calibration, LiveOptions)
+    if live_opts.enabled and plan != "sweep":
+        if live is not None:
+            raise click.UsageError("--live runs the pose initializers on a sweep, not on a "
+                                   "calibration set")
+        live_opts = LiveOptions()
 
     stop = StopRequest()
 
@@ -120,14 +139,15 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
             bar.set_postfix_str(
                 f"{p.angle_deg:7.2f} deg  dropped {p.dropped}  target "
                 f"{'ok' if p.target_tracked else 'LOST'}  support "
-                f"{'ok' if p.support_tracked else 'LOST'}  {p.message}", refresh=True)
+                f"{'ok' if p.support_tracked else 'LOST'}  {p.message}"
+                + (f"  {p.live}" if p.live else ""), refresh=True)
 
         def prompt(text: str) -> None:
             click.prompt(text, default="", show_default=False, prompt_suffix=" ")
 
         run = Acquisition(cfg, target, plan=plan, images=images, resume=resume is not None,
                           stop=stop, on_progress=on_progress, prompt=prompt,
-                          max_frames=max_frames)
+                          max_frames=max_frames, live=live_opts, live_bar=not quiet)
         summary = run.run()
     finally:
         if bar is not None:
@@ -139,6 +159,8 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
     click.echo(f"frames: {summary.frames} of {summary.expected}, dropped camera frames: "
                f"{summary.dropped_frames}, flagged frames: {summary.flagged_frames}, "
                f"wall time {summary.wall_time_s:.1f} s")
+    if summary.live is not None:
+        _echo_live(summary, live_opts)
     if summary.status != "complete":
         click.echo(f"the run's log: {summary.path / 'logs'}/")
         if summary.recorded_frames > 0 and summary.frames < summary.expected:
@@ -147,3 +169,36 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
             click.echo(f"no frame was recorded: run 'labrig doctor' to check the rig, then start "
                        f"again in a new folder (or remove {summary.path})")
         ctx.exit(EXIT_INTERRUPTED if summary.stopped_by_user else EXIT_DEVICE)
+
+
+def _live_options(cfg: cfgmod.RigConfig, live: str | None, calibration: Path | None,
+                  options_cls: type) -> object:
+    """The live options: the configuration's ``live:``, with --live and --calibration over it."""
+    opts = options_cls.from_config(cfg.live)
+    if live is not None:
+        names = () if live.strip().lower() == "none" else \
+            tuple(m.strip() for m in live.split(",") if m.strip())
+        opts = dataclasses.replace(opts, methods=names)
+    if calibration is not None:
+        if not opts.enabled:
+            raise click.UsageError("--calibration is for --live: give --live METHOD too")
+        opts = dataclasses.replace(opts, calibration=str(calibration))
+    return opts
+
+
+def _echo_live(summary: object, opts: object) -> None:
+    """The live worker's figures, then (with a calibration) the comparison table of labrig demo."""
+    from labrig.live import live_table
+
+    lv = summary.live
+    click.echo(f"live: {lv.status}" + (f" ({lv.reason})" if lv.reason else "")
+               + f", {lv.skipped} frames left to the backlog by a full queue, "
+               f"{lv.backlog_after_sweep} to do when the sweep ended, done "
+               f"{lv.finish_s:.1f} s after it")
+    for s in lv.methods.values():
+        click.echo(f"  {s.text()}")
+    if lv.status != "complete":
+        click.echo(f"  finish the results with: labrig process {summary.path}")
+    if opts.calibration is not None and lv.status == "complete":
+        click.echo("")
+        click.echo(live_table(summary.path, opts.calibration, list(lv.methods)))

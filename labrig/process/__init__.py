@@ -57,13 +57,13 @@ from labrig.process.methods import (
     silhouette_initializer,
     svd_initializer,
 )
-from labrig.process.run import MethodRun, process_session, range_prior_m
+from labrig.process.run import MethodRun, Processing, no_image_row, process_session, range_prior_m
 from labrig.process.worker import FrameTask, _build_state, run_frame
 
 __all__ = [
     "DEFAULT_METHODS", "EXECUTORS", "METHODS", "FrameTask", "MethodEvaluation", "MethodRun",
-    "SessionEvaluation", "_build_state", "dataclass_options", "evaluate_session",
-    "limit_threads", "nominal_model", "process_session", "range_prior_m", "register_method",
+    "Processing", "SessionEvaluation", "_build_state", "dataclass_options", "evaluate_session",
+    "limit_threads", "no_image_row", "nominal_model", "process_session", "range_prior_m", "register_method",
     "resolve_methods", "run_frame", "session_T_support_cam", "silhouette_initializer",
     "svd_initializer",
 ]

@@ -255,39 +255,27 @@ def process_session(
         parameters (and not ``force``).
     LabrigError : unknown method, unloadable initializer, unreachable Dask scheduler.
     """
-    root = Path(session_path).resolve()
-    session = open_session(root)
-    names = resolve_methods(methods)
-    session.camera_model()  # SessionError now, not in every worker
-    nominal_model(session)
-    prior = range_prior_m(session, range_prior_mm, no_range_prior)
-    opts = {m: dict((options or {}).get(m, {})) for m in names}
+    job = Processing(session_path, methods, force=force, options=options,
+                     range_prior_mm=range_prior_mm, no_range_prior=no_range_prior, debug=debug)
+    root, names, prior = job.root, job.names, job.prior
     workers = max(1, int(workers or os.cpu_count() or 1))
-    frames = session.frames
+    frames = job.session.frames
     indices = [int(i) for i in frames["index"]]
     has_image = {int(i): bool(img) for i, img in zip(frames["index"], frames["image"], strict=True)}
 
-    runs = {m: MethodRun(m, frames=len(indices)) for m in names}
-    writers: dict[str, _MethodWriter] = {}
     todo: list[FrameTask] = []
     reorder: dict[str, _Reorder] = {}
     no_image_rows: dict[str, list[dict]] = {}
     for m in names:
-        params = {"factory": METHODS[m], "options": opts[m], "range_prior_m": prior}
-        w = _MethodWriter(root, m, params, force, runs[m])
-        writers[m] = w
-        pending = [i for i in indices if i not in w.done]
-        runs[m].skipped = len(indices) - len(pending)
+        pending = [i for i in indices if i not in job.done[m]]
+        job.runs[m].skipped = len(indices) - len(pending)
         reorder[m] = _Reorder(pending)
         no_image_rows[m] = []
-        oj = json.dumps(opts[m], sort_keys=True)
         for i in pending:
             if has_image[i]:
-                todo.append(FrameTask(str(root), m, METHODS[m], oj, i, prior, debug))
+                todo.append(job.task(m, i))
             else:
-                no_image_rows[m].append({"index": i, "success": False, "quality": {},
-                                         "reason": "no image (see the frame's flags)",
-                                         "time_s": 0.0})
+                no_image_rows[m].append(no_image_row(i))
     total = len(todo) + sum(len(v) for v in no_image_rows.values())
     logs = contextlib.ExitStack()
     with contextlib.suppress(OSError):  # a log that cannot be written stops nothing
@@ -298,14 +286,13 @@ def process_session(
     bar, report = _progress(progress, total)
     status, reason = "complete", ""
     pool = None
-    t0 = {m: time.perf_counter() for m in names}
     try:
         for m in names:
             for r in no_image_rows[m]:
-                _accept(r, m, runs, writers, reorder)
+                _accept(r, m, job, reorder)
                 report(m, 1)
         if todo:
-            _prepare({t.method for t in todo}, session, opts)
+            job.prepare({t.method for t in todo})
             pool = _make_pool(executor, workers, scheduler)
             slots = pool.capacity(workers) if hasattr(pool, "capacity") else workers
             window = max_in_flight or (2 * slots + 2)
@@ -331,7 +318,7 @@ def process_session(
                             "a worker process died while processing (killed, or out of "
                             "memory?): the frames done so far are kept; rerun to resume, with "
                             "fewer --workers if memory is short") from None
-                    _accept(r, task.method, runs, writers, reorder)
+                    _accept(r, task.method, job, reorder)
                     report(task.method, 1)
     except KeyboardInterrupt:
         status, reason = "interrupted", "interrupted by the user (Ctrl-C)"
@@ -345,24 +332,96 @@ def process_session(
             pool.shutdown(cancel=status != "complete")
         for m in names:
             for r in reorder[m].rest():
-                _write_result(r, m, runs, writers)
-            run = runs[m]
-            st = status if status != "complete" else ("interrupted" if run.errors else "complete")
-            rs = reason or (f"{run.errors} frames raised errors, first: {run.first_error}"
-                            if run.errors else "")
-            if writers[m].opened:
-                writers[m].close(st, rs)
-                run.status, run.reason = st, rs
-            elif run.errors:
-                run.status, run.reason = "interrupted", rs
-            run.wall_time_s = time.perf_counter() - t0[m]
-            log.info("%s (%s, %.1f s)", run.describe(), run.status, run.wall_time_s)
+                job.write(r, m)
+        job.close(status, reason)
         if bar is not None:
             bar.close()
         logs.close()
         if executor == "serial":
             _STATES.clear()  # the next call may see a resumed, longer session
-    return runs
+    return job.runs
+
+
+class Processing:
+    """The results writers and bookkeeping of one processing run over one session.
+
+    Shared by :func:`process_session` (frames from the session, over a pool) and the live
+    worker of ``labrig acquire --live`` (:mod:`labrig.live`: frames as they are recorded,
+    in one process), so that both write the same results in the same format, with the
+    same parameters, and either resumes the other's.
+
+    Opening checks the session (camera intrinsics, nominal model), the methods and,
+    for results already there, that they were made with the same parameters
+    (SessionError otherwise, unless ``force``).
+    """
+
+    def __init__(self, session_path: str | Path, methods: str | Sequence[str] = "all", *,
+                 force: bool = False, options: Mapping[str, Mapping[str, Any]] | None = None,
+                 range_prior_mm: float | None = None, no_range_prior: bool = False,
+                 debug: bool = False) -> None:
+        self.root = Path(session_path).resolve()
+        self.session = open_session(self.root)
+        self.names = resolve_methods(methods)
+        self.session.camera_model()  # SessionError now, not in every worker
+        nominal_model(self.session)
+        self.prior = range_prior_m(self.session, range_prior_mm, no_range_prior)
+        self.opts = {m: dict((options or {}).get(m, {})) for m in self.names}
+        self._opts_json = {m: json.dumps(self.opts[m], sort_keys=True) for m in self.names}
+        self.debug = debug
+        n = len(self.session.frames)
+        self.runs = {m: MethodRun(m, frames=n) for m in self.names}
+        self.writers: dict[str, _MethodWriter] = {}
+        for m in self.names:
+            params = {"factory": METHODS[m], "options": self.opts[m], "range_prior_m": self.prior}
+            self.writers[m] = _MethodWriter(self.root, m, params, force, self.runs[m])
+        #: per method, the frames in its results (earlier runs' and this run's)
+        self.done: dict[str, set[int]] = {m: set(w.done) for m, w in self.writers.items()}
+        self._t0 = {m: time.perf_counter() for m in self.names}
+
+    def task(self, method: str, index: int) -> FrameTask:
+        """The worker's task for frame ``index`` of ``method``."""
+        return FrameTask(str(self.root), method, METHODS[method], self._opts_json[method],
+                         int(index), self.prior, self.debug)
+
+    def prepare(self, methods: Iterable[str] | None = None) -> None:
+        """Run the factories' ``prepare`` hooks (e.g. build the silhouette view database)."""
+        _prepare(set(self.names if methods is None else methods), self.session, self.opts)
+
+    def write(self, r: dict, method: str) -> None:
+        """Write a worker's result row (:func:`labrig.process.worker.run_frame`) of ``method``."""
+        run = self.runs[method]
+        self.writers[method].add(r)
+        self.done[method].add(int(r["index"]))
+        run.processed += 1
+        run.poses += int(bool(r["success"]))
+        run.frame_time_s += float(r.get("time_s") or 0.0)
+
+    def error(self, r: dict, method: str) -> None:
+        """Count a frame whose initializer raised (not written: a later run retries it)."""
+        run = self.runs[method]
+        run.errors += 1
+        run.first_error = run.first_error or f"frame {r['index']}: {r['error']}"
+
+    def close(self, status: str, reason: str = "") -> None:
+        """Close every method's results ``status`` (``interrupted`` too if frames raised)."""
+        for m in self.names:
+            run = self.runs[m]
+            st = status if status != "complete" else ("interrupted" if run.errors else "complete")
+            rs = reason or (f"{run.errors} frames raised errors, first: {run.first_error}"
+                            if run.errors else "")
+            if self.writers[m].opened:
+                self.writers[m].close(st, rs)
+                run.status, run.reason = st, rs
+            elif run.errors:
+                run.status, run.reason = "interrupted", rs
+            run.wall_time_s = time.perf_counter() - self._t0[m]
+            log.info("%s (%s, %.1f s)", run.describe(), run.status, run.wall_time_s)
+
+
+def no_image_row(index: int) -> dict:
+    """The result row of a frame recorded without an image."""
+    return {"index": int(index), "success": False, "quality": {},
+            "reason": "no image (see the frame's flags)", "time_s": 0.0}
 
 
 def _prepare(methods: set[str], session: Any, opts: Mapping[str, Mapping[str, Any]]) -> None:
@@ -377,26 +436,14 @@ def _prepare(methods: set[str], session: Any, opts: Mapping[str, Mapping[str, An
         prep(model, camera, **opts.get(m, {}))
 
 
-def _accept(r: dict, method: str, runs: dict[str, MethodRun], writers: dict[str, _MethodWriter],
-            reorder: dict[str, _Reorder]) -> None:
-    run = runs[method]
+def _accept(r: dict, method: str, job: Processing, reorder: dict[str, _Reorder]) -> None:
     if "error" in r:
-        run.errors += 1
-        run.first_error = run.first_error or f"frame {r['index']}: {r['error']}"
+        job.error(r, method)
         ready = reorder[method].put(r["index"], None)
     else:
         ready = reorder[method].put(r["index"], r)
     for row in ready:
-        _write_result(row, method, runs, writers)
-
-
-def _write_result(r: dict, method: str, runs: dict[str, MethodRun],
-                  writers: dict[str, _MethodWriter]) -> None:
-    run = runs[method]
-    writers[method].add(r)
-    run.processed += 1
-    run.poses += int(bool(r["success"]))
-    run.frame_time_s += float(r.get("time_s") or 0.0)
+        job.write(row, method)
 
 
 def _progress(progress: bool | Callable[[str, int, int], None], total: int):

@@ -52,6 +52,9 @@ def _state_for(task: FrameTask) -> _WorkerState:
     key = (task.session, task.method, task.factory, task.options_json, threading.get_ident())
     st = _STATES.get(key)
     if st is not None:
+        if task.index > st.session.last_index:
+            # a session still being recorded (labrig acquire --live): read its new rows
+            st.session = open_session(task.session)
         return st
     with _STATES_LOCK:
         st = _STATES.get(key)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -195,3 +196,15 @@ class BrokenInitializer(MarkerInitializer):
         if int(np.asarray(image).sum()) % 2:
             raise RuntimeError("bug")
         return super().estimate(image, range_prior_m, debug)
+
+
+class SlowInitializer(MarkerInitializer):
+    """The marker initializer taking half a second per frame (slower than a 3x frame period)."""
+
+    def estimate(self, image, range_prior_m=None, debug: bool = False) -> PoseInitResult:
+        time.sleep(0.5)
+        return super().estimate(image, range_prior_m, debug)
+
+
+def make_slow_initializer(model, camera, **options) -> SlowInitializer:
+    return SlowInitializer(model, camera, **options)

@@ -1,0 +1,646 @@
+"""Live pose during acquisition (``labrig acquire --live``): a worker process beside the sweep.
+
+The acquisition thread hands the worker frame INDICES, never images: after it has written
+a frame's image and row it does a non-blocking put on a bounded queue
+(:meth:`LiveWorker.offer`); when the queue is full the frame is left for the backlog and
+counted, so triggering never waits on the live work. The worker (:func:`live_main`, a
+spawned process at a lower CPU priority, one thread) reads each frame from the session
+with the :mod:`sessions` reader and runs the initializers through exactly the code
+``labrig process`` uses (:class:`labrig.process.Processing`,
+:func:`labrig.process.run_frame`): the same ``results/<method>/`` format, the same
+parameters, the same resumability, so that ``labrig process`` afterwards finds nothing to
+do. The worker writes nothing else: never the recorded data.
+
+While the queue is empty the worker takes frames it skipped (the backlog); after the
+sweep it finishes every frame of the session still without results (the backlog, and on
+``--resume`` whatever an earlier run left) before ``acquire`` returns
+(:meth:`LiveWorker.finish`, with a progress bar).
+
+After each frame the worker judges it (:class:`_Judge`), apart from the algorithm and after
+it has returned: with a calibration file, the error against the mocap ground truth
+(:func:`sessions.groundtruth.session_ground_truth`, :func:`rigcore.evaluate.frame_errors`,
+the rule of ``labrig report``); with confidence models (``labrig report --train`` writes
+``confidence_<method>.yaml``), whether the pose is confident. The parent sums these into
+the progress line (:meth:`LiveWorker.status_text`).
+
+Failures: a worker that dies (killed, out of memory) is reported as a warning and the
+acquisition goes on; its results stay resumable (``labrig process`` or ``--resume``
+finish them). Ctrl-C and SIGTERM stop the acquisition as before; the worker ignores
+SIGINT (the terminal sends it to the whole process group) and is told to stop after the
+frame it is on, closing its results ``interrupted``. A worker whose parent died (kill -9)
+does the same.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import multiprocessing
+import os
+import queue
+import resource
+import signal
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rigcore.errors import CalibrationError, ConfigError, LabrigError
+
+log = logging.getLogger(__name__)
+
+_END = -1  # the queue's "the sweep has ended" message (frame indices are >= 0)
+
+
+# =========================================================================== options
+
+
+@dataclass(frozen=True)
+class LiveOptions:
+    """What to run live (the rig configuration's ``live:`` section, or the command line).
+
+    ``methods`` as ``labrig process --method`` takes them (``all``, names); ``options`` per
+    method, keyword options of its factory (as ``labrig process --options``: the same
+    options give the same results parameters, so ``labrig process`` resumes them).
+    """
+
+    methods: tuple[str, ...] = ()
+    calibration: str | None = None
+    confidence: str | None = None
+    queue_frames: int = 32
+    nice: int = 10
+    options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    @classmethod
+    def from_config(cls, live: Any) -> LiveOptions:
+        """From :class:`rigcore.config.LiveConfig`."""
+        return cls(tuple(live.methods), live.calibration, live.confidence,
+                   int(live.queue_frames), int(live.nice))
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.methods)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data, as recorded in the session (``session.yaml: metadata.live``)."""
+        return {"methods": list(self.methods), "calibration": self.calibration,
+                "confidence": self.confidence, "queue_frames": self.queue_frames,
+                "nice": self.nice, "options": {m: dict(v) for m, v in self.options.items()}}
+
+    @classmethod
+    def recorded(cls, session: str | Path) -> LiveOptions | None:
+        """The live options an earlier run of this session recorded (None: none, or unreadable)."""
+        from sessions import open_session
+
+        try:
+            d = (open_session(session).meta.metadata or {}).get("live")
+            if not d:
+                return None
+            return cls(tuple(d["methods"]), d.get("calibration"), d.get("confidence"),
+                       int(d.get("queue_frames", 32)), int(d.get("nice", 10)),
+                       dict(d.get("options") or {}))
+        except (LabrigError, KeyError, TypeError, ValueError):
+            return None
+
+    def check(self) -> list[str]:
+        """The method names; ConfigError (naming the ``live.`` key) for what cannot work."""
+        from labrig.process import resolve_methods
+
+        try:
+            names = resolve_methods(list(self.methods))
+        except LabrigError as e:
+            raise ConfigError(str(e), "live.methods") from None
+        if self.calibration is not None:
+            from sessions.calibration_file import load_calibration
+
+            try:
+                load_calibration(self.calibration)
+            except CalibrationError as e:
+                raise ConfigError(f"{e}", "live.calibration") from None
+        if self.confidence is not None and not Path(self.confidence).is_dir():
+            raise ConfigError(f"{self.confidence} is not a folder: give the report folder of "
+                              "'labrig report --train ...' (its confidence_<method>.yaml)",
+                              "live.confidence")
+        return names
+
+
+@dataclass(frozen=True)
+class _Spec:
+    """What the worker process needs (small and picklable: it crosses a spawn)."""
+
+    session: str
+    methods: tuple[str, ...]
+    factories: dict[str, str]
+    options: dict[str, dict[str, Any]]
+    calibration: str | None
+    confidence: str | None
+    nice: int
+    parent_pid: int
+
+
+# =========================================================================== the worker process
+
+
+class _Judge:
+    """Judges a frame's result after the method returned it: errors and confidence.
+
+    The ground truth (mocap poses + the calibration) and the confidence models are read
+    here, in the worker, and never handed to the initializer.
+    """
+
+    def __init__(self, spec: _Spec, session: Any) -> None:
+        from labrig.process import nominal_model, session_T_support_cam
+        from rigcore.evaluate import SuccessRule
+
+        self.rule = SuccessRule()
+        self.T_support_cam = None
+        if spec.calibration is not None:
+            self.T_support_cam, _ = session_T_support_cam(session, spec.calibration)
+        self.T_target_model = nominal_model(session).T_target_model
+        self.models: dict[str, Any] = {}
+        if spec.confidence is not None:
+            import yaml
+
+            from rigcore.confidence import ConfidenceModel
+
+            for m in spec.methods:
+                p = Path(spec.confidence) / f"confidence_{m}.yaml"
+                if p.is_file():
+                    self.models[m] = ConfidenceModel.from_dict(
+                        yaml.safe_load(p.read_text(encoding="utf-8")))
+        self._truth: tuple[int, Any, Any] | None = None
+
+    def __call__(self, method: str, r: dict, session: Any) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        returned = bool(r["success"])
+        model = self.models.get(method)
+        if model is not None:
+            import pandas as pd
+
+            q = pd.DataFrame([r.get("quality") or {}])
+            out["confident"] = bool(model.confident(q, [returned])[0])
+        if self.T_support_cam is not None:
+            from rigcore.evaluate import frame_errors
+            from sessions.groundtruth import session_ground_truth
+
+            if self._truth is None or self._truth[0] != len(session.frames):
+                T_true, valid = session_ground_truth(session, self.T_support_cam,
+                                                     self.T_target_model)
+                self._truth = (len(session.frames), T_true, valid)
+            _, T_true, valid = self._truth
+            hit = np.flatnonzero(session.frames["index"].to_numpy() == int(r["index"]))
+            if len(hit):
+                k = int(hit[0])
+                T_est = np.asarray(r.get("T_cam_model", np.eye(4)), dtype=float)[None]
+                fe = frame_errors([r["index"]], T_est, [returned], T_true[k:k + 1],
+                                  valid[k:k + 1], self.rule)
+                out["evaluated"] = bool(fe.evaluated[0])
+                out["success"] = bool(fe.success[0])
+                out["e_t_m"] = float(fe.position_error_m[0])
+                out["e_r_deg"] = float(np.degrees(fe.rotation_error_rad[0]))
+        return out
+
+
+class _Frames:
+    """The worker's view of the growing session (reopened when a newer frame is asked for)."""
+
+    def __init__(self, path: str) -> None:
+        from sessions import open_session
+
+        self._open = open_session
+        self.path = path
+        self.session = open_session(path)
+
+    def get(self, index: int) -> Any:
+        if index > self.session.last_index:
+            self.session = self._open(self.path)
+        return self.session
+
+    def refresh(self) -> Any:
+        self.session = self._open(self.path)
+        return self.session
+
+
+def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any) -> None:
+    """The worker process: frame indices in, ``results/<method>/`` written, messages out."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the acquisition's: it stops us
+    with contextlib.suppress(OSError):
+        os.nice(int(spec.nice))
+    from labrig.process import METHODS, Processing, limit_threads, no_image_row, run_frame
+    from labrig.runlog import run_log
+
+    limit_threads(1)  # one core: the acquisition (and a simulated rig) need the other
+    METHODS.update(spec.factories)  # methods registered in the parent (spawn starts afresh)
+    logs = contextlib.ExitStack()
+    with contextlib.suppress(OSError):
+        logs.enter_context(run_log(spec.session, "live"))
+    try:
+        job = Processing(spec.session, list(spec.methods), options=spec.options)
+        frames = _Frames(spec.session)
+        judge = _Judge(spec, frames.session)
+        job.prepare()
+    except Exception as e:  # noqa: BLE001 - reported to the parent, which goes on without us
+        log.exception("the live worker could not start")
+        outbox.put({"kind": "error", "text": f"{type(e).__name__}: {e}"})
+        logs.close()
+        return
+    outbox.put({"kind": "started", "done": {m: sorted(job.done[m]) for m in job.names}})
+    tried: dict[str, set[int]] = {m: set() for m in job.names}  # frames whose method raised
+    seen = -1  # the newest frame index received
+
+    def do_frame(index: int) -> None:
+        session = frames.get(index)
+        rows = session.frames.index[session.frames["index"] == index]
+        if len(rows) == 0:
+            return
+        has_image = bool(session.frames.loc[rows[0], "image"])
+        for m in job.names:
+            if index in job.done[m] or index in tried[m]:
+                continue
+            r = run_frame(job.task(m, index)) if has_image else no_image_row(index)
+            msg: dict[str, Any] = {"kind": "frame", "method": m, "index": index}
+            if "error" in r:
+                job.error(r, m)
+                tried[m].add(index)
+                msg["error"] = r["error"]
+            else:
+                job.write(r, m)
+                msg["pose"] = bool(r["success"])
+                msg.update(judge(m, r, session))
+            outbox.put(msg)
+
+    def backlog(upto: int | None) -> list[int]:
+        """Frames of the session (up to ``upto``) some method has not done yet, oldest first."""
+        session = frames.refresh()
+        out = []
+        for i in session.frames["index"]:
+            i = int(i)
+            if upto is not None and i > upto:
+                break
+            if any(i not in job.done[m] and i not in tried[m] for m in job.names):
+                out.append(i)
+        return out
+
+    def parent_gone() -> bool:
+        return os.getppid() != spec.parent_pid
+
+    status, reason = "complete", ""
+    try:
+        ended = False
+        idle_backlog: list[int] = []
+        while not ended:
+            if stop.is_set() or parent_gone():
+                status, reason = "interrupted", "the acquisition stopped" if stop.is_set() \
+                    else "the acquisition process died"
+                break
+            try:
+                index = inbox.get(timeout=0.2)
+            except queue.Empty:
+                # idle: a skipped frame (older than the newest received: no race with a put)
+                if not idle_backlog and seen >= 0:
+                    idle_backlog = backlog(seen - 1)
+                if idle_backlog:
+                    do_frame(idle_backlog.pop(0))
+                continue
+            if index == _END:
+                ended = True
+                break
+            seen = max(seen, int(index))
+            do_frame(int(index))
+            idle_backlog = []  # recomputed at the next idle moment
+        if ended:
+            rest = backlog(None)
+            outbox.put({"kind": "backlog", "frames": len(rest)})
+            for index in rest:
+                if stop.is_set() or parent_gone():
+                    status, reason = "interrupted", "stopped while finishing the backlog"
+                    break
+                do_frame(index)
+    except BaseException as e:
+        status, reason = "interrupted", f"{type(e).__name__}: {e}"
+        log.exception("the live worker stopped")
+        raise
+    finally:
+        with contextlib.suppress(Exception):  # the session grew while we worked
+            n = len(frames.refresh().frames)
+            for run in job.runs.values():
+                run.frames = n
+        job.close(status, reason)
+        peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        with contextlib.suppress(Exception):
+            outbox.put({"kind": "closed", "status": status, "reason": reason,
+                        "peak_rss_mb": peak_kb / 1024.0,
+                        "runs": {m: r.describe() for m, r in job.runs.items()}})
+        logs.close()
+
+
+# =========================================================================== the parent side
+
+
+@dataclass
+class LiveMethodStats:
+    """Running figures of one method, from the worker's messages.
+
+    ``confident`` counts only when confidence models were given (``confidence_known``);
+    ``evaluated`` / ``successes`` / ``last_e_*`` only with a calibration.
+    """
+
+    method: str
+    processed: int = 0
+    poses: int = 0
+    last_e_t_m: float = float("nan")  # the last frame's errors (m, deg)
+    last_e_r_deg: float = float("nan")
+    confident: int = 0
+    confidence_known: int = 0
+    last_index: int = -1  # the last frame reported
+    evaluated: int = 0
+    successes: int = 0
+    errors: int = 0  # frames whose method raised (a later run retries them)
+
+    def add(self, msg: Mapping[str, Any]) -> None:
+        self.last_index = int(msg["index"])
+        if "error" in msg:
+            self.errors += 1
+            return
+        self.processed += 1
+        self.poses += int(bool(msg.get("pose")))
+        if "confident" in msg:
+            self.confidence_known += 1
+            self.confident += int(bool(msg["confident"]))
+        if msg.get("evaluated"):
+            self.evaluated += 1
+            self.successes += int(bool(msg.get("success")))
+        if "e_t_m" in msg:
+            self.last_e_t_m = float(msg["e_t_m"])
+            self.last_e_r_deg = float(msg["e_r_deg"])
+
+    def text(self) -> str:
+        """``svd pose 92% conf 40% ok 71% E_T 2.1cm E_R 0.8deg`` (shares of processed frames)."""
+        def pct(a: int, b: int) -> str:
+            return f"{100.0 * a / b:.0f}%" if b else "-"
+
+        s = f"{self.method} pose {pct(self.poses, self.processed)}"
+        if self.confidence_known:
+            s += f" conf {pct(self.confident, self.confidence_known)}"
+        if self.evaluated:
+            s += f" ok {pct(self.successes, self.evaluated)}"
+        if self.last_index >= 0 and math.isfinite(self.last_e_t_m):
+            s += f" E_T {100 * self.last_e_t_m:.1f}cm E_R {self.last_e_r_deg:.1f}deg"
+        if self.errors:
+            s += f" ERR {self.errors}"
+        return s
+
+
+@dataclass
+class LiveSummary:
+    """What the live worker did in one acquisition.
+
+    Attributes
+    ----------
+    methods : per method, its running figures at the end.
+    skipped : frames the queue was full for (left for the backlog).
+    backlog_after_sweep : frames without results when the sweep ended (all methods).
+    finish_s : wall time from the sweep's end until the worker had finished (s).
+    history : ``(t_s, recorded, done, skipped)`` per recorded frame: seconds since the
+        worker started, frames recorded, frames with results of every method, frames
+        skipped so far; the backlog is ``recorded - done``.
+    status : ``complete``, ``interrupted``, ``crashed`` (the worker died) or
+        ``failed`` (it could not start).
+    reason : why, when not complete.
+    peak_rss_mb : the worker's peak resident memory (MB).
+    runs : per method, the worker's :meth:`labrig.process.MethodRun.describe`.
+    """
+
+    methods: dict[str, LiveMethodStats]
+    skipped: int = 0
+    backlog_after_sweep: int = 0
+    finish_s: float = float("nan")
+    history: list[tuple[float, int, int, int]] = field(default_factory=list)
+    status: str = "complete"
+    reason: str = ""
+    peak_rss_mb: float = float("nan")
+    runs: dict[str, str] = field(default_factory=dict)
+
+
+class LiveWorker:
+    """The parent's handle on the live worker process (see the module docstring).
+
+    :meth:`offer` is called by the acquisition thread after each frame is written and
+    never blocks; :meth:`status_text` gives the progress line; :meth:`finish`, after the
+    session is closed, waits for the worker to finish the backlog.
+    """
+
+    def __init__(self, session: str | Path, methods: Sequence[str], options: LiveOptions) -> None:
+        from labrig.process import METHODS
+
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process with device threads
+        self.methods = list(methods)
+        self._inbox = ctx.Queue(maxsize=int(options.queue_frames))
+        self._outbox = ctx.Queue()
+        self._stop = ctx.Event()
+        spec = _Spec(str(Path(session).resolve()), tuple(self.methods),
+                     {m: METHODS[m] for m in self.methods},
+                     {m: dict(v) for m, v in (options.options or {}).items()},
+                     options.calibration, options.confidence, int(options.nice), os.getpid())
+        self.stats = {m: LiveMethodStats(m) for m in self.methods}
+        self.summary = LiveSummary(self.stats)
+        self._done: dict[str, set[int]] = {m: set() for m in self.methods}
+        self._all_done: set[int] = set()  # frames with results of every method
+        self._recorded: set[int] = set()  # frames this acquisition recorded
+        self._queue_frames = int(options.queue_frames)
+        self._backlog_total = 0  # frames the worker still had to do when the sweep ended
+        self._backlog_done = 0
+        self._warned_behind = False
+        self._ended = False
+        self._closed = False
+        self._t0 = time.perf_counter()
+        self.proc = ctx.Process(target=live_main, args=(spec, self._inbox, self._outbox, self._stop),
+                                name="labrig-live", daemon=True)
+        self.proc.start()
+        log.info("live worker started (pid %d): %s, queue of %d frames", self.proc.pid,
+                 ", ".join(self.methods), options.queue_frames)
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid
+
+    @property
+    def alive(self) -> bool:
+        return self.summary.status not in ("crashed", "failed") and not self._closed
+
+    # ------------------------------------------------------------------ messages
+    def poll(self) -> None:
+        """Read the worker's messages (never blocks); notice a worker that died."""
+        while True:
+            try:
+                msg = self._outbox.get_nowait()
+            except (queue.Empty, OSError, EOFError, ValueError):
+                break
+            self._message(msg)
+        if not self._closed and self.summary.status not in ("crashed", "failed") \
+                and self.proc.exitcode is not None:
+            # one more look: the worker may have closed just now
+            with contextlib.suppress(queue.Empty, OSError, EOFError, ValueError):
+                while True:
+                    self._message(self._outbox.get(timeout=0.05))
+            if not self._closed:
+                self.summary.status = "crashed"
+                self.summary.reason = f"the live worker died (exit code {self.proc.exitcode})"
+                log.warning("%s: the acquisition goes on without live results; the frames "
+                            "it did are kept, run 'labrig process SESSION' afterwards for "
+                            "the rest", self.summary.reason)
+
+    def _message(self, msg: Mapping[str, Any]) -> None:
+        kind = msg.get("kind")
+        if kind == "frame":
+            m, i = msg["method"], int(msg["index"])
+            self.stats[m].add(msg)
+            self._note_done(m, i)
+        elif kind == "started":
+            for m, done in msg["done"].items():
+                for i in done:
+                    self._note_done(m, int(i))
+        elif kind == "backlog":
+            self._backlog_total = int(msg["frames"])
+            self._backlog_done = 0
+        elif kind == "error":
+            self.summary.status, self.summary.reason = "failed", msg["text"]
+            log.warning("the live worker could not start (%s): the acquisition goes on "
+                        "without live results", msg["text"])
+        elif kind == "closed":
+            self._closed = True
+            if self.summary.status == "complete":
+                self.summary.status = msg["status"]
+                self.summary.reason = msg["reason"]
+            self.summary.peak_rss_mb = float(msg["peak_rss_mb"])
+            self.summary.runs = dict(msg["runs"])
+
+    def _note_done(self, method: str, index: int) -> None:
+        d = self._done[method]
+        if index in d:
+            return
+        d.add(index)
+        if all(index in self._done[m] for m in self.methods):
+            self._all_done.add(index)
+            self._backlog_done += 1
+
+    # ------------------------------------------------------------------ the acquisition side
+    def offer(self, index: int) -> None:
+        """Frame ``index`` is written: queue it for the worker, or leave it for the backlog.
+
+        Never blocks (a put_nowait on the bounded queue).
+        """
+        self.poll()
+        self._recorded.add(int(index))
+        if self.alive:
+            try:
+                self._inbox.put_nowait(int(index))
+            except queue.Full:
+                self.summary.skipped += 1
+                if not self._warned_behind:
+                    self._warned_behind = True
+                    log.warning("the live worker falls behind (queue of %d frames full at "
+                                "frame %d): frames are left for the backlog, done when it is "
+                                "idle and after the sweep", self._queue_frames, index)
+        self.summary.history.append((time.perf_counter() - self._t0, len(self._recorded),
+                                     self.done_frames, self.summary.skipped))
+
+    @property
+    def done_frames(self) -> int:
+        """Frames this acquisition recorded that have results of every method."""
+        return len(self._recorded & self._all_done)
+
+    @property
+    def backlog(self) -> int:
+        """Frames this acquisition recorded that do not have results of every method yet."""
+        return len(self._recorded) - self.done_frames
+
+    def status_text(self) -> str:
+        """The live part of the progress line: per method, then the backlog."""
+        if self.summary.status == "crashed":
+            return "live: worker DIED (see the log)"
+        if self.summary.status == "failed":
+            return "live: could not start (see the log)"
+        parts = [s.text() for s in self.stats.values()]
+        parts.append(f"backlog {self.backlog}" + (f" (skipped {self.summary.skipped})"
+                                                  if self.summary.skipped else ""))
+        return "live: " + " | ".join(parts)
+
+    # ------------------------------------------------------------------ the end
+    def finish(self, stop: Callable[[], bool] = lambda: False, interrupted: bool = False,
+               bar: bool = False, timeout_s: float | None = None) -> LiveSummary:
+        """After the sweep: let the worker finish the backlog (or stop it), wait for it.
+
+        ``interrupted``: the acquisition was stopped (Ctrl-C, SIGTERM, a fault): the worker
+        stops after its current frame and closes its results ``interrupted`` (``--resume``
+        or ``labrig process`` finish them). ``stop()`` returning True while waiting does
+        the same. ``bar``: a tqdm bar of the backlog on stderr.
+        """
+        t0 = time.perf_counter()
+        self.poll()
+        self.summary.backlog_after_sweep = self.backlog
+        if interrupted:
+            self._stop.set()
+        elif self.alive:
+            while True:  # the end message: the queue may be full, the worker may die
+                try:
+                    self._inbox.put(_END, timeout=0.2)
+                    break
+                except queue.Full:
+                    self.poll()
+                    if not self.alive or stop():
+                        self._stop.set()
+                        break
+        progress = None
+        if bar and self.alive and not self._stop.is_set():
+            from tqdm import tqdm
+
+            progress = tqdm(total=0, unit="frame", desc="live backlog", dynamic_ncols=True,
+                            file=sys.stderr)
+        try:
+            while self.proc.exitcode is None:
+                self.poll()
+                if stop() and not self._stop.is_set():
+                    self._stop.set()
+                if progress is not None:
+                    progress.total = self._backlog_total
+                    progress.n = min(self._backlog_done, self._backlog_total)
+                    progress.set_postfix_str(" | ".join(s.text() for s in self.stats.values()),
+                                             refresh=True)
+                if timeout_s is not None and time.perf_counter() - t0 > timeout_s:
+                    self._stop.set()
+                self.proc.join(timeout=0.2)
+            self.poll()
+        except KeyboardInterrupt:
+            self._stop.set()
+            self.proc.join(timeout=30)
+            raise
+        finally:
+            if progress is not None:
+                progress.n = min(self._backlog_done, self._backlog_total)
+                progress.close()
+            if self.proc.exitcode is None:
+                self.proc.terminate()
+                self.proc.join(timeout=5)
+            self._inbox.cancel_join_thread()  # indices left in a dead worker's queue
+        self.summary.finish_s = time.perf_counter() - t0
+        log.info("live worker %s%s: %d frames with results of every method, %d skipped by a "
+                 "full queue, %.1f s after the sweep", self.summary.status,
+                 f" ({self.summary.reason})" if self.summary.reason else "", self.done_frames,
+                 self.summary.skipped, self.summary.finish_s)
+        return self.summary
+
+
+def live_table(session: str | Path, calibration: str | Path, methods: Sequence[str]) -> str:
+    """The comparison with the reference of ``labrig demo`` / ``labrig report`` for the
+    live results (:func:`labrig.process.evaluate_session`, :func:`rigcore.evaluate.comparison_table`)."""
+    from labrig.process import evaluate_session
+    from rigcore.evaluate import comparison_table
+
+    ev = evaluate_session(session, calibration, list(methods))
+    return comparison_table([me.summary for me in ev.methods.values()])

@@ -1,0 +1,207 @@
+"""``labrig acquire --live``: the live worker on short sweeps of the simulated rig (3x clock).
+
+The live method is the test initializer ``markers`` (:mod:`processkit`, a real PnP on the
+target's bright markers, fast), or ``slow`` (the same, half a second per frame: longer than
+a frame period at 3x, 0.19 s, so that a one-frame queue must overflow). No timing asserts:
+behaviour only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import shutil
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+from processkit import extra_methods
+
+from labrig import process as P
+from labrig.acquire import Acquisition, StopRequest
+from labrig.live import LiveOptions
+from rigcore import config as cfgmod
+from rigcore.errors import ConfigError
+from sessions import open_session, validate_session
+from sessions.results import read_results
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def rig_config(**live) -> cfgmod.RigConfig:
+    cfg = cfgmod.RigConfig()
+    sim = dataclasses.replace(cfg.simulation, time_scale=3.0, stage_homed=True, seed=3)
+    m = dataclasses.replace(cfg.mocap, rate_hz=40.0)  # light for a loaded machine (as test_acquire)
+    return dataclasses.replace(cfg, simulation=sim, mocap=m,
+                               live=dataclasses.replace(cfg.live, **live))
+
+
+@pytest.fixture
+def methods():
+    with extra_methods():
+        P.register_method("slow", "processkit:make_slow_initializer")
+        yield
+
+
+def _acquire(out: Path, frames: int, live: LiveOptions | None, **kw):
+    acq = Acquisition(rig_config(), out, max_frames=frames, live=live, **kw)
+    return acq, acq.run()
+
+
+def _rows(path: Path, method: str):
+    est = read_results(path, method).estimates.sort_values("index").reset_index(drop=True)
+    return est.drop(columns=["time_s"])
+
+
+def test_live_results_are_labrig_process_results(tmp_path, methods):
+    out = tmp_path / "s"
+    lines: list[str] = []
+    _, summary = _acquire(out, 5, LiveOptions(methods=("markers",)),
+                          on_progress=lambda p: lines.append(p.live))
+    assert summary.status == "complete" and summary.frames == 5
+    assert summary.live.status == "complete", summary.live.reason
+    assert summary.live.methods["markers"].processed == 5
+    assert any(line.startswith("live: markers pose") for line in lines)
+    assert validate_session(out).ok
+    # the same results labrig process makes of the same session, in the same format
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    shutil.rmtree(copy / "results")
+    P.process_session(copy, "markers", executor="serial", progress=False)
+    live_run, proc_run = (read_results(p, "markers").run for p in (out, copy))
+    assert live_run["params"] == proc_run["params"] and live_run["columns"] == proc_run["columns"]
+    assert live_run["status"] == "complete"
+    a, b = _rows(out, "markers"), _rows(copy, "markers")
+    assert list(a.columns) == list(b.columns) and list(a["index"]) == list(range(5))
+    np.testing.assert_array_equal(a["success"], b["success"])
+    assert list(a["reason"]) == list(b["reason"])
+    # and labrig process afterwards has nothing to do
+    runs = P.process_session(out, "markers", executor="serial", progress=False)
+    assert runs["markers"].processed == 0 and runs["markers"].skipped == 5
+
+
+def test_full_queue_leaves_a_backlog_finished_after_the_sweep(tmp_path, methods):
+    out = tmp_path / "s"
+    _, summary = _acquire(out, 6, LiveOptions(methods=("slow",), queue_frames=1))
+    assert summary.status == "complete"
+    live = summary.live
+    assert live.skipped >= 1  # 0.5 s per frame against 0.19 s between frames, one slot
+    assert live.backlog_after_sweep >= 1
+    assert live.status == "complete"
+    assert sorted(read_results(out, "slow").estimates["index"]) == list(range(6))
+    assert [h[1] for h in live.history] == list(range(1, 7))  # one sample per frame
+
+
+def test_a_killed_worker_is_a_warning_and_the_session_stays_valid(tmp_path, methods, caplog):
+    out = tmp_path / "s"
+    acq: Acquisition | None = None
+
+    def kill_at_frame_2(p) -> None:
+        if p.done == 2 and acq.live is not None and acq.live.proc.exitcode is None:
+            os.kill(acq.live.pid, signal.SIGKILL)
+
+    acq = Acquisition(rig_config(), out, max_frames=6, live=LiveOptions(methods=("slow",)),
+                      on_progress=kill_at_frame_2)
+    with caplog.at_level(logging.WARNING, logger="labrig.live"):
+        summary = acq.run()
+    assert summary.status == "complete" and summary.frames == 6
+    assert summary.live.status == "crashed"
+    assert any("live worker died" in r.getMessage() for r in caplog.records)
+    assert validate_session(out).ok
+    assert len(open_session(out).frames) == 6
+    # labrig process finishes what the worker left
+    P.process_session(out, "slow", executor="serial", progress=False)
+    assert sorted(read_results(out, "slow").estimates["index"]) == list(range(6))
+
+
+def test_resume_resumes_the_live_results(tmp_path, methods):
+    out = tmp_path / "s"
+    stop = StopRequest()
+    acq: Acquisition | None = None
+
+    def stop_once_some_are_done(p) -> None:
+        # stop once the worker has written a frame (its start takes seconds on a busy machine)
+        if p.done >= 3 and acq.live is not None and acq.live.stats["markers"].processed >= 1:
+            stop.set("test stop")
+
+    acq = Acquisition(rig_config(), out, max_frames=40, live=LiveOptions(methods=("markers",)),
+                      stop=stop, on_progress=stop_once_some_are_done)
+    first = acq.run()
+    assert first.status == "interrupted" and first.live.status == "interrupted"
+    res = read_results(out, "markers")
+    done_before = set(res.estimates["index"])
+    assert res.run["status"] == "interrupted" and done_before
+    n_before = first.recorded_frames
+    # the live methods come from the session (metadata.live), as with labrig acquire --resume
+    second = Acquisition(rig_config(), out, resume=True, max_frames=2).run()
+    assert second.status == "complete" and second.live.status == "complete"
+    n = len(open_session(out).frames)
+    assert n == n_before + 2
+    est = read_results(out, "markers")
+    assert sorted(est.estimates["index"]) == list(range(n))  # every frame, each once
+    assert est.run["status"] == "complete" and len(est.run["resumed_utc"]) == 1
+    # the resumed worker did only what was missing: the earlier run's backlog and the new frames
+    assert second.live.methods["markers"].processed == n - len(done_before)
+
+
+def test_calibration_gives_errors_and_the_comparison_table(tmp_path):
+    from drivers.world import SimWorld
+    from labrig.live import live_table
+    from sessions.calibration_file import write_calibration
+
+    cfg = rig_config()
+    # the evaluation's calibration: the simulator's hidden T_support_cam, as a test may use it
+    # to judge (the initializer never sees it; labrig demo uses an estimated one)
+    T_sc = np.array(SimWorld.from_config(cfg).truths()["T_support_cam"])
+    cal = write_calibration(tmp_path / "cal.yaml", {
+        "T_support_cam": {"matrix": T_sc.tolist()}, "covariance": {"matrix": np.eye(6).tolist()}})
+    acq = Acquisition(cfg, tmp_path / "s", max_frames=3,
+                      live=LiveOptions(methods=("svd",), calibration=str(cal)))
+    summary = acq.run()
+    st = summary.live.methods["svd"]
+    assert st.processed == 3 and st.evaluated == 3
+    # the line after the backlog: the running success rate (and E_T/E_R if the last had a pose)
+    assert f"svd pose {100 * st.poses / 3:.0f}% ok {100 * st.successes / 3:.0f}%" in acq.progress.live
+    table = live_table(tmp_path / "s", cal, ["svd"])
+    assert "svd (ours)" in table and "26.5 %" in table
+    ev = P.evaluate_session(tmp_path / "s", cal, ["svd"])
+    assert ev.methods["svd"].summary.n_success == st.successes
+
+
+def test_live_options_are_checked_before_anything_is_written(tmp_path):
+    with pytest.raises(ConfigError, match="live.methods"):
+        Acquisition(rig_config(), tmp_path / "a", live=LiveOptions(methods=("sdv",))).run()
+    with pytest.raises(ConfigError, match="live.calibration"):
+        Acquisition(rig_config(), tmp_path / "b",
+                    live=LiveOptions(methods=("svd",), calibration=str(tmp_path / "no.yaml"))).run()
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    with pytest.raises(ConfigError, match=r"live\.methods\[0\].*'svd', 'silhouette', 'all'"):
+        cfgmod.from_dict(cfgmod.RigConfig, {"live": {"methods": ["sdv"]}})
+    with pytest.raises(ConfigError, match="live.queue_frames"):
+        cfgmod.from_dict(cfgmod.RigConfig, {"live": {"queue_frames": 0}})
+    assert LiveOptions.from_config(cfgmod.from_dict(
+        cfgmod.RigConfig, {"live": {"methods": ["all"]}}).live).check() == ["svd", "silhouette"]
+
+
+
+def test_command_line(tmp_path, methods, capsys):
+    from labrig.cli import main
+
+    cfg_path = tmp_path / "rig.yaml"
+    cfg_path.write_text(cfgmod.dump_yaml(rig_config()))
+    rc = main(["acquire", "--config", str(cfg_path), "--out", str(tmp_path / "s"), "--frames", "2",
+               "--live", "markers", "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "live: complete" in out and "markers pose" in out
+    assert sorted(read_results(tmp_path / "s", "markers").estimates["index"]) == [0, 1]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(cfgmod.dump_yaml(rig_config()).replace("queue_frames: 32", "queue_frames: -1"))
+    rc = main(["acquire", "--config", str(bad), "--out", str(tmp_path / "b"), "--frames", "2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "live.queue_frames" in err and not (tmp_path / "b").exists()
+    rc = main(["acquire", "--config", str(cfg_path), "--out", str(tmp_path / "c"), "--plan",
+               "calibration", "--live", "svd"])
+    assert rc == 2 and "not on a calibration set" in capsys.readouterr().err
