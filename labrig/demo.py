@@ -3,8 +3,12 @@
 1. record a calibration session (the camera support moved between views of the marker
    field: :class:`labrig.acquire.Acquisition`, plan ``calibration``);
 2. calibrate ``T_support_cam`` from it (:func:`labrig.calibrate.run_calibration`);
-3. record a full 360 deg sweep (plan ``sweep``: one frame every 0.84 deg, 429 frames);
-4. process the sweep with both initializers (:func:`labrig.process.process_session`);
+3. record a full 360 deg sweep (plan ``sweep``: one frame every 0.84 deg, 429 frames) with
+   both initializers running live on it (``labrig acquire --live all``, :mod:`labrig.live`):
+   the sweep ends with every frame processed, the running figures against the mocap
+   ground truth of step 2's calibration on the progress line;
+4. process what the live worker left (nothing, normally: the check that the results are
+   complete; :func:`labrig.process.process_session` resumes them);
 5. evaluate against the mocap ground truth with the calibration of step 2, and write the
    report (:func:`labrig.report.build_report`); print the comparison table.
 
@@ -28,7 +32,8 @@ from tqdm import tqdm
 
 from labrig.acquire import Acquisition
 from labrig.calibrate import run_calibration
-from labrig.process import process_session
+from labrig.live import LiveOptions
+from labrig.process import process_session, resolve_methods
 from labrig.report import build_report
 from rigcore.config import RigConfig
 from rigcore.errors import LabrigError
@@ -50,6 +55,11 @@ class DemoResult:
     report: Any
     table: str
     timings_s: dict[str, float] = field(default_factory=dict)
+    #: what step 4 processed per method (:class:`labrig.process.MethodRun`): nothing, when
+    #: the live worker did every frame
+    runs: dict[str, Any] = field(default_factory=dict)
+    #: what the live worker did (:class:`labrig.live.LiveSummary`)
+    live: Any = None
 
 
 def demo_config(time_scale: float = DEFAULT_TIME_SCALE, sweep_deg: float | None = None,
@@ -71,17 +81,19 @@ def _bar_progress(desc: str, quiet: bool) -> tuple[Callable[[Any], None], Callab
     def on_progress(p: Any) -> None:
         bar.total = p.total
         bar.n = p.done
-        bar.set_postfix_str(f"{p.angle_deg:6.1f} deg {p.message}"[:60], refresh=True)
+        bar.set_postfix_str(f"{p.angle_deg:6.1f} deg {p.message}"[:60]
+                            + (f" {p.live}" if p.live else ""), refresh=True)
 
     return on_progress, bar.close
 
 
 def _acquire(cfg: RigConfig, out: Path, plan: str, *, images: int, max_frames: int | None,
-             quiet: bool) -> Any:
+             quiet: bool, live: LiveOptions | None = None) -> Any:
     on_progress, close = _bar_progress(plan, quiet)
     try:
         summary = Acquisition(cfg, out, plan=plan, images=images, on_progress=on_progress,
-                              max_frames=max_frames).run()
+                              max_frames=max_frames, live=live or LiveOptions(),
+                              live_bar=not quiet).run()
     finally:
         close()
     if summary.status != "complete" or summary.frames == 0:
@@ -156,15 +168,27 @@ def run_demo(
     timings["calibration"] = time.perf_counter() - t
 
     n_sweep = "" if sweep_frames is None else f", first {sweep_frames} frames"
+    names = resolve_methods(methods)
     t = step(3, f"recording the sweep ({cfg.acquisition.sweep_deg:g} deg every "
-                f"{cfg.acquisition.step_deg:g} deg{n_sweep}) -> {sweep}")
-    summary = _acquire(cfg, sweep, "sweep", images=0, max_frames=sweep_frames, quiet=quiet)
+                f"{cfg.acquisition.step_deg:g} deg{n_sweep}) -> {sweep}, with "
+                f"{', '.join(names)} live")
+    live = LiveOptions(methods=tuple(names), calibration=str(cal_file),
+                       options={m: dict(v) for m, v in (options or {}).items()})
+    summary = _acquire(cfg, sweep, "sweep", images=0, max_frames=sweep_frames, quiet=quiet,
+                       live=live)
     echo(f"      {summary.frames} frames, {summary.flagged_frames} flagged, "
          f"{summary.wall_time_s:.0f} s")
+    lv = summary.live
+    if lv is not None:
+        echo(f"      live: {lv.status}{f' ({lv.reason})' if lv.reason else ''}, "
+             f"{lv.backlog_after_sweep} frames left when the sweep ended, done "
+             f"{lv.finish_s:.0f} s after it")
+        for s in lv.methods.values():
+            echo(f"      {s.text()}")
     timings["sweep"] = time.perf_counter() - t
 
     n_w = "one worker" if workers == 1 else f"{workers or 'all the'} workers"
-    t = step(4, f"processing the sweep ({methods}) with {n_w}")
+    t = step(4, f"processing what the live worker left ({methods}) with {n_w}")
     runs = process_session(sweep, methods, workers=workers, executor=executor, options=options,
                            progress=not quiet)
     for r in runs.values():
@@ -184,4 +208,4 @@ def run_demo(
         echo(f"confidence of {label}: {c.result.describe()}")
     echo(f"report: {rep.html}")
     echo(f"demo finished in {timings['total']:.0f} s")
-    return DemoResult(out, cal_session, cal_file, sweep, rep, rep.table, timings)
+    return DemoResult(out, cal_session, cal_file, sweep, rep, rep.table, timings, runs, lv)

@@ -61,11 +61,15 @@ def load_resume_config(session: Path) -> cfgmod.RigConfig:
 @click.option("--calibration", "calibration", type=click.Path(dir_okay=False, path_type=Path),
               default=None, help="With --live: calibration file (labrig calibrate) to show the "
                                  "errors against the mocap ground truth as the sweep goes.")
+@click.option("--confidence", "confidence", type=click.Path(file_okay=False, path_type=Path),
+              default=None, help="With --live: a report folder of 'labrig report --train' "
+                                 "(confidence_<method>.yaml) to show the share of confident poses.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @click.pass_context
 def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, out: Path | None, resume: Path | None,
             plan: str, images: int, time_scale: float | None, max_frames: int | None,
-            live: str | None, calibration: Path | None, quiet: bool) -> None:
+            live: str | None, calibration: Path | None, confidence: Path | None,
+            quiet: bool) -> None:
     """Record a position-triggered sweep (or a calibration set) into a session folder.
 
     With no --config, the built-in simulated rig is used: the reference geometry
@@ -110,7 +114,7 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
 
         plan = open_session(resume).meta.kind
         plan = "calibration" if plan == "calibration" else "sweep"
-    live_opts = _live_options(cfg, live, calibration, LiveOptions)
+    live_opts = _live_options(cfg, live, calibration, confidence, LiveOptions)
     if live_opts.enabled and plan != "sweep":
         if live is not None:
             raise click.UsageError("--live runs the pose initializers on a sweep, not on a "
@@ -172,8 +176,9 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
 
 
 def _live_options(cfg: cfgmod.RigConfig, live: str | None, calibration: Path | None,
-                  options_cls: type) -> object:
-    """The live options: the configuration's ``live:``, with --live and --calibration over it."""
+                  confidence: Path | None, options_cls: type) -> object:
+    """The live options: the configuration's ``live:``, with --live, --calibration and
+    --confidence over it."""
     opts = options_cls.from_config(cfg.live)
     if live is not None:
         names = () if live.strip().lower() == "none" else \
@@ -183,6 +188,10 @@ def _live_options(cfg: cfgmod.RigConfig, live: str | None, calibration: Path | N
         if not opts.enabled:
             raise click.UsageError("--calibration is for --live: give --live METHOD too")
         opts = dataclasses.replace(opts, calibration=str(calibration))
+    if confidence is not None:
+        if not opts.enabled:
+            raise click.UsageError("--confidence is for --live: give --live METHOD too")
+        opts = dataclasses.replace(opts, confidence=str(confidence))
     return opts
 
 

@@ -36,6 +36,9 @@ def test_short_demo_end_to_end(tmp_path, monkeypatch):
         assert f"{m} (ours)" in res.table
     assert "26.5 %" in res.table and "35.2 %" in res.table      # the reference beside ours
     assert res.table in text
+    # the sweep was processed live: step 4 found nothing left to do
+    assert res.live is not None and res.live.status == "complete", res.live
+    assert all(r.processed == 0 and r.skipped == 3 for r in res.runs.values()), res.runs
     assert (res.out / "report" / "report.html").exists()
     assert list((tmp_path / "cache").glob("silhouette-db-*.npz"))
     with pytest.raises(LabrigError, match="not empty"):

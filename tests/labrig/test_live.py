@@ -157,13 +157,24 @@ def test_calibration_gives_errors_and_the_comparison_table(tmp_path):
     T_sc = np.array(SimWorld.from_config(cfg).truths()["T_support_cam"])
     cal = write_calibration(tmp_path / "cal.yaml", {
         "T_support_cam": {"matrix": T_sc.tolist()}, "covariance": {"matrix": np.eye(6).tolist()}})
+    # a confidence model that finds every returned pose confident (probability expit(5))
+    import yaml
+
+    from rigcore.confidence import ConfidenceModel
+
+    (tmp_path / "conf").mkdir()
+    model = ConfidenceModel("svd", (), (), np.zeros(0), np.ones(0), np.zeros(0), 5.0, 0.5)
+    (tmp_path / "conf" / "confidence_svd.yaml").write_text(yaml.safe_dump(model.to_dict()))
     acq = Acquisition(cfg, tmp_path / "s", max_frames=3,
-                      live=LiveOptions(methods=("svd",), calibration=str(cal)))
+                      live=LiveOptions(methods=("svd",), calibration=str(cal),
+                                       confidence=str(tmp_path / "conf")))
     summary = acq.run()
     st = summary.live.methods["svd"]
     assert st.processed == 3 and st.evaluated == 3
     # the line after the backlog: the running success rate (and E_T/E_R if the last had a pose)
-    assert f"svd pose {100 * st.poses / 3:.0f}% ok {100 * st.successes / 3:.0f}%" in acq.progress.live
+    assert st.confidence_known == 3 and st.confident == st.poses
+    share = f"{100 * st.poses / 3:.0f}%"
+    assert f"svd pose {share} conf {share} ok {100 * st.successes / 3:.0f}%" in acq.progress.live
     table = live_table(tmp_path / "s", cal, ["svd"])
     assert "svd (ours)" in table and "26.5 %" in table
     ev = P.evaluate_session(tmp_path / "s", cal, ["svd"])
