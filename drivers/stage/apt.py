@@ -722,11 +722,8 @@ class AptStage(Stage):
                  dest: int = USB_UNIT, purge_dwell_s: float = 0.05, status_updates: bool = True,
                  query_retries: int = 1, trigger_step_deg: float | None = None,
                  check_controller: bool = True, stall_after_s: float = 1.0) -> None:
-        self.spec = apt_stage(model)
-        super().__init__(clock=clock, counts_per_deg=self.spec.counts_per_deg,
-                         max_velocity_deg_s=self.spec.max_velocity_deg_s,
-                         enable_may_move=self.spec.enable_may_move, allow_homing=allow_homing,
-                         stage_model=self.spec.name)
+        self.spec: AptStageSpec
+        super().__init__(apt_stage(model), clock=clock, allow_homing=allow_homing)
         self.timeout_s = float(timeout_s)
         self.channel = int(channel)
         self.dest = int(dest)

@@ -50,7 +50,7 @@ import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 from drivers.checks import finite
 from rigcore.clock import Clock, as_clock
@@ -265,6 +265,21 @@ class StatusStream:
 # =========================================================================== interface
 
 
+class StageSpec(Protocol):
+    """What a driver's stage table says of a stage (:class:`~drivers.stage.apt.AptStageSpec`,
+    :class:`~drivers.stage.zaber.ZaberStageSpec`): its name, encoder counts (or microsteps)
+    per degree, top speed (deg/s) and whether enabling it may move it."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def counts_per_deg(self) -> float: ...
+    @property
+    def max_velocity_deg_s(self) -> float: ...
+    @property
+    def enable_may_move(self) -> bool: ...
+
+
 class Stage(ABC):
     """A motorized rotary stage (see the module docstring for units and times).
 
@@ -275,15 +290,15 @@ class Stage(ABC):
 
     protocol: ClassVar[str] = ""
 
-    def __init__(self, *, clock: Clock | None = None, counts_per_deg: float,
-                 max_velocity_deg_s: float, enable_may_move: bool, allow_homing: bool = True,
-                 stage_model: str = "") -> None:
+    def __init__(self, spec: StageSpec, *, clock: Clock | None = None,
+                 allow_homing: bool = True) -> None:
+        self.spec = spec
         self.clock: Clock = as_clock(clock)
-        self.counts_per_deg = float(counts_per_deg)
-        self.max_velocity_deg_s = float(max_velocity_deg_s)
+        self.counts_per_deg = float(spec.counts_per_deg)
+        self.max_velocity_deg_s = float(spec.max_velocity_deg_s)
         self.allow_homing = bool(allow_homing)
-        self.stage_model = stage_model
-        self._enable_may_move = bool(enable_may_move)
+        self.stage_model = spec.name
+        self._enable_may_move = bool(spec.enable_may_move)
         self._cond = threading.Condition()
         self._latest: StageStatus | None = None
         self._status_seq = 0

@@ -387,6 +387,11 @@ class ZaberStageSpec:
     enable_may_move: bool = False
     note: str = ""
 
+    @property
+    def counts_per_deg(self) -> float:
+        """The stage's counts per degree (:class:`drivers.stage.base.StageSpec`): microsteps."""
+        return self.microsteps_per_deg
+
 
 # X-RSW60: 1 536 000 microsteps per turn (0.000234375 deg per microstep)
 _RSW60_UPD = 1_536_000 / 360.0
@@ -438,11 +443,8 @@ class ZaberStage(Stage):
                  timeout_s: float = 2.0, allow_homing: bool = True, status_rate_hz: float = 10.0,
                  baudrate: int = 115200, query_retries: int = 1,
                  trigger_step_deg: float | None = None) -> None:
-        self.spec = zaber_stage(model)
-        super().__init__(clock=clock, counts_per_deg=self.spec.microsteps_per_deg,
-                         max_velocity_deg_s=self.spec.max_velocity_deg_s,
-                         enable_may_move=self.spec.enable_may_move, allow_homing=allow_homing,
-                         stage_model=self.spec.name)
+        self.spec: ZaberStageSpec
+        super().__init__(zaber_stage(model), clock=clock, allow_homing=allow_homing)
         self.device = int(device)
         self.axis = int(axis)
         self.timeout_s = float(timeout_s)

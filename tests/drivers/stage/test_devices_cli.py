@@ -2,34 +2,20 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 from click.testing import CliRunner
 
 from drivers.camera.discovery import STEREOLABS_VENDOR_ID
 from labrig.cli import cli
 from labrig.cli.devices import discover, format_report
+from labrig.doctor.facts import SerialPortFact, UsbDeviceFact
 from rigcore.errors import DeviceNotFound
 
-
-@dataclass
-class Port:
-    device: str
-    vid: int | None = None
-    pid: int | None = None
-    serial_number: str | None = None
-    manufacturer: str | None = None
-    product: str | None = None
-    description: str = ""
+# the listings as the doctor records them (pyserial's and pyusb's attributes)
+Port = SerialPortFact
 
 
-@dataclass
-class Usb:
-    idVendor: int
-    idProduct: int
-    serial_number: str | None
-    bus: int = 1
-    address: int = 4
+def Usb(vendor_id: int, product_id: int, serial: str | None) -> UsbDeviceFact:  # noqa: N802
+    return UsbDeviceFact(vendor_id, product_id, serial=serial, bus=1, address=4)
 
 
 def test_recognises_thorlabs_zaber_and_zed_with_serial_numbers() -> None:
