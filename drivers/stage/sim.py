@@ -310,6 +310,21 @@ class PtyController:
                 log.exception("%s: periodic task failed", self.name)
 
     def _feed(self, data: bytes) -> None:
+        """Decode the host's bytes (the subclass's ``_decoder``) and serve each whole message,
+        the controller's state brought up to date first: replies must be current. Bytes that
+        do not decode are counted in ``host_errors`` and dropped, as a controller ignores them."""
+        try:
+            msgs = self._decoder.feed(data)
+        except ProtocolError as e:
+            self.host_errors += 1
+            log.debug("%s: bad bytes from the host: %s", self.name, e)
+            return
+        with self._lock:
+            self._periodic(self.clock.now())
+            for m in msgs:
+                self._serve(m)
+
+    def _serve(self, msg: Any) -> None:
         raise NotImplementedError
 
     def _periodic(self, now: float) -> None:
@@ -462,18 +477,9 @@ class AptControllerSim(PtyController):
                               enc_count=self.encoder_counts(now), velocity=vel, dc_form=dc)
 
     # ------------------------------------------------------------------ input
-    def _feed(self, data: bytes) -> None:
-        try:
-            msgs = self._decoder.feed(data)
-        except ProtocolError as e:
-            self.host_errors += 1
-            log.debug("%s: bad bytes from the host: %s", self.name, e)
-            return
-        with self._lock:
-            self._periodic(self.clock.now())  # end-of-move state first: replies must be current
-            for m in msgs:
-                self.commands += 1
-                self._handle(m)
+    def _serve(self, msg: A.AptMessage) -> None:
+        self.commands += 1
+        self._handle(msg)
 
     def _reply(self, data: bytes) -> None:
         self._write(data, reply=True)
@@ -752,30 +758,20 @@ class ZaberControllerSim(PtyController):
                                    bool(self.settings["comm.checksum"])), reply=True)
 
     # ------------------------------------------------------------------ input
-    def _feed(self, data: bytes) -> None:
-        try:
-            cmds = self._decoder.feed(data)
-        except ProtocolError as e:
-            # sim: a line that does not parse (bad checksum, garbage) is ignored
+    def _serve(self, c: Z.ZaberCommand | ProtocolError) -> None:
+        if isinstance(c, ProtocolError):
+            # sim: a line that does not parse (bad checksum, garbage) is ignored; the lines
+            # after it are served
             self.host_errors += 1
-            log.debug("%s: bad line from the host: %s", self.name, e)
+            log.debug("%s: bad line from the host: %s", self.name, c)
             return
-        with self._lock:
-            self._periodic(self.clock.now())  # end-of-move state first: replies must be current
-            for c in cmds:
-                if isinstance(c, ProtocolError):
-                    # sim: a line that does not parse (bad checksum, garbage) is ignored;
-                    # the lines after it are served
-                    self.host_errors += 1
-                    log.debug("%s: bad line from the host: %s", self.name, c)
-                    continue
-                self.commands += 1
-                if c.device not in (0, self.device):
-                    continue
-                try:
-                    self._handle(c)
-                except _Reject as r:
-                    self._send_reply(c, "RJ", r.reason)
+        self.commands += 1
+        if c.device not in (0, self.device):
+            return
+        try:
+            self._handle(c)
+        except _Reject as r:
+            self._send_reply(c, "RJ", r.reason)
 
     def _handle(self, c: Z.ZaberCommand) -> None:
         w = c.words

@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 import types
+from collections.abc import Iterator
 
 import pytest
 import serial
@@ -62,41 +63,43 @@ def test_positions_are_the_model_quantised_on_a_frozen_clock(protocol: str, mode
             stage.close()
 
 
-def test_zaber_distance_trigger_toggles_every_step() -> None:
+@pytest.fixture
+def zaber_on_sim() -> Iterator[tuple[object, ZaberStage]]:
+    """(simulator, driver): the Zaber driver on its simulator, the axis homed, real time."""
     axis = standalone_axis(20.0, homed=True)
     with running("zaber", axis, "X-RSW60C") as sim:
         stage = ZaberStage(sim.link_path, clock=axis.clock, timeout_s=0.5)
         try:
-            step = stage.arm_distance_trigger(0.84, output=1)
-            assert step.exact and step.counts == 3584
-            stage.enable()
-            stage.move_to(5.0)  # 5 / 0.84 = 5.95: five toggles
-            time.sleep(0.05)
-            toggles = [pos for n, _, pos in sim.trigger_log if n == 1]
-            assert len(toggles) == 5
-            # the output toggles at the exact microstep of each step
-            assert toggles == [k * 3584 for k in range(1, 6)]
-            stage.disarm_distance_trigger(1)
-            stage.move_to(0.0)
-            assert len([1 for n, _, _ in sim.trigger_log if n == 1]) == 5
-            with pytest.warns(TriggerStepWarning):
-                stage.arm_distance_trigger(0.84 + 0.5 / 4266.67)
+            yield sim, stage
         finally:
             stage.close()
 
 
-def test_zaber_rejections_are_typed() -> None:
-    axis = standalone_axis(20.0, homed=True)
-    with running("zaber", axis, "X-RSW60C") as sim:
-        stage = ZaberStage(sim.link_path, clock=axis.clock, timeout_s=0.5)
-        try:
-            with pytest.raises(ProtocolError, match="BADCOMMAND"):
-                stage._command("frobnicate")
-            r = stage._command("move abs x", accept_reject=True)
-            assert r.rejected and r.data == "BADDATA"
-            assert stage.status().fault is None
-        finally:
-            stage.close()
+def test_zaber_distance_trigger_toggles_every_step(zaber_on_sim) -> None:
+    sim, stage = zaber_on_sim
+    step = stage.arm_distance_trigger(0.84, output=1)
+    assert step.exact and step.counts == 3584
+    stage.enable()
+    stage.move_to(5.0)  # 5 / 0.84 = 5.95: five toggles
+    time.sleep(0.05)
+    toggles = [pos for n, _, pos in sim.trigger_log if n == 1]
+    assert len(toggles) == 5
+    # the output toggles at the exact microstep of each step
+    assert toggles == [k * 3584 for k in range(1, 6)]
+    stage.disarm_distance_trigger(1)
+    stage.move_to(0.0)
+    assert len([1 for n, _, _ in sim.trigger_log if n == 1]) == 5
+    with pytest.warns(TriggerStepWarning):
+        stage.arm_distance_trigger(0.84 + 0.5 / 4266.67)
+
+
+def test_zaber_rejections_are_typed(zaber_on_sim) -> None:
+    _, stage = zaber_on_sim
+    with pytest.raises(ProtocolError, match="BADCOMMAND"):
+        stage._command("frobnicate")
+    r = stage._command("move abs x", accept_reject=True)
+    assert r.rejected and r.data == "BADDATA"
+    assert stage.status().fault is None
 
 
 def test_apt_dc_stream_pauses_without_keepalive_and_resumes() -> None:
