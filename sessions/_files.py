@@ -127,7 +127,8 @@ def plain(obj: Any) -> Any:
         return str(obj)
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj
-    raise ValueError(f"cannot store {type(obj).__name__} {obj!r} in session metadata: use plain data")
+    raise ValueError(f"cannot store {type(obj).__name__} {obj!r} in a session file (metadata, "
+                     "calibration): use plain data")
 
 
 _W = TypeVar("_W", bound="ClosesOnExit")

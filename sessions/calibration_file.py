@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 from rigcore.config import read_text_file
 from rigcore.errors import CalibrationError
 from rigcore.geometry import check_rigid
+from sessions._files import plain
 
 log = logging.getLogger(__name__)
 
@@ -73,22 +74,6 @@ class CalibrationFile:
     data: dict[str, Any] = field(default_factory=dict)
 
 
-def _plain(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, (np.floating,)):
-        return float(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
 def write_calibration(path: str | Path, data: dict[str, Any]) -> Path:
     """Write a calibration mapping (see the module docstring) atomically; returns the path.
 
@@ -96,7 +81,7 @@ def write_calibration(path: str | Path, data: dict[str, Any]) -> Path:
     ``format``, ``version`` and ``created_utc`` are filled in.
     """
     p = Path(path)
-    d = _plain(dict(data))
+    d = plain(dict(data))
     _validate(d, str(p))
     out = {"format": FORMAT, "version": VERSION,
            "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
