@@ -204,8 +204,10 @@ class SceneView:
     Attributes
     ----------
     T_world_cam : (4, 4) the camera in the lab frame (background, stage, lamp aim).
-    T_cam_target : the target model's pose in the camera frame at instants across the
-        exposure, an odd number of them, the middle one at mid-exposure (one: no blur).
+    T_cam_target : the target's pose in the camera frame at instants across the exposure,
+        as ``T_cam_model`` (maps the points of its mesh's model frame, the frame of
+        ``TargetModel.vertices``, into the camera frame), an odd number of them, the middle
+        one at mid-exposure (one: no blur).
     scene : ``target`` or ``calibration``.
     counter : the frame's number (seeds its noise).
     """

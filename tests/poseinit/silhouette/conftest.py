@@ -4,10 +4,10 @@ database (built once per session), and synthetic images at known poses."""
 from __future__ import annotations
 
 import pytest
-from silkit import TEST_GRID, TEST_STYLE, rig_pose
+from scenekit import TEST_LOOK, rig_pose, target_image
+from silkit import TEST_GRID
 
 from poseinit.silhouette.database import DatabaseOptions, build_database
-from poseinit.silhouette.synthetic import render_target_image
 
 
 @pytest.fixture(scope="session")
@@ -19,10 +19,8 @@ def database(nominal, camera):
 def scene(built, camera):
     """A function (elevation, azimuth, roll, seed) -> (image, T_cam_model)."""
 
-    def make(elevation_deg, azimuth_deg, roll_deg, seed=0, style=TEST_STYLE, **kw):
+    def make(elevation_deg, azimuth_deg, roll_deg, seed=0, look=TEST_LOOK, **kw):
         T = rig_pose(elevation_deg, azimuth_deg, roll_deg, **kw)
-        img = render_target_image(built.vertices, built.faces, built.face_material,
-                                  built.materials, T, camera, rng=seed, style=style)
-        return img, T
+        return target_image(built, T, camera, seed, look, color=False), T
 
     return make

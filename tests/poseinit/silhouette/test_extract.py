@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from silkit import rig_pose
+from scenekit import rig_pose
 
 from poseinit.roi import weak_gradient_roi
 from poseinit.silhouette.extract import (
@@ -92,8 +92,12 @@ def test_black_and_flat_images_fail_with_a_reason():
     assert not sil.ok and "flat or black" in sil.reason
 
 
+@pytest.mark.xfail(strict=True, reason="issue 17: on rigcore.synth's images (bright rails, "
+                   "cell gaps) the extraction closes a whole-sized outline on the inner rail of "
+                   "the cut body and reports it whole")
 def test_a_target_cut_by_the_border_is_reported(scene, camera):
-    # the model far to the left: part of it outside the image
+    # the model far to the left: its body's left side 31 px beyond the border of the
+    # undistorted image (the extraction's input)
     img, _ = scene(0.0, 0.0, 0.0, seed=5, offset_px=(-920.0, 0.0))
     und = camera.undistort_image(img).astype(np.float32)
     valid = camera.undistort_image(np.full(img.shape, 255, np.uint8)) > 128

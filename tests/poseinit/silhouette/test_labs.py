@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from silkit import lab_image, rig_pose
+from scenekit import lab_id, lab_scene
 
 from poseinit.silhouette.initializer import SilhouetteInitializer
 from rigcore import geometry as g
@@ -20,11 +20,9 @@ def init(nominal, camera, database):
     return SilhouetteInitializer(nominal, camera, database)
 
 
-@pytest.fixture(scope="module", params=LABS, ids=lambda p: f"{p[0]}m-{p[1]}-{p[2]}")
+@pytest.fixture(scope="module", params=LABS, ids=lab_id)
 def lab(request, built, camera):
-    rng_m, lighting, background, view = request.param
-    T = rig_pose(*view, range_m=rng_m)
-    return rng_m, T, lab_image(built, T, camera, lighting, background, seed=7)
+    return lab_scene(request.param, built, camera)
 
 
 @pytest.mark.parametrize("prior_off", [None, -0.2, 0.2], ids=["none", "-20%", "+20%"])

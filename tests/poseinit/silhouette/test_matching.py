@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from silkit import rig_pose
+from scenekit import rig_pose
 
 from poseinit.silhouette.contour import outer_contour
 from poseinit.silhouette.database import describe_contour, rendered_silhouette

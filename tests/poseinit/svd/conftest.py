@@ -4,7 +4,7 @@ synthetic images of the as-built target at known rig-like poses (built once)."""
 from __future__ import annotations
 
 import pytest
-from svdkit import image_of, rig_pose
+from scenekit import rig_pose, target_image
 
 from poseinit.svd import SvdInitializer
 from poseinit.svd.model import SvdModel
@@ -29,5 +29,5 @@ def scenes(built, camera):
     out = []
     for i, (el, az, roll) in enumerate(VIEWS):
         T = rig_pose(el, az, roll)
-        out.append((T, image_of(built, T, camera, seed=i)))
+        out.append((T, target_image(built, T, camera, seed=i)))
     return out

@@ -4,18 +4,16 @@ range prior that is off by 20 % or absent (issue: the prior is a hint, never a g
 from __future__ import annotations
 
 import pytest
-from svdkit import lab_image, pose_errors, rig_pose
+from scenekit import lab_id, lab_scene, pose_errors
 
 #: (range m, lighting, background, view): none of them the built-in 1.63 m lamp-lit lab
 LABS = [(2.3, "sun", "curtain", (20.0, 35.0, 10.0)),
         (1.25, "dim", "clutter", (-15.0, 130.0, -25.0))]
 
 
-@pytest.fixture(scope="module", params=LABS, ids=lambda p: f"{p[0]}m-{p[1]}-{p[2]}")
+@pytest.fixture(scope="module", params=LABS, ids=lab_id)
 def lab(request, built, camera):
-    rng_m, lighting, background, view = request.param
-    T = rig_pose(*view, range_m=rng_m)
-    return rng_m, T, lab_image(built, T, camera, lighting, background, seed=7)
+    return lab_scene(request.param, built, camera)
 
 
 @pytest.mark.parametrize("prior_off", [None, -0.2, 0.2], ids=["none", "-20%", "+20%"])

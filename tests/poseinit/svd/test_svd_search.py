@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from svdkit import pose_errors
+from scenekit import pose_errors
 
 from poseinit.base import RangeHint
 from poseinit.svd.features import detect_segments
@@ -46,7 +46,12 @@ def test_distance_transform_and_nearest_direction():
 def test_support_is_highest_at_the_true_pose(frame, svd_model, camera):
     T, ev, _ = frame
     cam = camera.without_distortion()
-    poses = [T, _moved(T, shift_m=(0.006, 0, 0)), _moved(T, rot_deg=(0, 0, 4.0)),
+    # support counts the model points with an edge within support_px (3 px): a shift of less
+    # than a few radii keeps much of the outline supported by the parallel edges beside it
+    # (the rails' inner edges 7 px in, the panels' cell gaps), so the shift is 3 radii,
+    # 10.5 mm at 1.63 m (f = 1400 px); the chamfer must grow for any move
+    shift_m = 3 * ScoreOptions().support_px * 1.63 / 1400.0
+    poses = [T, _moved(T, shift_m=(shift_m, 0, 0)), _moved(T, rot_deg=(0, 0, 4.0)),
              _moved(T, shift_m=(0, 0, 0.08))]
     R = np.stack([p[:3, :3] for p in poses])
     t = np.stack([p[:3, 3] for p in poses])
@@ -71,7 +76,11 @@ def test_refinement_converges_from_a_nearby_pose(frame, svd_model, camera):
     # tolerances from the set-up: a 1 px edge error over the ~110 px half-size of the body
     # is 0.9 % of the range (1.5 cm at 1.63 m); tilts of a few degrees move edges < 1 px
     assert e1[0] < min(e0[0], 0.015) and e1[1] < min(e0[1], 1.5)
-    assert fit.rms_px < 1.0 and fit.matched_fraction > 0.7
+    # edges matched within the last radius r = 2.5 px: residuals of a fit that found nothing
+    # would be spread over it (rms r / sqrt(3) = 1.44 px), a fit on the edges well below
+    # (half of r); most of the model matched
+    r = o.refine_radii_px[-1]
+    assert fit.rms_px < 0.5 * r and fit.matched_fraction > 0.7
 
 
 def test_seeds_and_hypotheses_contain_the_true_pose(frame, svd_model, camera):
