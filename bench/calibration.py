@@ -50,7 +50,7 @@ from calibration.synthetic import (  # noqa: E402
     perturb_pose,
     simulate_calibration,
 )
-from drivers.world import ManualClock, SimWorld, StageAxis, reference_geometry  # noqa: E402
+from drivers.world import ManualClock, SimWorld, calibration_truth  # noqa: E402
 from rigcore import geometry as g  # noqa: E402
 from rigcore.optics import CameraModel, zed_hd1080_nominal  # noqa: E402
 
@@ -58,13 +58,7 @@ PRIOR = g.translation([0.0, 0.05, -0.03])  # the nominal bracket: a few cm and d
 
 
 def synthetic_rig(seed: int, n_images: int, n_markers: int) -> SyntheticCalibration:
-    cam = zed_hd1080_nominal()
-    geo = reference_geometry(rng=seed)
-    clk = ManualClock()
-    w = SimWorld(clk, StageAxis(clk), cam, geo, seed=seed)
-    poses = w.calibration_support_poses(n_images)
-    return simulate_calibration(cam, poses, geo.T_support_cam, geo.marker_field_world[:n_markers],
-                                rng=seed + 1000)
+    return simulate_calibration(*calibration_truth(seed, n_images, n_markers), rng=seed + 1000)
 
 
 def simcam_rig(seed: int, n_images: int) -> tuple[SyntheticCalibration, CameraModel]:

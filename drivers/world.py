@@ -554,3 +554,18 @@ class SimWorld:
             "marker_field_world_m": G.marker_field_world.tolist(),
             "seed": self.seed,
         }
+
+
+def calibration_truth(seed: int, n_images: int, n_markers: int | None = None,
+                      ) -> tuple[CameraModel, list[Array], Array, Array]:
+    """The truths of a calibration session in the seeded reference world: (the nominal ZED
+    camera, ``n_images`` support poses ``T_world_support`` from
+    :meth:`SimWorld.calibration_support_poses`, the hidden ``T_support_cam``, the first
+    ``n_markers`` markers of the lab's field in the world frame, metres), for
+    :func:`calibration.synthetic.simulate_calibration` (the benchmark's and the tests' rigs)."""
+    cam = zed_hd1080_nominal()
+    geo = reference_geometry(rng=seed)
+    clock = ManualClock()
+    world = SimWorld(clock, StageAxis(clock), cam, geo, seed=seed)
+    markers = geo.marker_field_world if n_markers is None else geo.marker_field_world[:n_markers]
+    return cam, world.calibration_support_poses(n_images), geo.T_support_cam, markers

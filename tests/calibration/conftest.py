@@ -6,20 +6,14 @@ import numpy as np
 import pytest
 
 from calibration.synthetic import NoiseModel, simulate_calibration
-from drivers.world import ManualClock, SimWorld, StageAxis, reference_geometry
-from rigcore.optics import zed_hd1080_nominal
+from drivers.world import ManualClock, SimWorld, calibration_truth
 
 
 def sim_rig(seed: int, n_images: int, n_markers: int = 10, render: bool = True,
             noise: NoiseModel | None = None):
     """A calibration session of the simulated world (hidden T_support_cam) as arrays."""
-    cam = zed_hd1080_nominal()
-    geo = reference_geometry(rng=seed)
-    clock = ManualClock()
-    world = SimWorld(clock, StageAxis(clock), cam, geo, seed=seed)
-    poses = world.calibration_support_poses(n_images)
-    return simulate_calibration(cam, poses, geo.T_support_cam, geo.marker_field_world[:n_markers],
-                                noise, render=render, rng=seed + 1000)
+    return simulate_calibration(*calibration_truth(seed, n_images, n_markers), noise,
+                                render=render, rng=seed + 1000)
 
 
 @pytest.fixture(scope="session")
