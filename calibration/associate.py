@@ -39,6 +39,7 @@ from scipy.optimize import linear_sum_assignment
 
 from rigcore import geometry as g
 from rigcore import pnp
+from rigcore.config import check_limits, limits
 from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
@@ -62,22 +63,20 @@ class AssociationOptions:
     image_margin_px : markers predicted closer than this to the border are not expected.
     """
 
-    gate_px: float = 6.0
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    gate_px: float = field(default=6.0, metadata=limits(gt=0, unit="px"))
     prior_gate_px: float = 150.0
-    ambiguity_ratio: float = 3.0
-    min_matches: int = 6
+    ambiguity_ratio: float = field(default=3.0, metadata=limits(ge=1))
+    min_matches: int = field(default=6, metadata=limits(ge=4, doc="P3P plus a check"))
     ransac_threshold_px: float = 4.0
     max_triplets: int = 80
     search_detections: int = 10
     image_margin_px: float = 8.0
 
     def __post_init__(self) -> None:
-        if not (self.gate_px > 0 and self.prior_gate_px >= self.gate_px):
-            raise ValueError("need gate_px > 0 and prior_gate_px >= gate_px")
-        if self.min_matches < 4:
-            raise ValueError(f"min_matches must be >= 4 (P3P plus a check), got {self.min_matches}")
-        if self.ambiguity_ratio < 1:
-            raise ValueError(f"ambiguity_ratio must be >= 1, got {self.ambiguity_ratio}")
+        check_limits(self)
+        if not self.prior_gate_px >= self.gate_px:
+            raise ValueError(f"need prior_gate_px >= gate_px, got {self.prior_gate_px} < {self.gate_px}")
 
 
 @dataclass

@@ -15,6 +15,8 @@ converts them once when it uses them.
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import types
 import typing
 from collections.abc import Callable
@@ -158,6 +160,29 @@ def _check_range(value: float, path: str, md: dict[str, Any] | None) -> None:
     )
     if bad:
         raise ConfigError(f"got {value!r}, allowed: {_range_text(md)}", path)
+
+
+def check_limits(obj: Any) -> None:
+    """Check the fields of dataclass ``obj`` that declare a range with :func:`limits`.
+
+    The one range check of the configuration (:func:`from_dict` applies it key by key)
+    and of the options records that declare their ranges the same way (``SceneLook``,
+    ``RansacOptions``, ...). A field set to None passes (not set); anything else must be
+    a finite real number within the range. Raises :class:`ConfigError` (a ValueError)
+    that names the record and the field (``SceneLook.clutter: got 2.0, allowed: ...``).
+    """
+    where = type(obj).__name__
+    for f in dataclasses.fields(obj):
+        md = f.metadata
+        if not md or all(md.get(k) is None for k in ("ge", "gt", "le", "lt")):
+            continue
+        value = getattr(obj, f.name)
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+            raise ConfigError(f"expected a finite number, got {value!r}, allowed: {_range_text(md)}",
+                              f"{where}.{f.name}")
+        _check_range(value, f"{where}.{f.name}", dict(md))
 
 
 def from_dict(cls: type[C], data: dict[str, Any] | None, path: str = "") -> C:

@@ -72,6 +72,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rigcore import geometry as g
+from rigcore.config import check_limits, limits
 from rigcore.optics import CameraModel
 from rigcore.render import ray_map, render
 from rigcore.target import TargetModel
@@ -117,39 +118,28 @@ class SceneLook:
     gain : overall brightness of the lit scene.
     """
 
+    # the ranges are declared with the fields (rigcore.config.limits) and checked by the
+    # configuration's own range check (check_limits)
     lighting: Literal["lamp", "sun", "dim"] = "lamp"
-    lamp_azimuth_deg: float | None = None
-    lamp_elevation_deg: float | None = None
-    lamp_power: float | None = None
+    lamp_azimuth_deg: float | None = field(default=None, metadata=limits(ge=-90, le=90, unit="deg"))
+    lamp_elevation_deg: float | None = field(default=None, metadata=limits(ge=-90, le=90, unit="deg"))
+    lamp_power: float | None = field(default=None, metadata=limits(ge=0, le=100))
     background: Literal["clutter", "curtain", "wall"] = "clutter"
-    clutter: float = 1.0
-    exposure_ev: float = 0.0
-    pixel_noise_dn: float = 2.0
-    shot_noise_gain: float = 0.04
+    clutter: float = field(default=1.0, metadata=limits(ge=0, le=1))
+    exposure_ev: float = field(default=0.0, metadata=limits(ge=-6, le=6, unit="EV"))
+    pixel_noise_dn: float = field(default=2.0, metadata=limits(ge=0, le=255, unit="DN"))
+    shot_noise_gain: float = field(default=0.04, metadata=limits(ge=0, le=100, unit="DN"))
     motion_blur: bool = True
-    vignetting: float = 0.35
-    psf_sigma_px: float = 0.6
-    gain: float = 1.0
+    vignetting: float = field(default=0.35, metadata=limits(ge=0, le=1))
+    psf_sigma_px: float = field(default=0.6, metadata=limits(ge=0, le=20, unit="px"))
+    gain: float = field(default=1.0, metadata=limits(ge=0, le=100))
 
     def __post_init__(self) -> None:
         if self.lighting not in LIGHTINGS:
             raise ValueError(f"lighting must be one of {LIGHTINGS}, got {self.lighting!r}")
         if self.background not in BACKGROUNDS:
             raise ValueError(f"background must be one of {BACKGROUNDS}, got {self.background!r}")
-        checks = [("clutter", self.clutter, 0.0, 1.0), ("exposure_ev", self.exposure_ev, -6.0, 6.0),
-                  ("pixel_noise_dn", self.pixel_noise_dn, 0.0, 255.0),
-                  ("shot_noise_gain", self.shot_noise_gain, 0.0, 100.0),
-                  ("vignetting", self.vignetting, 0.0, 1.0), ("psf_sigma_px", self.psf_sigma_px, 0.0, 20.0),
-                  ("gain", self.gain, 0.0, 100.0)]
-        for name, v, lo, hi in checks:
-            if not (math.isfinite(float(v)) and lo <= v <= hi):
-                raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {v!r}")
-        if self.lamp_power is not None and not (math.isfinite(self.lamp_power) and 0 <= self.lamp_power <= 100):
-            raise ValueError(f"lamp_power must be in [0, 100] (or None), got {self.lamp_power!r}")
-        for name in ("lamp_azimuth_deg", "lamp_elevation_deg"):
-            v = getattr(self, name)
-            if v is not None and not (math.isfinite(v) and -90 <= v <= 90):
-                raise ValueError(f"{name} must be in [-90, 90] deg (or None), got {v!r}")
+        check_limits(self)
 
 
 @dataclass(frozen=True)

@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 from drivers.mocap import natnet
 from rigcore.clock import Clock, as_clock
+from rigcore.config import check_limits, limits
 from rigcore.errors import DeviceNotFound, ProtocolError
 
 log = logging.getLogger(__name__)
@@ -68,13 +69,16 @@ class SimBody:
 
 @dataclass(frozen=True)
 class Faults:
-    """Probabilities (per frame datagram) of each injected fault."""
+    """Probabilities (per frame datagram, 0 to 1) of each injected fault."""
 
-    loss: float = 0.0
-    reorder: float = 0.0
-    duplicate: float = 0.0
-    truncate: float = 0.0
-    garbage: float = 0.0
+    loss: float = field(default=0.0, metadata=limits(ge=0, le=1))
+    reorder: float = field(default=0.0, metadata=limits(ge=0, le=1))
+    duplicate: float = field(default=0.0, metadata=limits(ge=0, le=1))
+    truncate: float = field(default=0.0, metadata=limits(ge=0, le=1))
+    garbage: float = field(default=0.0, metadata=limits(ge=0, le=1))
+
+    def __post_init__(self) -> None:
+        check_limits(self)
 
 
 @dataclass
@@ -228,12 +232,11 @@ class NatNetSimulator:
 
     # ================================================================ control
     def set_faults(self, **probabilities: float) -> None:
-        """Set fault probabilities (``loss``, ``reorder``, ``duplicate``, ``truncate``, ``garbage``)."""
-        for k, v in probabilities.items():
-            if not 0.0 <= float(v) <= 1.0:
-                raise ValueError(f"fault probability {k} must be in [0, 1], got {v}")
+        """Set fault probabilities (``loss``, ``reorder``, ``duplicate``, ``truncate``, ``garbage``,
+        each 0 to 1: :class:`Faults` checks them)."""
+        faults = replace(self.faults, **probabilities)
         with self._lock:
-            self.faults = replace(self.faults, **probabilities)
+            self.faults = faults
 
     def restart(self, downtime_s: float = 0.5) -> None:
         """Simulate a server restart: ``downtime_s`` (world s) of silence, clients forgotten,

@@ -9,6 +9,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rigcore.config import check_limits, limits
 from rigcore.geometry import check_rigid
 from rigcore.lsq import LOSSES
 from rigcore.optics import CameraModel
@@ -83,30 +84,20 @@ class RansacOptions:
     lm : options of the final LM refinement (robust loss, tolerances, noise sigma).
     """
 
-    max_reproj_error_px: float = 4.0
-    confidence: float = 0.999
-    max_iterations: int = 10000
-    min_iterations: int = 16
-    batch_size: int = 64
-    min_inliers: int = 6
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    max_reproj_error_px: float = field(default=4.0, metadata=limits(gt=0, unit="px"))
+    confidence: float = field(default=0.999, metadata=limits(gt=0, lt=1))
+    max_iterations: int = field(default=10000, metadata=limits(ge=1))
+    min_iterations: int = field(default=16, metadata=limits(ge=0))
+    batch_size: int = field(default=64, metadata=limits(ge=1))
+    min_inliers: int = field(default=6, metadata=limits(ge=4, doc="P3P plus one check"))
     local_optimization: bool = True
-    lo_iterations: int = 2
-    final_rounds: int = 3
+    lo_iterations: int = field(default=2, metadata=limits(ge=0))
+    final_rounds: int = field(default=3, metadata=limits(ge=1))
     lm: LMOptions = field(default_factory=LMOptions)
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.max_reproj_error_px) and self.max_reproj_error_px > 0):
-            raise ValueError(f"max_reproj_error_px must be > 0, got {self.max_reproj_error_px}")
-        if not (0.0 < self.confidence < 1.0):
-            raise ValueError(f"confidence must be in (0, 1), got {self.confidence}")
-        if int(self.max_iterations) < 1 or int(self.min_iterations) < 0:
-            raise ValueError("max_iterations must be >= 1 and min_iterations >= 0")
-        if int(self.batch_size) < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
-        if int(self.min_inliers) < 4:
-            raise ValueError(f"min_inliers must be >= 4, got {self.min_inliers}")
-        if int(self.lo_iterations) < 0 or int(self.final_rounds) < 1:
-            raise ValueError("lo_iterations must be >= 0 and final_rounds >= 1")
+        check_limits(self)
         if not isinstance(self.lm, LMOptions):
             raise ValueError(f"lm must be an LMOptions, got {type(self.lm).__name__}")
 
