@@ -75,12 +75,13 @@ class LiveOptions:
     queue_frames: int = 32
     nice: int = 10
     options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    backlog_workers: int = 2
 
     @classmethod
     def from_config(cls, live: Any) -> LiveOptions:
         """From :class:`rigcore.config.LiveConfig`."""
         return cls(tuple(live.methods), live.calibration, live.confidence,
-                   int(live.queue_frames), int(live.nice))
+                   int(live.queue_frames), int(live.nice), backlog_workers=int(live.backlog_workers))
 
     @property
     def enabled(self) -> bool:
@@ -90,7 +91,8 @@ class LiveOptions:
         """Plain data, as recorded in the session (``session.yaml: metadata.live``)."""
         return {"methods": list(self.methods), "calibration": self.calibration,
                 "confidence": self.confidence, "queue_frames": self.queue_frames,
-                "nice": self.nice, "options": {m: dict(v) for m, v in self.options.items()}}
+                "nice": self.nice, "options": {m: dict(v) for m, v in self.options.items()},
+                "backlog_workers": self.backlog_workers}
 
     @classmethod
     def recorded(cls, session: str | Path) -> LiveOptions | None:
@@ -103,7 +105,7 @@ class LiveOptions:
                 return None
             return cls(tuple(d["methods"]), d.get("calibration"), d.get("confidence"),
                        int(d.get("queue_frames", 32)), int(d.get("nice", 10)),
-                       dict(d.get("options") or {}))
+                       dict(d.get("options") or {}), int(d.get("backlog_workers", 2)))
         except (LabrigError, KeyError, TypeError, ValueError):
             return None
 
@@ -141,6 +143,7 @@ class _Spec:
     confidence: str | None
     nice: int
     parent_pid: int
+    backlog_workers: int = 1
 
 
 # =========================================================================== the worker process
@@ -262,8 +265,10 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any) -> None:
         for m in job.names:
             if index in job.done[m] or index in tried[m]:
                 continue
+            cpu0 = time.process_time()  # one thread: the process's CPU time is the frame's
             r = run_frame(job.task(m, index)) if has_image else no_image_row(index)
-            msg: dict[str, Any] = {"kind": "frame", "method": m, "index": index}
+            msg: dict[str, Any] = {"kind": "frame", "method": m, "index": index,
+                                   "cpu_s": time.process_time() - cpu0}
             if "error" in r:
                 job.error(r, m)
                 tried[m].add(index)
@@ -316,11 +321,18 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any) -> None:
         if ended:
             rest = backlog(None)
             outbox.put({"kind": "backlog", "frames": len(rest)})
-            for index in rest:
-                if stop.is_set() or parent_gone():
-                    status, reason = "interrupted", "stopped while finishing the backlog"
-                    break
-                do_frame(index)
+            if len(rest) > 1 and spec.backlog_workers > 1:
+                job.close("interrupted", "the backlog is finished by labrig process's pool")
+                job = _pooled_backlog(spec, job, judge, frames.refresh(), outbox, stop,
+                                      parent_gone)
+                status = job.status
+                reason = job.reason
+            else:
+                for index in rest:
+                    if stop.is_set() or parent_gone():
+                        status, reason = "interrupted", "stopped while finishing the backlog"
+                        break
+                    do_frame(index)
     except BaseException as e:
         status, reason = "interrupted", f"{type(e).__name__}: {e}"
         log.exception("the live worker stopped")
@@ -330,13 +342,68 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any) -> None:
             n = len(frames.refresh().frames)
             for run in job.runs.values():
                 run.frames = n
-        job.close(status, reason)
+        if isinstance(job, Processing):
+            job.close(status, reason)
         peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         with contextlib.suppress(Exception):
             outbox.put({"kind": "closed", "status": status, "reason": reason,
                         "peak_rss_mb": peak_kb / 1024.0,
                         "runs": {m: r.describe() for m, r in job.runs.items()}})
         logs.close()
+
+
+def _pooled_backlog(spec: _Spec, live_job: Any, judge: _Judge, session: Any, outbox: Any,
+                    stop: Any, parent_gone: Callable[[], bool]) -> Any:
+    """Finish the backlog with :func:`labrig.process.process_session` on ``backlog_workers``
+    processes (it resumes the live results: same parameters), then report each new frame.
+
+    Returns an object with the ``runs``, ``status`` and ``reason`` of the whole live run.
+    """
+    import types
+
+    from labrig.process import process_session
+    from sessions.results import read_results
+    from sessions.schema import RESULT_COLUMNS
+
+    fixed = {c.name for c in RESULT_COLUMNS}
+
+    before = {m: set(d) for m, d in live_job.done.items()}
+
+    def progress(method: str, done: int, total: int) -> None:
+        if stop.is_set() or parent_gone():
+            raise KeyboardInterrupt("stopped while finishing the backlog")
+        outbox.put({"kind": "backlog_progress", "done": done, "total": total})
+
+    status, reason = "complete", ""
+    try:
+        runs = process_session(spec.session, list(spec.methods), workers=spec.backlog_workers,
+                               options=spec.options, progress=progress)
+    except KeyboardInterrupt as e:
+        status, reason, runs = "interrupted", str(e) or "stopped", {}
+    for m in spec.methods:  # judge the frames the pool did, from their written results
+        with contextlib.suppress(Exception):
+            res = read_results(spec.session, m)
+            est = res.estimates
+            T, ok = res.poses()
+            quality = [c for c in est.columns if c not in fixed]
+            for k, row in enumerate(est.itertuples(index=False)):
+                i = int(row.index)
+                if i in before[m]:
+                    continue
+                before[m].add(i)
+                r = {"index": i, "success": bool(ok[k]),
+                     "quality": {c: float(getattr(row, c)) for c in quality}}
+                if ok[k]:
+                    r["T_cam_model"] = T[k]
+                outbox.put({"kind": "frame", "method": m, "index": i, "pose": bool(ok[k]),
+                            "cpu_s": float("nan"), **judge(m, r, session)})
+    for m, r in runs.items():
+        live_job.runs[m].processed += r.processed
+        live_job.runs[m].poses += r.poses
+        live_job.runs[m].errors += r.errors
+        if r.status != "complete" and status == "complete":
+            status, reason = r.status, r.reason
+    return types.SimpleNamespace(runs=live_job.runs, status=status, reason=reason)
 
 
 # =========================================================================== the parent side
@@ -358,9 +425,11 @@ class LiveMethodStats:
     confident: int = 0
     confidence_known: int = 0
     last_index: int = -1  # the last frame reported
+    cpu_s: float = 0.0  # CPU time of the frames the live worker ran itself (s)
     evaluated: int = 0
     successes: int = 0
     errors: int = 0  # frames whose method raised (a later run retries them)
+    cpu_frames: int = 0
 
     def add(self, msg: Mapping[str, Any]) -> None:
         self.last_index = int(msg["index"])
@@ -369,6 +438,9 @@ class LiveMethodStats:
             return
         self.processed += 1
         self.poses += int(bool(msg.get("pose")))
+        if math.isfinite(msg.get("cpu_s", math.nan)):
+            self.cpu_s += float(msg["cpu_s"])
+            self.cpu_frames += 1
         if "confident" in msg:
             self.confidence_known += 1
             self.confident += int(bool(msg["confident"]))
@@ -446,7 +518,8 @@ class LiveWorker:
         spec = _Spec(str(Path(session).resolve()), tuple(self.methods),
                      {m: METHODS[m] for m in self.methods},
                      {m: dict(v) for m, v in (options.options or {}).items()},
-                     options.calibration, options.confidence, int(options.nice), os.getpid())
+                     options.calibration, options.confidence, int(options.nice), os.getpid(),
+                     int(options.backlog_workers))
         self.stats = {m: LiveMethodStats(m) for m in self.methods}
         self.summary = LiveSummary(self.stats)
         self._done: dict[str, set[int]] = {m: set() for m in self.methods}
@@ -455,12 +528,13 @@ class LiveWorker:
         self._queue_frames = int(options.queue_frames)
         self._backlog_total = 0  # frames the worker still had to do when the sweep ended
         self._backlog_done = 0
+        self._pooled = False  # the backlog is with labrig process's pool
         self._warned_behind = False
         self._ended = False
         self._closed = False
         self._t0 = time.perf_counter()
         self.proc = ctx.Process(target=live_main, args=(spec, self._inbox, self._outbox, self._stop),
-                                name="labrig-live", daemon=True)
+                                name="labrig-live")  # not daemonic: its backlog pool has children
         self.proc.start()
         log.info("live worker started (pid %d): %s, queue of %d frames", self.proc.pid,
                  ", ".join(self.methods), options.queue_frames)
@@ -508,6 +582,11 @@ class LiveWorker:
         elif kind == "backlog":
             self._backlog_total = int(msg["frames"])
             self._backlog_done = 0
+        elif kind == "backlog_progress":  # the pool's tasks: frames x methods
+            self._pooled = True
+            k = max(1, len(self.methods))
+            self._backlog_total = int(msg["total"]) // k
+            self._backlog_done = int(msg["done"]) // k
         elif kind == "error":
             self.summary.status, self.summary.reason = "failed", msg["text"]
             log.warning("the live worker could not start (%s): the acquisition goes on "
@@ -527,7 +606,8 @@ class LiveWorker:
         d.add(index)
         if all(index in self._done[m] for m in self.methods):
             self._all_done.add(index)
-            self._backlog_done += 1
+            if self._backlog_total and not self._pooled:
+                self._backlog_done += 1
 
     # ------------------------------------------------------------------ the acquisition side
     def offer(self, index: int) -> None:

@@ -449,6 +449,9 @@ class LiveConfig:
     queue_frames: int = field(default=32, metadata=limits(ge=1, le=10000, unit="frames", doc=(
         "frames that may wait for the live worker; a frame recorded while the queue is full "
         "goes to the backlog, which the worker finishes when idle and after the sweep")))
+    backlog_workers: int = field(default=2, metadata=limits(ge=1, le=512, doc=(
+        "processes that finish the backlog after the sweep (labrig process's pool, the "
+        "cores the acquisition no longer needs); 1: the live worker alone")))
     nice: int = field(default=10, metadata=limits(ge=0, le=19, doc=(
         "niceness added to the live worker's process, so that the acquisition keeps the "
         "CPU it needs for triggering")))

@@ -84,7 +84,8 @@ def test_live_results_are_labrig_process_results(tmp_path, methods):
 
 def test_full_queue_leaves_a_backlog_finished_after_the_sweep(tmp_path, methods):
     out = tmp_path / "s"
-    _, summary = _acquire(out, 6, LiveOptions(methods=("slow",), queue_frames=1))
+    # backlog_workers=1: the live worker finishes the backlog itself (the pool: other tests)
+    _, summary = _acquire(out, 6, LiveOptions(methods=("slow",), queue_frames=1, backlog_workers=1))
     assert summary.status == "complete"
     live = summary.live
     assert live.skipped >= 1  # 0.5 s per frame against 0.19 s between frames, one slot
@@ -141,7 +142,8 @@ def test_resume_resumes_the_live_results(tmp_path, methods):
     assert n == n_before + 2
     est = read_results(out, "markers")
     assert sorted(est.estimates["index"]) == list(range(n))  # every frame, each once
-    assert est.run["status"] == "complete" and len(est.run["resumed_utc"]) == 1
+    # resumed by the live worker, then (the backlog) by labrig process's pool
+    assert est.run["status"] == "complete" and len(est.run["resumed_utc"]) >= 1
     # the resumed worker did only what was missing: the earlier run's backlog and the new frames
     assert second.live.methods["markers"].processed == n - len(done_before)
 
