@@ -45,9 +45,14 @@ def _sweep_figures(out: Path) -> dict[str, float]:
     tf = read_truth(out).frames.set_index("index").loc[f["index"]]
     d_ang = (f["angle_deg"].to_numpy() - tf["angle_deg"].to_numpy() + 180.0) % 360.0 - 180.0
     lag = (f["exposure_host_time_s"] - f["trigger_host_time_s"]).to_numpy()
-    return {"frames": len(f), "valid": validate_session(out).ok,
-            "rms_deg": float(np.sqrt(np.mean(d_ang ** 2))), "max_deg": float(np.max(np.abs(d_ang))),
-            "lag_mean_ms": 1000 * float(np.mean(lag)), "lag_max_ms": 1000 * float(np.max(lag))}
+    return {
+        "frames": len(f),
+        "valid": validate_session(out).ok,
+        "rms_deg": float(np.sqrt(np.mean(d_ang**2))),
+        "max_deg": float(np.max(np.abs(d_ang))),
+        "lag_mean_ms": 1000 * float(np.mean(lag)),
+        "lag_max_ms": 1000 * float(np.max(lag)),
+    }
 
 
 def _run(cfg: cfgmod.RigConfig, out: Path, frames: int, live: LiveOptions) -> tuple:
@@ -58,19 +63,28 @@ def _run(cfg: cfgmod.RigConfig, out: Path, frames: int, live: LiveOptions) -> tu
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=None, help="frames of the sweep (default: all 429)")
+    ap.add_argument(
+        "--frames", type=int, default=None, help="frames of the sweep (default: all 429)"
+    )
     ap.add_argument("--time-scale", type=float, default=1.0)
-    ap.add_argument("--seed", type=int, default=0, help="the simulated lab (0-4 tuning, 100+ held out)")
+    ap.add_argument(
+        "--seed", type=int, default=0, help="the simulated lab (0-4 tuning, 100+ held out)"
+    )
     ap.add_argument("--methods", default="all", help="live methods (default all)")
-    ap.add_argument("--live-nice", type=int, default=None,
-                    help="niceness added to the live worker (default: the rig configuration's "
-                         "live.nice, 10)")
+    ap.add_argument(
+        "--live-nice",
+        type=int,
+        default=None,
+        help="niceness added to the live worker (default: the rig configuration's live.nice, 10)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="keep the sessions here")
     args = ap.parse_args()
 
     cfg = cfgmod.RigConfig()
-    cfg = dataclasses.replace(cfg, simulation=dataclasses.replace(
-        cfg.simulation, time_scale=args.time_scale, seed=args.seed))
+    cfg = dataclasses.replace(
+        cfg,
+        simulation=dataclasses.replace(cfg.simulation, time_scale=args.time_scale, seed=args.seed),
+    )
     expected = frame_count(cfg.acquisition.sweep_deg, cfg.acquisition.step_deg)
     if args.frames is not None:
         expected = min(expected, args.frames)
@@ -81,50 +95,93 @@ def main() -> None:
         root = tmp
     root.mkdir(parents=True, exist_ok=True)
     T_sc = np.array(SimWorld.from_config(cfg).truths()["T_support_cam"])
-    cal = write_calibration(root / "calibration.yaml", {
-        "T_support_cam": {"matrix": T_sc.tolist()}, "covariance": {"matrix": np.eye(6).tolist()}})
+    cal = write_calibration(
+        root / "calibration.yaml",
+        {"T_support_cam": {"matrix": T_sc.tolist()}, "covariance": {"matrix": np.eye(6).tolist()}},
+    )
     methods = tuple(m.strip() for m in args.methods.split(","))
 
-    print(f"simulated sweep of {expected} frames ({cfg.acquisition.step_deg} deg at "
-          f"{cfg.acquisition.speed_deg_s} deg/s: a frame every "
-          f"{cfg.acquisition.step_deg / cfg.acquisition.speed_deg_s:.2f} s simulated), time scale "
-          f"{args.time_scale:g}, seed {args.seed}; live worker niceness +"
-          f"{cfg.live.nice if args.live_nice is None else args.live_nice}", flush=True)
+    print(
+        f"simulated sweep of {expected} frames ({cfg.acquisition.step_deg} deg at "
+        f"{cfg.acquisition.speed_deg_s} deg/s: a frame every "
+        f"{cfg.acquisition.step_deg / cfg.acquisition.speed_deg_s:.2f} s simulated), time scale "
+        f"{args.time_scale:g}, seed {args.seed}; live worker niceness +"
+        f"{cfg.live.nice if args.live_nice is None else args.live_nice}",
+        flush=True,
+    )
     base, cpu_base, wall_base = _run(cfg, root / "without", expected, LiveOptions())
     fig_base = _sweep_figures(root / "without")
     print(f"without --live: {base.status}, {wall_base:.0f} s", flush=True)
     rss_parent_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    live_opts = LiveOptions(methods=methods, calibration=str(cal), nice=cfg.live.nice
-                            if args.live_nice is None else args.live_nice)
+    live_opts = LiveOptions(
+        methods=methods,
+        calibration=str(cal),
+        nice=cfg.live.nice if args.live_nice is None else args.live_nice,
+    )
     with_live, cpu_live, wall_live = _run(cfg, root / "with", expected, live_opts)
     fig_live = _sweep_figures(root / "with")
     rss_parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     lv = with_live.live
-    print(f"with --live {args.methods}: {with_live.status}, {wall_live:.0f} s; live {lv.status}"
-          f"{f' ({lv.reason})' if lv.reason else ''}", flush=True)
+    print(
+        f"with --live {args.methods}: {with_live.status}, {wall_live:.0f} s; live {lv.status}"
+        f"{f' ({lv.reason})' if lv.reason else ''}",
+        flush=True,
+    )
     print()
 
     w = 46
     print(f"{'quantity':<{w}}{'without':>12}{'--live':>12}   target")
     rows = [
-        ("frames taken / expected", f"{fig_base['frames']}/{expected}",
-         f"{fig_live['frames']}/{expected}", "same; none missed"),
-        ("missed triggers (frames not taken)", expected - fig_base["frames"],
-         expected - fig_live["frames"], "0"),
-        ("session status / valid", f"{base.status[:4]}/{'ok' if fig_base['valid'] else 'BAD'}",
-         f"{with_live.status[:4]}/{'ok' if fig_live['valid'] else 'BAD'}", "complete/ok"),
-        ("trigger-to-exposure lag, mean (ms)", f"{fig_base['lag_mean_ms']:.1f}",
-         f"{fig_live['lag_mean_ms']:.1f}", "< 33 (a frame period) + exposure"),
-        ("trigger-to-exposure lag, max (ms)", f"{fig_base['lag_max_ms']:.1f}",
-         f"{fig_live['lag_max_ms']:.1f}", ""),
-        ("stage angle at exposure, RMS error (deg)", f"{fig_base['rms_deg']:.4f}",
-         f"{fig_live['rms_deg']:.4f}", "same"),
-        ("stage angle at exposure, max error (deg)", f"{fig_base['max_deg']:.4f}",
-         f"{fig_live['max_deg']:.4f}", "same"),
+        (
+            "frames taken / expected",
+            f"{fig_base['frames']}/{expected}",
+            f"{fig_live['frames']}/{expected}",
+            "same; none missed",
+        ),
+        (
+            "missed triggers (frames not taken)",
+            expected - fig_base["frames"],
+            expected - fig_live["frames"],
+            "0",
+        ),
+        (
+            "session status / valid",
+            f"{base.status[:4]}/{'ok' if fig_base['valid'] else 'BAD'}",
+            f"{with_live.status[:4]}/{'ok' if fig_live['valid'] else 'BAD'}",
+            "complete/ok",
+        ),
+        (
+            "trigger-to-exposure lag, mean (ms)",
+            f"{fig_base['lag_mean_ms']:.1f}",
+            f"{fig_live['lag_mean_ms']:.1f}",
+            "< 33 (a frame period) + exposure",
+        ),
+        (
+            "trigger-to-exposure lag, max (ms)",
+            f"{fig_base['lag_max_ms']:.1f}",
+            f"{fig_live['lag_max_ms']:.1f}",
+            "",
+        ),
+        (
+            "stage angle at exposure, RMS error (deg)",
+            f"{fig_base['rms_deg']:.4f}",
+            f"{fig_live['rms_deg']:.4f}",
+            "same",
+        ),
+        (
+            "stage angle at exposure, max error (deg)",
+            f"{fig_base['max_deg']:.4f}",
+            f"{fig_live['max_deg']:.4f}",
+            "same",
+        ),
         ("dropped camera frames", base.dropped_frames, with_live.dropped_frames, "same"),
         ("flagged frames", base.flagged_frames, with_live.flagged_frames, "same"),
-        ("acquisition wall time, sweep (s)", f"{base.wall_time_s:.0f}",
-         f"{with_live.wall_time_s - lv.finish_s:.0f}", ""),
+        (
+            "acquisition wall time, sweep (s)",
+            f"{base.wall_time_s:.0f}",
+            f"{with_live.wall_time_s - lv.finish_s:.0f}",
+            "",
+        ),
         ("acquisition process CPU time (s)", f"{cpu_base:.0f}", f"{cpu_live:.0f}", ""),
     ]
     for name, a, b, t in rows:
@@ -133,14 +190,33 @@ def main() -> None:
     print(f"{'live worker':<{w}}{'value':>12}   target")
     n_done = {m: len(read_results(root / "with", m).estimates) for m in lv.methods}
     live_rows = [
-        ("frames with results, per method", " ".join(str(v) for v in n_done.values()),
-         f"{fig_live['frames']} each"),
+        (
+            "frames with results, per method",
+            " ".join(str(v) for v in n_done.values()),
+            f"{fig_live['frames']} each",
+        ),
         ("frames left by a full queue (skipped)", lv.skipped, ""),
         ("backlog when the sweep ended (frames)", lv.backlog_after_sweep, ""),
         ("sweep end -> results for every frame (s)", f"{lv.finish_s:.1f}", "<= 60"),
-        ("peak RSS, acquisition process (MiB)", f"{rss_parent:.0f}",
-         f"(before the live run {rss_parent_before:.0f})"),
+        (
+            "peak RSS, acquisition process (MiB)",
+            f"{rss_parent:.0f}",
+            f"(before the live run {rss_parent_before:.0f})",
+        ),
         ("peak RSS, live worker process (MiB)", f"{lv.peak_rss_mb:.0f}", ""),
+        (
+            "CPU per frame in the live worker (s), per method",
+            " ".join(
+                f"{s.cpu_s / s.cpu_frames:.2f}" if s.cpu_frames else "-"
+                for s in lv.methods.values()
+            ),
+            f"frame period {cfg.acquisition.step_deg / cfg.acquisition.speed_deg_s / args.time_scale:.2f} s",
+        ),
+        (
+            "frames the live worker ran itself, per method",
+            " ".join(str(s.cpu_frames) for s in lv.methods.values()),
+            "(the rest: the backlog pool)",
+        ),
     ]
     for name, v, t in live_rows:
         print(f"{name:<{w}}{v!s:>12}   {t}")
@@ -155,8 +231,10 @@ def main() -> None:
     print(f"{'t (s)':>8}{'recorded':>10}{'done':>8}{'backlog':>9}{'skipped':>9}")
     for t, rec, done, skipped in [*hist[::step], *([hist[-1]] if (len(hist) - 1) % step else [])]:
         print(f"{t:8.0f}{rec:10d}{done:8d}{rec - done:9d}{skipped:9d}")
-    print(f"{'end':>8}{len(hist):10d}{min(n_done.values(), default=0):8d}{0:9d}"
-          f"{lv.skipped:9d}   (after {lv.finish_s:.0f} s)")
+    print(
+        f"{'end':>8}{len(hist):10d}{min(n_done.values(), default=0):8d}{0:9d}"
+        f"{lv.skipped:9d}   (after {lv.finish_s:.0f} s)"
+    )
     print()
     print(live_table(root / "with", cal, list(lv.methods)))
     if tmp is not None:
