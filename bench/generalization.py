@@ -205,8 +205,11 @@ def run_cell(cell: Cell, methods: tuple[str, ...], step: int, quick: int,
                     q[str(key)] = float(v)
                 except (TypeError, ValueError):
                     q[str(key)] = math.nan
+            T = (np.asarray(res.T_cam_model, dtype=float).reshape(-1).tolist() if returned
+                 else [math.nan] * 16)
             rows[m].append({"index": frame.index, "returned": returned, "e_t": e_t, "e_r": e_r,
-                            "cpu_s": cpu, "reason": str(res.reason or "").split(":")[0], "q": q})
+                            "cpu_s": cpu, "reason": str(res.reason or "").split(":")[0], "q": q,
+                            "T": T})
         del frame
     for m in methods:
         out["methods"][m] = {"prior_m": priors[m], "rows": rows[m], "peak_mb": peak.get(m)}
@@ -215,6 +218,98 @@ def run_cell(cell: Cell, methods: tuple[str, ...], step: int, quick: int,
 
 def _job(args: tuple) -> dict[str, Any]:
     return run_cell(*args)
+
+
+# --------------------------------------------------------------------------- frames cache
+# One CSV per sweep and method (``tuning_01_seed0_svd.csv``, ``cell_16_seed105_silhouette.csv``)
+# with a row per frame: the frame number, whether a pose came back, its errors against the
+# truth (m, rad), CPU time, the failure reason, the estimated T_cam_model (T_0..T_15, row
+# major) and every quality signal the method returned (their own names). ``frames.json``
+# says how they were made (commit, steps). Confidence models are refitted on these
+# without re-running the initializers (``--from-frames``).
+
+FRAME_COLUMNS = ("index", "returned", "e_t", "e_r", "cpu_s", "reason")
+
+
+def frames_name(kind: str, cell: Cell, method: str) -> str:
+    """File name of one sweep's frames: ``{kind}_{number:02d}_seed{seed}_{method}.csv``."""
+    return f"{kind}_{cell.number:02d}_seed{cell.seed}_{method}.csv"
+
+
+def save_frames(directory: Path, kind: str, res: dict[str, Any]) -> None:
+    """Write each method's per-frame rows of one sweep result (see above)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    cell = Cell(**res["cell"])
+    for m, data in res["methods"].items():
+        recs = []
+        for r in data["rows"]:
+            rec = {k: r[k] for k in FRAME_COLUMNS}
+            rec.update({f"T_{i}": v for i, v in enumerate(r.get("T") or [math.nan] * 16)})
+            rec.update(r["q"])
+            rec["prior_m"] = math.nan if data["prior_m"] is None else data["prior_m"]
+            recs.append(rec)
+        pd.DataFrame(recs).to_csv(directory / frames_name(kind, cell, m), index=False)
+
+
+def _git_commit() -> str:
+    import subprocess
+    try:
+        out = subprocess.run(["git", "-C", str(_HERE), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", str(_HERE), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return out.stdout.strip() + ("+changes" if dirty else "") if out.returncode == 0 else "?"
+    except (OSError, subprocess.SubprocessError):
+        return "?"
+
+
+def write_frames_meta(directory: Path, methods: tuple[str, ...], step: int, train_step: int,
+                      quick: int) -> None:
+    """``frames.json``: the commit and the sampling the saved frames came from."""
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "frames.json").write_text(json.dumps({
+        "commit": _git_commit(), "methods": list(methods), "step": step,
+        "train_step": train_step, "quick": quick,
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}, indent=1))
+
+
+def frames_meta(directory: Path) -> dict[str, Any]:
+    """What ``frames.json`` of a saved-frames directory says (empty when absent)."""
+    p = directory / "frames.json"
+    try:
+        return json.loads(p.read_text()) if p.is_file() else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def load_frames(directories: list[Path], kind: str, cell: Cell,
+                methods: tuple[str, ...]) -> dict[str, Any]:
+    """A sweep result as :func:`run_cell` makes it, from saved frames (the first directory
+    that holds each method's file)."""
+    out: dict[str, Any] = {"cell": dataclasses.asdict(cell), "methods": {}}
+    for m in methods:
+        path = next((d / frames_name(kind, cell, m) for d in directories
+                     if (d / frames_name(kind, cell, m)).is_file()), None)
+        if path is None:
+            raise FileNotFoundError(
+                f"no saved frames {frames_name(kind, cell, m)} in {', '.join(map(str, directories))}: "
+                f"run the bench with --save-frames DIR --methods {m} first (same --cells)")
+        df = pd.read_csv(path, keep_default_na=True)
+        qcols = [c for c in df.columns if c not in FRAME_COLUMNS and c != "prior_m"
+                 and not (c.startswith("T_") and c[2:].isdigit())]
+        rows = []
+        for rec in df.to_dict("records"):
+            rows.append({"index": int(rec["index"]), "returned": bool(rec["returned"]),
+                         "e_t": float(rec["e_t"]), "e_r": float(rec["e_r"]),
+                         "cpu_s": float(rec["cpu_s"]),
+                         "reason": "" if pd.isna(rec["reason"]) else str(rec["reason"]),
+                         "q": {c: float(rec[c]) if pd.notna(rec[c]) else math.nan for c in qcols
+                               if isinstance(rec[c], (int, float)) or pd.isna(rec[c])},
+                         "T": [float(rec.get(f"T_{i}", math.nan)) for i in range(16)]})
+        prior = float(df["prior_m"].iloc[0]) if len(df) and "prior_m" in df else math.nan
+        out["methods"][m] = {"prior_m": None if not math.isfinite(prior) else prior,
+                             "rows": rows, "peak_mb": None}
+    return out
 
 
 def _frame_table(rows: list[dict]) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np.ndarray,
@@ -312,7 +407,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--methods", default="svd,silhouette")
     ap.add_argument("--jobs", type=int, default=1, help="cells run in parallel processes")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
+    ap.add_argument("--save-frames", type=Path, default=None, metavar="DIR",
+                    help="write each sweep's per-frame outcomes and quality signals here "
+                         "(one CSV per sweep and method) for --from-frames")
+    ap.add_argument("--from-frames", type=Path, action="append", default=[], metavar="DIR",
+                    help="do not run the initializers: read the frames --save-frames wrote "
+                         "(repeatable: e.g. one directory per method) and refit/score the "
+                         "confidence on them")
     args = ap.parse_args(argv)
+    if args.save_frames is not None and args.from_frames:
+        ap.error("--save-frames and --from-frames do not go together")
+    for d in args.from_frames:
+        if not d.is_dir():
+            ap.error(f"--from-frames {d}: no such directory (write it with --save-frames)")
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     bad = [m for m in methods if m not in FACTORIES]
     if bad or not methods:
@@ -337,7 +444,28 @@ def main(argv: list[str] | None = None) -> int:
           + f"; methods {', '.join(methods)}", flush=True)
     print(f"confidence fitted on the tuning seeds {list(TUNING_SEEDS)} only "
           + (f"({quick} frames each)" if quick else f"(every {args.train_step}th frame)"), flush=True)
-    train = run_all([(c, methods, args.train_step, quick, False) for c in TRAIN], args.jobs, "tuning")
+    if args.from_frames:
+        meta = [frames_meta(d) for d in args.from_frames]
+        print("frames read from " + "; ".join(
+            f"{d} (main {m.get('commit', '?')}, step {m.get('step', '?')}, train step "
+            f"{m.get('train_step', '?')}, methods {','.join(m.get('methods', []))})"
+            for d, m in zip(args.from_frames, meta)) + ": the initializers do not run", flush=True)
+        try:
+            train = [load_frames(args.from_frames, "tuning", c, methods) for c in TRAIN]
+        except FileNotFoundError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    else:
+        if args.save_frames is not None:
+            write_frames_meta(args.save_frames, methods, args.step, args.train_step, quick)
+
+        def train_done(r: dict) -> None:
+            if args.save_frames is not None:
+                save_frames(args.save_frames, "tuning", r)
+            print(f"  tuning cell {r['cell']['number']} (seed {r['cell']['seed']}) done", flush=True)
+
+        train = run_all([(c, methods, args.train_step, quick, False) for c in TRAIN], args.jobs,
+                        "tuning", train_done)
     models = fit_models(train, methods)
     for m in methods:
         t = models[m].train
@@ -363,8 +491,24 @@ def main(argv: list[str] | None = None) -> int:
                   f"{f['false_pos']:4d} {pct(f['confident_wrong']):>6s} {pct(f['precision']):>9s} "
                   f"{pct(f['recall']):>7s} {f['median_s']:6.3f} {f['p95_s']:6.3f}", flush=True)
 
-    results = run_all([(c, methods, args.step, quick, i == 0) for i, c in enumerate(cells)],
-                      args.jobs, "held-out", cell_done)
+    if args.from_frames:
+        results = []
+        for c in cells:
+            try:
+                r = load_frames(args.from_frames, "cell", c, methods)
+            except FileNotFoundError as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
+            results.append(r)
+            cell_done(r)
+    else:
+        def held_done(r: dict) -> None:
+            if args.save_frames is not None:
+                save_frames(args.save_frames, "cell", r)
+            cell_done(r)
+
+        results = run_all([(c, methods, args.step, quick, i == 0) for i, c in enumerate(cells)],
+                          args.jobs, "held-out", held_done)
     if any(f["prior_m"] is not None and CELLS[f["cell"] - 1].prior == "none"
            for fs in figures.values() for f in fs):
         print(f"none*: the method's estimate needs a prior: it got the rig's configured "
@@ -429,7 +573,8 @@ def main(argv: list[str] | None = None) -> int:
     peaks = {m: results[0]["methods"][m]["peak_mb"] for m in methods} if results else {}
     print()
     print("peak memory of one estimate (tracemalloc): "
-          + ", ".join(f"{m} {v:.1f} MB" for m, v in peaks.items() if v is not None))
+          + (", ".join(f"{m} {v:.1f} MB" for m, v in peaks.items() if v is not None)
+             or "not measured (frames read from --from-frames; times are those saved)"))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.jobs > 1:  # the cells ran in child processes
         rss = max(rss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
