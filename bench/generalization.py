@@ -157,6 +157,11 @@ TRAIN = _cells([
     (2.50, "-20", "dim", "clutter", {}),
     (2.10, "none", "lamp", "curtain", {"axis_tilt_deg": 20.0, "camera_elevation_deg": 8.0}),
     (1.63, "+20", "sun", "clutter", {"exposure_ev": 0.5}),
+    (2.50, "none", "lamp", "curtain", {}),
+    (1.20, "-20", "lamp", "clutter", {}),
+    (1.63, "-20", "dim", "curtain", {}),
+    (2.50, "+20", "sun", "clutter", {}),
+    (1.40, "none", "lamp", "clutter", {"exposure_ev": -1.0, "camera_elevation_deg": 12.0}),
 ], TUNING_SEEDS)
 
 
@@ -414,6 +419,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="do not run the initializers: read the frames --save-frames wrote "
                          "(repeatable: e.g. one directory per method) and refit/score the "
                          "confidence on them")
+    ap.add_argument("--tuning-only", action="store_true",
+                    help="run (or read) the tuning sweeps and fit the confidence only: no "
+                         "held-out cell is run (to study the signals without seeing them)")
     args = ap.parse_args(argv)
     if args.save_frames is not None and args.from_frames:
         ap.error("--save-frames and --from-frames do not go together")
@@ -471,6 +479,9 @@ def main(argv: list[str] | None = None) -> int:
         t = models[m].train
         print(f"  {m}: fitted on {t['frames']} tuning frames ({t['successes']} successes), "
               f"features {', '.join(models[m].features) or '(none)'}", flush=True)
+    if args.tuning_only:
+        print("--tuning-only: no held-out cell run")
+        return 0
     figures: dict[str, list[dict]] = {m: [] for m in methods}
     print()
     head = (f"{'cell':>4s} {'seed':>4s}  {'scenario':34s} {'prior':>6s} {'method':10s}"

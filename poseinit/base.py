@@ -291,10 +291,27 @@ def try_candidates(candidates: Sequence[Box], attempt: Callable[[int], Any],
     return best, attempts
 
 
+def _oriented_support(uv: NDArray, nrm: NDArray, w: NDArray, edges: NearestEdgeMap,
+                      tol_px: float, cos_min: float) -> float:
+    """Weighted fraction of projected samples ``uv`` (normals ``nrm``, weights ``w``) with
+    an image edge within ``tol_px`` whose direction agrees (``|cos| >= cos_min``)."""
+    dist, ndir, inside = edges.lookup(uv)
+    align = np.abs(np.sum(ndir * nrm, axis=-1))
+    ok = inside & (dist <= tol_px) & (align >= cos_min)
+    return float((w * ok).sum() / max(float(w.sum()), 1e-12))
+
+
+#: offsets (fractions of the target's image size) of the shifted copies of the projected
+#: model whose support is what the scene's edges give by chance (q_support_excess)
+CHANCE_SHIFTS = tuple((a * math.cos(t), a * math.sin(t)) for a in (0.08, 0.16)
+                      for t in np.linspace(0.0, 2 * math.pi, 8, endpoint=False))
+
+
 def pose_quality(T_cam_model: NDArray, points: NDArray, dirs: NDArray, weights: NDArray,
                  camera: CameraModel, edges: NearestEdgeMap, *, fit_rms_px: float,
                  margin: float, range_roi_m: float | None,
-                 angle_deg: float = 25.0) -> dict[str, float]:
+                 angle_deg: float = 25.0, symmetries: Sequence[NDArray] | NDArray | None = None,
+                 visible: Callable[[NDArray], NDArray] | None = None) -> dict[str, float]:
     """The shared quality keys (:data:`QUALITY_KEYS`) of a pose (see the module docstring).
 
     Parameters
@@ -307,6 +324,10 @@ def pose_quality(T_cam_model: NDArray, points: NDArray, dirs: NDArray, weights: 
     fit_rms_px : RMS of the final fit's point-to-edge residuals, pixels (NaN if none).
     margin : the method's support margin to the best distinct alternative pose.
     range_roi_m : the range from the ROI's size (None: unknown).
+    symmetries : (Q, 3|4, 3|4) rigid motions ``S`` of the model frame under which the body
+        looks the same (identity among them or not); with ``visible`` they give
+        ``q_symmetry_margin`` (NaN without).
+    visible : ``visible(T) -> (N,)`` visibility weights of the samples at a pose ``T``.
     """
     nan = float("nan")
     out = {k: nan for k in QUALITY_KEYS}
@@ -327,11 +348,34 @@ def pose_quality(T_cam_model: NDArray, points: NDArray, dirs: NDArray, weights: 
     if not size > 0:
         return out
     dist, ndir, inside = edges.lookup(uv)
-    align = np.abs(np.sum(ndir * nrm, axis=-1))
     tol = max(1.5, 0.01 * size)
-    ok = inside & (dist <= tol) & (align >= math.cos(math.radians(angle_deg)))
+    cos_min = math.cos(math.radians(angle_deg))
     wsum = max(float(w.sum()), 1e-12)
-    out["q_support"] = float((w * ok).sum() / wsum)
+    support = _oriented_support(uv, nrm, w, edges, tol, cos_min)
+    out["q_support"] = support
+    # what the scene's edges give by chance: the same drawing shifted off the pose
+    chance = float(np.mean([_oriented_support(uv + size * np.asarray(d), nrm, w, edges, tol,
+                                              cos_min) for d in CHANCE_SHIFTS]))
+    out["q_support_chance"] = chance
+    out["q_support_excess"] = (support - chance) / max(1.0 - chance, 1e-6)
+    if symmetries is not None and visible is not None:
+        alts = []
+        for S in np.asarray(symmetries, dtype=float):
+            S4 = np.eye(4)
+            S4[:S.shape[0], :S.shape[1]] = S
+            if np.allclose(S4, np.eye(4), atol=1e-9):
+                continue
+            Ta = np.asarray(T_cam_model, dtype=float) @ S4
+            wa = np.asarray(visible(Ta), dtype=float).reshape(-1)
+            va = wa > 0
+            if va.sum() < 3:
+                alts.append(0.0)
+                continue
+            _, uva, nrma = project_with_normals(Ta[:3, :3], Ta[:3, 3], np.asarray(points)[va],
+                                                np.asarray(dirs)[va], camera)
+            alts.append(_oriented_support(uva, nrma, wa[va], edges, tol, cos_min))
+        if alts:
+            out["q_symmetry_margin"] = support - max(alts)
     cap = 0.05 * size
     out["q_chamfer_rel"] = float((w * np.where(inside, np.minimum(dist, cap), cap)).sum()
                                  / wsum / size)

@@ -278,7 +278,8 @@ def _transform(X: Array, log_mask: BoolArray) -> Array:
 #: default, not the method-specific counts and pixel values, which shift with the range,
 #: the lens and the lab.
 QUALITY_KEYS: tuple[str, ...] = ("q_support", "q_chamfer_rel", "q_fit_rms_rel", "q_margin",
-                                 "q_edge_density", "q_contrast", "q_range_ratio")
+                                 "q_edge_density", "q_contrast", "q_range_ratio",
+                                 "q_support_chance", "q_support_excess", "q_symmetry_margin")
 
 
 def default_features(quality: pd.DataFrame) -> list[str]:
@@ -309,9 +310,21 @@ def quality_features(quality: pd.DataFrame, exclude: Sequence[str] = ()) -> list
     return out
 
 
+#: The direction in which each shared quality key can only raise the probability of
+#: success (+1: higher is better, -1: lower is better). :func:`fit_confidence` holds each
+#: such weight to its sign (a monotone model): a model fitted in one lab then cannot learn
+#: that, say, a better edge support there means a worse pose, which would not transfer.
+#: The scene descriptors (edge density, contrast) and the range ratio (wrong either way)
+#: have no direction and are not read by default (:data:`DEFAULT_FEATURES`).
+QUALITY_SIGNS: dict[str, int] = {"q_support": +1, "q_chamfer_rel": -1, "q_fit_rms_rel": -1,
+                                 "q_margin": +1}
+
+
 def _fit_logistic(q: pd.DataFrame, ret: BoolArray, s: BoolArray, method: str,
-                  names: Sequence[str], l2: float, target_precision: float) -> ConfidenceModel:
-    """The logistic model on the returned frames (threshold left at ``inf``)."""
+                  names: Sequence[str], l2: float, target_precision: float,
+                  signs: Mapping[str, int] | None = None) -> ConfidenceModel:
+    """The logistic model on the returned frames (threshold left at ``inf``); the weight
+    of each feature in ``signs`` is held to that sign (0 or absent: free)."""
     X = _quality_matrix(q, names, len(ret))[ret]
     y = s[ret].astype(float)
     log_mask = np.array([bool(np.nanmin(X[:, j]) >= 0) if np.isfinite(X[:, j]).any() else False
@@ -336,7 +349,10 @@ def _fit_logistic(q: pd.DataFrame, ret: BoolArray, s: BoolArray, method: str,
             grad = np.r_[Z.T @ r + l2 * w[:k], r.sum()]
             return loss, grad
 
-        res = minimize(nll, np.zeros(k + 1), jac=True, method="L-BFGS-B")
+        sg = signs or {}
+        bounds = [(0.0, None) if sg.get(n, 0) > 0 else (None, 0.0) if sg.get(n, 0) < 0
+                  else (None, None) for n in names] + [(None, None)]
+        res = minimize(nll, np.zeros(k + 1), jac=True, method="L-BFGS-B", bounds=bounds)
         coef, intercept = res.x[:k], float(res.x[k])
     return ConfidenceModel(method, tuple(names), tuple(bool(b) for b in log_mask), center, scale,
                            np.asarray(coef, dtype=float), intercept,
@@ -360,6 +376,7 @@ def fit_confidence(
     z: float = 0.0,
     threshold_folds: ArrayLike | None = None,
     rule: str = "probability",
+    signs: Mapping[str, int] | None = None,
 ) -> ConfidenceModel:
     """Fit a :class:`ConfidenceModel` on labelled frames and choose its threshold there.
 
@@ -373,6 +390,8 @@ def fit_confidence(
     target_precision, z : see :func:`choose_threshold`.
     threshold_folds : (N,) fold of each training row for the ``empirical`` rule (default:
         :func:`contiguous_folds`: 8 blocks of rows, in frame order, dealt into 4 folds).
+    signs : the sign each named feature's weight is held to (+1, -1; 0 or absent: free);
+        default :data:`QUALITY_SIGNS`; ``{}`` for an unconstrained model.
     rule : how the threshold is chosen.
 
         ``probability`` (default): a frame is confident when the fitted model gives it a
@@ -405,7 +424,8 @@ def fit_confidence(
     q = q.reset_index(drop=True)
     s = s & ret
     names = list(features) if features is not None else default_features(q[ret])
-    m = _fit_logistic(q, ret, s, method, names, l2, target_precision)
+    sg = QUALITY_SIGNS if signs is None else dict(signs)
+    m = _fit_logistic(q, ret, s, method, names, l2, target_precision, sg)
     if rule == "probability":
         single_class = not (s.any() and (ret & ~s).any())
         # a constant model of successes only is confident on every returned pose
@@ -421,7 +441,7 @@ def fit_confidence(
             for k in np.unique(folds):
                 test = folds == k
                 inner = _fit_logistic(q[~test].reset_index(drop=True), ret[~test], s[~test],
-                                      method, names, l2, target_precision)
+                                      method, names, l2, target_precision, sg)
                 oof[test] = inner.score(q[test].reset_index(drop=True), ret[test])
         m.threshold = choose_threshold(oof[ret], s[ret], target_precision, z)
     pr = precision_recall(m.confident(q, ret), s)

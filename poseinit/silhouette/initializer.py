@@ -1143,7 +1143,9 @@ class SilhouetteInitializer(InitializerBase):
         margin = best.support - (max(others) if others else 0.0)
         return pose_quality(T, wf.points, wf.dirs, wf.visible(T).astype(float), self.pinhole,
                             nem, fit_rms_px=float("nan"), margin=margin,
-                            range_roi_m=roi.range_m if roi is not None else None)
+                            range_roi_m=roi.range_m if roi is not None else None,
+                            symmetries=self._symmetries,
+                            visible=lambda Ta: wf.visible(Ta).astype(float))
 
     def _debug_matches(self, out: dict, crop: NDArray, box: Box, sil: Silhouette, desc,
                        best: _Hypothesis, rc, T: NDArray) -> None:

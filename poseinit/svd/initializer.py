@@ -332,7 +332,9 @@ class SvdInitializer(InitializerBase):
         quality.update(pose_quality(
             best.T, smp.points, self._sample_dirs, vis * smp.weight, self.pinhole, best_a.ev,
             fit_rms_px=best.edge_rms, margin=quality["support_margin"],
-            range_roi_m=pre.range_roi_m))
+            range_roi_m=pre.range_roi_m, symmetries=self.model.symmetries,
+            visible=lambda T: self.model.visible(T[None, :3, :3], T[None, :3, 3], smp)[0]
+            * smp.weight))
         timings["total"] = time.perf_counter() - t0
         if best.support < o.min_support:
             return PoseInitResult(METHOD, False, None, (
