@@ -256,6 +256,15 @@ def save_frames(directory: Path, kind: str, res: dict[str, Any]) -> None:
         pd.DataFrame(recs).to_csv(directory / frames_name(kind, cell, m), index=False)
 
 
+def load_saved(directory: Path | None, kind: str, cell: Cell,
+               methods: tuple[str, ...]) -> dict[str, Any] | None:
+    """The sweep's saved frames for every method, or None (not saved, or no directory)."""
+    if directory is None or not all((directory / frames_name(kind, cell, m)).is_file()
+                                    for m in methods):
+        return None
+    return load_frames([directory], kind, cell, methods)
+
+
 def _git_commit() -> str:
     import subprocess
     try:
@@ -446,10 +455,11 @@ def main(argv: list[str] | None = None) -> int:
     quick = int(args.quick)
     cv2.setNumThreads(1)
 
-    print(f"held-out scenario benchmark: {len(cells)} cells on world seeds "
-          f"{sorted({c.seed for c in cells})} (held out: tuning uses seeds 0-4), "
-          + (f"{quick} frames per cell" if quick else f"every {args.step}th frame of 429")
-          + f"; methods {', '.join(methods)}", flush=True)
+    if not args.tuning_only:
+        print(f"held-out scenario benchmark: {len(cells)} cells on world seeds "
+              f"{sorted({c.seed for c in cells})} (held out: tuning uses seeds 0-4), "
+              + (f"{quick} frames per cell" if quick else f"every {args.step}th frame of 429")
+              + f"; methods {', '.join(methods)}", flush=True)
     print(f"confidence fitted on the tuning seeds {list(TUNING_SEEDS)} only "
           + (f"({quick} frames each)" if quick else f"(every {args.train_step}th frame)"), flush=True)
     if args.from_frames:
@@ -457,14 +467,14 @@ def main(argv: list[str] | None = None) -> int:
         print("frames read from " + "; ".join(
             f"{d} (main {m.get('commit', '?')}, step {m.get('step', '?')}, train step "
             f"{m.get('train_step', '?')}, methods {','.join(m.get('methods', []))})"
-            for d, m in zip(args.from_frames, meta)) + ": the initializers do not run", flush=True)
+            for d, m in zip(args.from_frames, meta, strict=True)) + ": the initializers do not run", flush=True)
         try:
             train = [load_frames(args.from_frames, "tuning", c, methods) for c in TRAIN]
         except FileNotFoundError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
     else:
-        if args.save_frames is not None:
+        if args.save_frames is not None and not (args.save_frames / "frames.json").is_file():
             write_frames_meta(args.save_frames, methods, args.step, args.train_step, quick)
 
         def train_done(r: dict) -> None:
@@ -472,8 +482,13 @@ def main(argv: list[str] | None = None) -> int:
                 save_frames(args.save_frames, "tuning", r)
             print(f"  tuning cell {r['cell']['number']} (seed {r['cell']['seed']}) done", flush=True)
 
-        train = run_all([(c, methods, args.train_step, quick, False) for c in TRAIN], args.jobs,
-                        "tuning", train_done)
+        # sweeps already saved in the --save-frames directory are read, not run again
+        # (an interrupted run resumes; a --tuning-only run is followed by the held-out one)
+        saved = {c.number: load_saved(args.save_frames, "tuning", c, methods) for c in TRAIN}
+        train = run_all([(c, methods, args.train_step, quick, False) for c in TRAIN
+                         if saved[c.number] is None], args.jobs, "tuning", train_done)
+        train = sorted(train + [r for r in saved.values() if r is not None],
+                       key=lambda r: r["cell"]["number"])
     models = fit_models(train, methods)
     for m in methods:
         t = models[m].train
@@ -518,8 +533,14 @@ def main(argv: list[str] | None = None) -> int:
                 save_frames(args.save_frames, "cell", r)
             cell_done(r)
 
-        results = run_all([(c, methods, args.step, quick, i == 0) for i, c in enumerate(cells)],
-                          args.jobs, "held-out", held_done)
+        saved = {c.number: load_saved(args.save_frames, "cell", c, methods) for c in cells}
+        for r in saved.values():
+            if r is not None:
+                cell_done(r)
+        results = run_all([(c, methods, args.step, quick, i == 0) for i, c in enumerate(cells)
+                           if saved[c.number] is None], args.jobs, "held-out", held_done)
+        results = sorted(results + [r for r in saved.values() if r is not None],
+                         key=lambda r: r["cell"]["number"])
     if any(f["prior_m"] is not None and CELLS[f["cell"] - 1].prior == "none"
            for fs in figures.values() for f in fs):
         print(f"none*: the method's estimate needs a prior: it got the rig's configured "

@@ -168,6 +168,41 @@ def choose_threshold(scores: ArrayLike, success: ArrayLike, target_precision: fl
     return float(t[np.flatnonzero(ok)[-1]])
 
 
+def choose_threshold_per_group(scores: ArrayLike, success: ArrayLike, groups: ArrayLike,
+                               target_precision: float = 0.95,
+                               max_wrong_fraction: float = 0.01) -> float:
+    """The lowest threshold at which EVERY group (a lab, a session) meets the target.
+
+    A group meets it at ``t`` when its frames with ``score >= t`` hold at most
+    ``max_wrong_fraction`` of its frames as failures and, if any is confident, a
+    precision of at least ``target_precision``. A per-group rule, not a pooled one: a
+    threshold that is right on average over labs can still pass a lab's failures, which a
+    lab nobody tuned on would show. Frames without a pose should score ``-inf`` (never
+    confident). Returns ``inf`` when no threshold below the top score does it.
+    """
+    sc = np.asarray(scores, dtype=float).reshape(-1)
+    s = np.asarray(success, dtype=bool).reshape(-1)
+    g = np.asarray(groups).reshape(-1)
+    if not (len(sc) == len(s) == len(g)):
+        raise ValueError(f"{len(sc)} scores, {len(s)} success flags, {len(g)} groups")
+    if not 0 < target_precision <= 1:
+        raise ValueError(f"target_precision must be in (0, 1], got {target_precision}")
+    cand = np.unique(sc[np.isfinite(sc)])  # increasing: the first that works wins
+    for t in cand:
+        ok = True
+        for k in np.unique(g):
+            sel = g == k
+            c = sel & (sc >= t)
+            wrong = int((c & ~s).sum())
+            if wrong > max_wrong_fraction * int(sel.sum()) + 1e-9 or (
+                    c.any() and (c & s).sum() / c.sum() < target_precision - 1e-12):
+                ok = False
+                break
+        if ok:
+            return float(t)
+    return math.inf
+
+
 # =========================================================================== the model
 
 
@@ -377,6 +412,7 @@ def fit_confidence(
     threshold_folds: ArrayLike | None = None,
     rule: str = "probability",
     signs: Mapping[str, int] | None = None,
+    max_wrong_fraction: float = 0.01,
 ) -> ConfidenceModel:
     """Fit a :class:`ConfidenceModel` on labelled frames and choose its threshold there.
 
@@ -406,11 +442,21 @@ def fit_confidence(
         others: in-sample scores flatter the model). Takes the most recall the training set
         allows, but on a few hundred frames the threshold is noisy.
 
+        ``groups``: ``threshold_folds`` are groups (tuning labs, sessions); each group is
+        scored by a model fitted on the others, and the threshold is the lowest at which
+        every group meets the target on those scores (:func:`choose_threshold_per_group`:
+        precision >= ``target_precision``, confident failures <= ``max_wrong_fraction``
+        of its frames). What a lab nobody tuned on asks of the model, judged on labs the
+        model did not see.
+
     A training set with a single class gives a constant model: never confident without
     successes, always confident (for every returned pose) with nothing but successes.
     """
-    if rule not in ("probability", "empirical"):
-        raise ValueError(f"rule must be 'probability' or 'empirical', got {rule!r}")
+    if rule not in ("probability", "empirical", "groups"):
+        raise ValueError(f"rule must be 'probability', 'empirical' or 'groups', got {rule!r}")
+    if rule == "groups" and threshold_folds is None:
+        raise ValueError("rule 'groups' needs threshold_folds: the group (lab, session) of "
+                         "each training frame")
     ret = np.asarray(returned, dtype=bool).reshape(-1)
     s = np.asarray(success, dtype=bool).reshape(-1)
     if len(ret) != len(s):
@@ -443,7 +489,11 @@ def fit_confidence(
                 inner = _fit_logistic(q[~test].reset_index(drop=True), ret[~test], s[~test],
                                       method, names, l2, target_precision, sg)
                 oof[test] = inner.score(q[test].reset_index(drop=True), ret[test])
-        m.threshold = choose_threshold(oof[ret], s[ret], target_precision, z)
+        if rule == "groups":
+            m.threshold = choose_threshold_per_group(np.where(ret, oof, -np.inf), s, folds,
+                                                     target_precision, max_wrong_fraction)
+        else:
+            m.threshold = choose_threshold(oof[ret], s[ret], target_precision, z)
     pr = precision_recall(m.confident(q, ret), s)
     m.train = {"frames": int(len(ret)), "returned": int(ret.sum()), "successes": int(s.sum()),
                "precision": pr.precision, "recall": pr.recall, "l2": float(l2), "rule": rule}
