@@ -80,7 +80,7 @@ if "_simsweep" not in sys.modules:
 SimSweep = sys.modules["_simsweep"].SimSweep
 
 from labrig.process import silhouette_initializer, svd_initializer  # noqa: E402
-from rigcore.confidence import ConfidenceModel, fit_confidence, precision_recall  # noqa: E402
+from rigcore.confidence import ConfidenceModel, fit_on_sessions, precision_recall  # noqa: E402
 from rigcore.config import SimulationConfig  # noqa: E402
 from rigcore.evaluate import SuccessRule, pose_errors  # noqa: E402
 
@@ -341,9 +341,10 @@ def fit_models(train: list[dict], methods: tuple[str, ...]) -> dict[str, Confide
     """One confidence model per method, on the tuning-seed sweeps only."""
     models = {}
     for m in methods:
-        rows = [r for t in train for r in t["methods"][m]["rows"]]
-        q, ret, succ, *_ = _frame_table(rows)
-        models[m] = fit_confidence(q, ret, succ, method=m, target_precision=TARGETS["precision"])
+        parts = [_frame_table(t["methods"][m]["rows"])[:3] for t in train]
+        models[m] = fit_on_sessions(parts, method=m, target_precision=TARGETS["precision"],
+                                    min_recall=TARGETS["recall"],
+                                    max_wrong_fraction=TARGETS["confident_wrong"])
     return models
 
 
@@ -492,8 +493,10 @@ def main(argv: list[str] | None = None) -> int:
     models = fit_models(train, methods)
     for m in methods:
         t = models[m].train
-        print(f"  {m}: fitted on {t['frames']} tuning frames ({t['successes']} successes), "
-              f"features {', '.join(models[m].features) or '(none)'}", flush=True)
+        print(f"  {m}: fitted on {t['frames']} tuning frames ({t['successes']} successes) of "
+              f"{len(TRAIN)} labs, features {', '.join(models[m].features) or '(none)'}; "
+              f"confident at a probability >= {models[m].threshold:.3f} ({t['rule']} rule); "
+              f"in sample: precision {pct(t['precision'])}, recall {pct(t['recall'])}", flush=True)
     if args.tuning_only:
         print("--tuning-only: no held-out cell run")
         return 0

@@ -35,7 +35,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import pandas as pd
 import yaml
 from matplotlib.figure import Figure
 
@@ -46,7 +45,7 @@ from rigcore.confidence import (
     OTHERS_FEATURE,
     angular_folds,
     cross_fit,
-    fit_confidence,
+    fit_on_sessions,
     method_agreement,
     neighbour_agreement,
     percent_down,
@@ -161,15 +160,16 @@ def session_confidence(evaluation: Any, train: Sequence[Any] = (), target_precis
             q, ret, succ, ang = _labelled(evaluation, m, signals)
             tr = [t for t in train if m in t.methods]
             if tr:
-                parts = [_labelled(t, m, signals) for t in tr]
-                qt = pd.concat([p[0] for p in parts], ignore_index=True)
-                model = fit_confidence(qt, np.concatenate([p[1] for p in parts]),
-                                       np.concatenate([p[2] for p in parts]), method=m,
-                                       target_precision=target_precision)
+                parts = [_labelled(t, m, signals)[:3] for t in tr]
+                model = fit_on_sessions(parts, method=m, target_precision=target_precision)
                 conf = model.confident(q, ret)
+                rule = (f"confident at a probability of success >= {model.threshold:.3g}, "
+                        f"the threshold that met precision >= {target_precision:g} at recall "
+                        f">= 80 % in the most training sessions, each scored by a model of "
+                        f"the others" if model.train.get("rule") == "groups" else
+                        f"confident at a probability of success >= {target_precision:g}")
                 how = (f"model fitted on {len(tr)} other session(s) "
-                       f"({sum(len(p[1]) for p in parts)} frames), confident at a probability "
-                       f"of success >= {target_precision:g}, reported on this one")
+                       f"({sum(len(p[1]) for p in parts)} frames), {rule}, reported on this one")
                 o = ConfidenceOutcome(m, signals, how, model.score(q, ret), conf, succ,
                                       precision_recall(conf, succ), [model])
             else:

@@ -169,16 +169,20 @@ def choose_threshold(scores: ArrayLike, success: ArrayLike, target_precision: fl
 
 
 def choose_threshold_per_group(scores: ArrayLike, success: ArrayLike, groups: ArrayLike,
-                               target_precision: float = 0.95,
+                               target_precision: float = 0.95, min_recall: float = 0.80,
                                max_wrong_fraction: float = 0.01) -> float:
-    """The lowest threshold at which EVERY group (a lab, a session) meets the target.
+    """The threshold that meets the target in the most groups (labs, sessions).
 
-    A group meets it at ``t`` when its frames with ``score >= t`` hold at most
-    ``max_wrong_fraction`` of its frames as failures and, if any is confident, a
-    precision of at least ``target_precision``. A per-group rule, not a pooled one: a
-    threshold that is right on average over labs can still pass a lab's failures, which a
-    lab nobody tuned on would show. Frames without a pose should score ``-inf`` (never
-    confident). Returns ``inf`` when no threshold below the top score does it.
+    A group meets it at ``t`` when its frames with ``score >= t`` have a precision of at
+    least ``target_precision``, a recall of at least ``min_recall`` of the group's
+    successes, and hold at most ``max_wrong_fraction`` of its frames as failures. Judged
+    per group, not pooled: a threshold that is right on average over labs can still pass
+    one lab's failures, as a lab nobody tuned on would. Among the thresholds that meet it
+    in the most groups, the one whose worst group is furthest inside the target (the
+    largest of the least slack, precision and recall taken as ratios to their targets) is
+    taken (when none meets it anywhere: the one closest to it). Frames without a pose
+    should score ``-inf`` (never confident). Returns ``inf`` (nothing confident) when no
+    frame has a finite score.
     """
     sc = np.asarray(scores, dtype=float).reshape(-1)
     s = np.asarray(success, dtype=bool).reshape(-1)
@@ -187,20 +191,29 @@ def choose_threshold_per_group(scores: ArrayLike, success: ArrayLike, groups: Ar
         raise ValueError(f"{len(sc)} scores, {len(s)} success flags, {len(g)} groups")
     if not 0 < target_precision <= 1:
         raise ValueError(f"target_precision must be in (0, 1], got {target_precision}")
-    cand = np.unique(sc[np.isfinite(sc)])  # increasing: the first that works wins
+    cand = np.unique(sc[np.isfinite(sc)])
+    if not len(cand):
+        return math.inf
+    keys = np.unique(g)
+    best, best_key = math.inf, (-1, -math.inf)
     for t in cand:
-        ok = True
-        for k in np.unique(g):
+        met, slack = 0, math.inf
+        for k in keys:
             sel = g == k
             c = sel & (sc >= t)
-            wrong = int((c & ~s).sum())
-            if wrong > max_wrong_fraction * int(sel.sum()) + 1e-9 or (
-                    c.any() and (c & s).sum() / c.sum() < target_precision - 1e-12):
-                ok = False
-                break
-        if ok:
-            return float(t)
-    return math.inf
+            n_s, n_c = int((sel & s).sum()), int(c.sum())
+            tp = int((c & s).sum())
+            prec = tp / n_c if n_c else 0.0
+            rec = tp / n_s if n_s else 1.0
+            wrong = (n_c - tp) / max(1, int(sel.sum()))
+            ok = (prec >= target_precision - 1e-12 and rec >= min_recall - 1e-12
+                  and wrong <= max_wrong_fraction + 1e-12)
+            met += ok
+            slack = min(slack, prec / target_precision, rec / max(min_recall, 1e-12))
+        key = (met, slack)
+        if key > best_key:
+            best, best_key = float(t), key
+    return best
 
 
 # =========================================================================== the model
@@ -413,6 +426,7 @@ def fit_confidence(
     rule: str = "probability",
     signs: Mapping[str, int] | None = None,
     max_wrong_fraction: float = 0.01,
+    min_recall: float = 0.80,
 ) -> ConfidenceModel:
     """Fit a :class:`ConfidenceModel` on labelled frames and choose its threshold there.
 
@@ -443,11 +457,11 @@ def fit_confidence(
         allows, but on a few hundred frames the threshold is noisy.
 
         ``groups``: ``threshold_folds`` are groups (tuning labs, sessions); each group is
-        scored by a model fitted on the others, and the threshold is the lowest at which
-        every group meets the target on those scores (:func:`choose_threshold_per_group`:
-        precision >= ``target_precision``, confident failures <= ``max_wrong_fraction``
-        of its frames). What a lab nobody tuned on asks of the model, judged on labs the
-        model did not see.
+        scored by a model fitted on the others, and the threshold is the one that meets
+        the target in the most groups on those scores (:func:`choose_threshold_per_group`:
+        precision >= ``target_precision`` at recall >= ``min_recall``, confident failures
+        <= ``max_wrong_fraction`` of its frames). What a lab nobody tuned on asks of the
+        model, judged on labs the model did not see.
 
     A training set with a single class gives a constant model: never confident without
     successes, always confident (for every returned pose) with nothing but successes.
@@ -491,13 +505,42 @@ def fit_confidence(
                 oof[test] = inner.score(q[test].reset_index(drop=True), ret[test])
         if rule == "groups":
             m.threshold = choose_threshold_per_group(np.where(ret, oof, -np.inf), s, folds,
-                                                     target_precision, max_wrong_fraction)
+                                                     target_precision, min_recall,
+                                                     max_wrong_fraction)
         else:
             m.threshold = choose_threshold(oof[ret], s[ret], target_precision, z)
     pr = precision_recall(m.confident(q, ret), s)
     m.train = {"frames": int(len(ret)), "returned": int(ret.sum()), "successes": int(s.sum()),
                "precision": pr.precision, "recall": pr.recall, "l2": float(l2), "rule": rule}
     return m
+
+
+def fit_on_sessions(parts: Sequence[tuple[pd.DataFrame, ArrayLike, ArrayLike]], *,
+                    method: str = "", target_precision: float = 0.95,
+                    min_recall: float = 0.80, max_wrong_fraction: float = 0.01,
+                    **fit_kw: Any) -> ConfidenceModel:
+    """One :class:`ConfidenceModel` from several labelled sessions (labs), each
+    ``(quality, returned, success)``.
+
+    With two sessions or more the threshold follows the ``groups`` rule of
+    :func:`fit_confidence` (each session scored by a model of the others; the threshold
+    that meets precision >= ``target_precision`` at recall >= ``min_recall`` with
+    confident failures <= ``max_wrong_fraction`` in the most sessions); with one, the
+    ``probability`` rule (confident at a modelled probability of success >=
+    ``target_precision``). Used by ``labrig report --train`` and ``bench/generalization.py``.
+    """
+    if not parts:
+        raise ValueError("fit_on_sessions needs at least one labelled session")
+    q = pd.concat([pd.DataFrame(p[0]).reset_index(drop=True) for p in parts], ignore_index=True)
+    ret = np.concatenate([np.asarray(p[1], dtype=bool).reshape(-1) for p in parts])
+    succ = np.concatenate([np.asarray(p[2], dtype=bool).reshape(-1) for p in parts])
+    groups = np.concatenate([np.full(len(np.asarray(p[1]).reshape(-1)), i)
+                             for i, p in enumerate(parts)])
+    if len(parts) >= 2:
+        fit_kw.setdefault("rule", "groups")
+        fit_kw.setdefault("threshold_folds", groups)
+    return fit_confidence(q, ret, succ, method=method, target_precision=target_precision,
+                          min_recall=min_recall, max_wrong_fraction=max_wrong_fraction, **fit_kw)
 
 
 @dataclass

@@ -120,3 +120,79 @@ def test_pose_quality_is_the_same_at_another_range():
     for k in ("q_edge_density", "q_contrast"):
         assert a[k] == pytest.approx(b[k], rel=0.35), k
     assert a["q_fit_rms_rel"] == pytest.approx(b["q_fit_rms_rel"] / 2, rel=0.05)
+
+
+def _square_with_tab(T, size_m=0.2, clutter=0):
+    """A square plate with a tab (an appendage: the only thing that tells its four
+    90-deg rotations apart), its edge samples and the edge map of its image; ``clutter``
+    random bright lines drawn around it."""
+    import cv2
+
+    from poseinit.edges import canny_edges
+
+    s = size_m / 2
+    corners = np.array([[-s, -s, 0], [s, -s, 0], [s, s, 0], [-s, s, 0]])
+    tab = np.array([[s, -s / 3, 0], [1.6 * s, -s / 3, 0], [1.6 * s, s / 3, 0], [s, s / 3, 0]])
+    pts, dirs = [], []
+    for poly in (corners, tab):
+        for k in range(4 if poly is corners else 3):
+            a, b = poly[k], poly[(k + 1) % 4]
+            t = (np.arange(30) + 0.5) / 30
+            pts.append(a + t[:, None] * (b - a))
+            dirs.append(np.tile((b - a) / np.linalg.norm(b - a), (30, 1)))
+    X, D = np.vstack(pts), np.vstack(dirs)
+    img = np.full((480, 640), 40, np.uint8)
+    rng = np.random.default_rng(3)
+    for _ in range(clutter):
+        p, q = rng.uniform((0, 0), (640, 480), size=(2, 2))
+        cv2.line(img, tuple(int(v) for v in p), tuple(int(v) for v in q), 140, 2)
+    for poly in (corners, tab):
+        uv = CAM.project((T[:3, :3] @ poly.T).T + T[:3, 3], distort=False)
+        cv2.fillPoly(img, [np.round(uv * 16).astype(np.int32)], 200, cv2.LINE_AA, shift=4)
+    gx, gy = sobel_gradients(img, 1.0)
+    edges = canny_edges(gx, gy, 10.0, 20.0)
+    return X, D, NearestEdgeMap.build((0, 0, 640, 480), edges, gx, gy)
+
+
+def test_symmetry_margin_tells_the_true_pose_from_its_symmetric_twin():
+    T = g.make_transform(g.rot_z(0.3)[:3, :3], np.array([0.0, 0.01, 1.5]))
+    X, D, em = _square_with_tab(T)
+    quarter_turns = [g.make_transform(g.rot_z(k * math.pi / 2)[:3, :3], np.zeros(3))
+                     for k in range(4)]
+
+    def quality(Tp):
+        return pose_quality(Tp, X, D, np.ones(len(X)), CAM, em, fit_rms_px=0.5, margin=0.1,
+                            range_roi_m=None, symmetries=quarter_turns,
+                            visible=lambda Ta: np.ones(len(X)))
+
+    right = quality(T)
+    flipped = quality(T @ quarter_turns[2])  # the plate where it is, the tab opposite
+    # the plate's edges support both; only the tab tells them apart
+    assert right["q_support"] > 0.9 and flipped["q_support"] > 0.45  # the plate: 120 of 210
+    assert right["q_symmetry_margin"] > 0.1
+    assert flipped["q_symmetry_margin"] < -0.1
+    # without the symmetries there is nothing to compare with
+    none = pose_quality(T, X, D, np.ones(len(X)), CAM, em, fit_rms_px=0.5, margin=0.1,
+                        range_roi_m=None)
+    assert math.isnan(none["q_symmetry_margin"]) and set(none) == set(QUALITY_KEYS)
+
+
+def test_support_excess_discounts_what_clutter_gives_by_chance():
+    T = g.make_transform(g.rot_z(0.3)[:3, :3], np.array([0.0, 0.01, 1.5]))
+    clean = _square_with_tab(T)
+    busy = _square_with_tab(T, clutter=150)
+    off = T @ g.make_transform(np.eye(3), np.array([0.013, 0.0, 0.0]))  # ~9 px to the side
+
+    def quality(scene, Tp):
+        X, D, em = scene
+        return pose_quality(Tp, X, D, np.ones(len(X)), CAM, em, fit_rms_px=0.5, margin=0.1,
+                            range_roi_m=None)
+
+    qc, qb = quality(clean, T), quality(busy, T)
+    # chance support: near 0 on a clean backdrop, well above it in clutter
+    assert qc["q_support_chance"] < 0.05 < qb["q_support_chance"]
+    assert qc["q_support_excess"] > 0.9
+    # a wrong pose in clutter can keep some raw support; the excess over chance drops more
+    wb = quality(busy, off)
+    assert wb["q_support_excess"] < qb["q_support_excess"] - 0.3
+    assert wb["q_support_excess"] <= wb["q_support"]

@@ -205,3 +205,68 @@ def test_default_features_are_the_shared_quality_keys_when_present():
     assert default_features(old) == ["range_m", "segments", NEIGHBOUR_FEATURE]
     m = fit_confidence(q, np.ones(n, bool), q["q_support"].to_numpy() > 0.5)
     assert m.features == ("q_support", "q_contrast", NEIGHBOUR_FEATURE)
+
+
+def test_per_group_threshold_keeps_each_lab_within_the_target():
+    from rigcore.confidence import choose_threshold_per_group
+
+    # lab A: 40 successes scored 0.5-0.9 and 4 failures at 0.52-0.55; lab B: 60 clean
+    # successes over 0.5-0.9 and 1 failure at 0.2
+    sa = np.r_[np.linspace(0.5, 0.9, 40), [0.52, 0.53, 0.54, 0.55]]
+    ya = np.r_[np.ones(40, bool), np.zeros(4, bool)]
+    sb = np.r_[np.linspace(0.5, 0.9, 60), 0.2]
+    yb = np.r_[np.ones(60, bool), False]
+    sc, y = np.r_[sa, sb], np.r_[ya, yb]
+    grp = np.r_[np.zeros(len(sa)), np.ones(len(sb))]
+    # pooled, precision 95 % is reached at 0.5 (100 successes, 4 failures of 105) ...
+    t_pooled = choose_threshold(sc, y, 0.95)
+    assert t_pooled <= 0.5
+    # ... which passes lab A's 4 failures (9 % of its frames)
+    assert ((sc >= t_pooled) & ~y & (grp == 0)).sum() == 4
+    # per lab: above A's failures, where both labs keep >= 80 % of their successes
+    t = choose_threshold_per_group(sc, y, grp, 0.95, 0.80, 0.01)
+    assert 0.55 < t
+    conf = sc >= t
+    assert not (conf & ~y).any()
+    for k, n_s in ((0, 40), (1, 60)):
+        assert (conf & y)[grp == k].sum() / n_s >= 0.80
+    # when no threshold meets every lab, the one that meets most: here lab B alone
+    sa2 = np.r_[np.linspace(0.5, 0.9, 40), [0.85, 0.86, 0.87, 0.88]]
+    t2 = choose_threshold_per_group(np.r_[sa2, sb], y, grp, 0.95, 0.80, 0.01)
+    c2 = np.r_[sa2, sb] >= t2
+    assert (c2 & y)[grp == 1].sum() / 60 >= 0.80 and not (c2 & ~y)[grp == 1].any()
+    # frames without a pose (-inf) are never confident; nothing finite: never confident
+    assert choose_threshold_per_group([-np.inf, -np.inf], [True, False], [0, 0]) == math.inf
+    with pytest.raises(ValueError, match="groups"):
+        choose_threshold_per_group([0.1], [True], [0, 1])
+
+
+def test_monotone_weights_hold_the_direction_of_each_quality_key():
+    # a training lab where, by accident, a larger chamfer goes with success: an
+    # unconstrained model learns that; the monotone default does not
+    rng = np.random.default_rng(4)
+    n = 300
+    sup = rng.uniform(0.3, 1.0, n)
+    s = rng.uniform(0, 1, n) < sup
+    cham = np.where(s, 0.006, 0.004) + rng.normal(0, 0.0005, n)
+    q = pd.DataFrame({"q_support": sup, "q_chamfer_rel": cham})
+    free = fit_confidence(q, np.ones(n, bool), s, signs={})
+    mono = fit_confidence(q, np.ones(n, bool), s)
+    j = list(mono.features).index("q_chamfer_rel")
+    assert free.coef[j] > 0.5 and mono.coef[j] <= 1e-9
+    assert mono.coef[list(mono.features).index("q_support")] > 0
+
+
+def test_groups_rule_needs_the_groups_and_scores_each_on_a_model_of_the_others():
+    rng = np.random.default_rng(5)
+    n = 240
+    sup = rng.uniform(0.2, 1.0, n)
+    s = sup + rng.normal(0, 0.05, n) > 0.5
+    q = pd.DataFrame({"q_support": sup})
+    lab = np.arange(n) % 4
+    with pytest.raises(ValueError, match="threshold_folds"):
+        fit_confidence(q, np.ones(n, bool), s, rule="groups")
+    m = fit_confidence(q, np.ones(n, bool), s, rule="groups", threshold_folds=lab)
+    assert m.train["rule"] == "groups" and 0 < m.threshold < 1
+    pr = precision_recall(m.confident(q, np.ones(n, bool)), s)
+    assert pr.precision >= 0.95 and pr.recall >= 0.80
