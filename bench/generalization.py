@@ -16,11 +16,20 @@ to None), else the prior the rig would be configured with (1630 mm), labelled ``
 The true ``T_cam_model`` scores the estimates (:mod:`rigcore.evaluate`: success when
 E_T < 30 cm and E_R < 10 deg, Chiodini et al. Sec. IV) and nothing else.
 
-Confidence: one model per method (:func:`rigcore.confidence.fit_confidence` on the method's
-quality signals, as ``labrig report --train`` fits it: confident at a probability of
-success >= 95 %), fitted ONLY on sweeps of the tuning seeds 0-4 (five labs of varied
-range, prior, lighting and background, every ``--train-step``-th frame), then applied
-unchanged to every held-out cell.
+Confidence: one model per method on the method's own quality signals
+(:func:`rigcore.confidence.fit_on_sessions`, as ``labrig report --train`` fits it on
+several sessions: few monotone features; the threshold that meets precision >= 95 % at
+recall >= 80 % with confident failures <= 1 % in the most tuning labs, each lab scored by
+a model of the other labs), fitted ONLY on sweeps of the tuning seeds 0-4 (ten labs of
+varied range, prior, lighting and background, every ``--train-step``-th frame), then
+applied unchanged to every held-out cell.
+
+Frames cache: ``--save-frames DIR`` writes each sweep's per-frame outcomes (returned, the
+errors against the truth, CPU time, reason, the estimated pose and every quality signal)
+as one CSV per sweep and method, and resumes from the sweeps already there;
+``--from-frames DIR`` (repeatable, e.g. one directory per method) refits and scores the
+confidence on them without running an initializer; ``--tuning-only`` runs (or reads) the
+tuning sweeps alone, to study the signals without the held-out cells.
 
 Per cell and method it prints: success rate, mean E_T / E_R of the successes, false
 positives (a pose returned, flagged confident, and wrong), confidence precision and recall,

@@ -53,7 +53,17 @@ pose, the visible model edge samples and the image gradients:
 ``q_contrast``     median gradient across the model edges at the pose divided by the median
                    gradient of the edge pixels around it (about 1 when the target's edges are
                    as strong as the scene's, below when the target is dim);
-``q_range_ratio``  log(range of the pose / range from the ROI's size) (0: they agree).
+``q_range_ratio``  log(range of the pose / range from the ROI's size) (0: they agree);
+``q_support_chance`` the mean support of the same drawing shifted off the pose by 8 and
+                   16 % of the target's image size in 8 directions: what the scene's edges
+                   give by chance (near 0 on a plain backdrop, higher in clutter);
+``q_support_excess`` ``(q_support - q_support_chance) / (1 - q_support_chance)``: the
+                   support above chance, the edge support relative to the local edge
+                   density;
+``q_symmetry_margin`` support of the pose minus the best support of its symmetric twins
+                   ``T @ S`` (the body looks the same; only the antennas and markers tell
+                   them apart); NaN unless the initializer passes ``symmetries`` and
+                   ``visible``.
 
 The target's image size is the larger side of the box of its projected edge samples. Each
 initializer adds its own method-specific signals beside these (counts, pixels,...); they

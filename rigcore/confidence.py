@@ -20,11 +20,15 @@ step per frame, so a flipped pose stands out), and, with several methods, whethe
 other methods found the same pose (:func:`method_agreement`); the report gives the
 confidence from the method's own signals alone, then with each of these added.
 
-Features: the scene-independent quality keys every initializer makes (:data:`QUALITY_KEYS`,
-normalised by the target's image size, the edge density and the contrast, so that a model
-fitted in one lab reads the same in another) and the sequence signals, when the results
-hold them (:func:`default_features`; older results: every quality signal finite in
-training); a non-negative one is taken as
+Features: a few of the scene-independent quality keys every initializer makes
+(:data:`QUALITY_KEYS`, normalised by the target's image size and the scene's edge density,
+so that a model fitted in one lab reads the same in another): :data:`DEFAULT_FEATURES`,
+each weight held to the sign of :data:`QUALITY_SIGNS` (a monotone model), and the sequence
+signals, when the results hold them (:func:`default_features`; older results: every
+quality signal finite in training). Fitted on several labs or sessions
+(:func:`fit_on_sessions`) the threshold is the one that meets the target in the most of
+them, each scored by a model of the others (:func:`choose_threshold_per_group`). A
+non-negative feature is taken as
 ``log1p`` (counts and residuals are skewed); all are standardised by the training mean and
 spread; a missing value is the training mean. Frames where the method returned no pose are
 never confident.
@@ -332,11 +336,12 @@ QUALITY_KEYS: tuple[str, ...] = ("q_support", "q_chamfer_rel", "q_fit_rms_rel", 
 
 def default_features(quality: pd.DataFrame) -> list[str]:
     """The features the confidence model reads by default: the usable
-    :data:`QUALITY_KEYS` and sequence signals (:data:`NEIGHBOUR_FEATURE`,
-    :data:`OTHERS_FEATURE`) when the columns hold any of the keys; otherwise (results of
-    an older version) every usable quality column (:func:`quality_features`)."""
+    :data:`DEFAULT_FEATURES` and sequence signals (:data:`NEIGHBOUR_FEATURE`,
+    :data:`OTHERS_FEATURE`) when the columns hold any of the :data:`QUALITY_KEYS`;
+    otherwise (results of an older version) every usable quality column
+    (:func:`quality_features`)."""
     usable = quality_features(quality)
-    shared = [k for k in (*QUALITY_KEYS, NEIGHBOUR_FEATURE, OTHERS_FEATURE) if k in usable]
+    shared = [k for k in (*DEFAULT_FEATURES, NEIGHBOUR_FEATURE, OTHERS_FEATURE) if k in usable]
     if any(k in usable for k in QUALITY_KEYS):
         return shared
     return usable
@@ -358,14 +363,26 @@ def quality_features(quality: pd.DataFrame, exclude: Sequence[str] = ()) -> list
     return out
 
 
-#: The direction in which each shared quality key can only raise the probability of
-#: success (+1: higher is better, -1: lower is better). :func:`fit_confidence` holds each
-#: such weight to its sign (a monotone model): a model fitted in one lab then cannot learn
-#: that, say, a better edge support there means a worse pose, which would not transfer.
-#: The scene descriptors (edge density, contrast) and the range ratio (wrong either way)
-#: have no direction and are not read by default (:data:`DEFAULT_FEATURES`).
-QUALITY_SIGNS: dict[str, int] = {"q_support": +1, "q_chamfer_rel": -1, "q_fit_rms_rel": -1,
-                                 "q_margin": +1}
+#: The direction in which each signal can only raise the probability of success (+1:
+#: higher is better, -1: lower is better). :func:`fit_confidence` holds each such weight
+#: to its sign (a monotone model): a model fitted in some labs then cannot learn that, say,
+#: a larger chamfer there went with success, which would not transfer to another lab.
+QUALITY_SIGNS: dict[str, int] = {"q_support": +1, "q_support_excess": +1, "q_chamfer_rel": -1,
+                                 "q_fit_rms_rel": -1, "q_margin": +1, "q_symmetry_margin": +1,
+                                 "neighbour_agreement": +1, "other_method_agreement": +1}
+
+#: The quality keys the confidence model reads by default: few, monotone (each with its
+#: sign in :data:`QUALITY_SIGNS`), each a measure of how well the pose explains the image
+#: relative to the scene (the edge support above what the scene's edges give by chance,
+#: the chamfer and fit residual in units of the target's image size, the margin to the
+#: best alternative pose). The scene descriptors (``q_edge_density``, ``q_contrast``,
+#: ``q_support_chance``) describe the lab, not the pose: a flexible model fitted on a few
+#: labs reads them as "this lab's frames fail", which does not carry to another lab. The
+#: range ratio (wrong either way, and the ROI's range is itself unreliable in clutter) and
+#: the symmetry margin (it added nothing on the tuning labs) stay in the results for
+#: diagnosis. Chosen on leave-one-lab-out fits over the tuning labs (seeds 0-4) only.
+DEFAULT_FEATURES: tuple[str, ...] = ("q_support_excess", "q_support", "q_chamfer_rel",
+                                     "q_fit_rms_rel", "q_margin")
 
 
 def _fit_logistic(q: pd.DataFrame, ret: BoolArray, s: BoolArray, method: str,

@@ -197,14 +197,15 @@ def test_default_features_are_the_shared_quality_keys_when_present():
     q = pd.DataFrame({"q_support": rng.uniform(0, 1, n), "q_contrast": rng.uniform(0, 2, n),
                       "range_m": rng.uniform(1, 3, n), "segments": rng.integers(3, 90, n),
                       NEIGHBOUR_FEATURE: rng.uniform(0, 1, n), "q_margin": np.zeros(n)})
-    # the scene-specific columns (range, counts) and a constant key are left out
-    assert default_features(q) == ["q_support", "q_contrast", NEIGHBOUR_FEATURE]
+    # the scene-specific columns (range, counts), the scene descriptor q_contrast and a
+    # constant key are left out
+    assert default_features(q) == ["q_support", NEIGHBOUR_FEATURE]
     assert set(default_features(q)) - {NEIGHBOUR_FEATURE} <= set(QUALITY_KEYS)
     # results of an older version (no shared key): every usable column, as before
     old = q.drop(columns=["q_support", "q_contrast", "q_margin"])
     assert default_features(old) == ["range_m", "segments", NEIGHBOUR_FEATURE]
     m = fit_confidence(q, np.ones(n, bool), q["q_support"].to_numpy() > 0.5)
-    assert m.features == ("q_support", "q_contrast", NEIGHBOUR_FEATURE)
+    assert m.features == ("q_support", NEIGHBOUR_FEATURE)
 
 
 def test_per_group_threshold_keeps_each_lab_within_the_target():
