@@ -45,7 +45,9 @@ def test_matrix_is_held_out_and_covers_the_factors():
 def test_quick_run_prints_cells_worst_cell_and_targets(tmp_path, capsys):
     gen = load_bench()
     out = tmp_path / "figures.json"
-    assert gen.main(["--quick", "1", "--cells", "1,6", "--methods", "svd", "--json", str(out)]) == 0
+    frames = tmp_path / "frames"
+    assert gen.main(["--quick", "1", "--cells", "1,6", "--methods", "svd", "--json", str(out),
+                     "--save-frames", str(frames)]) == 0
     text = capsys.readouterr().out
     assert "confidence fitted on the tuning seeds [0, 1, 2, 3, 4] only" in text
     assert "worst cell" in text and "mean of 2 cells" in text
@@ -63,3 +65,27 @@ def test_quick_run_prints_cells_worst_cell_and_targets(tmp_path, capsys):
         assert f["n"] == 1 and 0.0 <= f["success"] <= 1.0
         assert f["false_pos"] <= f["returned"] <= f["n"]
         assert f["median_s"] > 0
+
+    # the frames cache: one CSV per sweep and method, and the same figures without a re-run
+    assert (frames / "frames.json").is_file()
+    assert len(list(frames.glob("tuning_*_svd.csv"))) == len(gen.TRAIN)
+    assert sorted(p.name for p in frames.glob("cell_*_svd.csv")) == [
+        "cell_01_seed100_svd.csv", "cell_06_seed105_svd.csv"]
+    again = tmp_path / "again.json"
+    assert gen.main(["--from-frames", str(frames), "--cells", "1,6", "--methods", "svd",
+                     "--json", str(again)]) == 0
+    assert "the initializers do not run" in capsys.readouterr().out
+    redo = {f["cell"]: f for f in json.loads(again.read_text())["figures"]["svd"]}
+    for k, f in figs.items():
+        for key in ("n", "success", "returned", "false_pos", "prior_m", "median_s"):
+            assert redo[k][key] == f[key], (k, key)
+    # a method or a cell that was not saved: a clear error, not a crash
+    assert gen.main(["--from-frames", str(frames), "--cells", "2", "--methods", "svd"]) == 2
+    assert "--save-frames" in capsys.readouterr().err
+
+
+def test_per_group_rule_in_the_bench_is_fitted_on_tuning_labs_only():
+    gen = load_bench()
+    assert len(gen.TRAIN) >= 5 and {c.seed for c in gen.TRAIN} <= set(gen.TUNING_SEEDS)
+    # the tuning labs differ from every held-out cell in the world seed
+    assert not {c.seed for c in gen.TRAIN} & {c.seed for c in gen.CELLS}

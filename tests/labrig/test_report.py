@@ -85,6 +85,24 @@ def test_confidence_threshold_from_other_sessions(processed, tmp_path):
                             [m.train["precision"], m.train["recall"]])
 
 
+def test_several_training_sessions_choose_the_threshold_session_by_session(processed, tmp_path):
+    from labrig.report import session_confidence
+
+    ev = P.evaluate_session(processed.path, processed.T_support_cam)
+    trains = []
+    for name in ("a", "b"):
+        shutil.copytree(processed.path, tmp_path / name)
+        trains.append(P.evaluate_session(tmp_path / name, processed.T_support_cam))
+    c = session_confidence(ev, trains, sequence=False)["markers"]
+    m = c.models[0]
+    # two sessions: each scored by a model of the other, the threshold met in the most
+    assert m.train["rule"] == "groups" and "2 other session(s)" in c.how
+    assert "in the most training sessions" in c.how
+    # the score stays a probability of success; confident = score at the threshold
+    assert ((c.scores >= 0) & (c.scores <= 1)).all()
+    np.testing.assert_array_equal(c.confident, c.scores >= m.threshold)
+
+
 def test_typical_frames_are_successes_and_failures(processed):
     ev = P.evaluate_session(processed.path, processed.T_support_cam)
     me = ev.methods["markers"]
