@@ -47,9 +47,12 @@ Optional: a hint within ``prior_tolerance`` (+-25 %, :class:`poseinit.base.Range
 bounds the crop (room for the largest target the hint allows) and the search window (the
 hint's window widened by ``prior_margin``); the ROI step works without it. Without a
 prior the window comes from the ROI candidate's size; clusters more elongated than the
-target's image can be are searched last, a cluster's dense core is a candidate too (the
-target merged with clutter), and a pose much smaller than its cluster is searched again
-in a crop of its own size.
+target's image can be are searched last, after a square window of their shorter side
+around their densest place (the target merged with a band of clutter such as a shelf: it
+fills the band's width; the window replaces the band's dense core), a cluster's dense
+core is a candidate too (the target merged with clutter), and a pose much smaller than
+its cluster is searched again in a crop of its own size. The search ends at the first
+seed kind whose refined hypotheses reach ``strong_support``.
 
 References
 ----------
@@ -65,6 +68,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -77,6 +81,7 @@ from poseinit.base import (
 )
 from poseinit.edges import project_pinhole
 from poseinit.result import PoseInitResult
+from poseinit.roi import RoiResult
 from poseinit.svd.features import FeatureOptions, FeatureResult, detect_segments
 from poseinit.svd.grouping import GroupingOptions, GroupingResult, group_segments
 from poseinit.svd.hypotheses import (
@@ -113,7 +118,9 @@ class SvdOptions:
     final_top : candidates given the final (fine) edge refinement.
     quick_coarse, quick_steps : the quick refinement uses the coarse model samples and
         this many Gauss-Newton steps per search range (time).
-    strong_support : a refined hypothesis with at least this edge support ends the search.
+    strong_support : a refined hypothesis with at least this edge support ends the search
+        after its seed kind (0.75: on the tuning seeds no frame's outcome changed against
+        0.85, and a quarter of the seed kinds' searches were saved).
     min_support : the winner needs at least this edge support, else no pose is returned.
     roi_range_below, roi_range_above : without a range prior, the plausible ranges are
         ``[r / roi_range_below, r * roi_range_above]`` around the ROI's range estimate
@@ -149,7 +156,7 @@ class SvdOptions:
     final_top: int = 2
     quick_coarse: bool = True
     quick_steps: int = 2
-    strong_support: float = 0.85
+    strong_support: float = 0.75
     min_support: float = 0.45
     roi_range_below: float = 1.5
     roi_range_above: float = 3.5
@@ -275,9 +282,10 @@ class SvdInitializer(InitializerBase):
 
         # the ROI step's best cluster may be clutter of the target's size: the next
         # candidates are tried until one gives a good fit; the best fit wins
-        pre0 = pre
-        cands = pre0.roi.candidates
-        order = self._candidate_order(cands, hint)
+        roi, parents = self._with_windows(pre.roi)
+        pre0 = dataclasses.replace(pre, roi=roi)
+        cands = roi.candidates
+        order = self._candidate_order(roi, parents)
 
         def attempt(k: int) -> _Attempt:
             i = order[k]
@@ -409,18 +417,87 @@ class SvdInitializer(InitializerBase):
         best.runner_up = max((c.support for c in others), default=0.0)
         return best, all_hyps, ""
 
-    def _candidate_order(self, cands: list[tuple[int, int, int, int]],
-                         hint: RangeHint | None) -> list[int]:
+    def _elongated(self, box: tuple[int, int, int, int]) -> bool:
+        """Whether a box is more elongated than the target's image can be
+        (:attr:`SvdModel.max_aspect` times ``aspect_tolerance``)."""
+        assert self.model is not None
+        lim = self.model.max_aspect * self.options.aspect_tolerance
+        return max(box[2], box[3]) > lim * max(1, min(box[2], box[3]))
+
+    def _with_windows(self, roi: RoiResult) -> tuple[RoiResult, dict[int, int]]:
+        """The ROI candidates plus, for each elongated cluster among the first
+        ``max_roi_candidates + 1``, a square window of its shorter side around its densest
+        place (kind ``window``).
+
+        A cluster more elongated than the target's image can be is the target merged with
+        a band of clutter (a shelf, a cable run) or the band alone; the target then fills
+        the band's width, and it is usually where the band's strong gradients are densest
+        (the target's edges and panels beside the band's two lines). The window's size
+        comes from the cluster, never from a range prior. Returns the candidates and, for
+        each window, the index of its cluster.
+        """
+        n = min(len(roi.candidates), int(self.options.max_roi_candidates) + 1)
+        parents: dict[int, int] = {}
+        if self.model is None or roi.mask is None or n == 0:
+            return roi, parents
+        k = max(1, int(roi.scale or 1))
+        kinds = list(roi.kinds) or ["cluster"] * len(roi.candidates)
+        boxes = list(roi.candidates)
+        mask = roi.mask.astype(np.float32)
+        for i in range(n):
+            u, v, w, h = roi.candidates[i]
+            if kinds[i] != "cluster" or not self._elongated((u, v, w, h)):
+                continue
+            side = int(min(w, h))
+            sub = mask[v // k:-(-(v + h) // k), u // k:-(-(u + w) // k)]
+            b = max(3, int(round(side / k)) | 1)
+            if sub.size == 0 or sub.shape[0] < 2 or sub.shape[1] < 2:
+                continue
+            dens = cv2.boxFilter(sub, -1, (b, b), normalize=False,
+                                 borderType=cv2.BORDER_CONSTANT)
+            r, c = np.unravel_index(int(np.argmax(dens)), dens.shape)
+            cu, cv_ = u + c * k + k / 2, v + r * k + k / 2
+            wu = int(np.clip(round(cu - side / 2), u, u + w - side))
+            wv = int(np.clip(round(cv_ - side / 2), v, v + h - side))
+            parents[len(boxes)] = i
+            boxes.append((wu, wv, side, side))
+            kinds.append("window")
+        if not parents:
+            return roi, parents
+        return dataclasses.replace(roi, candidates=boxes, kinds=kinds), parents
+
+    def _candidate_order(self, roi: RoiResult, parents: dict[int, int]) -> list[int]:
         """The order the ROI candidates are searched in: the ROI step's (with a hint it
         ranked them by the expected size too), but clusters more elongated than the
-        target's image can be (``max_aspect`` times ``aspect_tolerance``: a shelf, a cable
-        run, or the target merged with one) go last."""
-        n = min(len(cands), int(self.options.max_roi_candidates) + 1)
+        target's image can be (a shelf, a cable run, or the target merged with one) go
+        last, after the windows of :meth:`_with_windows`; a window replaces its cluster's
+        dense core (the band's densest cells, a part of the band rather than the whole
+        target)."""
+        cands = roi.candidates
+        n0 = min(len(cands), int(self.options.max_roi_candidates) + 1)
         if self.model is None:
-            return list(range(n))
-        lim = self.model.max_aspect * self.options.aspect_tolerance
-        elongated = [max(c[2], c[3]) > lim * max(1, min(c[2], c[3])) for c in cands[:n]]
-        return sorted(range(n), key=lambda i: (elongated[i], i))
+            return list(range(n0))
+        kinds = list(roi.kinds) or ["cluster"] * len(cands)
+        banded = set(parents.values())
+        keys: dict[int, tuple[int, float]] = {}
+        for i in range(n0):
+            if kinds[i] == "core" and self._parent(roi, i) in banded:
+                continue
+            keys[i] = (2 if self._elongated(cands[i]) else 0, float(i))
+        keys.update({j: (1, float(i)) for j, i in parents.items()})
+        return sorted(keys, key=lambda i: keys[i])
+
+    @staticmethod
+    def _parent(roi: RoiResult, i: int) -> int:
+        """The cluster a dense core ``i`` belongs to: the nearest cluster before it in the
+        ROI step's ranking whose box holds it (-1: none)."""
+        u, v, w, h = roi.candidates[i]
+        for j in range(i - 1, -1, -1):
+            if j < len(roi.kinds) and roi.kinds[j] == "cluster":
+                U, V, W, H = roi.candidates[j]
+                if U <= u and V <= v and u + w <= U + W and v + h <= V + H:
+                    return j
+        return -1
 
     def _consistent(self, a: _Attempt, hint: RangeHint | None) -> bool:
         """Whether an attempt's pose is about the size of the cluster it was found in
