@@ -119,8 +119,8 @@ class SvdOptions:
     quick_coarse, quick_steps : the quick refinement uses the coarse model samples and
         this many Gauss-Newton steps per search range (time).
     strong_support : a refined hypothesis with at least this edge support ends the search
-        after its seed kind (0.75: on the tuning seeds no frame's outcome changed against
-        0.85, and a quarter of the seed kinds' searches were saved).
+        after its seed kind (0.85; 0.75 saved a quarter of the seed kinds' searches but
+        let a 5.5 deg pose of the test scene stop the search).
     min_support : the winner needs at least this edge support, else no pose is returned.
     roi_range_below, roi_range_above : without a range prior, the plausible ranges are
         ``[r / roi_range_below, r * roi_range_above]`` around the ROI's range estimate
@@ -156,7 +156,7 @@ class SvdOptions:
     final_top: int = 2
     quick_coarse: bool = True
     quick_steps: int = 2
-    strong_support: float = 0.75
+    strong_support: float = 0.85
     min_support: float = 0.45
     roi_range_below: float = 1.5
     roi_range_above: float = 3.5

@@ -31,8 +31,6 @@ def test_pose_of_rendered_targets(initializer, scenes, i):
     assert res.timings_s["total"] > 0 and not res.debug
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: without a range prior the ROI's range estimate "
-                   "puts the search 1.3 m off on this view of rigcore.synth's lab")
 def test_without_range_prior(initializer, scenes):
     T, img = scenes[0]
     res = initializer.estimate(img)  # the ROI's own range estimate bounds the search
@@ -154,3 +152,28 @@ def test_a_clutter_candidate_ranked_first_is_passed_over(initializer, scenes, mo
     e_t, e_r = pose_errors(res.T_cam_model, T)
     assert e_t < 0.03 and e_r < 3.0
     assert res.quality["roi_candidate"] == 1 and res.quality["roi_candidates_tried"] >= 2
+
+
+def test_a_band_of_clutter_gets_a_window_of_its_width_at_its_densest_place(initializer, camera):
+    from poseinit.roi import RoiResult
+
+    k = 2  # the ROI step's working resolution: full-resolution pixels per mask pixel
+    mask = np.zeros((camera.height // k, camera.width // k), bool)
+    mask[200, 100:600] = mask[300, 100:600] = True  # a shelf: two long lines
+    mask[205:296:3, 400:480] = True  # the target on it: the densest place of the band
+    band = (200, 400, 1000, 202)  # full-resolution tight boxes (u0, v0, w, h)
+    band_core = (800, 410, 160, 100)  # the band's dense core, inside it
+    compact = (1400, 100, 150, 140)
+    roi = RoiResult(ok=True, candidates=[band, band_core, compact],
+                    kinds=["cluster", "core", "cluster"], mask=mask, scale=k)
+    out, parents = initializer._with_windows(roi)
+    assert parents == {3: 0} and out.kinds[3] == "window"
+    u, v, w, h = out.candidates[3]
+    # as wide as the band is high, around the dense block (full-res 800-960 x 410-592)
+    assert w == h == 202 and u <= 800 and u + w >= 960 and v == 400
+    # compact clusters first, then the band's window (in place of its core), the band last
+    assert initializer._candidate_order(out, parents) == [2, 3, 0]
+    # a compact cluster gets no window
+    roi2 = RoiResult(ok=True, candidates=[compact], kinds=["cluster"], mask=mask, scale=k)
+    same, none = initializer._with_windows(roi2)
+    assert same is roi2 and none == {}
