@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from poseinit.edges import gradient_magnitude
+from rigcore.config import check_limits, limits
 
 __all__ = ["RoiOptions", "RoiResult", "gradient_magnitude", "roi_of_candidate", "to_gray",
            "weak_gradient_roi"]
@@ -89,48 +90,31 @@ class RoiOptions:
         resolution (``RoiResult.scale``); use 1 for full-resolution ones.
     """
 
-    keep_percent: float = 1.0
-    min_gradient: float = 4.0
-    smooth_sigma_px: float = 1.0
-    cell_px: int = 8
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    keep_percent: float = field(default=1.0, metadata=limits(gt=0, lt=100))
+    min_gradient: float = field(default=4.0, metadata=limits(ge=0))
+    smooth_sigma_px: float = field(default=1.0, metadata=limits(ge=0, unit="px"))
+    cell_px: int = field(default=8, metadata=limits(ge=2, unit="px"))
     window_px: int = 150
-    min_density: float = 0.04
-    core_fraction: float = 0.3
-    pad_fraction: float = 0.35
-    pad_px: int = 8
-    min_extent_px: int = 12
-    max_candidates: int = 3
-    downsample: int = 2
-    max_extent_factor: float = 2.0
-    window_factor: float = 1.5
-    max_windows: int = 2
+    min_density: float = field(default=0.04, metadata=limits(gt=0, le=1))
+    core_fraction: float = field(default=0.3, metadata=limits(gt=0, le=1))
+    pad_fraction: float = field(default=0.35, metadata=limits(ge=0))
+    pad_px: int = field(default=8, metadata=limits(ge=0, unit="px"))
+    min_extent_px: int = field(default=12, metadata=limits(ge=1, unit="px"))
+    max_candidates: int = field(default=3, metadata=limits(ge=1))
+    downsample: int = field(default=2, metadata=limits(ge=1))
+    max_extent_factor: float = field(default=2.0, metadata=limits(ge=0))
+    window_factor: float = field(default=1.5, metadata=limits(gt=0))
+    max_windows: int = field(default=2, metadata=limits(ge=0))
     core_levels: tuple[float, ...] = ()
-    core_shrink: float = 0.75
+    core_shrink: float = field(default=0.75, metadata=limits(gt=0, le=1))
 
     def __post_init__(self) -> None:
-        if not (0.0 < self.keep_percent < 100.0):
-            raise ValueError(f"keep_percent must be in (0, 100), got {self.keep_percent}")
-        if not (np.isfinite(self.min_gradient) and self.min_gradient >= 0):
-            raise ValueError(f"min_gradient must be >= 0, got {self.min_gradient}")
-        if not (np.isfinite(self.smooth_sigma_px) and self.smooth_sigma_px >= 0):
-            raise ValueError(f"smooth_sigma_px must be >= 0, got {self.smooth_sigma_px}")
-        if int(self.cell_px) < 2 or int(self.window_px) < int(self.cell_px):
-            raise ValueError(f"cell_px must be >= 2 and window_px >= cell_px, got "
-                             f"{self.cell_px}, {self.window_px}")
-        if not (0.0 < self.min_density <= 1.0) or not (0.0 < self.core_fraction <= 1.0):
-            raise ValueError("min_density and core_fraction must be in (0, 1]")
-        if self.pad_fraction < 0 or self.pad_px < 0 or self.min_extent_px < 1:
-            raise ValueError("pad_fraction and pad_px must be >= 0, min_extent_px >= 1")
-        if int(self.max_candidates) < 1:
-            raise ValueError(f"max_candidates must be >= 1, got {self.max_candidates}")
-        if self.max_extent_factor < 0 or not self.window_factor > 0 or self.max_windows < 0:
-            raise ValueError("max_extent_factor and max_windows must be >= 0, "
-                             "window_factor > 0")
-        if any(not (self.core_fraction < lv <= 1.0) for lv in self.core_levels) or not (
-                0 < self.core_shrink <= 1):
-            raise ValueError("core_levels must be in (core_fraction, 1], core_shrink in (0, 1]")
-        if int(self.downsample) < 1:
-            raise ValueError(f"downsample must be >= 1, got {self.downsample}")
+        check_limits(self)
+        if int(self.window_px) < int(self.cell_px):
+            raise ValueError(f"need window_px >= cell_px, got {self.window_px} < {self.cell_px}")
+        if any(not (self.core_fraction < lv <= 1.0) for lv in self.core_levels):
+            raise ValueError(f"core_levels must be in (core_fraction, 1], got {self.core_levels}")
 
 
 @dataclass

@@ -41,6 +41,7 @@ from poseinit.silhouette.contour import arc_length_samples, outer_contour, shape
 from poseinit.silhouette.shape_context import ShapeContextParams, shape_context
 from poseinit.silhouette.signature import SignatureParams, polar_signature
 from rigcore import geometry as g
+from rigcore.config import check_limits, limits
 from rigcore.optics import CameraModel
 from rigcore.render import render
 from rigcore.target import TargetModel
@@ -144,17 +145,15 @@ class DatabaseOptions:
         same as the measured silhouettes get from the dilation and erosion of their edges.
     """
 
-    n_samples: int = 100
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    n_samples: int = field(default=100, metadata=limits(ge=8, le=256))
     shape_context: ShapeContextParams = field(default_factory=ShapeContextParams)
     signature: SignatureParams = field(default_factory=SignatureParams)
     include_markers: bool = True
-    closing_px: int = 1
+    closing_px: int = field(default=1, metadata=limits(ge=0, unit="px"))
 
     def __post_init__(self) -> None:
-        if not (8 <= int(self.n_samples) <= 256):
-            raise ValueError(f"n_samples must be in 8..256, got {self.n_samples}")
-        if int(self.closing_px) < 0:
-            raise ValueError(f"closing_px must be >= 0, got {self.closing_px}")
+        check_limits(self)
 
 
 def closing_kernel(radius_px: int) -> NDArray[np.uint8]:

@@ -49,6 +49,7 @@ from poseinit.edges import sobel_gradients as _sobel
 from poseinit.roi import RoiOptions, RoiResult, weak_gradient_roi
 from poseinit.silhouette.contour import contour_normals, fill_holes, outer_contour
 from poseinit.silhouette.database import closing_kernel
+from rigcore.config import check_limits, limits
 
 __all__ = ["ExtractionOptions", "EdgeSet", "Silhouette", "extract_silhouette", "extract_in_roi",
            "refine_edges", "thin_edges"]
@@ -95,28 +96,25 @@ class ExtractionOptions:
     """
 
     roi: RoiOptions = field(default_factory=lambda: RoiOptions(pad_fraction=0.2))
-    edge_sigma_px: float = 0.8
-    edge_noise_k: float = 4.0
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    edge_sigma_px: float = field(default=0.8, metadata=limits(ge=0, unit="px"))
+    edge_noise_k: float = field(default=4.0, metadata=limits(ge=0))
     edge_levels: tuple[float, ...] = (0.15, 0.3)
-    min_edge_gradient: float = 1.5
-    dilate_px: int = 1
-    erode_px: int = 1
+    min_edge_gradient: float = field(default=1.5, metadata=limits(ge=0))
+    dilate_px: int = field(default=1, metadata=limits(ge=0, unit="px"))
+    erode_px: int = field(default=1, metadata=limits(ge=0, unit="px"))
     thin_px: tuple[int, ...] = (8, 16)
-    max_cell_factor: float = 1.3
-    min_area_px: int = 400
-    border_margin_px: int = 2
-    edge_search_px: float = 2.5
-    image_edge_level: float = 0.08
+    max_cell_factor: float = field(default=1.3, metadata=limits(ge=0))
+    min_area_px: int = field(default=400, metadata=limits(ge=0, unit="px^2"))
+    border_margin_px: int = field(default=2, metadata=limits(ge=0, unit="px"))
+    edge_search_px: float = field(default=2.5, metadata=limits(ge=0, unit="px"))
+    image_edge_level: float = field(default=0.08, metadata=limits(ge=0))
     body_fraction: float = 0.25
     appendage_px: int = 5
     max_candidates: int = 4
 
     def __post_init__(self) -> None:
-        for name in ("edge_sigma_px", "edge_noise_k", "min_edge_gradient", "edge_search_px",
-                     "image_edge_level", "max_cell_factor"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite value >= 0, got {v}")
+        check_limits(self)
         levels = tuple(float(x) for x in self.edge_levels)
         if not levels or min(levels) <= 0 or max(levels) >= 1:
             raise ValueError(f"edge_levels must be fractions in (0, 1), got {self.edge_levels}")
@@ -125,9 +123,6 @@ class ExtractionOptions:
         if not thin or min(thin) < 1:
             raise ValueError(f"thin_px must be radii >= 1, got {self.thin_px}")
         object.__setattr__(self, "thin_px", thin)
-        for name in ("dilate_px", "erode_px", "min_area_px", "border_margin_px"):
-            if int(getattr(self, name)) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass

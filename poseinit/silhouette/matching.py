@@ -32,7 +32,7 @@ bipartite matching); Hu 1962 (moment invariants).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,6 +45,7 @@ from poseinit.silhouette.shape_context import (
     shape_context,
 )
 from poseinit.silhouette.signature import best_rolls, roll_correlation
+from rigcore.config import check_limits, limits
 
 __all__ = ["MatchOptions", "ViewMatch", "select_candidates", "roll_hypotheses", "match_views"]
 
@@ -66,17 +67,14 @@ class MatchOptions:
     n_sc_candidates : (view, roll) pairs matched by shape context.
     """
 
-    range_tolerance: float = 0.3
-    n_moment_candidates: int = 400
-    roll_peaks: int = 2
-    n_sc_candidates: int = 10
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    range_tolerance: float = field(default=0.3, metadata=limits(gt=0))
+    n_moment_candidates: int = field(default=400, metadata=limits(ge=1))
+    roll_peaks: int = field(default=2, metadata=limits(ge=1))
+    n_sc_candidates: int = field(default=10, metadata=limits(ge=1))
 
     def __post_init__(self) -> None:
-        if not self.range_tolerance > 0:
-            raise ValueError(f"range_tolerance must be > 0, got {self.range_tolerance}")
-        for name in ("n_moment_candidates", "roll_peaks", "n_sc_candidates"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        check_limits(self)
 
 
 @dataclass(frozen=True)

@@ -34,11 +34,13 @@ Chiodini et al., Sec. II-B (the silhouette matching uses the shape context).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
+
+from rigcore.config import check_limits, limits
 
 __all__ = [
     "ShapeContextParams",
@@ -64,15 +66,15 @@ class ShapeContextParams:
     r_inner, r_outer : radial range, in units of the shape's mean pairwise distance.
     """
 
-    n_radial: int = 5
-    n_angular: int = 12
-    r_inner: float = 0.125
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    n_radial: int = field(default=5, metadata=limits(ge=2))
+    n_angular: int = field(default=12, metadata=limits(ge=1))
+    r_inner: float = field(default=0.125, metadata=limits(gt=0))
     r_outer: float = 2.0
 
     def __post_init__(self) -> None:
-        if int(self.n_radial) < 2 or int(self.n_angular) < 1:
-            raise ValueError("n_radial must be >= 2 and n_angular >= 1")
-        if not (0 < self.r_inner < self.r_outer):
+        check_limits(self)
+        if not self.r_inner < self.r_outer:
             raise ValueError(f"need 0 < r_inner < r_outer, got {self.r_inner}, {self.r_outer}")
 
     @property

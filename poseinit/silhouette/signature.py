@@ -25,10 +25,12 @@ Comparative Study of Fourier Descriptors for Shape Representation and Retrieval"
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from rigcore.config import check_limits, limits
 
 __all__ = ["SignatureParams", "polar_signature", "roll_correlation", "best_rolls"]
 
@@ -46,15 +48,14 @@ class SignatureParams:
     """
 
     radial_edges: tuple[float, ...] = (0.0, 0.35, 0.5, 0.65, 0.8, 1.0, 1.3)
-    n_angular: int = 72
+    n_angular: int = field(default=72, metadata=limits(ge=4))
     smooth_bins: float = 1.0
 
     def __post_init__(self) -> None:
         e = np.asarray(self.radial_edges, dtype=float)
         if len(e) < 1 or e[0] != 0.0 or np.any(np.diff(e) <= 0):
             raise ValueError("radial_edges must start at 0 and increase")
-        if int(self.n_angular) < 4:
-            raise ValueError(f"n_angular must be >= 4, got {self.n_angular}")
+        check_limits(self)
 
     @property
     def n_radial(self) -> int:

@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 from poseinit.edges import DirectionalChamfer, project_with_normals
 from poseinit.silhouette.refine import MeasuredEdges, pair_edges
 from rigcore import geometry as g
+from rigcore.config import check_limits, limits
 from rigcore.optics import CameraModel
 from rigcore.pnp import LMOptions, refine_pose
 from rigcore.target import TargetModel
@@ -140,9 +141,9 @@ class WireframeOptions:
     """
 
     gates_px: tuple[float, ...] = (12.0, 8.0, 5.0, 3.0, 2.0)
-    iterations_per_gate: int = 2
+    iterations_per_gate: int = field(default=2, metadata=limits(ge=1))
     agreement: float = 0.85
-    min_pairs: int = 20
+    min_pairs: int = field(default=20, metadata=limits(ge=6))
     cap_px: float = 4.0
     # each LM run is followed by a new pairing: it need not converge further than 1e-4
     lm: LMOptions = field(default_factory=lambda: LMOptions(max_iterations=8, loss="huber",
@@ -151,8 +152,7 @@ class WireframeOptions:
     def __post_init__(self) -> None:
         if not self.gates_px or min(self.gates_px) <= 0:
             raise ValueError("gates_px must be positive")
-        if int(self.iterations_per_gate) < 1 or int(self.min_pairs) < 6:
-            raise ValueError("iterations_per_gate must be >= 1 and min_pairs >= 6")
+        check_limits(self)
 
 
 @dataclass

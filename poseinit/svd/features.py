@@ -28,7 +28,7 @@ Hough Transform", CVIU 78(1), 2000 (``cv2.HoughLinesP``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -44,6 +44,7 @@ from poseinit.svd.segments import (
     fit_line,
     point_line_distance,
 )
+from rigcore.config import check_limits, limits
 
 Array = NDArray[np.float64]
 
@@ -75,35 +76,26 @@ class FeatureOptions:
     max_segments : the longest this many merged segments are kept (time bound).
     """
 
-    hough_rho_px: float = 1.0
-    hough_theta_deg: float = 0.5
-    hough_votes: int = 14
-    min_length_px: float = 14.0
-    max_gap_px: float = 3.0
-    sobel_high_percentile: float = 88.0
-    sobel_high_min: float = 3.0
-    sobel_low_ratio: float = 0.45
-    fit_band_px: float = 1.6
-    merge_angle_deg: float = 2.5
-    merge_distance_px: float = 2.2
-    merge_gap_px: float = 6.0
-    join_angle_deg: float = 1.5
-    join_distance_px: float = 1.5
-    join_gap_px: float = 35.0
-    max_segments: int = 90
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    hough_rho_px: float = field(default=1.0, metadata=limits(gt=0, unit="px"))
+    hough_theta_deg: float = field(default=0.5, metadata=limits(gt=0, unit="deg"))
+    hough_votes: int = field(default=14, metadata=limits(ge=1))
+    min_length_px: float = field(default=14.0, metadata=limits(gt=0, unit="px"))
+    max_gap_px: float = field(default=3.0, metadata=limits(ge=0, unit="px"))
+    sobel_high_percentile: float = field(default=88.0, metadata=limits(gt=0, lt=100))
+    sobel_high_min: float = field(default=3.0, metadata=limits(ge=0))
+    sobel_low_ratio: float = field(default=0.45, metadata=limits(gt=0, le=1))
+    fit_band_px: float = field(default=1.6, metadata=limits(gt=0, unit="px"))
+    merge_angle_deg: float = field(default=2.5, metadata=limits(gt=0, unit="deg"))
+    merge_distance_px: float = field(default=2.2, metadata=limits(gt=0, unit="px"))
+    merge_gap_px: float = field(default=6.0, metadata=limits(ge=0, unit="px"))
+    join_angle_deg: float = field(default=1.5, metadata=limits(gt=0, unit="deg"))
+    join_distance_px: float = field(default=1.5, metadata=limits(gt=0, unit="px"))
+    join_gap_px: float = field(default=35.0, metadata=limits(ge=0, unit="px"))
+    max_segments: int = field(default=90, metadata=limits(ge=1))
 
     def __post_init__(self) -> None:
-        pos = ("hough_rho_px", "hough_theta_deg", "min_length_px", "fit_band_px",
-               "merge_angle_deg", "merge_distance_px", "join_angle_deg", "join_distance_px")
-        for name in pos:
-            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if int(self.hough_votes) < 1 or int(self.max_segments) < 1:
-            raise ValueError("hough_votes and max_segments must be >= 1")
-        if not (0 < self.sobel_high_percentile < 100 and 0 < self.sobel_low_ratio <= 1):
-            raise ValueError("sobel_high_percentile must be in (0, 100), sobel_low_ratio in (0, 1]")
-        if min(self.max_gap_px, self.merge_gap_px, self.join_gap_px, self.sobel_high_min) < 0:
-            raise ValueError("max_gap_px, merge_gap_px, join_gap_px and sobel_high_min must be >= 0")
+        check_limits(self)
 
 
 @dataclass

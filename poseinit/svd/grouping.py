@@ -45,13 +45,14 @@ tests and their defaults are this implementation's.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from poseinit.svd.groups import KINDS, Group
 from poseinit.svd.segments import Segments, line_intersection
+from rigcore.config import check_limits, limits
 
 Array = NDArray[np.float64]
 
@@ -60,32 +61,29 @@ Array = NDArray[np.float64]
 class GroupingOptions:
     """Thresholds of the perceptual grouping (pixels at the reference extent; see module)."""
 
-    parallel_angle_deg: float = 7.0
-    parallel_min_separation_px: float = 14.0
-    parallel_max_separation_px: float = 260.0
-    parallel_min_overlap: float = 0.4
-    parallel_min_length_ratio: float = 0.25
-    proximity_px: float = 12.0
-    proximity_min_angle_deg: float = 25.0
-    chain_min_fraction: float = 0.5
-    tetrad_min_area_px2: float = 600.0
-    antenna_min_length_px: float = 35.0
-    antenna_max_length_px: float = 260.0
-    antenna_clear_px: float = 8.0
-    antenna_min_separation_px: float = 6.0
-    antenna_max_parallel_overlap: float = 0.35
-    max_groups_per_kind: int = 60
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    parallel_angle_deg: float = field(default=7.0, metadata=limits(ge=0, unit="deg"))
+    parallel_min_separation_px: float = field(default=14.0, metadata=limits(ge=0, unit="px"))
+    parallel_max_separation_px: float = field(default=260.0, metadata=limits(ge=0, unit="px"))
+    parallel_min_overlap: float = field(default=0.4, metadata=limits(ge=0))
+    parallel_min_length_ratio: float = field(default=0.25, metadata=limits(ge=0))
+    proximity_px: float = field(default=12.0, metadata=limits(ge=0, unit="px"))
+    proximity_min_angle_deg: float = field(default=25.0, metadata=limits(ge=0, unit="deg"))
+    chain_min_fraction: float = field(default=0.5, metadata=limits(ge=0))
+    tetrad_min_area_px2: float = field(default=600.0, metadata=limits(ge=0, unit="px^2"))
+    antenna_min_length_px: float = field(default=35.0, metadata=limits(ge=0, unit="px"))
+    antenna_max_length_px: float = field(default=260.0, metadata=limits(ge=0, unit="px"))
+    antenna_clear_px: float = field(default=8.0, metadata=limits(ge=0, unit="px"))
+    antenna_min_separation_px: float = field(default=6.0, metadata=limits(ge=0, unit="px"))
+    antenna_max_parallel_overlap: float = field(default=0.35, metadata=limits(ge=0))
+    max_groups_per_kind: int = field(default=60, metadata=limits(ge=1))
 
     def __post_init__(self) -> None:
-        for name, v in self.__dict__.items():
-            if not np.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a finite value >= 0, got {v}")
+        check_limits(self)
         if self.parallel_min_separation_px >= self.parallel_max_separation_px:
             raise ValueError("parallel_min_separation_px must be < parallel_max_separation_px")
         if self.antenna_min_length_px >= self.antenna_max_length_px:
             raise ValueError("antenna_min_length_px must be < antenna_max_length_px")
-        if int(self.max_groups_per_kind) < 1:
-            raise ValueError("max_groups_per_kind must be >= 1")
 
 
 @dataclass

@@ -46,6 +46,7 @@ from poseinit.edges import project_pinhole
 from poseinit.svd.groups import NUM_POINTS, POINT_WEIGHTS, Group, relabelings
 from poseinit.svd.model import SvdModel
 from poseinit.svd.scoring import EdgeEvidence, ScoreOptions, score_poses
+from rigcore.config import check_limits, limits
 from rigcore.geometry import make_transform
 from rigcore.optics import CameraModel
 from rigcore.pnp import LMOptions, p3p_batch, refine_pose
@@ -85,29 +86,26 @@ class HypothesisOptions:
     """
 
     seed_kinds: tuple[str, ...] = ("polygonal_tetrad", "polygonal_triad", "parallel_pair")
-    seed_gate_px: float = 20.0
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    seed_gate_px: float = field(default=20.0, metadata=limits(gt=0, unit="px"))
     seed_line_gate_px: float = 8.0
     seed_support_px: float = 7.0
     seed_support_angle_deg: float = 30.0
-    max_seeds: int = 8
-    max_partners: int = 2
-    partner_gate_px: float = 14.0
+    max_seeds: int = field(default=8, metadata=limits(ge=1))
+    max_partners: int = field(default=2, metadata=limits(ge=1))
+    partner_gate_px: float = field(default=14.0, metadata=limits(gt=0, unit="px"))
     partner_kinds: tuple[str, ...] = ("antenna", "polygonal_tetrad", "polygonal_triad",
                                       "proximity_pair")
-    max_hypotheses: int = 400
-    lm_iterations: int = 5
-    huber_px: float = 3.0
+    max_hypotheses: int = field(default=400, metadata=limits(ge=1))
+    lm_iterations: int = field(default=5, metadata=limits(ge=1))
+    huber_px: float = field(default=3.0, metadata=limits(gt=0, unit="px"))
 
     def __post_init__(self) -> None:
         for k in self.seed_kinds:
             if k not in _P3P_POINTS:
                 raise ValueError(f"seed kind {k!r} has fewer than 4 points; seed kinds are "
                                  f"{', '.join(_P3P_POINTS)}")
-        for name in ("max_seeds", "max_partners", "max_hypotheses", "lm_iterations"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1")
-        if not (self.seed_gate_px > 0 and self.partner_gate_px > 0 and self.huber_px > 0):
-            raise ValueError("seed_gate_px, partner_gate_px and huber_px must be > 0")
+        check_limits(self)
 
 
 @dataclass

@@ -99,6 +99,7 @@ from poseinit.svd.scoring import (
     refine_edges,
     score_poses,
 )
+from rigcore.config import check_limits, limits
 from rigcore.geometry import make_transform, rotation_error_rad
 from rigcore.optics import CameraModel
 from rigcore.target import TargetModel
@@ -152,38 +153,28 @@ class SvdOptions:
     grouping: GroupingOptions = field(default_factory=GroupingOptions)
     hypotheses: HypothesisOptions = field(default_factory=HypothesisOptions)
     score: ScoreOptions = field(default_factory=ScoreOptions)
-    refine_top: int = 2
-    final_top: int = 2
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    refine_top: int = field(default=2, metadata=limits(ge=1))
+    final_top: int = field(default=2, metadata=limits(ge=1))
     quick_coarse: bool = True
     quick_steps: int = 2
     strong_support: float = 0.85
     min_support: float = 0.45
-    roi_range_below: float = 1.5
-    roi_range_above: float = 3.5
-    max_roi_candidates: int = 3
-    candidate_support: float = 0.68
-    prior_tolerance: float = DEFAULT_PRIOR_TOLERANCE
-    prior_margin: float = 1.1
-    aspect_tolerance: float = 1.6
+    roi_range_below: float = field(default=1.5, metadata=limits(ge=1))
+    roi_range_above: float = field(default=3.5, metadata=limits(ge=1))
+    max_roi_candidates: int = field(default=3, metadata=limits(ge=1))
+    candidate_support: float = field(default=0.68, metadata=limits(ge=0, le=1))
+    prior_tolerance: float = field(default=DEFAULT_PRIOR_TOLERANCE, metadata=limits(gt=0, lt=1))
+    prior_margin: float = field(default=1.1, metadata=limits(ge=1))
+    aspect_tolerance: float = field(default=1.6, metadata=limits(ge=1))
     marker_weight: float = 0.3
     core_range_below: float = 2.5
-    roi_consistency: float = 1.8
+    roi_consistency: float = field(default=1.8, metadata=limits(gt=1))
 
     def __post_init__(self) -> None:
-        if int(self.refine_top) < 1 or int(self.final_top) < 1:
-            raise ValueError("refine_top and final_top must be >= 1")
+        check_limits(self)
         if not (0 < self.min_support <= self.strong_support <= 1):
             raise ValueError("need 0 < min_support <= strong_support <= 1")
-        if not (self.roi_range_below >= 1 and self.roi_range_above >= 1):
-            raise ValueError("roi_range_below and roi_range_above must be >= 1")
-        if int(self.max_roi_candidates) < 1:
-            raise ValueError(f"max_roi_candidates must be >= 1, got {self.max_roi_candidates}")
-        if not (0 < self.prior_tolerance < 1 and self.prior_margin >= 1):
-            raise ValueError("prior_tolerance must be in (0, 1) and prior_margin >= 1")
-        if not (self.aspect_tolerance >= 1 and self.roi_consistency > 1):
-            raise ValueError("aspect_tolerance must be >= 1 and roi_consistency > 1")
-        if not (0 <= self.candidate_support <= 1):
-            raise ValueError(f"candidate_support must be in [0, 1], got {self.candidate_support}")
 
 
 @dataclass

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from poseinit.base import RangeHint, focal_px
 from poseinit.edges import sobel_gradients
 from poseinit.roi import RoiOptions, RoiResult, to_gray, weak_gradient_roi
+from rigcore.config import check_limits, limits
 from rigcore.optics import CameraModel
 
 Box = tuple[int, int, int, int]
@@ -61,23 +62,21 @@ class PreprocessOptions:
         of the target) as a fraction of its larger side.
     """
 
-    denoise_sigma_px: float = 1.0
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    denoise_sigma_px: float = field(default=1.0, metadata=limits(ge=0, unit="px"))
     roi: RoiOptions = field(default_factory=lambda: RoiOptions(core_levels=(0.65,)))
-    reference_extent_px: float = 290.0
+    reference_extent_px: float = field(default=290.0, metadata=limits(gt=0, unit="px"))
     crop_factor: float = 1.6
-    min_scale: float = 0.35
+    min_scale: float = field(default=0.35, metadata=limits(gt=0))
     max_scale: float = 3.0
-    max_crop_px: int = 720
+    max_crop_px: int = field(default=720, metadata=limits(ge=32, unit="px"))
     core_pad_fraction: float = 0.6
     rank_by_prior: bool = False
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.denoise_sigma_px) and self.denoise_sigma_px >= 0):
-            raise ValueError(f"denoise_sigma_px must be >= 0, got {self.denoise_sigma_px}")
-        if not (self.reference_extent_px > 0 and 0 < self.min_scale <= self.max_scale):
-            raise ValueError("reference_extent_px must be > 0 and 0 < min_scale <= max_scale")
-        if int(self.max_crop_px) < 32:
-            raise ValueError(f"max_crop_px must be >= 32, got {self.max_crop_px}")
+        check_limits(self)
+        if not self.min_scale <= self.max_scale:
+            raise ValueError(f"need min_scale <= max_scale, got {self.min_scale} > {self.max_scale}")
 
 
 @dataclass

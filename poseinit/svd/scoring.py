@@ -35,7 +35,7 @@ between image and model features).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 from poseinit.edges import NearestEdgeMap, project_pinhole, segment_normals
 from poseinit.svd.model import Samples, SvdModel
+from rigcore.config import check_limits, limits
 from rigcore.lsq import levenberg_marquardt, robust_loss, so3_exp
 from rigcore.optics import CameraModel
 
@@ -82,17 +83,18 @@ class ScoreOptions:
         levenberg_marquardt`, Huber loss) on one step's correspondences.
     """
 
-    support_px: float = 3.0
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    support_px: float = field(default=3.0, metadata=limits(gt=0, unit="px"))
     antenna_share: float = 0.35
     antenna_min_points: float = 6.0
-    support_angle_deg: float = 25.0
-    chamfer_cap_px: float = 10.0
+    support_angle_deg: float = field(default=25.0, metadata=limits(gt=0, unit="deg"))
+    chamfer_cap_px: float = field(default=10.0, metadata=limits(gt=0, unit="px"))
     refine_radii_px: tuple[float, ...] = (8.0, 6.0, 4.0, 3.0, 2.5)
     quick_radii_px: tuple[float, ...] = (12.0, 8.0, 5.0)
     refine_min_gradient: float = 4.0
-    refine_angle_deg: float = 30.0
-    refine_huber_px: float = 1.5
-    refine_prior_sigma: float = 0.35
+    refine_angle_deg: float = field(default=30.0, metadata=limits(gt=0, unit="deg"))
+    refine_huber_px: float = field(default=1.5, metadata=limits(gt=0, unit="px"))
+    refine_prior_sigma: float = field(default=0.35, metadata=limits(gt=0))
     refine_steps: int = 2
     refine_antenna_weight: float = 1.0
     refine_exclusive: bool = True
@@ -100,11 +102,7 @@ class ScoreOptions:
     refine_lm_iterations: int = 2
 
     def __post_init__(self) -> None:
-        for name in ("support_px", "support_angle_deg", "chamfer_cap_px", "refine_huber_px",
-                     "refine_prior_sigma", "refine_angle_deg"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be > 0, got {v}")
+        check_limits(self)
         if not self.refine_radii_px or any(r <= 0 for r in self.refine_radii_px):
             raise ValueError("refine_radii_px must be a non-empty tuple of radii > 0")
 
