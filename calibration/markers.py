@@ -49,6 +49,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rigcore.config import check_limits, limits
 from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
@@ -81,9 +82,10 @@ class MarkerDetectorOptions:
     """
 
     refine: Literal["ellipse", "centroid"] = "ellipse"
-    min_radius_px: float = 3.0
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    min_radius_px: float = field(default=3.0, metadata=limits(gt=0, unit="px"))
     max_radius_px: float = 30.0
-    hough_dp: float = 1.0
+    hough_dp: float = field(default=1.0, metadata=limits(ge=1))
     hough_canny_high: float = 60.0
     hough_votes: float = 9.0
     pre_blur_px: float = 0.8
@@ -94,15 +96,14 @@ class MarkerDetectorOptions:
     mask_margin_px: float = 2.5
     max_edge_rms_px: float = 0.1
     correct_projection: bool = True
-    max_candidates: int = 2000
+    max_candidates: int = field(default=2000, metadata=limits(ge=1))
 
     def __post_init__(self) -> None:
-        if not (0 < self.min_radius_px <= self.max_radius_px):
+        check_limits(self)
+        if not self.min_radius_px <= self.max_radius_px:
             raise ValueError(
-                f"need 0 < min_radius_px <= max_radius_px, got {self.min_radius_px}, {self.max_radius_px}"
+                f"need min_radius_px <= max_radius_px, got {self.min_radius_px}, {self.max_radius_px}"
             )
-        if self.hough_dp < 1 or self.max_candidates < 1:
-            raise ValueError("hough_dp must be >= 1 and max_candidates >= 1")
 
 
 @dataclass

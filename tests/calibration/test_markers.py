@@ -111,6 +111,8 @@ def test_no_markers_and_bad_input():
         detect_markers(np.zeros((100, 100), np.uint8), cam)
     with pytest.raises(ValueError):
         MarkerDetectorOptions(min_radius_px=10, max_radius_px=5)
+    with pytest.raises(ValueError, match=r"MarkerDetectorOptions\.hough_dp: got 0.5, allowed: >= 1"):
+        MarkerDetectorOptions(hough_dp=0.5)
 
 
 def test_centroid_method_and_bgr_input():
