@@ -50,6 +50,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rigcore.config import check_limits, limits
+from rigcore.geometry import cone_rays
 from rigcore.optics import CameraModel
 
 Array = NDArray[np.float64]
@@ -467,14 +468,7 @@ def group_duplicates(cands: Array, score: Array) -> tuple[NDArray[np.intp], NDAr
 
 def _cone_outlines(camera: CameraModel, rays: Array, alpha: Array, n: int = 48) -> Array:
     """Distorted outlines (N, n, 2) of cones of half-angle ``alpha`` (N,) around unit ``rays`` (N, 3)."""
-    ref = np.where(np.abs(rays[:, 1:2]) < 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
-    a = np.cross(rays, ref)
-    a /= np.linalg.norm(a, axis=1, keepdims=True)
-    b = np.cross(rays, a)
-    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    ca, sa = np.cos(alpha)[:, None, None], np.sin(alpha)[:, None, None]
-    cone = ca * rays[:, None, :] + sa * (np.cos(phi)[None, :, None] * a[:, None, :]
-                                         + np.sin(phi)[None, :, None] * b[:, None, :])
+    cone = cone_rays(rays, alpha, n)
     return camera.project(cone.reshape(-1, 3)).reshape(len(rays), n, 2)
 
 

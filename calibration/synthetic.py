@@ -40,18 +40,11 @@ def sphere_outline(camera: CameraModel, centre_cam: ArrayLike, radius_m: float, 
     """Distorted pixel outline (n, 2) of a sphere's silhouette (camera-frame centre, metres).
 
     The silhouette is the cone of half-angle ``asin(R / |C|)`` around the ray to
-    the centre; each boundary ray is projected through the lens model.
+    the centre (:func:`rigcore.geometry.sphere_rim`); each boundary ray is projected
+    through the lens model. NaN when the camera is inside the sphere.
     """
-    C = np.asarray(centre_cam, dtype=float).reshape(3)
-    D = np.linalg.norm(C)
-    c = C / D
-    alpha = np.arcsin(min(1.0, radius_m / D))
-    a = np.cross(c, [0.0, 1.0, 0.0] if abs(c[1]) < 0.9 else [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(c, a)
-    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    rays = np.cos(alpha) * c + np.sin(alpha) * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b)
-    return camera.project(rays)
+    rim = g.sphere_rim(centre_cam, radius_m, n)
+    return np.full((n, 2), np.nan) if rim is None else camera.project(rim)
 
 
 @dataclass

@@ -258,6 +258,39 @@ def look_at(eye_w: ArrayLike, target_w: ArrayLike, up_w: ArrayLike = (0.0, 0.0, 
     return invert(make_transform(R_world_cam, eye))
 
 
+
+def cone_rays(axes: ArrayLike, half_angle_rad: ArrayLike, n: int) -> Array:
+    """Unit rays (N, n, 3) on the cones of half-angle ``half_angle_rad`` (scalar or (N,))
+    around the unit ``axes`` (N, 3), ``n`` evenly spaced in azimuth.
+
+    The image of a sphere is bounded by its tangent cone from the camera centre
+    (:func:`sphere_rim`); projecting the cone's rays through the lens model gives the
+    sphere's outline in distorted pixels (the simulated camera's marker boxes, the marker
+    detector's projection correction, the synthetic calibration's truth radii).
+    """
+    c = np.asarray(axes, dtype=float).reshape(-1, 3)
+    alpha = np.broadcast_to(np.asarray(half_angle_rad, dtype=float), (len(c),))
+    ref = np.where(np.abs(c[:, 1:2]) < 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
+    a = np.cross(c, ref)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = np.cross(c, a)
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ca, sa = np.cos(alpha)[:, None, None], np.sin(alpha)[:, None, None]
+    return ca * c[:, None, :] + sa * (np.cos(phi)[None, :, None] * a[:, None, :]
+                                      + np.sin(phi)[None, :, None] * b[:, None, :])
+
+
+def sphere_rim(centre: ArrayLike, radius: float, n: int = 32) -> Array | None:
+    """Unit rays (n, 3) of the tangent cone from the origin (the camera centre) to the
+    sphere of ``radius`` at ``centre`` (same frame and unit); None when the origin is
+    inside the sphere."""
+    C = np.asarray(centre, dtype=float).reshape(3)
+    D = float(np.linalg.norm(C))
+    if D <= radius:
+        return None
+    return cone_rays(C / D, math.asin(radius / D), n)[0]
+
+
 # --------------------------------------------------------------------------- metrics
 
 

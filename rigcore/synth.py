@@ -329,20 +329,6 @@ def _sphere_hit(x: NDArray, y: NDArray, C: Array, R: float) -> tuple[NDArray, ND
     return hit, s
 
 
-def _sphere_rim(C: Array, R: float, n: int = 32) -> Array | None:
-    """Rays (n, 3) of the tangent cone from the camera centre to the sphere (centre C, radius R)."""
-    D = float(np.linalg.norm(C))
-    if D <= R:
-        return None
-    c = C / D
-    a = np.cross(c, [0.0, 1.0, 0.0] if abs(c[1]) < 0.9 else [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(c, a)
-    alpha = math.asin(R / D)
-    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    return math.cos(alpha) * c + math.sin(alpha) * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b)
-
-
 def _mm(x: float) -> float:
     return x * 1e-3
 
@@ -838,7 +824,7 @@ class SceneRenderer:
             bu1, bv1 = uvc + rho
             # off axis a sphere's image is stretched (perspective) and squeezed (distortion):
             # the box also holds the projected outline of its tangent cone
-            rim = _sphere_rim(C, radius)
+            rim = g.sphere_rim(C, radius)
             if rim is not None:
                 uvr = cam.project(rim)
                 if np.all(np.isfinite(uvr)):

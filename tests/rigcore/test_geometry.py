@@ -256,3 +256,18 @@ def test_speed_score_hand_computed_cases():
 def test_mean_rotation_of_symmetric_pair_is_the_middle():
     Rs = [g.rot_z(0.3) @ g.rot_x(0.2), g.rot_z(0.3) @ g.rot_x(-0.2)]
     np.testing.assert_allclose(g.mean_rotation(Rs), g.rot_z(0.3)[:3, :3], atol=1e-12)
+
+
+def test_sphere_rim_rays_are_tangent_to_the_sphere():
+    C, R = np.array([0.3, -0.2, 1.5]), 0.05
+    rays = g.sphere_rim(C, R, 16)
+    assert rays.shape == (16, 3)
+    np.testing.assert_allclose(np.linalg.norm(rays, axis=1), 1.0, atol=1e-12)
+    # each ray passes the centre at exactly the radius (tangent), at the same angle to the axis
+    dist = np.linalg.norm(np.cross(rays, C), axis=1)
+    np.testing.assert_allclose(dist, R, atol=1e-12)
+    assert g.sphere_rim(C, 2.0) is None
+    axes = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+    cones = g.cone_rays(axes, np.array([0.1, 0.2]), 8)
+    np.testing.assert_allclose(np.arccos(np.einsum("knj,kj->kn", cones, axes)),
+                               [[0.1] * 8, [0.2] * 8], atol=1e-9)
