@@ -45,12 +45,10 @@ from calibration.solve import (  # noqa: E402
     hand_eye_park,
 )
 from calibration.synthetic import (  # noqa: E402
-    NoiseModel,
     SyntheticCalibration,
-    perturb_pose,
     simulate_calibration,
 )
-from drivers.world import ManualClock, SimWorld, calibration_truth  # noqa: E402
+from drivers.world import calibration_truth  # noqa: E402
 from rigcore import geometry as g  # noqa: E402
 from rigcore.optics import CameraModel, zed_hd1080_nominal  # noqa: E402
 
@@ -63,25 +61,10 @@ def synthetic_rig(seed: int, n_images: int, n_markers: int) -> SyntheticCalibrat
 
 def simcam_rig(seed: int, n_images: int) -> tuple[SyntheticCalibration, CameraModel]:
     """Images from the simulated ZED; (rig with the TRUE camera, the factory calibration's model)."""
-    from drivers.camera.sim import SimRenderer, sim_factory_calibration
+    from drivers.camera.sim import sim_factory_calibration, simulated_calibration
 
-    noise = NoiseModel()
-    world = SimWorld.create(seed=seed, clock=ManualClock())
-    rend = SimRenderer(world)
-    poses = np.stack(world.calibration_support_poses(n_images))
-    images, centres = [], []
-    X = world.geometry.marker_field_world
-    for i, T in enumerate(poses):
-        t = 100.0 + i
-        world.move_support(T, at_s=t)
-        images.append(rend.render_eye(rend.snapshot(t, counter=i, scene="calibration")).image)
-        centres.append(rend.camera.project(g.transform_points(g.invert(T @ world.geometry.T_support_cam), X)))
-    r = np.random.default_rng(seed + 2000)
-    Tws = np.stack([perturb_pose(T, noise.mocap_position_m, noise.mocap_rotation_rad, r) for T in poses])
-    rig = SyntheticCalibration(rend.camera, Tws, X + r.normal(0, noise.marker_position_m, X.shape), images,
-                               world.geometry.T_support_cam.copy(), poses, X.copy(), centres)
-    factory = sim_factory_calibration(world).camera_model("HD1080", "left")
-    return rig, factory
+    rig, world = simulated_calibration(seed, n_images)
+    return rig, sim_factory_calibration(world).camera_model("HD1080", "left")
 
 
 @dataclass

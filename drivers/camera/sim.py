@@ -39,9 +39,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration.synthetic import NoiseModel, SyntheticCalibration, perturb_pose
 from drivers.camera.zed import ZED_MODES, zed_mode
 from drivers.camera.zed_calibration import ZedCalibration, format_zed_conf, parse_zed_conf
-from drivers.world import RenderRecord, SimWorld
+from drivers.world import ManualClock, RenderRecord, SimWorld
 from rigcore import geometry as g
 from rigcore.config import SimulationConfig
 from rigcore.optics import CameraModel
@@ -431,3 +432,37 @@ def sim_factory_calibration(world: SimWorld, settings: SimCameraSettings | None 
     serial = 10_000_000 + int(world.seed)
     text = format_zed_conf(lm, rm, settings.baseline_m * 1000.0, (0.0012, 0.0051, -0.0008))
     return parse_zed_conf(text, f"<simulated>/SN{serial}.conf")
+
+
+# =========================================================================== calibration sets
+
+
+def simulated_calibration(seed: int, n_images: int, noise: NoiseModel | None = None,
+                          ) -> tuple[SyntheticCalibration, SimWorld]:
+    """A calibration set from the simulated ZED, as arrays (the calibration tests' and
+    ``bench/calibration.py``'s "simulated camera" rig).
+
+    The camera renders the seeded world's calibration scene (the retro-reflective marker
+    field, the dimmed target with its own markers, the lab behind) at the support poses of
+    :meth:`SimWorld.calibration_support_poses`; the mocap measurements are the true support
+    poses and marker positions with ``noise``'s errors (seeded by ``seed + 2000``).
+    ``truth_centres_uv`` holds the projections of the field's marker centres (distorted
+    pixels). Returns (the set, with the world's TRUE camera; the world).
+    """
+    noise = noise or NoiseModel()
+    world = SimWorld.create(seed=seed, clock=ManualClock())
+    renderer = SimRenderer(world)
+    poses = np.stack(world.calibration_support_poses(n_images))
+    X = world.geometry.marker_field_world
+    T_support_cam = world.geometry.T_support_cam
+    images, centres = [], []
+    for i, T in enumerate(poses):
+        t = 100.0 + i
+        world.move_support(T, at_s=t)
+        images.append(renderer.render_eye(renderer.snapshot(t, counter=i, scene="calibration")).image)
+        centres.append(renderer.camera.project(g.transform_points(g.invert(T @ T_support_cam), X)))
+    r = np.random.default_rng(seed + 2000)
+    Tws = np.stack([perturb_pose(T, noise.mocap_position_m, noise.mocap_rotation_rad, r) for T in poses])
+    rig = SyntheticCalibration(renderer.camera, Tws, X + r.normal(0, noise.marker_position_m, X.shape),
+                               images, T_support_cam.copy(), poses, X.copy(), centres)
+    return rig, world
