@@ -15,6 +15,7 @@ converts them once when it uses them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import numbers
 import types
@@ -172,17 +173,22 @@ def check_limits(obj: Any) -> None:
     that names the record and the field (``SceneLook.clutter: got 2.0, allowed: ...``).
     """
     where = type(obj).__name__
-    for f in dataclasses.fields(obj):
-        md = f.metadata
-        if not md or all(md.get(k) is None for k in ("ge", "gt", "le", "lt")):
-            continue
-        value = getattr(obj, f.name)
+    for name, md in _limited_fields(type(obj)):
+        value = getattr(obj, name)
         if value is None:
             continue
         if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
             raise ConfigError(f"expected a finite number, got {value!r}, allowed: {_range_text(md)}",
-                              f"{where}.{f.name}")
-        _check_range(value, f"{where}.{f.name}", dict(md))
+                              f"{where}.{name}")
+        _check_range(value, f"{where}.{name}", md)
+
+
+@functools.cache
+def _limited_fields(cls: type) -> tuple[tuple[str, dict[str, Any]], ...]:
+    """(name, limits) of the fields of dataclass ``cls`` that declare a range, once per class
+    (options records are made per frame and per candidate: :func:`check_limits` runs often)."""
+    return tuple((f.name, dict(f.metadata)) for f in dataclasses.fields(cls)
+                 if f.metadata and any(f.metadata.get(k) is not None for k in ("ge", "gt", "le", "lt")))
 
 
 def from_dict(cls: type[C], data: dict[str, Any] | None, path: str = "") -> C:
