@@ -33,6 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rigcore import geometry as g
+from rigcore.config import check_limits, limits
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -49,14 +50,11 @@ class SuccessRule:
     are strict: an error exactly at the bound is a failure.
     """
 
-    max_position_error_m: float = 0.30
-    max_rotation_error_deg: float = 10.0
+    max_position_error_m: float = field(default=0.30, metadata=limits(gt=0, unit="m"))
+    max_rotation_error_deg: float = field(default=10.0, metadata=limits(gt=0, unit="deg"))
 
     def __post_init__(self) -> None:
-        for name in ("max_position_error_m", "max_rotation_error_deg"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"SuccessRule.{name} must be a finite number > 0, got {v!r}")
+        check_limits(self)
 
     def is_success(self, position_error_m: ArrayLike, rotation_error_rad: ArrayLike) -> BoolArray:
         """Elementwise success of errors (NaN, i.e. no pose or no truth, is a failure)."""

@@ -34,7 +34,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -43,6 +43,7 @@ from drivers.mocap.base import Gap, Mocap, MocapIdentity, MocapStats
 from drivers.mocap.clock import ClockEstimate, ClockModel
 from drivers.mocap.history import PoseHistory
 from rigcore.clock import Clock
+from rigcore.config import check_limits, limits
 from rigcore.errors import DeviceNotFound, DeviceTimeout, ProtocolError
 from rigcore.streams import MOCAP_COLUMNS
 
@@ -87,13 +88,13 @@ class NatNetOptions:
     bodies: tuple[str | int, ...] = ()
     """Rigid bodies to record, by name (from the model definitions) or id; empty for
     every described body."""
-    max_gap_s: float = 0.05
+    max_gap_s: float = field(default=0.05, metadata=limits(gt=0, unit="s"))
     """Host seconds: :meth:`NatNetClient.pose_at` does not interpolate across a longer gap."""
     max_extrapolation_s: float | None = None
     """Host seconds a query past the newest (or before the oldest) tracked sample holds
     it; None: ``max_gap_s`` (a query at "now" is a few ms past the newest sample); 0
     for interpolation only."""
-    timeout_s: float = 2.0
+    timeout_s: float = field(default=2.0, metadata=limits(gt=0, unit="s"))
     """Real seconds: bound of each request in :meth:`NatNetClient.start` (and of the wait
     for the first frame)."""
     history_s: float = 600.0
@@ -113,8 +114,7 @@ class NatNetOptions:
     """Frames of rows the sink thread may lag behind before rows are dropped (counted)."""
 
     def __post_init__(self) -> None:
-        if not self.max_gap_s > 0 or not self.timeout_s > 0:
-            raise ValueError("max_gap_s and timeout_s must be > 0")
+        check_limits(self)
         object.__setattr__(self, "bodies", tuple(self.bodies))
 
     @classmethod

@@ -40,28 +40,20 @@ class LMOptions:
         covariance; ``None`` estimates it from the residuals (``cost / (2n - 6)``).
     """
 
-    max_iterations: int = 50
+    # ranges declared with the fields, checked by rigcore.config.check_limits
+    max_iterations: int = field(default=50, metadata=limits(ge=0))
     loss: Literal["squared", "huber", "cauchy"] = "squared"
-    loss_scale_px: float = 2.0
-    gradient_tol: float = 1e-12
-    step_tol: float = 1e-12
-    cost_tol: float = 1e-7
-    initial_damping: float = 1e-4
-    sigma_px: float | None = None
+    loss_scale_px: float = field(default=2.0, metadata=limits(gt=0, unit="px"))
+    gradient_tol: float = field(default=1e-12, metadata=limits(ge=0))
+    step_tol: float = field(default=1e-12, metadata=limits(ge=0))
+    cost_tol: float = field(default=1e-7, metadata=limits(ge=0))
+    initial_damping: float = field(default=1e-4, metadata=limits(ge=0))
+    sigma_px: float | None = field(default=None, metadata=limits(gt=0, unit="px"))
 
     def __post_init__(self) -> None:
-        if int(self.max_iterations) < 0:
-            raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}")
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be 'squared', 'huber' or 'cauchy', got {self.loss!r}")
-        if not (np.isfinite(self.loss_scale_px) and self.loss_scale_px > 0):
-            raise ValueError(f"loss_scale_px must be > 0, got {self.loss_scale_px}")
-        for name in ("gradient_tol", "step_tol", "cost_tol", "initial_damping"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite value >= 0, got {v}")
-        if self.sigma_px is not None and not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
-            raise ValueError(f"sigma_px must be > 0 or None, got {self.sigma_px}")
+        check_limits(self)
 
 
 @dataclass(frozen=True)
