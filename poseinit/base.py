@@ -79,7 +79,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -88,6 +88,7 @@ from numpy.typing import NDArray
 from poseinit.edges import NearestEdgeMap, project_with_normals
 from poseinit.result import PoseInitResult
 from rigcore.confidence import QUALITY_KEYS
+from rigcore.config import check_limits, limits
 from rigcore.optics import CameraModel
 
 __all__ = ["PoseInitializer", "InitializerBase", "RangeHint", "DEFAULT_PRIOR_TOLERANCE",
@@ -116,14 +117,13 @@ class RangeHint:
     tolerance : the prior is within this fraction of the true range (0 < tolerance < 1).
     """
 
-    range_m: float
-    tolerance: float = DEFAULT_PRIOR_TOLERANCE
+    range_m: float = field(metadata=limits(gt=0, unit="m"))
+    tolerance: float = field(default=DEFAULT_PRIOR_TOLERANCE, metadata=limits(gt=0, lt=1))
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.range_m) and self.range_m > 0):
-            raise ValueError(f"range_m must be a positive number of metres, got {self.range_m}")
-        if not (0 < self.tolerance < 1):
-            raise ValueError(f"tolerance must be in (0, 1), got {self.tolerance}")
+        if self.range_m is None:  # check_limits passes None (not set): a hint needs a range
+            raise TypeError("RangeHint.range_m: expected a number of metres, got None")
+        check_limits(self)
 
     def window(self, margin: float = 1.0) -> tuple[float, float]:
         """True ranges (m) compatible with the prior, ``[r / (1 + tol), r / (1 - tol)]``,
