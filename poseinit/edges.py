@@ -74,7 +74,7 @@ from rigcore.optics import CameraModel
 
 __all__ = ["EdgeSet", "NearestEdgeMap", "DirectionalChamfer", "sobel_gradients",
            "gradient_magnitude", "canny_edges", "thin_edges", "pair_edges", "project_pinhole",
-           "project_with_normals", "segment_normals"]
+           "project_with_normals", "segment_normals", "segment_samples"]
 
 Array = NDArray[np.float64]
 Box = tuple[int, int, int, int]
@@ -322,6 +322,20 @@ def pair_edges(y: NDArray, ny: NDArray, measured: Any, gate: float,
     d = np.einsum("ij,ij->i", m, measured.points[idx] - y)
     ok &= np.abs(d) <= gate
     return ok, idx, d, np.where(ok, dist[ar, first], np.inf)
+
+
+# =========================================================================== model samples
+def segment_samples(a: NDArray, b: NDArray, spacing_m: float) -> tuple[Array, Array] | None:
+    """``(points, direction)`` sampled along the model segment ``a``-``b`` (metres):
+    ``k = max(2, floor(L / spacing_m))`` points at the centres of ``k`` equal parts (half a
+    part short of the ends, where two edges meet) and the unit direction ``(b - a) / L``;
+    None for a segment of zero length."""
+    L = float(np.linalg.norm(b - a))
+    if L <= 0:
+        return None
+    k = max(2, int(L / spacing_m))
+    t = (np.arange(k) + 0.5) / k
+    return a + t[:, None] * (b - a), (b - a) / L
 
 
 # =========================================================================== projection

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.edges import segment_samples
 from poseinit.silhouette.refine import MeasuredEdges, pair_edges
 from rigcore import geometry as g
 from rigcore.optics import CameraModel
@@ -73,13 +74,11 @@ def appendage_samples(model: TargetModel, spacing_m: float = 0.006) -> Appendage
     segs = model.segments_of("antenna")
     pts, dirs = [], []
     for a, b in segs:
-        L = float(np.linalg.norm(b - a))
-        if L <= 0:
+        s = segment_samples(a, b, spacing_m)
+        if s is None:
             continue
-        n = max(2, int(L / spacing_m))
-        t = (np.arange(n) + 0.5) / n
-        pts.append(a + t[:, None] * (b - a))
-        dirs.append(np.repeat(((b - a) / L)[None], n, axis=0))
+        pts.append(s[0])
+        dirs.append(np.repeat(s[1][None], len(s[0]), axis=0))
     P = np.vstack(pts) if pts else np.zeros((0, 3))
     D = np.vstack(dirs) if dirs else np.zeros((0, 3))
     spec = getattr(model, "spec", None)

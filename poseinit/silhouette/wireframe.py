@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from poseinit.edges import DirectionalChamfer, project_with_normals
+from poseinit.edges import DirectionalChamfer, project_with_normals, segment_samples
 from poseinit.silhouette.refine import MeasuredEdges, pair_edges
 from rigcore import geometry as g
 from rigcore.config import check_limits, limits
@@ -107,13 +107,12 @@ def wireframe_of(model: TargetModel, spacing_m: float = 0.004,
                                 strict=True):
         if kind not in kinds:
             continue
-        L = float(np.linalg.norm(b - a))
-        if L <= 0:
+        s = segment_samples(a, b, spacing_m)
+        if s is None:
             continue
-        k = max(2, int(L / spacing_m))
-        t = (np.arange(k) + 0.5) / k
-        pts.append(a + t[:, None] * (b - a))
-        dirs.append(np.repeat(((b - a) / L)[None], k, axis=0))
+        k = len(s[0])
+        pts.append(s[0])
+        dirs.append(np.repeat(s[1][None], k, axis=0))
         n2 = np.array(n2, dtype=float)
         if kind == "rail_edge":
             mid = 0.5 * (a + b)
