@@ -94,6 +94,7 @@ from poseinit.silhouette.wireframe import (
     with_rail_edges,
 )
 from rigcore import geometry as g
+from rigcore.config import check_limits, limits
 from rigcore.optics import CameraModel
 from rigcore.pnp import RansacOptions, estimate_pose_ransac
 from rigcore.target import TargetModel
@@ -194,20 +195,20 @@ class SilhouetteOptions:
     matching: MatchOptions = field(default_factory=MatchOptions)
     ransac: RansacOptions = field(default_factory=lambda: RansacOptions(
         max_reproj_error_px=8.0, min_inliers=8, max_iterations=100, lo_iterations=2))
-    pnp_threshold_fraction: float = 0.05
+    pnp_threshold_fraction: float = field(default=0.05, metadata=limits(gt=0, lt=1))
     fixed_pnp_threshold: bool = False
-    range_tolerance: float = 0.25
-    roi_range_spread: float = 1.6
+    range_tolerance: float = field(default=0.25, metadata=limits(gt=0, lt=1))
+    roi_range_spread: float = field(default=1.6, metadata=limits(ge=1))
     range_limits_m: tuple[float, float] = (0.8, 5.0)
     range_step: float = 0.05
     range_search_span: float = 0.2
     pnp_range_tolerance: float = 0.1
-    n_pose_hypotheses: int = 2
-    n_edge_hypotheses: int = 14
-    n_edge_silhouettes: int = 1
+    n_pose_hypotheses: int = field(default=2, metadata=limits(ge=1))
+    n_edge_hypotheses: int = field(default=14, metadata=limits(ge=0))
+    n_edge_silhouettes: int = field(default=1, metadata=limits(ge=0))
     edge_rank_peaks: int = 4
-    edge_rank_shift_px: int = 20
-    n_refined: int = 2
+    edge_rank_shift_px: int = field(default=20, metadata=limits(ge=0, unit='px'))
+    n_refined: int = field(default=2, metadata=limits(ge=1))
     n_refined_max: int = 4
     good_chamfer_px: float = 1.0
     search_step_deg: float = 5.0
@@ -222,39 +223,23 @@ class SilhouetteOptions:
     reveal_steps_deg: tuple[float, ...] = (6.0,)
     refine_enabled: bool = True
     roi_range_tolerance: float = 0.6
-    max_chamfer_px: float = 1.45
-    min_support: float = 0.6
+    max_chamfer_px: float = field(default=1.45, metadata=limits(gt=0, unit='px'))
+    min_support: float = field(default=0.6, metadata=limits(ge=0, le=1))
     min_appendage_support: float = 0.6
-    max_silhouette_candidates: int = 4
-    max_roi_candidates: int = 6
-    max_roi_verified: int = 2
-    choice_templates: int = 48
-    n_exhaustive_hypotheses: int = 10
-    exhaustive_roll_deg: float = 10.0
+    max_silhouette_candidates: int = field(default=4, metadata=limits(ge=1))
+    max_roi_candidates: int = field(default=6, metadata=limits(ge=1))
+    max_roi_verified: int = field(default=2, metadata=limits(ge=1))
+    choice_templates: int = field(default=48, metadata=limits(ge=0))
+    n_exhaustive_hypotheses: int = field(default=10, metadata=limits(ge=0))
+    exhaustive_roll_deg: float = field(default=10.0, metadata=limits(gt=0, unit='deg'))
     area_weight: float = 0.1
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not (0 < self.pnp_threshold_fraction < 1):
-            raise ValueError("pnp_threshold_fraction must be in (0, 1)")
-        if int(self.n_pose_hypotheses) < 1 or int(self.n_refined) < 1:
-            raise ValueError("n_pose_hypotheses and n_refined must be >= 1")
-        if not self.max_chamfer_px > 0 or not (0 <= self.min_support <= 1):
-            raise ValueError("max_chamfer_px must be > 0 and min_support in [0, 1]")
-        if int(self.max_silhouette_candidates) < 1:
-            raise ValueError("max_silhouette_candidates must be >= 1")
+        # ranges declared with the fields; what relates two fields is checked here
+        check_limits(self)
         if int(self.n_refined_max) < int(self.n_refined):
             raise ValueError("n_refined_max must be >= n_refined")
-        if not self.exhaustive_roll_deg > 0 or int(self.edge_rank_shift_px) < 0:
-            raise ValueError("exhaustive_roll_deg must be > 0 and edge_rank_shift_px >= 0")
-        for name in ("n_edge_hypotheses", "n_exhaustive_hypotheses", "choice_templates",
-                     "n_edge_silhouettes"):
-            if int(getattr(self, name)) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if int(self.max_roi_candidates) < 1 or int(self.max_roi_verified) < 1:
-            raise ValueError("max_roi_candidates and max_roi_verified must be >= 1")
-        if not (0 < self.range_tolerance < 1) or not self.roi_range_spread >= 1:
-            raise ValueError("range_tolerance must be in (0, 1) and roi_range_spread >= 1")
         lo, hi = self.range_limits_m
         if not (0 < lo < hi):
             raise ValueError(f"range_limits_m must be 0 < lo < hi, got {self.range_limits_m}")

@@ -11,6 +11,7 @@ import pytest
 from poseinit.roi import RoiOptions
 from poseinit.silhouette.database import DatabaseOptions
 from poseinit.silhouette.extract import ExtractionOptions
+from poseinit.silhouette.initializer import SilhouetteOptions
 from poseinit.silhouette.matching import MatchOptions
 from poseinit.silhouette.shape_context import ShapeContextParams
 from poseinit.silhouette.signature import SignatureParams
@@ -25,7 +26,7 @@ from rigcore.errors import ConfigError
 
 RECORDS = [RoiOptions, PreprocessOptions, FeatureOptions, GroupingOptions, HypothesisOptions,
            ScoreOptions, SvdOptions, ExtractionOptions, MatchOptions, WireframeOptions,
-           DatabaseOptions, ShapeContextParams, SignatureParams]
+           DatabaseOptions, ShapeContextParams, SignatureParams, SilhouetteOptions]
 
 
 def _below(md: dataclasses.Field) -> float:
@@ -49,3 +50,10 @@ def test_every_declared_limit_is_checked_and_named(cls):
             cls(**{f.name: _below(f)})
         with pytest.raises(ValueError, match=rf"{cls.__name__}\.{f.name}: expected a finite"):
             cls(**{f.name: float("nan")})
+
+
+def test_silhouette_options_check_what_relates_two_fields():
+    with pytest.raises(ValueError, match="n_refined_max must be >= n_refined"):
+        SilhouetteOptions(n_refined=3, n_refined_max=2)
+    with pytest.raises(ValueError, match="range_limits_m must be 0 < lo < hi"):
+        SilhouetteOptions(range_limits_m=(4.0, 1.0))
