@@ -77,10 +77,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 _HERE = Path(__file__).resolve().parent
-# ``python bench/generalization.py`` puts bench/ first on sys.path, where bench/calibration.py
-# would shadow the calibration package: take it off, and load the sweep helper by its path
-if sys.path and Path(sys.path[0] or ".").resolve() == _HERE:
-    sys.path.pop(0)
+# the sweep helper loaded by its path (the tests import this script from the repository root)
 if "_simsweep" not in sys.modules:
     _spec = importlib.util.spec_from_file_location("_simsweep", _HERE / "_simsweep.py")
     _simsweep = importlib.util.module_from_spec(_spec)

@@ -22,15 +22,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 _HERE = Path(__file__).resolve().parent
-if sys.path and Path(sys.path[0] or ".").resolve() == _HERE:
-    sys.path.pop(0)  # bench/calibration.py would shadow the calibration package
 
 from drivers.camera.sim import SimCameraSettings, SimRenderer, look_from_simulation  # noqa: E402
 from drivers.world import ManualClock, SimWorld  # noqa: E402

@@ -23,15 +23,9 @@ from __future__ import annotations
 import argparse
 import os
 import resource
-import sys
 import tempfile
 import time
 from pathlib import Path
-
-# ``python bench/process.py`` puts bench/ first on sys.path, where bench/calibration.py
-# would shadow the calibration package: the benchmarks' folder is not a package root
-if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
-    sys.path.pop(0)
 
 TARGET_DEMO_S = 15 * 60.0
 

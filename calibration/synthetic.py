@@ -1,6 +1,6 @@
 """Synthetic calibration data: marker images and noisy mocap poses with a known truth.
 
-Used by the tests and ``bench/calibration.py`` to exercise the calibration
+Used by the tests and ``bench/calibrate.py`` to exercise the calibration
 pipeline where the answer is known. Pure numpy/OpenCV (no files, no devices):
 the caller supplies the geometry (for the simulated rig, from
 ``drivers.world``).

@@ -440,7 +440,7 @@ def sim_factory_calibration(world: SimWorld, settings: SimCameraSettings | None 
 def simulated_calibration(seed: int, n_images: int, noise: NoiseModel | None = None,
                           ) -> tuple[SyntheticCalibration, SimWorld]:
     """A calibration set from the simulated ZED, as arrays (the calibration tests' and
-    ``bench/calibration.py``'s "simulated camera" rig).
+    ``bench/calibrate.py``'s "simulated camera" rig).
 
     The camera renders the seeded world's calibration scene (the retro-reflective marker
     field, the dimmed target with its own markers, the lab behind) at the support poses of

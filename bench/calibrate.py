@@ -17,7 +17,7 @@ carries (whose principal-point error, ~1 px, turns the optical frame by ~0.04 de
 an input error the images cannot reveal), the factory file's error size given to
 the Monte Carlo (``SolveOptions.intrinsics_sigma``) so that the bounds include it.
 
-Run:  python bench/calibration.py [--seeds 50] [--images 30] [--markers 10] [--camera sim]
+Run:  python bench/calibrate.py [--seeds 50] [--images 30] [--markers 10] [--camera sim]
 """
 
 from __future__ import annotations
