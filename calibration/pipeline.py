@@ -4,7 +4,9 @@
 (1) marker detection with sub-pixel centres (:mod:`calibration.markers`),
 (2) association through a rough first pose (:mod:`calibration.associate`),
 (3) per-image P3P-RANSAC + LM and the joint adjustment (:mod:`calibration.solve`),
-(4) ``T_support_cam`` with its covariance, Monte Carlo spread and bounds.
+(4) ``T_support_cam`` with its covariance, Monte Carlo spread and bounds; the joint
+adjustment also corrects the camera model where the views constrain it, and the bounds
+include the model's remaining uncertainty (:attr:`CalibrationResult.intrinsics`).
 
 Nothing here reads files or prints: the result lists every problem in words
 (:attr:`CalibrationResult.problems`) and the application decides what to do.
@@ -26,6 +28,7 @@ from calibration.associate import (
 )
 from calibration.markers import MarkerDetections, MarkerDetectorOptions, detect_markers
 from calibration.solve import (
+    IntrinsicsEstimate,
     JointSolution,
     Observations,
     SolveOptions,
@@ -101,6 +104,9 @@ class CalibrationResult:
     residual_stats : RMS, median, 95th percentile, max of the residual norms (px),
         observations used and rejected.
     joint : the joint solution (None if not reached).
+    intrinsics : the camera-model corrections the joint adjustment estimated, with their
+        prior and posterior sigmas and whether the views constrain them (None when the
+        camera was held exact, ``SolveOptions.intrinsics_sigma = None``).
     """
 
     success: bool
@@ -113,6 +119,7 @@ class CalibrationResult:
     images: list[ImageReport] = field(default_factory=list)
     residual_stats: dict = field(default_factory=dict)
     joint: JointSolution | None = None
+    intrinsics: IntrinsicsEstimate | None = None
 
     @property
     def has_transform(self) -> bool:
@@ -324,6 +331,7 @@ def _adjust(res: CalibrationResult, detections: list[MarkerDetections], used: li
     res.T_support_cam = sol.T_support_cam
     res.covariance = sol.covariance
     res.sigma_px = sol.sigma_px
+    res.intrinsics = sol.intrinsics
     start = 0
     for k, i in enumerate(used):
         cnt = len(mk_l[k])

@@ -9,15 +9,24 @@ from it are rejected (the support moved during the exposure, a wrong association
 The joint problem (:func:`solve_joint`) is an errors-in-variables adjustment of
 every residual of every image at once:
 
-* unknowns: ``T_support_cam`` (6), a correction of every mocap support pose (6 per
-  image) and of every marker position (3 per marker);
+* unknowns: ``T_support_cam`` (6), corrections of the camera model (``fx, fy, cx,
+  cy, k1, k2``: those with a prior sigma > 0 in ``SolveOptions.intrinsics_sigma``),
+  a correction of every mocap support pose (6 per image) and of every marker
+  position (3 per marker);
 * residuals: reprojection errors in raw pixels divided by the pixel noise, the
-  pose corrections divided by the mocap's noise, the marker corrections divided
-  by the marker-position noise.
+  intrinsics corrections divided by the camera model's uncertainty (by default a
+  ZED factory calibration's, :data:`ZED_FACTORY_SIGMA`), the pose corrections divided
+  by the mocap's noise, the marker corrections divided by the marker-position noise.
 
-So the mocap and marker errors are modelled rather than ignored, and the
-covariance of ``T_support_cam`` (the 6x6 block of the inverse normal matrix)
-includes them. The pixel noise is estimated from the residuals by variance
+So the camera-model, mocap and marker errors are modelled rather than ignored, and
+the covariance of ``T_support_cam`` (the 6x6 block of the inverse normal matrix, the
+marginal over everything else) includes them. The camera model matters most: a
+principal point off by 1 px turns the optical frame by 1/f rad (0.04 deg on the ZED at
+1080p); views that spread the marker field across the image, the depth and the
+viewing direction (:mod:`rigcore.viewplan`) tell it from a turn of the camera, and the
+adjustment reports each intrinsic's correction, its posterior sigma and whether the
+views constrained it (:class:`IntrinsicsEstimate`; where they did not, the prior alone
+stands, in the bounds all the same). The pixel noise is estimated from the residuals by variance
 component estimation (redundancy numbers); the mocap and marker noise are given.
 A Huber loss (IRLS) limits the pull of outliers and residuals beyond
 ``outlier_sigma`` are rejected, then the problem is solved again.
@@ -30,9 +39,8 @@ Parameterisation (also of the covariance)::
 vector about the support frame's axes (applied on the left).
 
 :func:`monte_carlo` propagates the noise by simulation: measurements are drawn
-around the adjusted values with the pixel, marker and mocap noise (and, when
-``intrinsics_sigma`` is given, camera models off by the intrinsics' errors, which
-the covariance does not hold), the joint problem is solved again (chord
+around the adjusted values with the pixel, marker and mocap noise (and the camera
+model's prior centre off by its sigma), the joint problem is solved again (chord
 Gauss-Newton from the solution), and the spread of the solutions is the
 uncertainty. :func:`bounds` reports the larger of the two.
 
@@ -81,6 +89,39 @@ P_K1 = 0.6826894921370859
 #: 1-sigma errors of a ZED factory calibration at 1080p, (fx, fy, cx, cy px, k1, k2): the
 #: size the simulated factory file (``drivers.camera.sim.sim_factory_calibration``) draws
 ZED_FACTORY_SIGMA = (1.5, 1.5, 1.0, 1.0, 0.002, 0.0005)
+#: the camera-model parameters the joint adjustment can correct, in the order of
+#: ``SolveOptions.intrinsics_sigma`` (pixels, pixels, pixels, pixels, -, -)
+INTRINSICS = ("fx", "fy", "cx", "cy", "k1", "k2")
+
+
+def corrected_camera(camera: CameraModel, correction: ArrayLike) -> CameraModel:
+    """``camera`` with ``correction`` (6,) added to ``(fx, fy, cx, cy, k1, k2)``."""
+    d = np.asarray(correction, dtype=float).reshape(6)
+    return dataclasses.replace(camera, fx=camera.fx + d[0], fy=camera.fy + d[1], cx=camera.cx + d[2],
+                               cy=camera.cy + d[3], k1=camera.k1 + d[4], k2=camera.k2 + d[5])
+
+
+def intrinsics_jacobian(points_cam: Array, uv: Array, camera: CameraModel) -> Array:
+    """``d(u, v) / d(fx, fy, cx, cy, k1, k2)`` (N, 2, 6) of camera-frame points (N, 3).
+
+    ``u = fx xd + cx``, ``v = fy yd + cy`` with the distorted normalised coordinates
+    ``(xd, yd) = ((u - cx) / fx, (v - cy) / fy)``; ``k1`` and ``k2`` enter ``xd`` as
+    ``x r^2 k1 + x r^4 k2`` (``r^2 = x^2 + y^2`` of the undistorted ``x = X / Z``).
+    ``uv`` are the points' pixels under ``camera`` (already computed by the caller).
+    """
+    P = np.asarray(points_cam, dtype=float)
+    x, y = P[:, 0] / P[:, 2], P[:, 1] / P[:, 2]
+    r2 = x * x + y * y
+    J = np.zeros((len(P), 2, 6))
+    J[:, 0, 0] = (uv[:, 0] - camera.cx) / camera.fx
+    J[:, 1, 1] = (uv[:, 1] - camera.cy) / camera.fy
+    J[:, 0, 2] = 1.0
+    J[:, 1, 3] = 1.0
+    J[:, 0, 4] = camera.fx * x * r2
+    J[:, 1, 4] = camera.fy * y * r2
+    J[:, 0, 5] = J[:, 0, 4] * r2
+    J[:, 1, 5] = J[:, 1, 4] * r2
+    return J
 
 
 @dataclass(frozen=True)
@@ -106,11 +147,20 @@ class SolveOptions:
     max_position_bound_m, max_angle_bound_rad : a 95.45 % bound above these means the
         geometry does not determine the transform (degenerate).
     intrinsics_sigma : 1-sigma errors of the camera model given, as
-        ``(fx px, fy px, cx px, cy px, k1, k2)``, propagated by the Monte Carlo (the
-        intrinsics are held fixed in the adjustment); None treats them as exact. A
-        principal point off by 1 px turns the optical frame by 1/f rad (0.04 deg for
-        the ZED at 1080p), which no amount of images reveals. :data:`ZED_FACTORY_SIGMA`
-        is the size of a ZED factory calibration's errors.
+        ``(fx px, fy px, cx px, cy px, k1, k2)`` for an image ``intrinsics_sigma_width_px``
+        wide (the pixel values scale with the camera's width). Each entry > 0 makes that
+        intrinsic a parameter of the joint adjustment with the given model as its prior
+        (errors in variables); an entry 0 holds it fixed; None holds them all fixed
+        (the camera is exact). The default, :data:`ZED_FACTORY_SIGMA`, is the size of a
+        ZED factory calibration's errors: a principal point off by 1 px turns the optical
+        frame by 1/f rad (0.04 deg for the ZED at 1080p), so the reported covariance of
+        ``T_support_cam`` is the marginal over the intrinsics' remaining uncertainty. A
+        better-known camera (``labrig calibrate --intrinsics``) states smaller values.
+    intrinsics_sigma_width_px : the image width the pixel entries of ``intrinsics_sigma``
+        are given for.
+    observable_ratio : an intrinsic whose posterior sigma is below this fraction of its
+        prior sigma is reported as observable (the views constrain it); otherwise the
+        prior alone stands.
     """
 
     ransac_threshold_px: float = 2.0
@@ -129,7 +179,9 @@ class SolveOptions:
     monte_carlo_samples: int = 100
     max_position_bound_m: float = 0.005
     max_angle_bound_rad: float = math.radians(0.5)
-    intrinsics_sigma: tuple[float, float, float, float, float, float] | None = None
+    intrinsics_sigma: tuple[float, float, float, float, float, float] | None = ZED_FACTORY_SIGMA
+    intrinsics_sigma_width_px: int = 1920
+    observable_ratio: float = 0.7
 
     def __post_init__(self) -> None:
         for name in ("ransac_threshold_px", "mocap_position_sigma_m", "mocap_rotation_sigma_rad",
@@ -148,6 +200,16 @@ class SolveOptions:
             if v.shape != (6,) or not np.all(np.isfinite(v)) or np.any(v < 0):
                 raise ValueError("intrinsics_sigma must be 6 finite values >= 0 "
                                  f"(fx, fy, cx, cy px, k1, k2), got {self.intrinsics_sigma}")
+        if not self.intrinsics_sigma_width_px > 0 or not 0 < self.observable_ratio <= 1:
+            raise ValueError("need intrinsics_sigma_width_px > 0 and 0 < observable_ratio <= 1")
+
+    def intrinsics_sigma_for(self, camera: CameraModel) -> Array | None:
+        """``intrinsics_sigma`` (6,) for ``camera``'s image width (None: the camera is exact)."""
+        if self.intrinsics_sigma is None:
+            return None
+        v = np.asarray(self.intrinsics_sigma, dtype=float).copy()
+        v[:4] *= camera.width / self.intrinsics_sigma_width_px
+        return v
 
 
 def single_threaded_blas(fn):
@@ -250,23 +312,30 @@ class _State:
     Ri: Array  # (n, 3, 3) support rotations in world
     ti: Array  # (n, 3)
     X: Array  # (m, 3)
+    dk: Array = field(default_factory=lambda: np.zeros(6))  # intrinsics corrections (INTRINSICS)
 
     def copy(self) -> _State:
-        return _State(self.Rs.copy(), self.ts.copy(), self.Ri.copy(), self.ti.copy(), self.X.copy())
+        return _State(self.Rs.copy(), self.ts.copy(), self.Ri.copy(), self.ti.copy(), self.X.copy(),
+                      self.dk.copy())
 
 
 class _Problem:
     """Residuals and Jacobian of the joint problem (see the module docstring).
 
+    Parameters, in this order: ``T_support_cam`` (6), the free intrinsics corrections
+    (``q``: those of :data:`INTRINSICS` with a prior sigma > 0), the support-pose
+    corrections (6 per image), the marker corrections (3 per marker).
+
     The Jacobian is kept in blocks: each observation's two pixel rows depend on
-    15 parameters only (``T_support_cam`` 6, its image's support pose 6, its
-    marker 3; their columns are ``cols``), and the priors' Jacobian is diagonal.
-    The normal equations are accumulated from these blocks (:func:`_normal`), so a
-    30-image problem costs milliseconds rather than a dense product.
+    ``15 + q`` parameters only (``T_support_cam`` 6, the intrinsics q, its image's
+    support pose 6, its marker 3; their columns are ``cols``), and the priors' Jacobian
+    is diagonal. The normal equations are accumulated from these blocks
+    (:func:`_normal`), so a 30-image problem costs milliseconds rather than a dense product.
     """
 
     def __init__(self, obs: Observations, Tws_meas: Array, X_meas: Array, camera: CameraModel,
-                 sig_t: float, sig_r: float, sig_m: float) -> None:
+                 sig_t: float, sig_r: float, sig_m: float,
+                 intrinsics_sigma: ArrayLike | None = None) -> None:
         self.obs = obs
         self.n = len(Tws_meas)
         self.m = len(X_meas)
@@ -275,29 +344,42 @@ class _Problem:
         self.X_meas = X_meas.copy()
         self.camera = camera
         self.sig_t, self.sig_r, self.sig_m = sig_t, sig_r, sig_m
-        self.P = 6 + 6 * self.n + 3 * self.m
+        sig_k = np.zeros(6) if intrinsics_sigma is None else np.asarray(intrinsics_sigma, dtype=float)
+        self.free = np.flatnonzero(sig_k > 0)  # the intrinsics that are parameters
+        self.q = len(self.free)
+        self.sig_k = sig_k[self.free]
+        self.k_meas = np.zeros(self.q)  # the prior's centre: no correction of the given model
+        self.P = 6 + self.q + 6 * self.n + 3 * self.m
         L = len(obs.uv)
+        o_img = 6 + self.q
         self.cols = np.concatenate([
-            np.broadcast_to(np.arange(6), (L, 6)),
-            6 + 6 * obs.image[:, None] + np.arange(6),
-            6 + 6 * self.n + 3 * obs.marker[:, None] + np.arange(3),
-        ], axis=1).astype(np.intp)  # (L, 15)
-        self.prior_weights = np.r_[np.tile(np.r_[np.full(3, 1 / sig_t), np.full(3, 1 / sig_r)], self.n),
+            np.broadcast_to(np.arange(6 + self.q), (L, 6 + self.q)),
+            o_img + 6 * obs.image[:, None] + np.arange(6),
+            o_img + 6 * self.n + 3 * obs.marker[:, None] + np.arange(3),
+        ], axis=1).astype(np.intp)  # (L, 15 + q)
+        self.prior_weights = np.r_[1.0 / self.sig_k,
+                                   np.tile(np.r_[np.full(3, 1 / sig_t), np.full(3, 1 / sig_r)], self.n),
                                    np.full(3 * self.m, 1 / sig_m)]  # (P - 6,)
 
+    def camera_at(self, s: _State) -> CameraModel:
+        """The camera model with the state's intrinsics corrections applied."""
+        if not self.q or not np.any(s.dk):
+            return self.camera
+        return corrected_camera(self.camera, s.dk)
+
     def with_measurements(self, uv: Array, R_meas: Array, t_meas: Array, X_meas: Array,
-                          camera: CameraModel | None = None) -> _Problem:
-        """The same problem with other measured values (and camera model), for the Monte Carlo."""
+                          k_meas: Array | None = None) -> _Problem:
+        """The same problem with other measured values (and intrinsics prior), for the Monte Carlo."""
         p = object.__new__(_Problem)
         p.__dict__.update(self.__dict__)
         p.obs = Observations(self.obs.image, self.obs.marker, uv)
         p.R_meas, p.t_meas, p.X_meas = R_meas, t_meas, X_meas
-        if camera is not None:
-            p.camera = camera
+        if k_meas is not None:
+            p.k_meas = np.asarray(k_meas, dtype=float)
         return p
 
     def pixel_residuals(self, s: _State, active: NDArray[np.bool_], jac: bool):
-        """Residuals (La, 2) px of the active observations and, with ``jac``, blocks (La, 2, 15)."""
+        """Residuals (La, 2) px of the active observations and, with ``jac``, blocks (La, 2, 15 + q)."""
         o = self.obs
         i, j = o.image[active], o.marker[active]
         Ri, ti = s.Ri[i], s.ti[i]
@@ -305,9 +387,10 @@ class _Problem:
         q = np.einsum("lba,lb->la", Ri, dX)  # R_i^T (X - t_i)
         dq = q - s.ts
         p = dq @ s.Rs  # R_s^T (q - t_s), row form
+        cam = self.camera_at(s)
         if not jac:
-            return self.camera.project(p) - o.uv[active], None
-        uv, Jp = pnp.projection_jacobian(p, self.camera)
+            return cam.project(p) - o.uv[active], None
+        uv, Jp = pnp.projection_jacobian(p, cam)
         r = uv - o.uv[active]
         RsT = s.Rs.T
         # d p / d v = -Rs^T ; d p / d w = Rs^T [q - ts]x
@@ -315,7 +398,10 @@ class _Problem:
         JpRs = Jp @ RsT
         RiT = np.swapaxes(Ri, 1, 2)
         A_X = JpRs @ RiT
-        J = np.concatenate([-JpRs, JpRs @ skew(dq), -A_X, A_X @ skew(dX), A_X], axis=2)
+        blocks = [-JpRs, JpRs @ skew(dq)]
+        if self.q:
+            blocks.append(intrinsics_jacobian(p, uv, cam)[:, :, self.free])
+        J = np.concatenate(blocks + [-A_X, A_X @ skew(dX), A_X], axis=2)
         return r, J
 
     def jacobian_dense(self, s: _State, active: NDArray[np.bool_]) -> Array:
@@ -330,7 +416,7 @@ class _Problem:
         return J.reshape(2 * La, self.P)
 
     def prior_residuals(self, s: _State) -> Array:
-        """Prior residuals (P - 6,): support-pose and marker corrections over their noise.
+        """Prior residuals (P - 6,): intrinsics, support-pose and marker corrections over their noise.
 
         Their Jacobian is ``diag(prior_weights)`` on columns ``6:`` (exact for the
         translations and markers; for the rotations the first-order term at the small
@@ -339,16 +425,20 @@ class _Problem:
         tau = (s.ti - self.t_meas) / self.sig_t
         phi = so3_log(s.Ri @ np.swapaxes(self.R_meas, 1, 2)) / self.sig_r
         eps = (s.X - self.X_meas) / self.sig_m
-        return np.concatenate([np.column_stack([tau, phi]).ravel(), eps.ravel()])
+        kap = (s.dk[self.free] - self.k_meas) / self.sig_k
+        return np.concatenate([kap, np.column_stack([tau, phi]).ravel(), eps.ravel()])
 
     def apply(self, s: _State, dx: Array) -> _State:
         o = s.copy()
         o.ts = s.ts + dx[0:3]
         o.Rs = so3_exp(dx[3:6]) @ s.Rs
-        d = dx[6:6 + 6 * self.n].reshape(self.n, 6)
+        q = self.q
+        if q:
+            o.dk[self.free] += dx[6:6 + q]
+        d = dx[6 + q:6 + q + 6 * self.n].reshape(self.n, 6)
         o.ti = s.ti + d[:, :3]
         o.Ri = so3_exp(d[:, 3:]) @ s.Ri
-        o.X = s.X + dx[6 + 6 * self.n:].reshape(self.m, 3)
+        o.X = s.X + dx[6 + q + 6 * self.n:].reshape(self.m, 3)
         return o
 
 
@@ -449,6 +539,47 @@ def _lm(prob: _Problem, s: _State, active, sigma_px: float, huber_k: float | Non
 
 
 @dataclass
+class IntrinsicsEstimate:
+    """The camera-model corrections of the joint adjustment (:data:`INTRINSICS` order).
+
+    Attributes
+    ----------
+    given : (6,) the given model's ``(fx, fy, cx, cy, k1, k2)`` (the factory file's).
+    correction : (6,) the estimated corrections (0 for those held fixed).
+    prior_sigma : (6,) their prior 1-sigma (0: held fixed).
+    sigma : (6,) their posterior 1-sigma (the adjustment's covariance; 0 when fixed).
+    observable : (6,) the views constrain it: ``sigma < observable_ratio * prior_sigma``.
+        Where False the prior alone stands (the correction is near 0, its uncertainty is
+        the prior's, and it is in the bounds of ``T_support_cam`` all the same).
+    covariance : (q, q) posterior covariance of the free corrections.
+    camera : the corrected camera model.
+    """
+
+    given: Array
+    correction: Array
+    prior_sigma: Array
+    sigma: Array
+    observable: NDArray[np.bool_]
+    covariance: Array
+    camera: CameraModel
+
+    @property
+    def estimated(self) -> NDArray[np.bool_]:
+        """(6,) which intrinsics were parameters (prior sigma > 0)."""
+        return self.prior_sigma > 0
+
+    def as_dict(self) -> dict[str, dict[str, float | bool]]:
+        """Per parameter name: given, correction, corrected, prior and posterior sigma, flags."""
+        out = {}
+        for k, name in enumerate(INTRINSICS):
+            out[name] = {"given": float(self.given[k]), "correction": float(self.correction[k]),
+                         "corrected": float(self.given[k] + self.correction[k]),
+                         "prior_sigma": float(self.prior_sigma[k]), "sigma": float(self.sigma[k]),
+                         "estimated": bool(self.estimated[k]), "observable": bool(self.observable[k])}
+        return out
+
+
+@dataclass
 class JointSolution:
     """Result of :func:`solve_joint`.
 
@@ -464,6 +595,10 @@ class JointSolution:
     iterations : LM iterations, summed over rounds.
     redundancy : degrees of freedom of the pixel residuals.
     condition : condition number of the 6x6 information block of ``T_support_cam``.
+    intrinsics : the camera-model corrections (None when the camera was held exact).
+    covariance_exact_camera : (6, 6) the covariance of ``T_support_cam`` if the intrinsics
+        were exactly the estimated ones (for comparison: ``covariance`` includes their
+        uncertainty).
     """
 
     T_support_cam: Array
@@ -476,6 +611,8 @@ class JointSolution:
     iterations: int
     redundancy: float
     condition: float
+    intrinsics: IntrinsicsEstimate | None = None
+    covariance_exact_camera: Array | None = None
     _problem: _Problem | None = field(default=None, repr=False)
     _state: _State | None = field(default=None, repr=False)
 
@@ -496,7 +633,8 @@ def solve_joint(
     observations : every associated marker centre of every image.
     T_world_support : (N, 4, 4) support poses measured by the mocap (one per image).
     markers_world : (M, 3) marker positions measured by the mocap, metres.
-    camera : the camera model (distorted pixels).
+    camera : the camera model (distorted pixels); with ``options.intrinsics_sigma`` its
+        ``fx, fy, cx, cy, k1, k2`` are the prior of their corrections (errors in variables).
     T_support_cam_init : (4, 4) starting value (e.g. the robust mean of the per-image ones).
 
     Raises
@@ -518,7 +656,7 @@ def solve_joint(
     if len(obs.uv) < 3:
         raise ValueError(f"the joint problem needs at least 3 observations, got {len(obs.uv)}")
     prob = _Problem(obs, Tws, X, camera, o.mocap_position_sigma_m, o.mocap_rotation_sigma_rad,
-                    o.marker_position_sigma_m)
+                    o.marker_position_sigma_m, o.intrinsics_sigma_for(camera))
     s = _State(T0[:3, :3].copy(), T0[:3, 3].copy(), Tws[:, :3, :3].copy(), Tws[:, :3, 3].copy(), X.copy())
     active = np.ones(len(obs.uv), dtype=bool)
     r0, _ = prob.pixel_residuals(s, active, jac=False)
@@ -546,12 +684,52 @@ def solve_joint(
     iters += it
     if o.pixel_sigma_px is None:
         sigma = _estimate_sigma(prob, s, active, sigma)
-    cov, cond, red = _covariance(prob, s, active, sigma)
+    cov, cond, red, Hi, H = _covariance(prob, s, active, sigma)
     r_all, _ = prob.pixel_residuals(s, np.ones(len(active), dtype=bool), jac=False)
     Tws_adj = np.tile(np.eye(4), (prob.n, 1, 1))
     Tws_adj[:, :3, :3], Tws_adj[:, :3, 3] = s.Ri, s.ti
+    intr, cov_exact = None, None
+    if prob.q:
+        intr = _intrinsics_estimate(prob, s, Hi, o.observable_ratio)
+        cov_exact = _covariance_without(H, slice(6, 6 + prob.q))
     return JointSolution(g.make_transform(s.Rs, s.ts), cov, sigma, active, r_all, Tws_adj, s.X.copy(),
-                         iters, red, cond, prob, s)
+                         iters, red, cond, intr, cov_exact, prob, s)
+
+
+def _intrinsics_estimate(prob: _Problem, s: _State, Hi: Array, ratio: float) -> IntrinsicsEstimate:
+    """The corrections, their prior and posterior sigmas and observability (see the class)."""
+    c = prob.camera
+    fr, q = prob.free, prob.q
+    prior = np.zeros(6)
+    prior[fr] = prob.sig_k
+    C = Hi[6:6 + q, 6:6 + q]
+    post = np.zeros(6)
+    post[fr] = np.sqrt(np.clip(np.diag(C), 0, None))
+    observable = np.zeros(6, dtype=bool)
+    observable[fr] = post[fr] < ratio * prior[fr]
+    return IntrinsicsEstimate(np.array([c.fx, c.fy, c.cx, c.cy, c.k1, c.k2]), s.dk.copy(), prior,
+                              post, observable, 0.5 * (C + C.T), prob.camera_at(s))
+
+
+def _covariance_without(H: Array, fixed: slice) -> Array | None:
+    """The (6, 6) covariance of ``T_support_cam`` with the parameters ``fixed`` held exact."""
+    keep = np.ones(len(H), dtype=bool)
+    keep[fixed] = False
+    Hi = _inverse_normal(H[np.ix_(keep, keep)])
+    return None if not np.all(np.isfinite(Hi)) else 0.5 * (Hi[:6, :6] + Hi[:6, :6].T)
+
+
+def _inverse_normal(H: Array) -> Array:
+    """``H^-1`` (P, P) of the normal matrix, ``inf`` when it is rank-deficient.
+
+    The rank test of :func:`rigcore.lsq.covariance_from_normal` compares eigenvalues, which
+    depend on the parameters' units (metres, radians, pixels, the dimensionless ``k2``
+    spanning twelve orders of magnitude in ``H``); it is applied to ``H`` scaled to a unit
+    diagonal (Jacobi), which tests the rank and not the units.
+    """
+    d = np.sqrt(np.clip(np.diag(H), 1e-300, None))
+    Hi = covariance_from_normal(H / np.outer(d, d))
+    return Hi / np.outer(d, d)
 
 
 def _estimate_sigma(prob: _Problem, s: _State, active, sigma: float) -> float:
@@ -563,7 +741,7 @@ def _estimate_sigma(prob: _Problem, s: _State, active, sigma: float) -> float:
     """
     for _ in range(5):
         ne = _normal(prob, s, active, sigma, None)
-        Hi = covariance_from_normal(ne.H)
+        Hi = _inverse_normal(ne.H)
         if not np.all(np.isfinite(Hi)):
             return sigma
         red = float(2 * len(ne.r_pix) - np.sum(Hi * ne.H_pix))
@@ -576,19 +754,24 @@ def _estimate_sigma(prob: _Problem, s: _State, active, sigma: float) -> float:
     return sigma
 
 
-def _covariance(prob: _Problem, s: _State, active, sigma: float) -> tuple[Array, float, float]:
-    """Covariance (6, 6) of ``T_support_cam``, condition of its information, pixel redundancy."""
+def _covariance(prob: _Problem, s: _State, active, sigma: float
+                ) -> tuple[Array, float, float, Array, Array]:
+    """Covariance (6, 6) of ``T_support_cam``, condition of its information, pixel redundancy,
+    and the whole inverse normal matrix and normal matrix (P, P).
+
+    The 6 x 6 block of the inverse is the marginal covariance: the uncertainty of every
+    other parameter (intrinsics, mocap poses, markers) is in it."""
     ne = _normal(prob, s, active, sigma, None)
     # the inverse normal matrix (sigma already in it): inf when H is rank-deficient
-    Hi = covariance_from_normal(ne.H)
+    Hi = _inverse_normal(ne.H)
     if not np.all(np.isfinite(Hi)):
-        return np.full((6, 6), np.inf), np.inf, 0.0
+        return np.full((6, 6), np.inf), np.inf, 0.0, Hi, ne.H
     red = float(2 * len(ne.r_pix) - np.sum(Hi * ne.H_pix))
     cov = 0.5 * (Hi[:6, :6] + Hi[:6, :6].T)
     # information of T_support_cam with the nuisance parameters eliminated (Schur)
     ev = np.linalg.eigvalsh(np.linalg.inv(cov) if np.all(np.isfinite(cov)) else np.eye(6))
     cond = float(ev[-1] / max(ev[0], 1e-300))
-    return cov, cond, red
+    return cov, cond, red, Hi, ne.H
 
 
 # =========================================================================== uncertainty
@@ -599,11 +782,11 @@ def monte_carlo(
     sol: JointSolution, n_samples: int, options: SolveOptions | None = None,
     rng: np.random.Generator | int | None = None, iterations: int = 3,
 ) -> Array:
-    """Monte Carlo propagation of pixel, marker and mocap noise to ``T_support_cam``.
+    """Monte Carlo propagation of pixel, marker, mocap and camera-model noise to ``T_support_cam``.
 
     Draws ``n_samples`` sets of measurements around the adjusted values (pixel
-    noise ``sol.sigma_px``, mocap and marker noise from ``options``, and camera
-    models off by ``options.intrinsics_sigma`` when given) and solves
+    noise ``sol.sigma_px``, mocap and marker noise from ``options``, and, when the
+    intrinsics were parameters, their prior's centre off by its sigma) and solves
     the joint problem again for each, on the same inliers, starting from the
     solution. The solver is the simplified (chord) Gauss-Newton method: the
     residuals are re-evaluated at every iteration but the normal matrix is the
@@ -633,14 +816,9 @@ def monte_carlo(
         R_k = so3_exp(r.normal(0, o.mocap_rotation_sigma_rad, (prob.n, 3))) @ s0.Ri
         t_k = s0.ti + r.normal(0, o.mocap_position_sigma_m, (prob.n, 3))
         X_k = s0.X + r.normal(0, o.marker_position_sigma_m, s0.X.shape)
-        cam_k = None
-        if o.intrinsics_sigma is not None:
-            # the images were taken by the given model; the solution uses one that is off
-            d_in = r.normal(0.0, o.intrinsics_sigma)
-            c0 = prob.camera
-            cam_k = dataclasses.replace(c0, fx=c0.fx + d_in[0], fy=c0.fy + d_in[1], cx=c0.cx + d_in[2],
-                                        cy=c0.cy + d_in[3], k1=c0.k1 + d_in[4], k2=c0.k2 + d_in[5])
-        pk = prob.with_measurements(uv_all, R_k, t_k, X_k, cam_k)
+        # the camera model "measured" (the factory file) is off by its own errors
+        k_k = s0.dk[prob.free] + r.normal(0.0, prob.sig_k) if prob.q else None
+        pk = prob.with_measurements(uv_all, R_k, t_k, X_k, k_k)
         s = s0
         for _ in range(iterations):
             r_pix, _ = pk.pixel_residuals(s, active, jac=False)

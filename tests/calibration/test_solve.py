@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 from calibration.solve import (
     P_K1,
     P_K2,
+    ZED_FACTORY_SIGMA,
     Observations,
     SolveOptions,
     _normal,
@@ -47,19 +48,22 @@ def _perturbed(T, dt_m, dr_deg, rng):
     return g.compose(g.translation(r.normal(0, dt_m, 3)), g.from_rotvec(np.radians(r.normal(0, dr_deg, 3))), T)
 
 
-def test_jacobian_matches_finite_differences(point_rig):
+@pytest.mark.parametrize("intrinsics", [None, ZED_FACTORY_SIGMA])
+def test_jacobian_matches_finite_differences(point_rig, intrinsics):
     rig = point_rig
     obs = _observations(rig, 0.1, 0)
     o = SolveOptions()
     prob = _Problem(obs, rig.T_world_support, rig.markers_world, rig.camera,
-                    o.mocap_position_sigma_m, o.mocap_rotation_sigma_rad, o.marker_position_sigma_m)
+                    o.mocap_position_sigma_m, o.mocap_rotation_sigma_rad, o.marker_position_sigma_m,
+                    intrinsics)
     # a state away from the measurements, so that every block of the Jacobian is exercised
     r = np.random.default_rng(1)
     T0 = _perturbed(rig.truth_T_support_cam, 0.01, 1.0, 2)
     dR = Rotation.from_rotvec(r.normal(0, 1e-3, (prob.n, 3))).as_matrix()
     s = _State(T0[:3, :3].copy(), T0[:3, 3].copy(), dR @ rig.T_world_support[:, :3, :3],
                rig.T_world_support[:, :3, 3] + r.normal(0, 1e-3, (prob.n, 3)),
-               rig.markers_world + r.normal(0, 1e-3, rig.markers_world.shape))
+               rig.markers_world + r.normal(0, 1e-3, rig.markers_world.shape),
+               np.array([2.0, -1.5, 1.0, -0.8, 0.003, -0.001]) if intrinsics else np.zeros(6))
     active = np.ones(len(obs.uv), dtype=bool)
     active[::7] = False  # the Jacobian rows follow the active observations only
     J = prob.jacobian_dense(s, active)
@@ -235,16 +239,26 @@ def test_bad_input(point_rig):
         SolveOptions(min_images=0)
 
 
-def test_monte_carlo_propagates_intrinsics_errors(point_rig):
-    """A principal point off by 1 px (1 sigma, cx) turns the optical frame by 1/fx rad about y."""
+def test_intrinsics_uncertainty_is_in_the_covariance_and_the_monte_carlo(point_rig):
+    """A principal point known to 1 px (cx a parameter with that prior): the marginal
+    covariance of T_support_cam grows over the exact camera's, the Monte Carlo (which draws
+    the prior's centre too) agrees with it, and the views tell cx better than the prior."""
     rig = point_rig
-    base = SolveOptions()
-    sol = _solved_at_truth(rig, 0.05, 9, base)
-    S0 = monte_carlo(sol, 300, base, rng=1)
-    S1 = monte_carlo(sol, 300, SolveOptions(intrinsics_sigma=(0, 0, 1.0, 0, 0, 0)), rng=1)
-    # the support frame is within a few degrees of the camera's axes here
-    extra = np.sqrt(np.clip(S1.var(axis=0, ddof=1) - S0.var(axis=0, ddof=1), 0, None))
-    assert extra[4] == pytest.approx(1.0 / rig.camera.fx, rel=0.2)
-    assert extra[3] < 0.3 * extra[4]
+    exact = _solved_at_truth(rig, 0.05, 9, SolveOptions(intrinsics_sigma=None))
+    o = SolveOptions(intrinsics_sigma=(0, 0, 1.0, 0, 0, 0))
+    sol = _solved_at_truth(rig, 0.05, 9, o)
+    assert exact.intrinsics is None and exact.covariance_exact_camera is None
+    est = sol.intrinsics
+    assert list(est.estimated) == [False, False, True, False, False, False]
+    assert est.prior_sigma[2] == 1.0 and 0 < est.sigma[2] < 0.7 and est.observable[2]
+    assert est.sigma[[0, 1, 3, 4, 5]].tolist() == [0.0] * 5 and est.camera.fy == rig.camera.fy
+    sd, sd_exact = np.sqrt(np.diag(sol.covariance)), np.sqrt(np.diag(exact.covariance))
+    assert sd[4] > 1.1 * sd_exact[4]  # the rotation about y (about the image's vertical)
+    assert np.all(sd >= sd_exact * 0.999)
+    # the conditional covariance (cx held at its estimate) is the exact camera's
+    assert np.allclose(np.sqrt(np.diag(sol.covariance_exact_camera)), sd_exact, rtol=0.02)
+    S = monte_carlo(sol, 300, o, rng=1)
+    # 300 samples: a standard deviation is known to about +-4 % (1 sigma)
+    assert np.all(np.abs(S.std(axis=0, ddof=1) / sd - 1) < 0.2), S.std(axis=0, ddof=1) / sd
     with pytest.raises(ValueError, match="intrinsics_sigma"):
         SolveOptions(intrinsics_sigma=(1.0, 1.0))
