@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from rigcore import geometry as g
 from rigcore.optics import CameraModel, zed_hd1080_nominal
+from rigcore.viewplan import calibration_views, view_camera_pose
 
 Array = NDArray[np.float64]
 
@@ -512,24 +513,20 @@ class SimWorld:
             self.support_schedule.append((t, np.asarray(T_world_support, dtype=float)))
 
     def calibration_support_poses(self, n: int, rng: np.random.Generator | int | None = None) -> list[Array]:
-        """``n`` support poses around the nominal one that keep the marker field in view.
+        """``n`` support poses of the calibration plan (:func:`rigcore.viewplan.calibration_views`).
 
-        The camera is moved within +-0.3 m and turned within +-10 deg, always
-        looking at the marker field's centre: a well-conditioned calibration set.
+        The views put the marker field in the middle, the corners and at the edges of
+        the image, at 0.8 to 1.25 times the nominal distance, seen from up to 20 deg
+        aside and rolled up to 30 deg, scattered (jitter 0.5, seeded) as an operator
+        would place them: a set in which the camera model's errors are observable.
         """
         r = np.random.default_rng(self.seed + 1 if rng is None else rng)
         G = self.geometry
-        centre = G.marker_field_world.mean(axis=0)
         T_world_cam0 = G.T_world_support @ G.T_support_cam
-        eye0 = T_world_cam0[:3, 3]
-        poses = []
-        for _ in range(n):
-            eye = eye0 + r.uniform(-0.3, 0.3, 3) * [1.0, 0.5, 0.6]
-            T_cam_world = g.look_at(eye, centre + r.normal(0, 0.03, 3))
-            T_cam_world = g.from_rotvec(np.radians(r.normal(0, [1.0, 1.0, 8.0]))) @ T_cam_world
-            T_world_cam = g.invert(T_cam_world)
-            poses.append(T_world_cam @ g.invert(G.T_support_cam))
-        return poses
+        cam = self.camera
+        T_cam_support = g.invert(G.T_support_cam)
+        return [view_camera_pose(v, T_world_cam0, G.marker_field_world, cam) @ T_cam_support
+                for v in calibration_views(n, r, jitter=0.5)]
 
     # ---------------------------------------------------------------- truths
     def record_render(self, rec: RenderRecord) -> None:

@@ -20,8 +20,11 @@ with all metadata, one event per frame, a stop record with the exit status):
    the reason. Everything recorded before stays readable.
 
 Calibration sessions (``plan="calibration"``) record ``images`` views of the
-marker field; on the simulated rig the world moves the camera support between
-images, on the real rig the operator is asked to.
+marker field, spread across the image, the depth and the viewing direction so that
+the calibration can correct the camera model (:mod:`rigcore.viewplan`); on the
+simulated rig the world moves the camera support between images, on the real rig the
+operator is asked to, view by view (where the field should sit in the image, how far,
+from which side, how rolled).
 
 Units at this edge: degrees and seconds (``*_deg``, ``*_s``); poses in metres.
 """
@@ -57,6 +60,7 @@ from rigcore.clock import MONOTONIC, Clock
 from rigcore.config import RigConfig, to_dict
 from rigcore.errors import ConfigError, DeviceError, DeviceTimeout, LabrigError, SessionError
 from rigcore.streams import POSE_SUFFIXES
+from rigcore.viewplan import calibration_views
 from sessions import SessionWriter, open_session
 
 log = logging.getLogger(__name__)
@@ -860,6 +864,7 @@ class Acquisition:
     def _calibration(self, rig: Rig, rec: _Recorder, first: int, total: int) -> None:
         world = rig.world
         poses = world.calibration_support_poses(total) if world is not None else None
+        views = calibration_views(total)  # what the operator of a real rig is asked for
         markers = _marker_positions(rig)
         if markers is not None:
             self.writer.update_meta(metadata={"plan": "calibration", "markers_world_m": markers})
@@ -869,8 +874,8 @@ class Acquisition:
             if poses is not None:
                 world.move_support(poses[i])
             elif self.prompt is not None:
-                self.prompt(f"Move the camera to view {i + 1} of {total}, keep it still, "
-                            "then press Enter")
+                self.prompt(f"Move the camera to view {i + 1} of {total} ({views[i].instruction()}), "
+                            "keep it still, then press Enter")
             # let the mocap see the new placement for a few frames before the exposure
             _sleep_host(rig, max(0.1, 5.0 / self.cfg.mocap.rate_hz))
             t = rig.clock.now()

@@ -63,6 +63,22 @@ def measured_centroid(eye, mv, pad=3):
     return np.array([(cov * uu).sum(), (cov * vv).sum()]) / cov.sum()
 
 
+def outline_area_px(cam, centre_cam, radius, n=90):
+    """Image area (px^2) of a sphere's outline: its tangent circle from the camera, projected."""
+    c = np.asarray(centre_cam, dtype=float)
+    d = np.linalg.norm(c)
+    axis = c / d
+    a = np.cross(axis, [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(axis, a)
+    rho = radius * math.sqrt(1 - (radius / d) ** 2)  # the tangent circle's radius and centre
+    ring_c = c * (1 - (radius / d) ** 2)
+    ang = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    uv = cam.project(ring_c + rho * (np.cos(ang)[:, None] * a + np.sin(ang)[:, None] * b))
+    x, y = uv[:, 0], uv[:, 1]
+    return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
+
+
 def test_calibration_marker_centroids_match_projected_centres(world, renderer):
     cam = renderer.camera
     poses = world.calibration_support_poses(3, rng=5)
@@ -84,11 +100,20 @@ def test_calibration_marker_centroids_match_projected_centres(world, renderer):
             radius = world.geometry.marker_radius_m if mv.name.startswith("field_") else world.target_as_built.marker_radius_m
             uv_proj = cam.project(mv.centre_cam[None])[0]
             bias = np.linalg.norm(ellipse_centre_px(cam, mv.centre_cam, radius) - uv_proj)
-            assert bias < 0.02, (mv.name, bias)
+            # a sphere's outline is centred off its projected centre, the more so off axis: by
+            # f (r / d)^2 tan(theta) (1 + tan(theta)^2) for a pinhole (up to 0.05 px in the corners
+            # the calibration plan's views reach; the lens's barrel distortion shortens it); the
+            # detector corrects it (calibration.markers)
+            c = mv.centre_cam
+            tan2 = (c[0] ** 2 + c[1] ** 2) / c[2] ** 2
+            pinhole = cam.fx * (radius / np.linalg.norm(c)) ** 2 * math.sqrt(tan2) * (1 + tan2)
+            assert bias < pinhole + 0.005, (mv.name, bias, pinhole)
             err = np.linalg.norm(measured_centroid(eye, mv) - uv_proj)
             assert err < 0.1, (i, mv.name, err)
-            # the disc has the area of the ellipse (pi a b), within the sampling error
-            assert mv.area_px == pytest.approx(math.pi * (cam.fx * radius / mv.centre_cam[2]) ** 2, rel=0.05)
+            # the disc has the area of the sphere's outline through the lens (the calibration
+            # views reach the image corners, where distortion and obliquity change it),
+            # within the sampling error
+            assert mv.area_px == pytest.approx(outline_area_px(cam, mv.centre_cam, radius), rel=0.05)
             checked += 1
     assert checked >= 20  # most of the 12 field markers in each of 3 views
 
