@@ -358,6 +358,8 @@ def _uncertainty(res: CalibrationResult, sol: JointSolution, options: SolveOptio
     not determine the transform (singular information, or bounds beyond the limits)."""
     res.mc_samples = monte_carlo(sol, options.monte_carlo_samples, options, r)
     res.bounds = bounds(sol.covariance, res.mc_samples if len(res.mc_samples) else None, r)
+    if sol.covariance_exact_camera is not None:  # for comparison: the camera model exact
+        res.bounds["exact_camera"] = bounds(sol.covariance_exact_camera, None, r)["covariance"]
     rep_b = res.bounds["reported"]
     if not np.all(np.isfinite(sol.covariance)) or sol.condition > 1e12:
         res.problems.append("degenerate geometry: the images do not determine all six degrees of "

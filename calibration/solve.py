@@ -76,9 +76,14 @@ from threadpoolctl import threadpool_limits
 
 from rigcore import geometry as g
 from rigcore import pnp
+from rigcore.config import ZED_FACTORY_SIGMA
 from rigcore.geometry import skew, so3_exp, so3_log
 from rigcore.lsq import covariance_from_normal, levenberg_marquardt
 from rigcore.optics import CameraModel
+
+__all__ = ["INTRINSICS", "ZED_FACTORY_SIGMA", "IntrinsicsEstimate", "JointSolution", "Observations",
+           "SolveOptions", "bounds", "error_vector", "hand_eye_li", "hand_eye_park", "monte_carlo",
+           "solve_image_pose", "solve_joint"]
 
 Array = NDArray[np.float64]
 
@@ -86,9 +91,6 @@ Array = NDArray[np.float64]
 P_K2 = 0.9544997361036416
 #: probability of a two-sided 1 sigma interval
 P_K1 = 0.6826894921370859
-#: 1-sigma errors of a ZED factory calibration at 1080p, (fx, fy, cx, cy px, k1, k2): the
-#: size the simulated factory file (``drivers.camera.sim.sim_factory_calibration``) draws
-ZED_FACTORY_SIGMA = (1.5, 1.5, 1.0, 1.0, 0.002, 0.0005)
 #: the camera-model parameters the joint adjustment can correct, in the order of
 #: ``SolveOptions.intrinsics_sigma`` (pixels, pixels, pixels, pixels, -, -)
 INTRINSICS = ("fx", "fy", "cx", "cy", "k1", "k2")

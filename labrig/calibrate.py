@@ -35,8 +35,10 @@ from numpy.typing import NDArray
 
 from calibration.intrinsics import calibrate_intrinsics
 from calibration.pipeline import CalibrationOptions, calibrate
+from calibration.solve import INTRINSICS, SolveOptions
 from labrig.runlog import run_log
 from rigcore import geometry as g
+from rigcore.config import ZED_FACTORY_SIGMA, parse_intrinsics_sigma
 from rigcore.errors import CalibrationError, LabrigError
 from rigcore.optics import CameraModel
 from sessions import open_session
@@ -60,6 +62,9 @@ class CalibrationInputs:
     frame_indices: list[int]
     prior: Array | None = None
     notes: list[str] = field(default_factory=list)
+    #: the camera model's 1-sigma errors the session's rig configuration states
+    #: (``camera.intrinsics_sigma``; None: exact)
+    intrinsics_sigma: tuple[float, ...] | None = ZED_FACTORY_SIGMA
 
 
 def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) -> CalibrationInputs:
@@ -118,7 +123,14 @@ def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) 
         idx.append(i)
     if not images:
         raise CalibrationError(f"{session_path}: no frame has both an image and a valid support pose")
-    return CalibrationInputs(images, np.stack(poses), X, camera, idx, prior, notes)
+    sigma = ZED_FACTORY_SIGMA
+    rig_camera = (s.meta.rig or {}).get("camera") or {}
+    if "intrinsics_sigma" in rig_camera:
+        try:
+            sigma = parse_intrinsics_sigma(rig_camera["intrinsics_sigma"])
+        except ValueError as e:
+            raise CalibrationError(f"{session_path}: session.yaml rig.camera.intrinsics_sigma: {e}") from None
+    return CalibrationInputs(images, np.stack(poses), X, camera, idx, prior, notes, sigma)
 
 
 def _flag(value: Any, default: bool) -> bool:
@@ -148,6 +160,7 @@ def result_data(res: Any, inputs: CalibrationInputs, session_path: str | Path, f
     rv, _ = g.to_rotvec(T)
     b = res.bounds
     axes = ["x", "y", "z"]
+    intr = res.intrinsics
 
     def block(src: dict) -> dict:
         return {
@@ -168,9 +181,12 @@ def result_data(res: Any, inputs: CalibrationInputs, session_path: str | Path, f
                     "rotations are the rotation-vector components of the error. Norms: p68_27 and "
                     "p95_45 are the 68.27th and 95.45th percentiles of the position-error length and "
                     "of the rotation angle (not sigma multiples). 'reported' is the larger of the "
-                    "joint covariance's and the Monte Carlo's value."),
+                    "joint covariance's and the Monte Carlo's value; both include the camera "
+                    "model's remaining uncertainty (see intrinsics). 'exact_camera' (for "
+                    "comparison only) is what the covariance would be if the corrected camera "
+                    "model were exact."),
     }
-    for key in ("reported", "covariance", "monte_carlo"):
+    for key in ("reported", "covariance", "monte_carlo", "exact_camera"):
         if key in b:
             bounds_out[key] = block(b[key])
     images = []
@@ -196,6 +212,7 @@ def result_data(res: Any, inputs: CalibrationInputs, session_path: str | Path, f
             "matrix": res.covariance.tolist(),
         },
         "bounds": bounds_out,
+        "intrinsics": intrinsics_data(intr, inputs.camera),
         "residuals": dict(res.residual_stats),
         "monte_carlo_samples": int(len(res.mc_samples)),
         "noise_model": {
@@ -207,12 +224,65 @@ def result_data(res: Any, inputs: CalibrationInputs, session_path: str | Path, f
             "intrinsics_sigma": (None if so.intrinsics_sigma is None else dict(zip(
                 ("fx_px", "fy_px", "cx_px", "cy_px", "k1", "k2"), map(float, so.intrinsics_sigma),
                 strict=True))),
+            "intrinsics_sigma_width_px": int(so.intrinsics_sigma_width_px),
         },
         "images": images,
         "camera": inputs.camera.to_dict(),
         "markers_world_m": inputs.markers_world.tolist(),
         "notes": list(inputs.notes),
     }
+
+
+def intrinsics_data(intr: Any, camera: CameraModel) -> dict:
+    """The ``intrinsics`` mapping of the calibration file: the camera model's corrections.
+
+    ``intr``: the result's :class:`calibration.solve.IntrinsicsEstimate` (None when the camera
+    was held exact).
+    """
+    if intr is None:
+        return {"estimated": False,
+                "meaning": ("the camera model was taken as exact (intrinsics_sigma: exact): no "
+                            "corrections, and its errors are not in the bounds")}
+    params = {}
+    for k, name in enumerate(INTRINSICS):
+        params[name] = {
+            "given": float(intr.given[k]), "correction": float(intr.correction[k]),
+            "corrected": float(intr.given[k] + intr.correction[k]),
+            "prior_sigma_1": float(intr.prior_sigma[k]), "sigma_1": float(intr.sigma[k]),
+            "status": ("held fixed" if not intr.estimated[k] else
+                       "observable" if intr.observable[k] else "not observable: the prior alone stands"),
+        }
+    return {
+        "estimated": True,
+        "meaning": ("corrections of the session's camera model (given: the factory file's) "
+                    "estimated with T_support_cam, the given model's uncertainty (prior_sigma_1) as "
+                    "their prior; sigma_1 is the posterior 1 sigma. 'observable': the views "
+                    "constrain it (sigma_1 below 0.7 prior_sigma_1); otherwise the prior alone "
+                    "stands. fx, fy, cx, cy in pixels, k1, k2 dimensionless. The bounds of "
+                    "T_support_cam include this uncertainty."),
+        "parameters": params,
+        "observable": [n for k, n in enumerate(INTRINSICS) if intr.observable[k]],
+        "not_observable": [n for k, n in enumerate(INTRINSICS) if intr.estimated[k]
+                           and not intr.observable[k]],
+        "camera_corrected": intr.camera.to_dict(),
+    }
+
+
+def intrinsics_lines(intr: Any) -> list[str]:
+    """The camera-model corrections in words, one line per parameter (the report's text)."""
+    if intr is None:
+        return ["camera model taken as exact (intrinsics_sigma: exact)"]
+    out = []
+    for k, name in enumerate(INTRINSICS):
+        if not intr.estimated[k]:
+            out.append(f"{name:3s} {intr.given[k]:12.6g}  held fixed")
+            continue
+        unit = " px" if k < 4 else ""
+        state = ("observable" if intr.observable[k]
+                 else "NOT observable from these views: the prior alone stands")
+        out.append(f"{name:3s} {intr.given[k]:12.6g} {intr.correction[k]:+10.4g} +- "
+                   f"{intr.sigma[k]:.3g}{unit} (prior +- {intr.prior_sigma[k]:.3g}{unit}): {state}")
+    return out
 
 
 @dataclass
@@ -245,6 +315,9 @@ def run_calibration(
     force : write the result even when problems were found (status ``forced``).
     report : draw the detections and residual plots.
     seed : seed of RANSAC and the Monte Carlo.
+    options : :class:`calibration.pipeline.CalibrationOptions`; None: the defaults, with the
+        camera model's uncertainty of the session's rig configuration
+        (``camera.intrinsics_sigma``, a ZED factory calibration's unless stated).
 
     Raises
     ------
@@ -252,6 +325,8 @@ def run_calibration(
         transform could be computed at all.
     """
     inputs = load_inputs(session_path, prior_path)
+    if options is None:  # the camera model's uncertainty the session's rig configuration states
+        options = CalibrationOptions(solve=SolveOptions(intrinsics_sigma=inputs.intrinsics_sigma))
     with contextlib.ExitStack() as logs:
         with contextlib.suppress(OSError):  # a log that cannot be written stops nothing
             logs.enter_context(run_log(session_path, "calibrate"))
@@ -272,6 +347,8 @@ def run_calibration(
         write_calibration(out_path, result_data(res, inputs, session_path, bool(res.problems),
                                                 options))
         log.info("wrote %s (residual RMS %.3f px)", out_path, res.residual_stats["rms_px"])
+        for line in intrinsics_lines(res.intrinsics):
+            log.info("camera model: %s", line)
         report_dir = None
         if report:
             report_dir = out_path.with_name(out_path.stem + "_report")

@@ -32,6 +32,47 @@ from rigcore.errors import ConfigError
 C = TypeVar("C")
 
 
+#: 1-sigma errors of a ZED factory calibration (``SN<serial>.conf``) at 1080p, as
+#: ``(fx px, fy px, cx px, cy px, k1, k2)``: the camera model's uncertainty the camera-to-support
+#: calibration assumes by default, and the size the simulated factory file
+#: (``drivers.camera.sim.sim_factory_calibration``) draws
+ZED_FACTORY_SIGMA = (1.5, 1.5, 1.0, 1.0, 0.002, 0.0005)
+#: the words :func:`parse_intrinsics_sigma` knows
+INTRINSICS_SIGMA_WORDS = ("zed-factory", "exact")
+
+
+def parse_intrinsics_sigma(spec: Any) -> tuple[float, float, float, float, float, float] | None:
+    """The camera model's 1-sigma errors ``(fx, fy, cx, cy px, k1, k2)`` from a setting.
+
+    ``"zed-factory"``: :data:`ZED_FACTORY_SIGMA`; ``"exact"`` (or None): None, the model is
+    taken as exact; six numbers >= 0 (a sequence, or a comma-separated string such as
+    ``"0.3,0.3,0.2,0.2,0.0005,0"``) for a better-known camera, 0 holding that value fixed.
+
+    Raises
+    ------
+    ValueError : anything else (the message lists what is allowed).
+    """
+    if spec is None:
+        return None
+    if isinstance(spec, str):
+        word = spec.strip().lower()
+        if word == "zed-factory":
+            return ZED_FACTORY_SIGMA
+        if word == "exact":
+            return None
+        parts = word.split(",")
+    else:
+        parts = list(spec)
+    try:
+        vals = tuple(float(x) for x in parts)
+    except (TypeError, ValueError):
+        vals = ()
+    if len(vals) != 6 or not all(math.isfinite(v) and v >= 0 for v in vals):
+        raise ValueError("the camera model's uncertainty must be 'zed-factory', 'exact' or six "
+                         f"numbers >= 0: fx,fy,cx,cy,k1,k2 (px, px, px, px, -, -), got {spec!r}")
+    return vals  # type: ignore[return-value]
+
+
 def limits(
     ge: float | None = None,
     gt: float | None = None,
@@ -315,6 +356,13 @@ class CameraConfig:
         "the camera's factory calibration SN<serial>.conf (intrinsics)")))
     calibration_dir: str | None = field(default=None, metadata=limits(doc=(
         "folder of SN<serial>.conf files: the one of the ZED found on USB is used")))
+    intrinsics_sigma: Literal["zed-factory", "exact"] | tuple[float, float, float, float, float, float] = field(
+        default="zed-factory", metadata=limits(doc=(
+            "1-sigma errors of the camera model (the factory file's), the prior of the corrections "
+            "labrig calibrate estimates and part of its bounds: zed-factory (a ZED factory "
+            "calibration's: 1.5, 1.5, 1.0, 1.0 px, 0.002, 0.0005), [fx, fy, cx, cy, k1, k2] "
+            "(px at 1920 px wide, -, -) for a better-known camera (e.g. from labrig calibrate "
+            "--intrinsics; 0 holds a value fixed), or exact")))
     image_format: Literal["png", "tiff"] = field(default="png", metadata=limits(doc=(
         "lossless format of the recorded images")))
     frame_timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s",
@@ -322,6 +370,12 @@ class CameraConfig:
     exposure_ms: float | None = field(default=None, metadata=limits(gt=0, le=1000, unit="ms",
                                       doc="exposure time; null: the camera's (else half a frame period)"))
     buffer_frames: int = field(default=8, metadata=limits(ge=1, le=1000, doc="ring buffer of a real camera"))
+
+    def __post_init__(self) -> None:
+        try:
+            parse_intrinsics_sigma(self.intrinsics_sigma)
+        except ValueError as e:
+            raise ValueError(f"intrinsics_sigma: {e}") from None
 
 
 @dataclass(frozen=True)

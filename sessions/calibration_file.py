@@ -14,7 +14,13 @@ processing (:func:`load_calibration`). One YAML mapping::
       parameters: [v_x_m, v_y_m, v_z_m, w_x_rad, w_y_rad, w_z_rad]
       convention: T = [exp([w]x) R, t + v], support-frame axes
       matrix: 6x6
-    bounds: per axis (1 sigma and k = 2, i.e. 95.45 %) and norms (percentiles)
+    bounds: per axis (1 sigma and k = 2, i.e. 95.45 %) and norms (percentiles); they include
+      the camera model's remaining uncertainty (exact_camera: without it, for comparison)
+    intrinsics:                    # the camera model's corrections estimated with T_support_cam
+      estimated: true | false      # false: the model was taken as exact
+      parameters: {fx|fy|cx|cy|k1|k2: {given, correction, corrected, prior_sigma_1, sigma_1,
+                   status: observable | not observable: the prior alone stands | held fixed}}
+      camera_corrected: the corrected camera model
     residuals, images, camera, session, created_utc, ...
 
 Floats are written with ``repr`` precision (PyYAML), so the matrix read back is
@@ -37,6 +43,7 @@ from numpy.typing import NDArray
 from rigcore.config import read_text_file
 from rigcore.errors import CalibrationError
 from rigcore.geometry import check_rigid
+from rigcore.optics import CameraModel
 from sessions._files import plain
 
 log = logging.getLogger(__name__)
@@ -72,6 +79,17 @@ class CalibrationFile:
     status: str = "ok"
     problems: list[str] = field(default_factory=list)
     data: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def camera_corrected(self) -> CameraModel | None:
+        """The camera model corrected by the calibration (None: not estimated, or an older file)."""
+        d = (self.data.get("intrinsics") or {}).get("camera_corrected")
+        if not isinstance(d, dict):
+            return None
+        try:
+            return CameraModel.from_dict(d)
+        except (TypeError, ValueError, KeyError):
+            return None
 
 
 def write_calibration(path: str | Path, data: dict[str, Any]) -> Path:

@@ -30,23 +30,18 @@ def _board(kind: str, size: str, square_mm: float, marker_mm: float, dictionary:
 
 
 def _options(intrinsics_sigma: str | None):
-    """Calibration options from the command line (None: the defaults)."""
+    """Calibration options from the command line (None: the session's rig configuration's)."""
     if intrinsics_sigma is None:
         return None
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from calibration.pipeline import CalibrationOptions
-    from calibration.solve import ZED_FACTORY_SIGMA, SolveOptions
+    from calibration.solve import SolveOptions
+    from rigcore.config import parse_intrinsics_sigma
 
-    if intrinsics_sigma.strip().lower() == "zed-factory":
-        sig = ZED_FACTORY_SIGMA
-    else:
-        try:
-            sig = tuple(float(x) for x in intrinsics_sigma.split(","))
-            return CalibrationOptions(solve=SolveOptions(intrinsics_sigma=sig))
-        except ValueError:
-            raise click.BadParameter("give 'zed-factory' or six numbers >= 0: fx,fy,cx,cy,k1,k2 "
-                                     f"(px, px, px, px, -, -), got {intrinsics_sigma!r}",
-                                     param_hint="--intrinsics-sigma") from None
+    try:
+        sig = parse_intrinsics_sigma(intrinsics_sigma)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--intrinsics-sigma") from None
     return CalibrationOptions(solve=SolveOptions(intrinsics_sigma=sig))
 
 
@@ -60,9 +55,12 @@ def _options(intrinsics_sigma: str | None):
 @click.option("--force", is_flag=True, help="Write the calibration even when problems were found.")
 @click.option("--no-report", is_flag=True, help="Do not draw the detections and residual plots.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of RANSAC and the Monte Carlo.")
-@click.option("--intrinsics-sigma", default=None, metavar="zed-factory|FX,FY,CX,CY,K1,K2",
-              help="1-sigma errors of the session's camera model (px, px, px, px, -, -), added to "
-                   "the Monte Carlo; 'zed-factory' is a ZED factory calibration's. Default: exact.")
+@click.option("--intrinsics-sigma", default=None, metavar="zed-factory|exact|FX,FY,CX,CY,K1,K2",
+              help="1-sigma errors of the session's camera model (px, px, px, px, -, -): the prior "
+                   "of the corrections the calibration estimates, and part of its bounds; "
+                   "'zed-factory' is a ZED factory calibration's, six numbers state a better-known "
+                   "camera (0 holds a value fixed), 'exact' none. Default: the session's "
+                   "camera.intrinsics_sigma (zed-factory).")
 @click.option("--intrinsics", is_flag=True, help="PATHS are board images: estimate the camera model.")
 @click.option("--board", type=click.Choice(["chessboard", "charuco"]), default="chessboard",
               show_default=True, help="Board of --intrinsics.")
@@ -79,7 +77,7 @@ def calibrate(paths: tuple[Path, ...], out: Path | None, prior: Path | None, for
     With --intrinsics, PATHS are chessboard/ChArUco images (files or folders) instead.
     """
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
-    from labrig.calibrate import run_calibration, run_intrinsics
+    from labrig.calibrate import intrinsics_lines, run_calibration, run_intrinsics
 
     if intrinsics:
         if not paths:
@@ -115,6 +113,13 @@ def calibrate(paths: tuple[Path, ...], out: Path | None, prior: Path | None, for
         ", ".join(f"{math.degrees(x):.4f}" for x in b["sigma"][3:])))
     click.echo(f"  95.45 % bounds: |position error| <= {b['position_norm'][1] * 1e3:.3f} mm, "
                f"angle <= {math.degrees(b['angle_norm'][1]):.4f} deg (95.45th percentiles)")
+    if "exact_camera" in res.bounds:
+        be = res.bounds["exact_camera"]
+        click.echo(f"  (they include the camera model's uncertainty; were the corrected model exact: "
+                   f"{be['position_norm'][1] * 1e3:.3f} mm, {math.degrees(be['angle_norm'][1]):.4f} deg)")
+    click.echo("  camera model (given, correction +- 1 sigma, prior):")
+    for line in intrinsics_lines(res.intrinsics):
+        click.echo(f"    {line}")
     for p in res.problems:
         click.echo(f"problem (forced): {p}", err=True)
     for n in run.inputs.notes:

@@ -35,7 +35,8 @@ def rig():
     return simulate_calibration(CAM, poses, geo.T_support_cam, geo.marker_field_world[:10], rng=SEED)
 
 
-def write_session(path, images, T_world_support, markers, *, prior=None, valid=None, camera=CAM):
+def write_session(path, images, T_world_support, markers, *, prior=None, valid=None, camera=CAM,
+                  rig_config=None):
     """A calibration session as ``labrig acquire --plan calibration`` records one."""
     meta = {"plan": "calibration"}
     if markers is not None:
@@ -43,7 +44,10 @@ def write_session(path, images, T_world_support, markers, *, prior=None, valid=N
     if prior is not None:
         meta["T_support_cam_prior"] = np.asarray(prior).tolist()
     cols = pose_column_names("support")
-    with SessionWriter.create(path, {"kind": "calibration", "camera": camera, "metadata": meta}) as w:
+    head = {"kind": "calibration", "camera": camera, "metadata": meta}
+    if rig_config is not None:
+        head["rig"] = rig_config
+    with SessionWriter.create(path, head) as w:
         for k, (img, T) in enumerate(zip(images, T_world_support, strict=True)):
             t, q = g.to_quat_xyzw(T)
             ok = True if valid is None else bool(valid[k])
@@ -82,6 +86,13 @@ def test_calibrates_a_session_and_writes_the_file_and_report(tmp_path, rig, caps
     assert "95.45" in d["bounds"]["meaning"]
     assert len(d["images"]) == 6 and all(im["used"] for im in d["images"])
     assert d["residuals"]["rms_px"] < 0.1 and d["monte_carlo_samples"] > 0
+    # the camera model (exact here) corrected within its uncertainty, reported per parameter
+    assert "camera model" in out and "observable" in out
+    intr = d["intrinsics"]["parameters"]
+    for name, p in intr.items():
+        assert abs(p["correction"]) <= 4 * p["sigma_1"], (name, p)
+        assert p["sigma_1"] <= p["prior_sigma_1"]
+    assert cal.camera_corrected.cx == pytest.approx(intr["cx"]["corrected"])
     report = s / "calibration_report"
     assert (report / "residuals.png").is_file()
     assert len(list(report.glob("frame_*.png"))) == 6
@@ -91,6 +102,22 @@ def test_calibrates_a_session_and_writes_the_file_and_report(tmp_path, rig, caps
     assert code == 0, err
     assert out_file.is_file() and not (out_file.parent / "cal_report").exists()
     assert np.allclose(load_calibration(out_file).T_support_cam, cal.T_support_cam, atol=1e-6)
+
+
+def test_the_session_states_a_better_known_camera(tmp_path, rig, capsys):
+    """``camera.intrinsics_sigma`` of the session's rig configuration is the prior (no option)."""
+    s = write_session(tmp_path / "known", rig.images, rig.T_world_support, rig.markers_world,
+                      rig_config={"camera": {"intrinsics_sigma": [0.2, 0.2, 0.1, 0.1, 0.0, 0.0]}})
+    code, out, err = run([s, "--no-report"], capsys)
+    assert code == 0, err
+    cal = load_calibration(s / "calibration.yaml")
+    p = cal.data["intrinsics"]["parameters"]
+    assert p["cx"]["prior_sigma_1"] == pytest.approx(0.1) and p["k1"]["status"] == "held fixed"
+    assert cal.data["noise_model"]["intrinsics_sigma"]["fx_px"] == 0.2
+    bad = write_session(tmp_path / "bad", rig.images, rig.T_world_support, rig.markers_world,
+                        rig_config={"camera": {"intrinsics_sigma": "roughly"}})
+    code, out, err = run([bad, "--no-report"], capsys)
+    assert code == 1 and "intrinsics_sigma" in err and not (bad / "calibration.yaml").exists()
 
 
 def test_an_image_without_markers_fails_unless_forced(tmp_path, rig, capsys):
@@ -201,11 +228,11 @@ def test_end_to_end_acquire_then_calibrate(tmp_path, capsys):
     """``labrig acquire --plan calibration`` on the simulated rig, then ``labrig calibrate``.
 
     The session records the camera's simulated factory calibration, not its true
-    intrinsics: its errors (focal lengths ~1.5 px, principal point ~1 px) move the
+    intrinsics: its errors (focal lengths ~1.5 px, principal point ~1 px) would move the
     result by up to ~2 mm and ~0.1 deg (a principal point off by 1 px turns the optical
-    frame by 1/1400 rad), so the tolerance here is that of the inputs, not the solver's
-    (the solver's own accuracy is tested in tests/calibration on the true intrinsics).
-    ``--intrinsics-sigma zed-factory`` puts those errors into the reported bounds.
+    frame by 1/1400 rad). By default the calibration corrects the model with the factory
+    file's uncertainty as the prior and the bounds include what remains of it;
+    ``--intrinsics-sigma exact`` takes the model as exact.
     """
     from sessions.truth import read_truth
 
@@ -216,7 +243,7 @@ def test_end_to_end_acquire_then_calibrate(tmp_path, capsys):
                  "--out", str(s), "--quiet"])
     out = capsys.readouterr()
     assert code == 0, out.err
-    code, text, err = run([s, "--no-report", "--intrinsics-sigma", "zed-factory"], capsys)
+    code, text, err = run([s, "--no-report"], capsys)
     assert code == 0, err
     cal = load_calibration(s / "calibration.yaml")
     truth = np.asarray(read_truth(s).world["T_support_cam"], dtype=float)
@@ -224,9 +251,22 @@ def test_end_to_end_acquire_then_calibrate(tmp_path, capsys):
     assert np.linalg.norm(e[:3]) < 3e-3, e
     assert np.degrees(np.linalg.norm(e[3:])) < 0.15, e
     assert all(im["used"] for im in cal.data["images"])
-    # with the factory calibration's errors in the Monte Carlo, the bounds cover the truth
+    # the factory calibration's errors are the prior of the corrections, and in the bounds
     assert cal.data["noise_model"]["intrinsics_sigma"]["cx_px"] == 1.0
+    intr = cal.data["intrinsics"]
+    assert intr["estimated"] and set(intr["parameters"]) == {"fx", "fy", "cx", "cy", "k1", "k2"}
+    cx = intr["parameters"]["cx"]
+    assert 0 < cx["sigma_1"] <= cx["prior_sigma_1"] == 1.0
+    assert cx["corrected"] == pytest.approx(cx["given"] + cx["correction"])
+    assert "camera model" in text and "cx" in text
     b = cal.bounds["reported"]
     assert np.linalg.norm(e[:3]) * 1e3 < 2 * b["position_norm_mm"]["p95_45"]
     assert np.degrees(np.linalg.norm(e[3:])) < 2 * b["angle_norm_deg"]["p95_45"]
+    assert cal.bounds["exact_camera"]["angle_norm_deg"]["p95_45"] <= b["angle_norm_deg"]["p95_45"]
+    # a camera stated exact: no corrections, narrower bounds
+    code, text, err = run([s, "--no-report", "--intrinsics-sigma", "exact", "--out",
+                           tmp_path / "exact.yaml"], capsys)
+    assert code == 0, err
+    exact = load_calibration(tmp_path / "exact.yaml")
+    assert not exact.data["intrinsics"]["estimated"] and exact.data["noise_model"]["intrinsics_sigma"] is None
     assert run([s, "--intrinsics-sigma", "1,2,3"], capsys)[0] == 2
