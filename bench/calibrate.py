@@ -1,23 +1,34 @@
-"""Benchmark of ``labrig calibrate`` on the simulated rig (30 images, 10 markers, >= 50 seeds).
+"""Benchmark of ``labrig calibrate`` on the simulated rig, as a real rig runs it.
 
-Prints, side by side: marker-centre RMS error of the raw Hough centres and of the
-refined centres (target: refined <= 0.05 px); the error of our T_support_cam over
-the seeds at the 95.45th percentile (target <= 1 mm and 0.05 deg) and the same for
-cv2.calibrateRobotWorldHandEye (Li) and cv2.calibrateHandEye (Park) fed with the
-same per-image poses; how often the truth lies inside our reported 95.45 % bounds
-(target 95.45 % +- 3 points); the run time per calibration (target < 5 s); peak memory.
+Default (``--camera sim``): the simulated ZED (:mod:`drivers.camera.sim`) renders the
+world's calibration scene (the 12-marker field, the dimmed target with its own markers,
+the lab behind) at the calibration plan's views (:mod:`rigcore.viewplan`); the mocap
+measures the support poses and the markers with its noise; and the calibration is given
+the camera model a recorded session carries: the simulated factory file
+``SN<serial>.conf`` (:func:`drivers.camera.sim.sim_factory_calibration`), off from the true
+camera by a factory calibration's errors (focal lengths 1.5 px, principal point 1 px, k1
+0.002, k2 0.0005, one sigma; ~1 px of principal point turns the optical frame by 0.04 deg).
+The calibration corrects that model with its uncertainty as the prior (the default
+``camera.intrinsics_sigma: zed-factory``), and its bounds include what remains of it.
 
-``--camera synthetic`` (default) renders the marker spheres with
-:mod:`calibration.synthetic` (cluttered background, 10 markers) and calibrates with
-the true intrinsics. ``--camera sim`` renders the calibration scene with the
-simulated ZED (:mod:`drivers.camera.sim`: the world's 12-marker field, the dimmed
-target with its own markers, the lab) and calibrates twice: with the true
-intrinsics, and with the simulated factory calibration that a recorded session
-carries (whose principal-point error, ~1 px, turns the optical frame by ~0.04 deg:
-an input error the images cannot reveal), the factory file's error size given to
-the Monte Carlo (``SolveOptions.intrinsics_sigma``) so that the bounds include it.
+Over world seeds 100 and up (held out: the plan's design and every setting were looked at
+on seeds 0-4 only), with 12 and 30 images (the 12-image set is the first 12 views of the
+30), it prints: how often the truth lies inside the reported 95.45 % bounds (position and
+angle norm; target 95.45 +- 3 %); the errors at the 95.45th percentile over the seeds
+(targets <= 0.3 mm and 0.015 deg with 12 images, <= 0.2 mm and 0.01 deg with 30); the run
+time per calibration (detection, association, resection, adjustment, Monte Carlo; target
+< 5 s); the camera-model corrections against the true camera (error over the reported
+sigma); peak memory. Beside ours, on the same per-image resections: the per-image
+``T_support_cam`` composed from each image's resection and robustly averaged
+(:func:`calibration.solve.robust_mean_transform`, the joint problem's starting value),
+``cv2.calibrateRobotWorldHandEye`` (Li) and ``cv2.calibrateHandEye`` (Park).
 
-Run:  python bench/calibrate.py [--seeds 50] [--images 30] [--markers 10] [--camera sim]
+``--camera synthetic`` renders the marker spheres with :mod:`calibration.synthetic`
+(cluttered background, ``--markers`` markers) and calibrates with the TRUE intrinsics; it
+also prints the marker-centre errors of the raw Hough and the refined centres.
+
+Run:  nice -n 15 python bench/calibration.py [--seeds 50] [--first-seed 100] [--images 12 30]
+      [--camera sim|synthetic] [--markers 10]
 """
 
 from __future__ import annotations
@@ -37,12 +48,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from calibration.markers import MarkerDetectorOptions, hough_candidates, match_to_truth  # noqa: E402
 from calibration.pipeline import CalibrationOptions, calibrate  # noqa: E402
 from calibration.solve import (  # noqa: E402
+    INTRINSICS,
     P_K2,
-    ZED_FACTORY_SIGMA,
     SolveOptions,
     error_vector,
     hand_eye_li,
     hand_eye_park,
+    robust_mean_transform,
+    support_cam_per_image,
 )
 from calibration.synthetic import (  # noqa: E402
     SyntheticCalibration,
@@ -67,20 +80,37 @@ def simcam_rig(seed: int, n_images: int) -> tuple[SyntheticCalibration, CameraMo
     return rig, sim_factory_calibration(world).camera_model("HD1080", "left")
 
 
+def subset(rig: SyntheticCalibration, n: int) -> SyntheticCalibration:
+    """The first ``n`` images of a rig (the first ``n`` views of the plan)."""
+    cut = [getattr(rig, f)[:n] if f in ("T_world_support", "images", "truth_T_world_support",
+                                          "truth_centres_uv") and getattr(rig, f) is not None
+           else getattr(rig, f) for f in ("camera", "T_world_support", "markers_world", "images",
+                                         "truth_T_support_cam", "truth_T_world_support",
+                                         "truth_markers_world", "truth_centres_uv")]
+    return SyntheticCalibration(*cut)
+
+
+PEERS = ("ours (joint LM)", "per-image resection, robust mean", "cv2 Li (RobotWorldHandEye)",
+         "cv2 Park (HandEye)")
+
+
 @dataclass
 class Tally:
     """Figures of one configuration over the seeds."""
 
-    ours: list = field(default_factory=list)
-    li: list = field(default_factory=list)
-    park: list = field(default_factory=list)
+    errors: dict = field(default_factory=lambda: {k: [] for k in PEERS})
     inside: list = field(default_factory=list)
     inside_axes: list = field(default_factory=list)
+    bounds: list = field(default_factory=list)
     times: list = field(default_factory=list)
     cpu: list = field(default_factory=list)
     e_ref: list = field(default_factory=list)
     e_hough: list = field(default_factory=list)
+    intr_z: list = field(default_factory=list)  # (est - true) / reported sigma, per intrinsic
+    intr_obs: list = field(default_factory=list)
+    intr_given_z: list = field(default_factory=list)  # (given - true) / prior sigma
     fails: int = 0
+    problems: int = 0
 
 
 def evaluate(t: Tally, rig: SyntheticCalibration, cam: CameraModel, seed: int, centres: bool,
@@ -92,6 +122,7 @@ def evaluate(t: Tally, rig: SyntheticCalibration, cam: CameraModel, seed: int, c
     if not res.has_transform:
         t.fails += 1
         return
+    t.problems += bool(res.problems)
     if centres:
         opts = MarkerDetectorOptions()
         for rep, img, uv in zip(res.images, rig.images, rig.truth_centres_uv, strict=True):
@@ -105,45 +136,64 @@ def evaluate(t: Tally, rig: SyntheticCalibration, cam: CameraModel, seed: int, c
                 k = hi[hj == jj]
                 dd = np.linalg.norm(c[k, :2] - uv[j][jj], axis=1)
                 t.e_hough.append(c[k[np.argmin(dd)], :2] - uv[j][jj])
-    e = error_vector(res.T_support_cam, rig.truth_T_support_cam)
-    t.ours.append(e)
+    truth = rig.truth_T_support_cam
+    e = error_vector(res.T_support_cam, truth)
     b = res.bounds["reported"]
+    t.bounds.append((b["position_norm"][1], b["angle_norm"][1]))
     t.inside.append((np.linalg.norm(e[:3]) <= b["position_norm"][1],
                      np.linalg.norm(e[3:]) <= b["angle_norm"][1]))
     t.inside_axes.append(np.abs(e) <= b["k2"])
     used = [rep for rep in res.images if rep.used]
     Tws = np.stack([rig.T_world_support[rep.index] for rep in used])
     Tcw = np.stack([rep.T_cam_world for rep in used])
-    t.li.append(error_vector(hand_eye_li(Tws, Tcw), rig.truth_T_support_cam))
-    t.park.append(error_vector(hand_eye_park(Tws, Tcw), rig.truth_T_support_cam))
+    so = (options or CalibrationOptions()).solve
+    T_mean, _ = robust_mean_transform(support_cam_per_image(Tws, Tcw), so.image_consistency_m,
+                                      so.image_consistency_rad)
+    for name, T in zip(PEERS, (res.T_support_cam, T_mean, hand_eye_li(Tws, Tcw), hand_eye_park(Tws, Tcw)),
+                       strict=True):
+        t.errors[name].append(error_vector(T, truth))
+    intr = res.intrinsics
+    if intr is not None:
+        c = rig.camera  # the TRUE camera
+        true = np.array([c.fx, c.fy, c.cx, c.cy, c.k1, c.k2])
+        est = intr.given + intr.correction
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t.intr_z.append(np.where(intr.estimated, (est - true) / intr.sigma, np.nan))
+            t.intr_given_z.append(np.where(intr.estimated, (intr.given - true) / intr.prior_sigma, np.nan))
+        t.intr_obs.append(intr.observable.copy())
+
+
+TARGETS = {12: (0.3, 0.015), 30: (0.2, 0.01)}
 
 
 def report(title: str, t: Tally, n_images: int) -> None:
-    print(f"\n== {title}: {len(t.times)} seeds ({t.fails} calibrations without a transform)")
+    n = len(t.inside)
+    print(f"\n== {title}: {len(t.times)} seeds ({t.fails} calibrations without a transform, "
+          f"{t.problems} with problems)")
     if t.e_ref:
         eh = np.linalg.norm(np.array(t.e_hough), axis=1)
         er = np.linalg.norm(np.concatenate(t.e_ref), axis=1)
-        print(f"{'marker centre error (px)':32s} {'RMS':>8s} {'median':>8s} {'p95':>8s}   target")
-        print(f"{'  raw Hough centres':32s} {np.sqrt(np.mean(eh**2)):8.3f} {np.median(eh):8.3f} "
+        print(f"{'marker centre error (px)':36s} {'RMS':>8s} {'median':>8s} {'p95':>8s}   target")
+        print(f"{'  raw Hough centres':36s} {np.sqrt(np.mean(eh**2)):8.3f} {np.median(eh):8.3f} "
               f"{np.percentile(eh, 95):8.3f}")
-        print(f"{'  refined centres':32s} {np.sqrt(np.mean(er**2)):8.3f} {np.median(er):8.3f} "
+        print(f"{'  refined centres':36s} {np.sqrt(np.mean(er**2)):8.3f} {np.median(er):8.3f} "
               f"{np.percentile(er, 95):8.3f}   RMS <= 0.05")
-    if not t.ours:
+    if not n:
         return
     q = 100 * P_K2
-    print(f"T_support_cam error over seeds   {'pos p95.45 mm':>14s} {'ang p95.45 deg':>15s} "
+    tp, ta = TARGETS.get(n_images, (float("nan"), float("nan")))
+    print(f"T_support_cam error over the seeds     {'pos p95.45 mm':>14s} {'ang p95.45 deg':>15s} "
           f"{'pos RMS mm':>11s} {'ang RMS deg':>12s}")
-    for name, E in (("ours (joint LM)", t.ours), ("cv2 Li (RobotWorldHandEye)", t.li),
-                    ("cv2 Park (HandEye)", t.park)):
-        E = np.array(E)
+    for name in PEERS:
+        E = np.array(t.errors[name])
         p = np.linalg.norm(E[:, :3], axis=1) * 1e3
         r = np.degrees(np.linalg.norm(E[:, 3:], axis=1))
-        print(f"  {name:30s} {np.percentile(p, q):14.3f} {np.percentile(r, q):15.4f} "
+        print(f"  {name:36s} {np.percentile(p, q):14.3f} {np.percentile(r, q):15.4f} "
               f"{np.sqrt(np.mean(p**2)):11.3f} {np.sqrt(np.mean(r**2)):12.4f}")
-    print("  target                          <= 1 mm        <= 0.05 deg")
+    print(f"  {'target (ours)':36s} {'<= ' + format(tp, 'g'):>14s} {'<= ' + format(ta, 'g'):>15s}")
     ins = np.array(t.inside)
     ax = np.array(t.inside_axes)
-    n = len(ins)
+    B = np.array(t.bounds)
     # binomial standard error of a coverage estimated from n seeds
     se = 100 * np.sqrt(P_K2 * (1 - P_K2) / n)
     print(f"truth inside our reported 95.45 % bounds (target 95.45 % +- 3; +-{se:.1f} is the "
@@ -151,6 +201,15 @@ def report(title: str, t: Tally, n_images: int) -> None:
     print(f"  position-norm bound {100 * ins[:, 0].mean():6.1f} %   angle-norm bound "
           f"{100 * ins[:, 1].mean():6.1f} %   per-axis k=2 (mean of 6) {100 * ax.mean():6.1f} %  "
           f"(per axis: {', '.join(f'{100 * v:.0f}' for v in ax.mean(axis=0))})")
+    print(f"  the bounds themselves: position median {1e3 * np.median(B[:, 0]):.3f} mm, angle median "
+          f"{np.degrees(np.median(B[:, 1])):.4f} deg")
+    if t.intr_z:
+        Z, G, Ob = np.array(t.intr_z), np.array(t.intr_given_z), np.array(t.intr_obs)
+        print("camera model: error over the reported sigma (RMS; 1 if the sigmas are honest), "
+              "share of seeds observable")
+        print("  " + "   ".join(f"{nm} {np.sqrt(np.nanmean(Z[:, k] ** 2)):.2f} "
+                              f"(given {np.sqrt(np.nanmean(G[:, k] ** 2)):.2f}) {100 * Ob[:, k].mean():.0f} %"
+                              for k, nm in enumerate(INTRINSICS)))
     print(f"run time per calibration ({n_images} images, incl. detection and Monte Carlo; target "
           f"< 5 s): wall median {np.median(t.times):.2f} s, max {max(t.times):.2f} s; CPU median "
           f"{np.median(t.cpu):.2f} s, max {max(t.cpu):.2f} s (one thread; wall = CPU on an idle "
@@ -159,29 +218,35 @@ def report(title: str, t: Tally, n_images: int) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=50)
-    ap.add_argument("--images", type=int, default=30)
+    ap.add_argument("--seeds", type=int, default=50, help="how many world seeds")
+    ap.add_argument("--first-seed", type=int, default=100,
+                    help="the first world seed (100 and up: held out; 0-4 were for tuning)")
+    ap.add_argument("--images", type=int, nargs="+", default=[12, 30])
     ap.add_argument("--markers", type=int, default=10, help="markers of the synthetic field")
-    ap.add_argument("--camera", choices=["synthetic", "sim"], default="synthetic")
+    ap.add_argument("--camera", choices=["synthetic", "sim"], default="sim")
     a = ap.parse_args()
     t_start = time.perf_counter()
-    if a.camera == "synthetic":
-        tally = Tally()
-        for seed in range(a.seeds):
-            evaluate(tally, synthetic_rig(seed, a.images, a.markers), zed_hd1080_nominal(), seed, True)
-        report(f"synthetic renderer, {a.images} images, {a.markers} markers, true intrinsics",
-               tally, a.images)
-    else:
-        true_t, fac_t = Tally(), Tally()
-        for seed in range(a.seeds):
-            rig, factory = simcam_rig(seed, a.images)
-            evaluate(true_t, rig, rig.camera, seed, True)
-            evaluate(fac_t, rig, factory, seed, False,
-                     CalibrationOptions(solve=SolveOptions(intrinsics_sigma=ZED_FACTORY_SIGMA)))
-        report(f"simulated ZED (drivers.camera.sim), {a.images} images, 12-marker field, "
-               "TRUE intrinsics", true_t, a.images)
-        report("same images, the session's simulated FACTORY intrinsics, their errors "
-               "(ZED_FACTORY_SIGMA) in the Monte Carlo", fac_t, a.images)
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
+    sizes = sorted(set(a.images))
+    tallies = {n: Tally() for n in sizes}
+    for seed in seeds:
+        if a.camera == "synthetic":
+            for n in sizes:
+                evaluate(tallies[n], synthetic_rig(seed, n, a.markers), zed_hd1080_nominal(), seed, True,
+                         CalibrationOptions(solve=SolveOptions(intrinsics_sigma=None)))
+        else:
+            rig, factory = simcam_rig(seed, max(sizes))
+            for n in sizes:
+                evaluate(tallies[n], subset(rig, n), factory, seed, False)
+    for n in sizes:
+        if a.camera == "synthetic":
+            title = (f"synthetic renderer, {n} images, {a.markers} markers, TRUE intrinsics (held "
+                     f"exact), seeds {seeds.start}-{seeds.stop - 1}")
+        else:
+            title = (f"simulated ZED, {n} images, 12-marker field, the session's FACTORY intrinsics "
+                     f"corrected with their uncertainty as the prior (default), seeds "
+                     f"{seeds.start}-{seeds.stop - 1}")
+        report(title, tallies[n], n)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak memory (max RSS): {peak:.0f} MB; whole benchmark {time.perf_counter() - t_start:.0f} s")
 
