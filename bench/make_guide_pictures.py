@@ -8,9 +8,9 @@ Writes, in ``docs/images/``:
   away, the calibration marker field, the mocap world axes;
 * ``guide_target_markers.png``: the target as the camera sees it, with its five
   mocap markers named as in ``targets/cubesat_2u.yaml``;
-* ``guide_calibration_views.png``: four views of the calibration marker field from
-  four placements of the camera support (2 x 2, halved), as a calibration session
-  records them.
+* ``guide_calibration_views.png``: the calibration plan's first four views of the marker
+  field (2 x 2, halved), as a calibration session records them, each labelled with what
+  the operator is asked for.
 
 Run: ``python bench/make_guide_pictures.py [--seed 0] [--out docs/images]``.
 """
@@ -31,6 +31,7 @@ from _pictures import label, picture_args, reference_world  # noqa: E402 - bench
 from drivers.camera.sim import SimRenderer  # noqa: E402
 from drivers.world import SimWorld  # noqa: E402
 from rigcore import geometry as g  # noqa: E402
+from rigcore import viewplan  # noqa: E402
 
 
 def layout(world: SimWorld, path: Path) -> None:
@@ -118,14 +119,15 @@ def target_markers(world: SimWorld, renderer: SimRenderer, path: Path) -> None:
 
 
 def calibration_views(world: SimWorld, renderer: SimRenderer, path: Path) -> None:
-    """Four placements of the camera support looking at the marker field."""
+    """The first four views of the calibration plan (:mod:`rigcore.viewplan`)."""
     tiles = []
+    plan = viewplan.calibration_views(4)
     for k, pose in enumerate(world.calibration_support_poses(4)):
         t = 10.0 + k
         world.move_support(pose, at_s=t - 0.5)
         img = renderer.render_eye(renderer.snapshot(t, counter=10 + k, scene="calibration")).image
         img = cv2.resize(img, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
-        label(img, f"view {k + 1}: support moved and turned")
+        label(img, f"view {k + 1}: " + ", ".join(plan[k].instruction().split(", ")[:2]), scale=0.6)
         tiles.append(img)
     cv2.imwrite(str(path), np.vstack([np.hstack(tiles[:2]), np.hstack(tiles[2:])]))
 
