@@ -10,7 +10,9 @@
 4. process what the live worker left (nothing, normally: the check that the results are
    complete; :func:`labrig.process.process_session` resumes them);
 5. evaluate against the mocap ground truth with the calibration of step 2, and write the
-   report (:func:`labrig.report.build_report`); print the comparison table.
+   report (:func:`labrig.report.build_report`); print the comparison table, and the
+   calibration's error against the simulation's hidden truth beside its bounds (read from
+   the calibration session's truth files for this summary only, :func:`calibration_check`).
 
 Everything the real rig would run runs here: the real drivers speak to the device
 simulators, the calibration is estimated (the simulator's hidden ``T_support_cam`` is not
@@ -22,14 +24,17 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
+from calibration.solve import error_vector
 from labrig.acquire import Acquisition
 from labrig.calibrate import run_calibration
 from labrig.live import LiveOptions
@@ -37,6 +42,7 @@ from labrig.process import process_session, resolve_methods
 from labrig.report import build_report
 from rigcore.config import RigConfig
 from rigcore.errors import LabrigError
+from sessions.truth import read_truth
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +66,41 @@ class DemoResult:
     runs: dict[str, Any] = field(default_factory=dict)
     #: what the live worker did (:class:`labrig.live.LiveSummary`)
     live: Any = None
+    #: the calibration against the simulation's truth (:func:`calibration_check`)
+    calibration_check: dict[str, Any] = field(default_factory=dict)
+
+
+def calibration_check(result: Any, session: Path) -> dict[str, Any]:
+    """The calibration's error against the simulated world's hidden ``T_support_cam``.
+
+    Read from the calibration session's truth files (``truth/world.yaml``, written by the
+    simulator); for the demo's summary only: no processing step ever reads them. Returns
+    ``position_mm``, ``angle_deg`` (error norms), ``bound_position_mm``, ``bound_angle_deg``
+    (the reported 95.45 % bounds) and ``inside`` (both errors within their bounds); empty
+    when the session holds no truth.
+    """
+    T_true = (read_truth(session).docs.get("world") or {}).get("T_support_cam")
+    if T_true is None or not result.has_transform:
+        return {}
+    e = error_vector(result.T_support_cam, np.asarray(T_true, dtype=float))
+    b = result.bounds["reported"]
+    out = {"position_mm": float(np.linalg.norm(e[:3]) * 1e3),
+           "angle_deg": float(math.degrees(np.linalg.norm(e[3:]))),
+           "bound_position_mm": float(b["position_norm"][1] * 1e3),
+           "bound_angle_deg": float(math.degrees(b["angle_norm"][1]))}
+    out["inside"] = (out["position_mm"] <= out["bound_position_mm"]
+                     and out["angle_deg"] <= out["bound_angle_deg"])
+    return out
+
+
+def calibration_check_text(check: dict[str, Any]) -> str:
+    """One line of :func:`calibration_check` for the demo's summary."""
+    if not check:
+        return "calibration against the simulated truth: no truth recorded"
+    return (f"calibration against the simulated truth (demo only): error {check['position_mm']:.3f} mm, "
+            f"{check['angle_deg']:.4f} deg; 95.45 % bounds {check['bound_position_mm']:.3f} mm, "
+            f"{check['bound_angle_deg']:.4f} deg: "
+            f"{'inside' if check['inside'] else 'OUTSIDE'}")
 
 
 def demo_config(time_scale: float = DEFAULT_TIME_SCALE, sweep_deg: float | None = None,
@@ -166,6 +207,8 @@ def run_demo(
     t_mm = ", ".join(f"{v:.1f}" for v in T[:3, 3] * 1000)
     echo(f"      T_support_cam: translation ({t_mm}) mm, from {len(cal.inputs.images)} images")
     timings["calibration"] = time.perf_counter() - t
+    check = calibration_check(cal.result, cal_session)
+    echo(f"      {calibration_check_text(check)}")
 
     n_sweep = "" if sweep_frames is None else f", first {sweep_frames} frames"
     names = resolve_methods(methods)
@@ -206,6 +249,7 @@ def run_demo(
     echo(rep.table)
     for label, c in rep.confidence.items():
         echo(f"confidence of {label}: {c.result.describe()}")
+    echo(calibration_check_text(check))
     echo(f"report: {rep.html}")
     echo(f"demo finished in {timings['total']:.0f} s")
-    return DemoResult(out, cal_session, cal_file, sweep, rep, rep.table, timings, runs, lv)
+    return DemoResult(out, cal_session, cal_file, sweep, rep, rep.table, timings, runs, lv, check)

@@ -40,6 +40,11 @@ def test_short_demo_end_to_end(tmp_path, monkeypatch):
     assert res.live is not None and res.live.status == "complete", res.live
     assert all(r.processed == 0 and r.skipped == 3 for r in res.runs.values()), res.runs
     assert (res.out / "report" / "report.html").exists()
+    # the calibration against the simulation's truth, beside its bounds, in the summary only
+    chk = res.calibration_check
+    assert {"position_mm", "angle_deg", "bound_position_mm", "bound_angle_deg", "inside"} <= set(chk)
+    assert 0 < chk["bound_angle_deg"] < 0.5 and chk["position_mm"] < 5
+    assert text.count("calibration against the simulated truth (demo only)") == 2
     assert list((tmp_path / "cache").glob("silhouette-db-*.npz"))
     with pytest.raises(LabrigError, match="not empty"):
         run_demo(tmp_path / "demo", quiet=True, echo=lines.append)
