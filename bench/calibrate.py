@@ -28,12 +28,17 @@ sigma); peak memory. Beside ours, on the same per-image resections: the per-imag
 also prints the marker-centre errors of the raw Hough and the refined centres.
 
 Run:  nice -n 15 python bench/calibration.py [--seeds 50] [--first-seed 100] [--images 12 30]
-      [--camera sim|synthetic] [--markers 10]
+      [--camera sim|synthetic] [--markers 10] [--mocap-rotation-deg 0.03]
+
+``--mocap-rotation-deg 0`` switches the simulated mocap's support-rotation noise off: the
+angle's floor (that noise over the square root of the images) then goes, and what is left is
+the camera side's.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import resource
 import sys
@@ -58,6 +63,7 @@ from calibration.solve import (  # noqa: E402
     support_cam_per_image,
 )
 from calibration.synthetic import (  # noqa: E402
+    NoiseModel,
     SyntheticCalibration,
     simulate_calibration,
 )
@@ -72,11 +78,12 @@ def synthetic_rig(seed: int, n_images: int, n_markers: int) -> SyntheticCalibrat
     return simulate_calibration(*calibration_truth(seed, n_images, n_markers), rng=seed + 1000)
 
 
-def simcam_rig(seed: int, n_images: int) -> tuple[SyntheticCalibration, CameraModel]:
+def simcam_rig(seed: int, n_images: int, noise: NoiseModel | None = None
+               ) -> tuple[SyntheticCalibration, CameraModel]:
     """Images from the simulated ZED; (rig with the TRUE camera, the factory calibration's model)."""
     from drivers.camera.sim import sim_factory_calibration, simulated_calibration
 
-    rig, world = simulated_calibration(seed, n_images)
+    rig, world = simulated_calibration(seed, n_images, noise)
     return rig, sim_factory_calibration(world).camera_model("HD1080", "left")
 
 
@@ -224,7 +231,14 @@ def main() -> None:
     ap.add_argument("--images", type=int, nargs="+", default=[12, 30])
     ap.add_argument("--markers", type=int, default=10, help="markers of the synthetic field")
     ap.add_argument("--camera", choices=["synthetic", "sim"], default="sim")
+    ap.add_argument("--mocap-rotation-deg", type=float, default=math.degrees(NoiseModel.mocap_rotation_rad),
+                    help="the simulated mocap's support-rotation noise (1 sigma per axis), also "
+                         "given to the calibration (the angle's floor: this / sqrt(images))")
     a = ap.parse_args()
+    rot = math.radians(a.mocap_rotation_deg)
+    noise = NoiseModel(mocap_rotation_rad=rot)
+    # the calibration is told the noise (a floor keeps the prior's weight finite)
+    options = CalibrationOptions(solve=SolveOptions(mocap_rotation_sigma_rad=max(rot, math.radians(1e-4))))
     t_start = time.perf_counter()
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     sizes = sorted(set(a.images))
@@ -235,17 +249,17 @@ def main() -> None:
                 evaluate(tallies[n], synthetic_rig(seed, n, a.markers), zed_hd1080_nominal(), seed, True,
                          CalibrationOptions(solve=SolveOptions(intrinsics_sigma=None)))
         else:
-            rig, factory = simcam_rig(seed, max(sizes))
+            rig, factory = simcam_rig(seed, max(sizes), noise)
             for n in sizes:
-                evaluate(tallies[n], subset(rig, n), factory, seed, False)
+                evaluate(tallies[n], subset(rig, n), factory, seed, False, options)
     for n in sizes:
         if a.camera == "synthetic":
             title = (f"synthetic renderer, {n} images, {a.markers} markers, TRUE intrinsics (held "
                      f"exact), seeds {seeds.start}-{seeds.stop - 1}")
         else:
             title = (f"simulated ZED, {n} images, 12-marker field, the session's FACTORY intrinsics "
-                     f"corrected with their uncertainty as the prior (default), seeds "
-                     f"{seeds.start}-{seeds.stop - 1}")
+                     f"corrected with their uncertainty as the prior (default), mocap rotation "
+                     f"noise {a.mocap_rotation_deg:g} deg, seeds {seeds.start}-{seeds.stop - 1}")
         report(title, tallies[n], n)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak memory (max RSS): {peak:.0f} MB; whole benchmark {time.perf_counter() - t_start:.0f} s")

@@ -81,10 +81,6 @@ from rigcore.geometry import skew, so3_exp, so3_log
 from rigcore.lsq import covariance_from_normal, levenberg_marquardt
 from rigcore.optics import CameraModel
 
-__all__ = ["INTRINSICS", "ZED_FACTORY_SIGMA", "IntrinsicsEstimate", "JointSolution", "Observations",
-           "SolveOptions", "bounds", "error_vector", "hand_eye_li", "hand_eye_park", "monte_carlo",
-           "solve_image_pose", "solve_joint"]
-
 Array = NDArray[np.float64]
 
 #: probability of a two-sided k = 2 interval of a Gaussian (the "95.45 %" of the paper)
