@@ -64,17 +64,8 @@ def measured_centroid(eye, mv, pad=3):
 
 
 def outline_area_px(cam, centre_cam, radius, n=90):
-    """Image area (px^2) of a sphere's outline: its tangent circle from the camera, projected."""
-    c = np.asarray(centre_cam, dtype=float)
-    d = np.linalg.norm(c)
-    axis = c / d
-    a = np.cross(axis, [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(axis, a)
-    rho = radius * math.sqrt(1 - (radius / d) ** 2)  # the tangent circle's radius and centre
-    ring_c = c * (1 - (radius / d) ** 2)
-    ang = np.linspace(0, 2 * math.pi, n, endpoint=False)
-    uv = cam.project(ring_c + rho * (np.cos(ang)[:, None] * a + np.sin(ang)[:, None] * b))
+    """Image area (px^2) of a sphere's outline: its tangent cone's rays through the lens."""
+    uv = cam.project(g.sphere_rim(centre_cam, radius, n))
     x, y = uv[:, 0], uv[:, 1]
     return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
 
