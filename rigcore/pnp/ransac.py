@@ -158,6 +158,8 @@ def ransac(
         if len(models) == 0:
             continue
         cost, ninl = estimator.score(models, out.num_inliers)
+        if len(cost) == 0:  # no sample of the batch gave a model (models may be a tuple of arrays)
+            continue
         j = int(np.argmin(cost))
         if not cost[j] < out.cost:
             continue

@@ -259,6 +259,24 @@ def test_ransac_planar_target() -> None:
     assert_pose_within_noise(res, scene, predicted_covariance(scene, ~scene.outliers))
 
 
+def test_ransac_survives_batches_without_a_model() -> None:
+    """An estimator whose models are a tuple of arrays (the pose estimator's (R, t)) can return
+    a tuple of empty arrays for a batch (every P3P sample degenerate): no model, no crash."""
+    from rigcore.pnp.ransac import ransac
+
+    class NoModels:
+        num_data, sample_size = 10, 3
+
+        def generate(self, samples):
+            return np.zeros((0, 3, 3)), np.zeros((0, 3))
+
+        def score(self, models, best_num_inliers=0):
+            return np.zeros(0), np.zeros(0, dtype=np.intp)
+
+    out = ransac(NoModels(), pnp.RansacOptions(max_iterations=50, min_iterations=10), rng=0)
+    assert out.model is None and out.num_inliers == 0 and out.iterations >= 10
+
+
 def test_ransac_is_reproducible_with_seed() -> None:
     scene = make_scene(41, n=80, outlier_frac=0.4)
     a = pnp.estimate_pose_ransac(scene.X, scene.uv, CAM, rng=123)
