@@ -566,16 +566,6 @@ class IntrinsicsEstimate:
         """(6,) which intrinsics were parameters (prior sigma > 0)."""
         return self.prior_sigma > 0
 
-    def as_dict(self) -> dict[str, dict[str, float | bool]]:
-        """Per parameter name: given, correction, corrected, prior and posterior sigma, flags."""
-        out = {}
-        for k, name in enumerate(INTRINSICS):
-            out[name] = {"given": float(self.given[k]), "correction": float(self.correction[k]),
-                         "corrected": float(self.given[k] + self.correction[k]),
-                         "prior_sigma": float(self.prior_sigma[k]), "sigma": float(self.sigma[k]),
-                         "estimated": bool(self.estimated[k]), "observable": bool(self.observable[k])}
-        return out
-
 
 @dataclass
 class JointSolution:

@@ -37,8 +37,6 @@ C = TypeVar("C")
 #: calibration assumes by default, and the size the simulated factory file
 #: (``drivers.camera.sim.sim_factory_calibration``) draws
 ZED_FACTORY_SIGMA = (1.5, 1.5, 1.0, 1.0, 0.002, 0.0005)
-#: the words :func:`parse_intrinsics_sigma` knows
-INTRINSICS_SIGMA_WORDS = ("zed-factory", "exact")
 
 
 def parse_intrinsics_sigma(spec: Any) -> tuple[float, float, float, float, float, float] | None:
