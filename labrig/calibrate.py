@@ -212,7 +212,7 @@ def result_data(res: Any, inputs: CalibrationInputs, session_path: str | Path, f
             "matrix": res.covariance.tolist(),
         },
         "bounds": bounds_out,
-        "intrinsics": intrinsics_data(intr, inputs.camera),
+        "intrinsics": intrinsics_data(intr, so.observable_ratio),
         "residuals": dict(res.residual_stats),
         "monte_carlo_samples": int(len(res.mc_samples)),
         "noise_model": {
@@ -233,11 +233,11 @@ def result_data(res: Any, inputs: CalibrationInputs, session_path: str | Path, f
     }
 
 
-def intrinsics_data(intr: Any, camera: CameraModel) -> dict:
+def intrinsics_data(intr: Any, observable_ratio: float) -> dict:
     """The ``intrinsics`` mapping of the calibration file: the camera model's corrections.
 
     ``intr``: the result's :class:`calibration.solve.IntrinsicsEstimate` (None when the camera
-    was held exact).
+    was held exact); ``observable_ratio``: ``SolveOptions.observable_ratio``.
     """
     if intr is None:
         return {"estimated": False,
@@ -257,7 +257,7 @@ def intrinsics_data(intr: Any, camera: CameraModel) -> dict:
         "meaning": ("corrections of the session's camera model (given: the factory file's) "
                     "estimated with T_support_cam, the given model's uncertainty (prior_sigma_1) as "
                     "their prior; sigma_1 is the posterior 1 sigma. 'observable': the views "
-                    "constrain it (sigma_1 below 0.7 prior_sigma_1); otherwise the prior alone "
+                    f"constrain it (sigma_1 below {observable_ratio:g} prior_sigma_1); otherwise the prior alone "
                     "stands. fx, fy, cx, cy in pixels, k1, k2 dimensionless. The bounds of "
                     "T_support_cam include this uncertainty."),
         "parameters": params,
