@@ -46,6 +46,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -219,7 +220,7 @@ def report(title: str, t: Tally, n_images: int) -> None:
                               for k, nm in enumerate(INTRINSICS)))
     print(f"run time per calibration ({n_images} images, incl. detection and Monte Carlo; target "
           f"< 5 s): wall median {np.median(t.times):.2f} s, max {max(t.times):.2f} s; CPU median "
-          f"{np.median(t.cpu):.2f} s, max {max(t.cpu):.2f} s (one thread; wall = CPU on an idle "
+          f"{np.median(t.cpu):.2f} s, max {max(t.cpu):.2f} s (one thread, OpenCV's too; wall = CPU on an idle "
           f"core; 1-min load average at the end {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
 
 
@@ -235,6 +236,9 @@ def main() -> None:
                     help="the simulated mocap's support-rotation noise (1 sigma per axis), also "
                          "given to the calibration (the angle's floor: this / sqrt(images))")
     a = ap.parse_args()
+    # one core, as the target says: OpenCV's own threads (blur, morphology, Hough) off, BLAS is
+    # single-threaded inside the calibration already
+    cv2.setNumThreads(1)
     rot = math.radians(a.mocap_rotation_deg)
     noise = NoiseModel(mocap_rotation_rad=rot)
     # the calibration is told the noise (a floor keeps the prior's weight finite)
