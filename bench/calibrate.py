@@ -27,7 +27,7 @@ sigma); peak memory. Beside ours, on the same per-image resections: the per-imag
 (cluttered background, ``--markers`` markers) and calibrates with the TRUE intrinsics; it
 also prints the marker-centre errors of the raw Hough and the refined centres.
 
-Run:  nice -n 15 python bench/calibration.py [--seeds 50] [--first-seed 100] [--images 12 30]
+Run:  nice -n 15 python bench/calibrate.py [--seeds 50] [--first-seed 100] [--images 12 30]
       [--camera sim|synthetic] [--markers 10] [--mocap-rotation-deg 0.03]
 
 ``--mocap-rotation-deg 0`` switches the simulated mocap's support-rotation noise off: the
