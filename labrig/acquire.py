@@ -871,6 +871,7 @@ class Acquisition:
         for i in range(first, total):
             if self.stop.is_set():
                 return
+            self.progress.message = f"calibration view {i + 1} of {total}"
             if poses is not None:
                 world.move_support(poses[i])
             elif self.prompt is not None:

@@ -122,7 +122,9 @@ def _bar_progress(desc: str, quiet: bool) -> tuple[Callable[[Any], None], Callab
     def on_progress(p: Any) -> None:
         bar.total = p.total
         bar.n = p.done
-        bar.set_postfix_str(f"{p.angle_deg:6.1f} deg {p.message}"[:60]
+        # a calibration set turns no stage: its angle is NaN
+        angle = f"{p.angle_deg:6.1f} deg " if math.isfinite(p.angle_deg) else ""
+        bar.set_postfix_str(f"{angle}{p.message}"[:60]
                             + (f" {p.live}" if p.live else ""), refresh=True)
 
     return on_progress, bar.close

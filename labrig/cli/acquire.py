@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import math
 import signal
 import sys
 from pathlib import Path
@@ -140,8 +141,10 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
                 return
             bar.total = p.total
             bar.n = p.done
+            # a calibration set turns no stage: its angle is NaN
+            angle = f"{p.angle_deg:7.2f} deg  " if math.isfinite(p.angle_deg) else ""
             bar.set_postfix_str(
-                f"{p.angle_deg:7.2f} deg  dropped {p.dropped}  target "
+                f"{angle}dropped {p.dropped}  target "
                 f"{'ok' if p.target_tracked else 'LOST'}  support "
                 f"{'ok' if p.support_tracked else 'LOST'}  {p.message}"
                 + (f"  {p.live}" if p.live else ""), refresh=True)

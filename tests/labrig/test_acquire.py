@@ -218,8 +218,12 @@ def test_interrupt_then_resume_gives_complete_session(tmp_path: Path) -> None:
 
 def test_calibration_plan(tmp_path: Path) -> None:
     cfg = rig_config()
-    acq, summary = run(cfg, tmp_path / "c", plan="calibration", images=4)
+    seen: list[tuple[str, int]] = []
+    acq, summary = run(cfg, tmp_path / "c", plan="calibration", images=4,
+                       on_progress=lambda p: seen.append((p.message, p.done)))
     assert summary.status == "complete", summary.reason
+    # the progress names the view being recorded (not the pre-flight's last words)
+    assert ("calibration view 4 of 4", 4) in seen
     s = open_session(tmp_path / "c")
     assert s.meta.kind == "calibration"
     assert len(s.frames) == 4
