@@ -76,7 +76,7 @@ from threadpoolctl import threadpool_limits
 
 from rigcore import geometry as g
 from rigcore import pnp
-from rigcore.config import ZED_FACTORY_SIGMA
+from rigcore.config import ZED_FACTORY_SIGMA, check_limits, limits
 from rigcore.geometry import skew, so3_exp, so3_log
 from rigcore.lsq import covariance_from_normal, levenberg_marquardt
 from rigcore.optics import CameraModel
@@ -161,45 +161,34 @@ class SolveOptions:
         prior alone stands.
     """
 
-    ransac_threshold_px: float = 2.0
-    min_image_inliers: int = 6
-    mocap_position_sigma_m: float = 1e-4
-    mocap_rotation_sigma_rad: float = math.radians(0.03)
-    marker_position_sigma_m: float = 1e-4
-    pixel_sigma_px: float | None = None
-    huber_k: float = 3.0
-    outlier_sigma: float = 5.0
+    ransac_threshold_px: float = field(default=2.0, metadata=limits(gt=0, unit='px'))
+    min_image_inliers: int = field(default=6, metadata=limits(ge=4))
+    mocap_position_sigma_m: float = field(default=1e-4, metadata=limits(gt=0, unit='m'))
+    mocap_rotation_sigma_rad: float = field(default=math.radians(0.03), metadata=limits(gt=0, unit='rad'))
+    marker_position_sigma_m: float = field(default=1e-4, metadata=limits(gt=0, unit='m'))
+    pixel_sigma_px: float | None = field(default=None, metadata=limits(gt=0, unit='px'))
+    huber_k: float = field(default=3.0, metadata=limits(gt=0))
+    outlier_sigma: float = field(default=5.0, metadata=limits(gt=0))
     min_outlier_px: float = 0.25
     max_iterations: int = 30
-    image_consistency_m: float = 0.02
-    image_consistency_rad: float = math.radians(1.0)
-    min_images: int = 3
-    monte_carlo_samples: int = 100
-    max_position_bound_m: float = 0.005
-    max_angle_bound_rad: float = math.radians(0.5)
+    image_consistency_m: float = field(default=0.02, metadata=limits(gt=0, unit='m'))
+    image_consistency_rad: float = field(default=math.radians(1.0), metadata=limits(gt=0, unit='rad'))
+    min_images: int = field(default=3, metadata=limits(ge=1))
+    monte_carlo_samples: int = field(default=100, metadata=limits(ge=0))
+    max_position_bound_m: float = field(default=0.005, metadata=limits(gt=0, unit='m'))
+    max_angle_bound_rad: float = field(default=math.radians(0.5), metadata=limits(gt=0, unit='rad'))
     intrinsics_sigma: tuple[float, float, float, float, float, float] | None = ZED_FACTORY_SIGMA
-    intrinsics_sigma_width_px: int = 1920
-    observable_ratio: float = 0.7
+    intrinsics_sigma_width_px: int = field(default=1920, metadata=limits(gt=0, unit='px'))
+    observable_ratio: float = field(default=0.7, metadata=limits(gt=0, le=1))
 
     def __post_init__(self) -> None:
-        for name in ("ransac_threshold_px", "mocap_position_sigma_m", "mocap_rotation_sigma_rad",
-                     "marker_position_sigma_m", "huber_k", "outlier_sigma",
-                     "image_consistency_m", "image_consistency_rad", "max_position_bound_m",
-                     "max_angle_bound_rad"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite value > 0, got {v}")
-        if self.pixel_sigma_px is not None and not self.pixel_sigma_px > 0:
-            raise ValueError(f"pixel_sigma_px must be > 0 or None, got {self.pixel_sigma_px}")
-        if self.min_images < 1 or self.min_image_inliers < 4 or self.monte_carlo_samples < 0:
-            raise ValueError("need min_images >= 1, min_image_inliers >= 4, monte_carlo_samples >= 0")
+        # ranges declared with the fields (rigcore.config.check_limits); the six sigmas here
+        check_limits(self)
         if self.intrinsics_sigma is not None:
             v = np.asarray(self.intrinsics_sigma, dtype=float)
             if v.shape != (6,) or not np.all(np.isfinite(v)) or np.any(v < 0):
                 raise ValueError("intrinsics_sigma must be 6 finite values >= 0 "
                                  f"(fx, fy, cx, cy px, k1, k2), got {self.intrinsics_sigma}")
-        if not self.intrinsics_sigma_width_px > 0 or not 0 < self.observable_ratio <= 1:
-            raise ValueError("need intrinsics_sigma_width_px > 0 and 0 < observable_ratio <= 1")
 
     def intrinsics_sigma_for(self, camera: CameraModel) -> Array | None:
         """``intrinsics_sigma`` (6,) for ``camera``'s image width (None: the camera is exact)."""

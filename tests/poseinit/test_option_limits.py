@@ -1,4 +1,4 @@
-"""The initializers' options records declare their ranges with their
+"""The initializers' (and the calibration solver's) options records declare their ranges with their
 fields (``rigcore.config.limits``); ``rigcore.config.check_limits`` rejects a value out of
 range, naming the record and the field."""
 
@@ -8,6 +8,7 @@ import dataclasses
 
 import pytest
 
+from calibration.solve import SolveOptions
 from poseinit.roi import RoiOptions
 from poseinit.silhouette.database import DatabaseOptions
 from poseinit.silhouette.extract import ExtractionOptions
@@ -26,7 +27,8 @@ from rigcore.errors import ConfigError
 
 RECORDS = [RoiOptions, PreprocessOptions, FeatureOptions, GroupingOptions, HypothesisOptions,
            ScoreOptions, SvdOptions, ExtractionOptions, MatchOptions, WireframeOptions,
-           DatabaseOptions, ShapeContextParams, SignatureParams, SilhouetteOptions]
+           DatabaseOptions, ShapeContextParams, SignatureParams, SilhouetteOptions,
+           SolveOptions]
 
 
 def _below(md: dataclasses.Field) -> float:
