@@ -100,6 +100,9 @@ def _range_text(md: dict[str, Any]) -> str:
     return " and ".join(parts) + unit
 
 
+_PLURAL = {float: "numbers", int: "integers", str: "strings"}
+
+
 def _type_name(tp: Any) -> str:
     origin = get_origin(tp)
     if origin is Literal:
@@ -108,7 +111,12 @@ def _type_name(tp: Any) -> str:
         return " or ".join(_type_name(a) for a in get_args(tp))
     if origin in (list, tuple):
         args = get_args(tp)
-        return f"a list of {_type_name(args[0])}" if args else "a list"
+        if not args:
+            return "a list"
+        if origin is tuple and Ellipsis not in args and len(set(args)) == 1 and len(args) > 1:
+            # a fixed-length tuple, e.g. the six intrinsics sigmas
+            return f"a list of {len(args)} {_PLURAL.get(args[0], _type_name(args[0]))}"
+        return f"a list of {_type_name(args[0])}"
     if origin is dict:
         return "a mapping"
     if tp is type(None):

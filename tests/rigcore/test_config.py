@@ -71,6 +71,8 @@ def test_unknown_key_names_the_path_and_the_allowed_keys():
     ({"acquisition": {"speed_deg_s": float("nan")}}, "acquisition.speed_deg_s", "must be finite"),
     ({"name": None}, "name", "expected a string, got None"),
     ({"camera": {"device": None}}, "camera.device", "must not be null; expected an integer or a string"),
+    ({"camera": {"intrinsics_sigma": [1, 2]}}, "camera.intrinsics_sigma",
+     "'zed-factory', 'exact' or a list of 6 numbers"),
 ])
 def test_wrong_type_names_the_path_and_what_is_expected(data, path, text):
     with pytest.raises(ConfigError) as e:
