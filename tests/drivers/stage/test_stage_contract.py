@@ -125,6 +125,16 @@ class TestStageContract:
         readings, brackets, samples, sample_model = [], [], [], []
         rig.stage.move_velocity(speed)
         clock = rig.axis.clock
+        ramp_end = speed / math.degrees(rig.axis.acceleration)
+        # a reading whose round trip the host's scheduler stretched (a loaded CI machine
+        # can hold one for seconds) is still checked against its bracket, but the slope
+        # is fitted on tight ones only: read on until there are enough of those
+        tight_s, needed, give_up_s = 0.25, 6, 60.0
+
+        def tight_cv() -> list:
+            t0 = readings[0].sent_time_s + ramp_end
+            return [r for r in readings if r.sent_time_s > t0 and r.host_time_s - r.sent_time_s <= tight_s]
+
         # the motion model is evaluated while its plan is the velocity move (a later
         # stop re-plans it and forgets the past)
         while True:
@@ -134,8 +144,9 @@ class TestStageContract:
             new = stream.drain()
             samples += new
             sample_model += [rig.model_deg(s.host_time_s) for s in new]
-            if r.position_deg >= arc:
+            if r.position_deg >= arc and len(tight_cv()) >= needed:
                 break
+            assert r.host_time_s - readings[0].sent_time_s < give_up_s, "too few prompt position replies"
             clock.sleep(0.1)
         rig.stage.stop()
         stream.close()
@@ -144,9 +155,8 @@ class TestStageContract:
         for r, (lo, hi) in zip(readings, brackets, strict=True):
             assert lo - q - 1e-9 <= r.position_deg <= hi + q + 1e-9
         # at constant speed the readings advance at 1.5 deg/s, to within their time brackets
-        ramp_end = speed / math.degrees(rig.axis.acceleration)
-        cv = [r for r in readings if r.sent_time_s > readings[0].sent_time_s + ramp_end]
-        assert len(cv) >= 5
+        cv = tight_cv()
+        assert len(cv) >= needed
         t = np.array([(r.sent_time_s + r.host_time_s) / 2 for r in cv])
         p = np.array([r.position_deg for r in cv])
         slope = np.polyfit(t, p, 1)[0]
