@@ -248,7 +248,12 @@ class DirectionalChamfer:
     Liu, Tuzel, Veeraraghavan and Chellappa, CVPR 2010; Borgefors, IEEE TPAMI 10(6), 1988.
     """
 
-    _PAD = 2
+    #: largest image shift (px, per axis) that :meth:`score_shifted` takes as an index offset
+    MAX_SHIFT_PX = 32
+    # a capped border this wide lets an index clipped to ``MAX_SHIFT_PX`` inside the padded
+    # array move by up to ``MAX_SHIFT_PX`` and still land on the border when it started
+    # outside the box (see score_shifted)
+    _PAD = 2 * MAX_SHIFT_PX + 1
 
     def __init__(self, edges: Any, n_bins: int = 6, cap_px: float = 6.0) -> None:
         u0, v0, w, h = (int(x) for x in edges.box)
@@ -290,6 +295,35 @@ class DirectionalChamfer:
         c = np.clip(np.floor(uv[..., 0] - (u0 - 0.5 - pad)), 0, W2 - 1).astype(np.intp)
         r = np.clip(np.floor(uv[..., 1] - (v0 - 0.5 - pad)), 0, H2 - 1).astype(np.intp)
         return self._flat[(b * H2 + r) * W2 + c]
+
+    def score_shifted(self, uv: NDArray, normals: NDArray | None, shifts: NDArray,
+                      bins: NDArray | None = None) -> NDArray:
+        """Capped distances (..., G, K) of samples uv (..., K, 2) moved by each of the
+        integer image shifts (G, 2) or (..., G, 2) (px): the same values as
+        ``score(uv[..., None, :, :] + shifts[..., :, None, :], ...)``, computed as index
+        offsets into the distance transforms (the costly rounding and clipping is done
+        once per sample, not once per sample and shift). Normals (..., K, 2) or their
+        ``bins`` (..., K) as in :meth:`score`. Shifts beyond ``MAX_SHIFT_PX`` or not whole
+        pixels go through :meth:`score`."""
+        shifts = np.asarray(shifts, dtype=float)
+        S = self.MAX_SHIFT_PX
+        if not (np.all(np.abs(shifts) <= S) and np.all(shifts == np.rint(shifts))):
+            nb = None if normals is None else np.asarray(normals)[..., None, :, :]
+            bb = None if bins is None else np.asarray(bins)[..., None, :]
+            return self.score(np.asarray(uv)[..., None, :, :] + shifts[..., :, None, :],
+                              nb, bb)
+        u0, v0, w, h = self.box
+        H2, W2 = self._shape
+        b = self.bins(normals) if bins is None else np.asarray(bins)
+        pad = self._PAD
+        # an index clipped to [S, size - 1 - S] and moved by at most S stays within the
+        # array; one that was clipped (it lay more than pad - S px outside the box) stays on
+        # the capped border, where the exact position would also be
+        c = np.clip(np.floor(uv[..., 0] - (u0 - 0.5 - pad)), S, W2 - 1 - S).astype(np.intp)
+        r = np.clip(np.floor(uv[..., 1] - (v0 - 0.5 - pad)), S, H2 - 1 - S).astype(np.intp)
+        base = (b * H2 + r) * W2 + c
+        off = (shifts[..., 1] * W2 + shifts[..., 0]).astype(np.intp)
+        return self._flat[base[..., None, :] + off[..., :, None]]
 
 
 _NEIGHBOURS = 6

@@ -518,11 +518,11 @@ class SilhouetteInitializer(InitializerBase):
         R = np.array([p[2] for p in top])
         scale = self._view_scales(V, float(desc.moments.area), window)
         centre = np.repeat(np.asarray(desc.moments.centroid, dtype=float)[None], len(V), 0)
-        pts, nn, bins = self._placed_templates(V, R, centre, scale, dc, 6)
+        pts, _, bins = self._placed_templates(V, R, centre, scale, dc, 6)
         sh = np.arange(-int(o.edge_rank_shift_px), int(o.edge_rank_shift_px) + 1, 10,
                        dtype=float)
         grid = np.stack(np.meshgrid(sh, sh), axis=-1).reshape(-1, 2)
-        sc = dc.score(pts[:, None] + grid[None, :, None], nn[:, None], bins).mean(axis=-1)
+        sc = dc.score_shifted(pts, None, grid, bins=bins).mean(axis=-1)
         return float(sc.min()), pairs
 
     def _hypothesis(self, match: ViewMatch, meas_uv: NDArray, centroid: NDArray,
@@ -562,7 +562,8 @@ class SilhouetteInitializer(InitializerBase):
                           dc: DirectionalChamfer, every: int
                           ) -> tuple[NDArray, NDArray, NDArray]:
         """Contour samples of views ``V`` (every ``every``-th) turned by rolls ``R``, scaled
-        by ``scale`` and put at ``centre`` (M, 2): points (M, K, 2), normals, their bins."""
+        by ``scale`` and put at ``centre`` (M, 2): points (M, K, 2), normals (M, K, 2),
+        their orientation bins (M, K)."""
         db = self.database
         full, nrm = _samples_and_normals(db, V)
         q, nr = full[:, ::every], nrm[:, ::every]
@@ -571,7 +572,7 @@ class SilhouetteInitializer(InitializerBase):
         pts = np.stack([c * d[..., 0] - s_ * d[..., 1], s_ * d[..., 0] + c * d[..., 1]],
                        -1) + np.asarray(centre)[:, None]
         nn = np.stack([c * nr[..., 0] - s_ * nr[..., 1], s_ * nr[..., 0] + c * nr[..., 1]], -1)
-        return pts, nn, dc.bins(nn)[:, None]
+        return pts, nn, dc.bins(nn)
 
     def _edge_ranked(self, descs: list, dc: DirectionalChamfer, window: RangeWindow,
                      mopts: MatchOptions, first_pairs: list | None = None
@@ -629,19 +630,19 @@ class SilhouetteInitializer(InitializerBase):
         everyone = np.arange(len(V))
         keep = max(8 * int(o.n_edge_hypotheses), 64)
         if len(V) > keep:
-            pts, nn, bins = placed(everyone, 6)
-            sc = dc.score(pts[:, None] + grid[None, :, None], nn[:, None], bins).mean(axis=-1)
+            pts, _, bins = placed(everyone, 6)
+            sc = dc.score_shifted(pts, None, grid, bins=bins).mean(axis=-1)
             sel = np.argsort(sc.min(axis=1), kind="stable")[:keep]
         else:
             sel = everyone
         # pass 2: the best, a third of the samples, coarse then finer shifts around the best
-        pts, nn, bins = placed(sel, 3)
-        sc = dc.score(pts[:, None] + grid[None, :, None], nn[:, None], bins).mean(axis=-1)
+        pts, _, bins = placed(sel, 3)
+        sc = dc.score_shifted(pts, None, grid, bins=bins).mean(axis=-1)
         g0 = grid[np.argmin(sc, axis=1)]  # (K, 2)
         f = np.arange(-coarse // 2, coarse // 2 + 1, coarse // 2, dtype=float)
         fine = np.stack(np.meshgrid(f, f), axis=-1).reshape(-1, 2)
         offs = g0[:, None] + fine[None]  # (K, 9, 2)
-        sc = dc.score(pts[:, None] + offs[:, :, None], nn[:, None], bins).mean(axis=-1)
+        sc = dc.score_shifted(pts, None, offs, bins=bins).mean(axis=-1)
         gi = np.argmin(sc, axis=1)
         best = np.full(len(V), np.inf)
         best[sel] = sc[np.arange(len(sel)), gi]
@@ -712,7 +713,7 @@ class SilhouetteInitializer(InitializerBase):
         bins = dc.bins(nn)
         sh = np.arange(-6.0, 7.0, 6.0)
         grid = np.stack(np.meshgrid(sh, sh), axis=-1).reshape(-1, 2)
-        sc = np.stack([dc.score(P + gsh, nn, bins).mean(axis=-1) for gsh in grid], -1)
+        sc = dc.score_shifted(P, None, grid, bins=bins).mean(axis=-1)  # (V, R, G)
         best = sc.min(axis=-1).reshape(-1)  # (V * R)
         gi = sc.reshape(len(best), -1).argmin(axis=1)
         out = []

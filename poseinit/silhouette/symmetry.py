@@ -156,4 +156,4 @@ def appendage_score(T: NDArray, samples: AppendageSamples, camera: CameraModel,
         return float(chamfer.cap)
     s = np.arange(-shift_px, shift_px + 1, dtype=float)
     grid = np.stack(np.meshgrid(s, s), axis=-1).reshape(-1, 2)
-    return float(chamfer.score(xy[None] + grid[:, None], nn).mean(axis=1).min())
+    return float(chamfer.score_shifted(xy, nn, grid).mean(axis=1).min())

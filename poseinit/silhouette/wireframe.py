@@ -281,7 +281,7 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
     _, x, n = project_with_normals(Rs, T[:3, 3], X, D, camera)  # (27, P, 2)
     s = np.arange(-shift_px, shift_px + 1, shift_step_px, dtype=float)
     grid = np.stack(np.meshgrid(s, s, indexing="xy"), axis=-1).reshape(-1, 2)  # (G, 2)
-    sc0 = chamfer.score(x[13][None] + grid[:, None], n[13]).mean(axis=1)
+    sc0 = chamfer.score_shifted(x[13], n[13], grid).mean(axis=1)
     g0 = grid[int(np.argmin(sc0))]
     fine = np.stack(np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0]), -1).reshape(-1, 2)
     if range_steps:
@@ -290,7 +290,7 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
         ks = np.asarray(range_steps, dtype=float)
         xs = o + (x[13][None] - o) / (1.0 + ks)[:, None, None]  # (S, P, 2)
         offs = g0 + fine * shift_step_px
-        scs = chamfer.score(xs[:, None] + offs[None, :, None], n[13]).mean(axis=2)  # (S, 9)
+        scs = chamfer.score_shifted(xs, n[13], offs).mean(axis=2)  # (S, 9)
         si, ki = np.unravel_index(int(np.argmin(scs)), scs.shape)
         if float(scs[si, ki]) < float(sc0.min()):
             # the range that fits better: move along the line of sight, search from there
@@ -301,7 +301,7 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
             g0 = offs[ki]
             grid = np.vstack([grid, g0])
     offs = g0 + fine * shift_step_px  # (9, 2)
-    sc = chamfer.score(x[:, None] + offs[None, :, None], n[:, None]).mean(axis=2)  # (27, 9)
+    sc = chamfer.score_shifted(x, n, offs).mean(axis=2)  # (27, 9)
     r, k = np.unravel_index(int(np.argmin(sc)), sc.shape)
     best = float(sc[r, k])
     if best >= float(sc0.min()):
@@ -336,7 +336,7 @@ def explained_search(T: NDArray, wf: Wireframe, camera: CameraModel,
     x = np.where(vis[..., None], x, -1e6)  # hidden samples: off the image, masked below
     s = np.arange(-shift_px, shift_px + 1, shift_step_px, dtype=float)
     grid = np.stack(np.meshgrid(s, s, indexing="xy"), axis=-1).reshape(-1, 2)  # (G, 2)
-    dist = chamfer.score(x[:, None] + grid[None, :, None], n[:, None])  # (27, G, N)
+    dist = chamfer.score_shifted(x, n, grid)  # (27, G, N)
     expl = np.where(vis[:, None], float(neutral_px) - dist, 0.0).sum(axis=2)  # (27, G)
     r, k = np.unravel_index(int(np.argmax(expl)), expl.shape)
     Tb = g.make_transform(Rs[r], t0)

@@ -3,6 +3,8 @@ projection with segment normals."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -120,3 +122,36 @@ def test_projection_with_normals_batched_and_single():
     assert np.allclose(np.abs(segment_normals(seg, Rk, np.tile(T[:3, 3], (2, 1)), CAM)),
                        [[[0.0, 1.0]], [[1.0, 0.0]]])
     assert np.isnan(project_pinhole(np.array([0.0, 0.0, -1.0]), CAM)).all()
+
+
+def test_shifted_scores_equal_the_scores_of_shifted_samples() -> None:
+    """score_shifted is an index-offset shortcut of score(uv + shift): the same values for
+    samples inside the box, near its border and far outside, at every shift up to
+    MAX_SHIFT_PX (and, through the fallback, for shifts that are not whole pixels)."""
+    rng = np.random.default_rng(3)
+    box = (100, 50, 120, 80)
+    pts = np.column_stack([rng.uniform(100, 220, 300), rng.uniform(50, 130, 300)])
+    nrm = rng.normal(size=(300, 2))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    dc = DirectionalChamfer(SimpleNamespace(points=pts, normals=nrm, box=box), cap_px=7.0)
+    # samples from far outside (both sides) through the border band to the inside
+    uv = np.column_stack([rng.uniform(-200, 500, (4, 250)).ravel(),
+                          rng.uniform(-200, 400, (4, 250)).ravel()]).reshape(4, 250, 2)
+    uv[0, :40] = [[99.6, 49.6]] + rng.uniform(-40, 40, (40, 2))  # around the box's corner
+    nn = rng.normal(size=(4, 250, 2))
+    S = DirectionalChamfer.MAX_SHIFT_PX
+    s = np.arange(-S, S + 1, 8, dtype=float)
+    grid = np.stack(np.meshgrid(s, s), -1).reshape(-1, 2)
+    want = dc.score(uv[:, None] + grid[None, :, None], nn[:, None])
+    got = dc.score_shifted(uv, nn, grid)
+    assert got.shape == want.shape == (4, len(grid), 250)
+    assert np.array_equal(got, want)
+    assert (want < 7.0).any() and (want == 7.0).any()  # both edges and the cap were hit
+    # per-row shifts (..., G, 2), and precomputed bins
+    offs = grid[None, :5] + np.array([[[1.0, -2.0]], [[0, 0]], [[3, 3]], [[-S + 8, S - 8]]])
+    assert np.array_equal(dc.score_shifted(uv, None, offs, bins=dc.bins(nn)),
+                          dc.score(uv[:, None] + offs[:, :, None], nn[:, None]))
+    # shifts the offset table cannot take fall back to the direct lookup
+    frac = np.array([[0.5, 0.0], [2.0 * S, 0.0]])
+    assert np.array_equal(dc.score_shifted(uv, nn, frac),
+                          dc.score(uv[:, None] + frac[None, :, None], nn[:, None]))
