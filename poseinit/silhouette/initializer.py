@@ -322,7 +322,7 @@ def similarity_pose(db: ViewDatabase, match: ViewMatch, centroid_uv: NDArray,
     return g.make_transform(R, ray * dist)
 
 
-def _samples_and_normals(db: ViewDatabase, V: NDArray) -> tuple[NDArray, NDArray]:
+def _samples_and_normals(db: ViewDatabase, V: NDArray | slice) -> tuple[NDArray, NDArray]:
     """Contour samples (M, n, 2) of views V, in order along the contour, and their unit
     normals (central differences turned by 90 deg)."""
     full = db.samples_uv[V].astype(float)
@@ -413,8 +413,18 @@ class SilhouetteInitializer(InitializerBase):
         self._maps: tuple[NDArray, NDArray] | None = None
         self._shell: NDArray | None = None
         self._rolls_cache: dict = {}
+        self._contours: tuple[NDArray, NDArray] | None = None
 
     # ------------------------------------------------------------------ helpers
+    def _view_contours(self, V: NDArray, every: int = 1) -> tuple[NDArray, NDArray]:
+        """Contour samples and unit normals (M, n / every, 2) of views ``V``, every
+        ``every``-th (:func:`_samples_and_normals`), computed once for the whole database:
+        every frame places thousands of view contours."""
+        if self._contours is None:
+            self._contours = _samples_and_normals(self.database, slice(None))
+        full, nrm = self._contours
+        return full[:, ::every][V], nrm[:, ::every][V]
+
     def expected_area_px(self, range_m: float) -> float:
         """Median silhouette area (pixels) of the database views moved to ``range_m``."""
         db = self.database
@@ -565,8 +575,7 @@ class SilhouetteInitializer(InitializerBase):
         by ``scale`` and put at ``centre`` (M, 2): points (M, K, 2), normals (M, K, 2),
         their orientation bins (M, K)."""
         db = self.database
-        full, nrm = _samples_and_normals(db, V)
-        q, nr = full[:, ::every], nrm[:, ::every]
+        q, nr = self._view_contours(V, every)
         d = (q - db.centroid[V][:, None]) * np.asarray(scale)[:, None, None]
         c, s_ = np.cos(R)[:, None], np.sin(R)[:, None]
         pts = np.stack([c * d[..., 0] - s_ * d[..., 1], s_ * d[..., 0] + c * d[..., 1]],
@@ -685,7 +694,7 @@ class SilhouetteInitializer(InitializerBase):
         if self._rolls_cache.get("key") != key:
             V = np.nonzero(np.abs(rho - shell) < 1e-9)[0]
             rolls = np.radians(np.arange(0.0, 360.0, float(o.exhaustive_roll_deg)))
-            full, nrm = _samples_and_normals(db, V)
+            full, nrm = self._view_contours(V)
             origin = self.pinhole.project(db.T_cam_model[V, :3, 3], distort=False)
             q = full[:, ::6] - origin[:, None]
             nr = nrm[:, ::6]
