@@ -346,14 +346,16 @@ def pair_edges(y: NDArray, ny: NDArray, measured: Any, gate: float,
     j = np.asarray(j).reshape(len(y), k)
     fin = np.isfinite(dist)
     jj = np.where(fin, j, 0)
-    cos = np.abs(np.einsum("ikj,ij->ik", measured.normals[jj], ny))
+    nj = measured.normals[jj]
+    cos = np.abs(nj[..., 0] * ny[:, None, 0] + nj[..., 1] * ny[:, None, 1])
     good = fin & (cos >= agreement)
     first = np.argmax(good, axis=1)
     ar = np.arange(len(y))
     ok = good[ar, first]
     idx = jj[ar, first]
     m = measured.normals[idx]
-    d = np.einsum("ij,ij->i", m, measured.points[idx] - y)
+    e = measured.points[idx] - y
+    d = m[:, 0] * e[:, 0] + m[:, 1] * e[:, 1]
     ok &= np.abs(d) <= gate
     return ok, idx, d, np.where(ok, dist[ar, first], np.inf)
 
@@ -414,8 +416,10 @@ def project_with_normals(R: NDArray, t: NDArray, X: NDArray, D: NDArray,
     single = R.ndim == 2
     Rk = R[None] if single else R
     tk = np.asarray(t, dtype=float).reshape(-1, 3)
-    P = np.einsum("kij,nj->kni", Rk, X) + tk[:, None, :]
-    Q = P + step_m * np.einsum("kij,nj->kni", Rk, D)
+    # matmul, not einsum: einsum's generic loop is several times slower at these sizes
+    RkT = np.swapaxes(Rk, -1, -2)
+    P = np.matmul(np.asarray(X, dtype=float), RkT) + tk[:, None, :]
+    Q = P + step_m * np.matmul(np.asarray(D, dtype=float), RkT)
     uv = project_pinhole(P, camera)
     n = _unit_normals(project_pinhole(Q, camera) - uv)
     if single:

@@ -233,11 +233,15 @@ class SilhouetteOptions:
     n_exhaustive_hypotheses: int = field(default=10, metadata=limits(ge=0))
     exhaustive_roll_deg: float = field(default=10.0, metadata=limits(gt=0, unit='deg'))
     area_weight: float = 0.1
+    prior_modes: str = "both"
     seed: int = 0
 
     def __post_init__(self) -> None:
         # ranges declared with the fields; what relates two fields is checked here
         check_limits(self)
+        if self.prior_modes not in ("both", "window_first"):
+            raise ValueError(f"prior_modes must be 'both' or 'window_first', got "
+                             f"{self.prior_modes!r}")
         if int(self.n_refined_max) < int(self.n_refined):
             raise ValueError("n_refined_max must be >= n_refined")
         lo, hi = self.range_limits_m
@@ -936,7 +940,9 @@ class SilhouetteInitializer(InitializerBase):
                         else None)
         # a prior is tried as the range (when it is right, the fit needs nothing else), and
         # the range is searched over the prior's window, as over the ROI's without one
-        modes: list[float | None] = [range_prior_m, None] if range_prior_m else [None]
+        window_first = o.prior_modes == "window_first"
+        modes: list[float | None] = (([None, range_prior_m] if window_first
+                                      else [range_prior_m, None]) if range_prior_m else [None])
         result = None
         for k, fixed in enumerate(modes):
             r = self._regions(image, gray, roi, range_prior_m, fixed, timings, dbg_imgs,
@@ -948,6 +954,8 @@ class SilhouetteInitializer(InitializerBase):
                            f"(tolerance {o.range_tolerance:.0%}): the prior is off by more, "
                            "or the fit is wrong", r.quality)
             r.quality["range_mode"] = float(k)
+            if window_first and r.success:
+                return r
             # both modes run: a prior that is off still lets the fit at its range pass the
             # gates at times (the panels' grid lines parallel the outline); the fit that
             # lies closer to the image edges wins

@@ -69,7 +69,7 @@ class Wireframe:
         has, always = self._has_normals()
         # n . P with n = R n_model: (R^T P) . n_model, one product per sample
         Pm = P @ R  # camera position relative to the sample, in model axes (negated)
-        facing = np.einsum("pkj,pj->pk", self.normals, Pm) < 0
+        facing = np.matmul(self.normals, Pm[:, :, None])[..., 0] < 0
         return ((facing & has).any(axis=1) | always) & (P[:, 2] > 0)
 
     def _has_normals(self) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -330,8 +330,8 @@ def explained_search(T: NDArray, wf: Wireframe, camera: CameraModel,
     Rs = _step_rotations(float(step_deg)) @ R0  # (27, 3, 3)
     P, x, n = project_with_normals(Rs, t0, wf.points, wf.dirs, camera)  # (27, N, ...)
     has, always = wf._has_normals()
-    Pm = np.einsum("rpi,rij->rpj", P, Rs)  # the samples' camera-frame positions, model axes
-    facing = np.einsum("pkj,rpj->rpk", wf.normals, Pm) < 0
+    Pm = np.matmul(P, Rs)  # the samples' camera-frame positions, model axes
+    facing = np.matmul(Pm[:, :, None, :], np.swapaxes(wf.normals, -1, -2)[None])[:, :, 0] < 0
     vis = ((facing & has).any(axis=2) | always) & (P[..., 2] > 0)  # (27, N)
     x = np.where(vis[..., None], x, -1e6)  # hidden samples: off the image, masked below
     s = np.arange(-shift_px, shift_px + 1, shift_step_px, dtype=float)
