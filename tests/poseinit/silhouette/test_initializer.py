@@ -181,3 +181,26 @@ def test_the_next_cluster_is_tried_when_the_first_gives_nothing(init, scene, cam
                      replace(init.options, max_roi_candidates=1))
     r1 = one.estimate(img, range_prior_m=1.63)
     assert not r1.success and r1.reason and r1.quality["regions_tried"] == 1.0
+
+
+@pytest.mark.parametrize("modes", ["fixed_first", "window_first"])
+def test_a_prior_mode_stops_at_its_first_success(nominal, camera, database, scene, modes):
+    """With a shortcut mode the first search that succeeds is the answer (the other one does
+    not run: ``range_mode`` 0), and it is as right as the default's on an easy view; an
+    unknown mode is refused by name."""
+    img, T = scene(16.0, 147.0, 18.0, seed=147)
+    fast = SilhouetteInitializer(nominal, camera, database,
+                                 SilhouetteOptions(prior_modes=modes))
+    res = fast.estimate(img, range_prior_m=1.63)
+    assert res.success, res.reason
+    assert res.quality["range_mode"] == 0.0
+    # the first search is the prior as the range, or the prior's window
+    lo, hi = res.quality["range_window_lo_m"], res.quality["range_window_hi_m"]
+    assert (lo == hi == pytest.approx(1.63)) == (modes == "fixed_first")
+    # at the prior, the depth as in test_recovers_the_poses; searched over the window, within
+    # one step of the range grid (range_step, 5 % of 1.63 m) and the 5 cm of a known range
+    bound = 0.05 if modes == "fixed_first" else 0.05 + fast.options.range_step * 1.63
+    assert g.position_error(res.T_cam_model[:3, 3], T[:3, 3]) < bound
+    assert math.degrees(g.rotation_error_rad(res.T_cam_model, T)) < 10.0
+    with pytest.raises(ValueError, match="prior_modes"):
+        SilhouetteOptions(prior_modes="fastest")
