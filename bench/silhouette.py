@@ -26,7 +26,7 @@ that ours computes.
 Seeds other than 0 lay the lab's clutter out differently (``--seed``).
 
 Run: ``python bench/silhouette.py [--frames 429] [--step-deg 0.84] [--seed 0]
-[--compare-every 10] [--no-contrib] [--venv /tmp/venv-contrib]``.
+[--compare-every 10] [--no-contrib] [--venv /tmp/venv-contrib] [--no-prior]``.
 """
 
 from __future__ import annotations
@@ -154,11 +154,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--step-deg", type=float, default=0.84)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--range-prior-m", type=float, default=1.63)
+    ap.add_argument("--no-prior", action="store_true",
+                    help="estimate without a range prior (estimate(image, None))")
     ap.add_argument("--compare-every", type=int, default=10,
                     help="compare the shape-context distances on every k-th frame")
     ap.add_argument("--no-contrib", action="store_true", help="skip the OpenCV comparison")
     ap.add_argument("--venv", default="/tmp/venv-contrib")
     args = ap.parse_args(argv)
+    if args.no_prior:
+        args.range_prior_m = None
     cv2.setNumThreads(1)
 
     world = SimWorld.create(clock=ManualClock(0.0), seed=args.seed)
