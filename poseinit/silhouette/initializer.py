@@ -428,6 +428,8 @@ class SilhouetteInitializer(InitializerBase):
         self._shell: NDArray | None = None
         self._rolls_cache: dict = {}
         self._contours: tuple[NDArray, NDArray] | None = None
+        # stage 1's results of the frame being estimated, by (box, expected area)
+        self._frame_memo: dict | None = None
 
     # ------------------------------------------------------------------ helpers
     def _view_contours(self, V: NDArray, every: int = 1) -> tuple[NDArray, NDArray]:
@@ -840,19 +842,29 @@ class SilhouetteInitializer(InitializerBase):
             timings["extract"] = time.perf_counter() - t0
             return _Stages(reason=f"no region of interest: {roi.reason}", roi=roi)
         box = self.undistorted_box(roi.box)
-        crop, valid = self.undistort_crop(gray, box)
         window = (RangeWindow.fixed(fixed_range_m) if fixed_range_m is not None
                   else RangeWindow.make(o, range_prior_m, roi.range_m))
         rng_ref = window.centre_m
         exp_area = self.expected_area_px(rng_ref)
-        sil = extract_in_roi(crop, box, self.camera.size, o.extraction, valid=valid,
-                             expected_area_px=exp_area, roi=roi)
-        timings["extract"] = time.perf_counter() - t0
+        # the two searches of a prior (its range, its window) extract the same region with
+        # the same expected area: the second takes the first's silhouettes (one frame's)
+        memo = self._frame_memo if self._frame_memo is not None else {}
+        key = (tuple(int(x) for x in box), float(exp_area))
+        hit = key in memo
+        if not hit:
+            crop, valid = self.undistort_crop(gray, box)
+            sil = extract_in_roi(crop, box, self.camera.size, o.extraction, valid=valid,
+                                 expected_area_px=exp_area, roi=roi)
+            memo[key] = (crop, sil, self._choose_silhouette(sil, exp_area) if sil.ok else [])
+        crop, sil, ranked = memo[key]
+        ranked = list(ranked)
+        # a frame's extraction time is that of the search that did it
+        if not hit or "extract" not in timings:
+            timings["extract"] = time.perf_counter() - t0
         if not sil.ok:
             return _Stages(reason=sil.reason, roi=roi, box=box, crop=crop, silhouette=sil,
                            window=window)
         t0 = time.perf_counter()
-        ranked = self._choose_silhouette(sil, exp_area)
         if not ranked:
             timings["match"] = time.perf_counter() - t0
             return _Stages(reason="no candidate silhouette has a contour that can be described "
@@ -916,6 +928,13 @@ class SilhouetteInitializer(InitializerBase):
 
     # ------------------------------------------------------------------ the method
     def _estimate(self, image: NDArray, hint, debug: bool = False) -> PoseInitResult:
+        self._frame_memo = {}
+        try:
+            return self._estimate_frame(image, hint, debug)
+        finally:
+            self._frame_memo = None  # one frame's images: not kept between frames
+
+    def _estimate_frame(self, image: NDArray, hint, debug: bool = False) -> PoseInitResult:
         """Estimate ``T_cam_model`` from one raw (distorted) grey or BGR image (checked by
         :meth:`poseinit.base.InitializerBase.estimate`, which calls this).
 

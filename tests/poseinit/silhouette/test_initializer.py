@@ -204,3 +204,26 @@ def test_a_prior_mode_stops_at_its_first_success(nominal, camera, database, scen
     assert math.degrees(g.rotation_error_rad(res.T_cam_model, T)) < 10.0
     with pytest.raises(ValueError, match="prior_modes"):
         SilhouetteOptions(prior_modes="fastest")
+
+
+def test_the_two_searches_of_a_prior_extract_the_silhouette_once(init, scene, monkeypatch):
+    """With a prior both searches run (at the prior's range, over its window) on the same
+    region with the same expected area: the silhouette is extracted once per region, the
+    result is the one of two extractions, and nothing of the frame is kept afterwards."""
+    import poseinit.silhouette.initializer as mod
+
+    img, _ = scene(16.0, 147.0, 18.0, seed=147)
+    before = init.estimate(img, range_prior_m=1.63)
+    calls = []
+    real = mod.extract_in_roi
+
+    def counting(crop, box, *a, **kw):
+        calls.append(tuple(box))
+        return real(crop, box, *a, **kw)
+
+    monkeypatch.setattr(mod, "extract_in_roi", counting)
+    res = init.estimate(img, range_prior_m=1.63)
+    assert res.success and res.quality["regions_tried"] == 1.0
+    assert len(calls) == len(set(calls)) == 1
+    np.testing.assert_array_equal(res.T_cam_model, before.T_cam_model)
+    assert init._frame_memo is None
