@@ -432,6 +432,23 @@ class SilhouetteInitializer(InitializerBase):
         self._frame_memo: dict | None = None
 
     # ------------------------------------------------------------------ helpers
+    def _memo(self, key: tuple, make):
+        """``make()``, or its value already computed for this frame under ``key`` (the two
+        searches of a prior repeat the steps that do not depend on the range window)."""
+        memo = self._frame_memo
+        if memo is None:
+            return make()
+        if key not in memo:
+            memo[key] = make()
+        return memo[key]
+
+    def _roll_pairs(self, desc, mopts: MatchOptions, range_m: float, peaks: int) -> list:
+        """:func:`roll_hypotheses` of a candidate's description, once per frame."""
+        return self._memo(("rolls", id(desc), float(range_m), float(mopts.range_tolerance),
+                           int(peaks)),
+                          lambda: roll_hypotheses(desc, self.database, mopts, range_m,
+                                                  peaks=int(peaks)))
+
     def _view_contours(self, V: NDArray, every: int = 1) -> tuple[NDArray, NDArray]:
         """Contour samples and unit normals (M, n / every, 2) of views ``V``, every
         ``every``-th (:func:`_samples_and_normals`), computed once for the whole database:
@@ -534,9 +551,8 @@ class SilhouetteInitializer(InitializerBase):
         ``choice_templates`` best (view, roll) pairs by signature, over shifts of
         ``+-edge_rank_shift_px`` (lower is better), and the candidate's roll hypotheses."""
         o = self.options
-        db = self.database
-        pairs = roll_hypotheses(desc, db, mopts, window.centre_m,
-                                peaks=max(int(mopts.roll_peaks), int(o.edge_rank_peaks)))
+        pairs = self._roll_pairs(desc, mopts, window.centre_m,
+                                 max(int(mopts.roll_peaks), int(o.edge_rank_peaks)))
         top = pairs[: int(o.choice_templates)]
         if not top:
             return float("inf"), pairs
@@ -877,7 +893,9 @@ class SilhouetteInitializer(InitializerBase):
         ie = sil.image_edges
         me = MeasuredEdges(points=ie.points, normals=ie.normals, mask=sil.mask, box=sil.box,
                            contour=sil.edges)
-        dc = DirectionalChamfer(me, cap_px=o.body_fit.cap_px + 2.0) if len(ie) >= 20 else None
+        dc = (self._memo(("chamfer",) + key,
+                         lambda: DirectionalChamfer(me, cap_px=o.body_fit.cap_px + 2.0))
+              if len(ie) >= 20 else None)
         # the candidate whose best views lie best on the image edges is the target: a
         # clutter blob can look like a view, it rarely has the target's edges around it
         # (one roll search per candidate also serves the matching and the edge ranking)
@@ -893,10 +911,17 @@ class SilhouetteInitializer(InitializerBase):
         # the image edges are the ROI's, whichever candidate: only the silhouette changes
         me.mask, me.contour = sil.mask, sil.edges
         descs = [r[2] for r in ranked]
+        peaks = max(int(mopts.roll_peaks), int(o.edge_rank_peaks))
         if pairs is None:
-            pairs = roll_hypotheses(desc, db, mopts, rng_ref,
-                                    peaks=max(int(mopts.roll_peaks), int(o.edge_rank_peaks)))
-        matches = match_views(desc, db, mopts, rng_ref, pairs=pairs)
+            pairs = self._roll_pairs(desc, mopts, rng_ref, peaks)
+        # the shape-context matches depend on the pairs alone: memoised with them when they
+        # are the candidate's own at rng_ref (they are whenever the window's centre is it)
+        if pairs is self._roll_pairs(desc, mopts, rng_ref, peaks):
+            matches = self._memo(("matches", id(desc), float(rng_ref),
+                                  float(mopts.range_tolerance), peaks),
+                                 lambda: match_views(desc, db, mopts, rng_ref, pairs=pairs))
+        else:
+            matches = match_views(desc, db, mopts, rng_ref, pairs=pairs)
         timings["match"] = time.perf_counter() - t0
         quality: dict[str, float] = {"silhouette_area_px": float(desc.moments.area),
                                      "range_roi_m": float(roi.range_m or float("nan")),
@@ -923,7 +948,11 @@ class SilhouetteInitializer(InitializerBase):
         why = self.problem or why or check_image(image, self.camera)
         if why:
             return None, [], why
-        st = self._silhouette_and_matches(image, None if hint is None else hint.range_m, {})
+        self._frame_memo = {}
+        try:
+            st = self._silhouette_and_matches(image, None if hint is None else hint.range_m, {})
+        finally:
+            self._frame_memo = None
         return st.description, st.matches, st.reason
 
     # ------------------------------------------------------------------ the method
