@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -268,7 +269,8 @@ class SimulatedZedSource:
     ``transfer_s`` later. ``read()`` blocks until then (at most ``read_timeout_real_s``
     real seconds: then it fails, as a V4L2 ``select`` timeout does).
 
-    Faults on demand: :meth:`drop_next`, :attr:`drop_probability`, :meth:`stall`,
+    Faults on demand: :meth:`drop_next`, :attr:`drop_probability`, :attr:`drop_when` (the
+    frames exposed while a condition on the world holds), :meth:`stall`,
     :meth:`garbage_next` (a frame of the wrong size).
     """
 
@@ -293,6 +295,11 @@ class SimulatedZedSource:
         self.noise = noise
         self.scene = scene
         self.drop_probability = 0.0
+        #: drop every frame whose mid-exposure world time ``t`` gives ``drop_when(t)`` true
+        #: (asked once the exposure is over, so it may read the world at ``t``): a fault
+        #: placed on the world's timeline (while the stage crosses given angles, say),
+        #: whenever the host reads the frames
+        self.drop_when: Callable[[float], bool] | None = None
         self._rng = np.random.default_rng(world.seed + 101)
         self._next = max(1, int(math.floor((self.clock.now() - self.t0) / self.period_s)) + 1)
         self._drops_pending = 0
@@ -358,18 +365,25 @@ class SimulatedZedSource:
         if self._stalled:
             self._wait_until(math.inf)
             return False, None
-        with self._lock:
-            k = self._next
-            while self._drops_pending > 0 or (self.drop_probability > 0 and self._rng.random() < self.drop_probability):
-                if self._drops_pending > 0:
-                    self._drops_pending -= 1
+        while True:
+            with self._lock:
+                k = self._next
+                while self._drops_pending > 0 or (self.drop_probability > 0 and self._rng.random() < self.drop_probability):
+                    if self._drops_pending > 0:
+                        self._drops_pending -= 1
+                    self.dropped_slots.append(k)
+                    k += 1
+                self._next = k
+            mid = self.slot_mid(k)
+            end = mid + 0.5 * self.exposure_s
+            if not self._wait_until(end + self.settings.transfer_s):
+                return False, None
+            drop_when = self.drop_when
+            if drop_when is None or not drop_when(mid):
+                break
+            with self._lock:
                 self.dropped_slots.append(k)
-                k += 1
-            self._next = k
-        mid = self.slot_mid(k)
-        end = mid + 0.5 * self.exposure_s
-        if not self._wait_until(end + self.settings.transfer_s):
-            return False, None
+                self._next = k + 1
         snap = self.renderer.snapshot(mid, counter=k, scene=self.scene)
         with self._lock:
             self._next = k + 1

@@ -154,18 +154,34 @@ def test_faults_are_recorded_per_frame(tmp_path: Path) -> None:
 
 def test_camera_drops_flagged(tmp_path: Path) -> None:
     cfg = rig_config()
+    a = cfg.acquisition
+    # The camera drops every frame exposed while the stage is between the trigger angles of
+    # frames 3.5 and 6.5 (2.5 deg, 1.7 s of sweep, 50 frames at 30 fps): the fault sits on the
+    # world's timeline, not on the host's progress, which lags the stage by seconds on a
+    # loaded machine (a fault injected when frame 1 was written then fell after the last
+    # trigger). Triggers 4, 5 and 6 fall inside the gap and get its first frame; triggers 3
+    # and 7 are 0.42 deg (0.28 s) from its ends, far more than a frame period (0.05 deg).
+    lo_deg, hi_deg = (a.start_deg + x * a.step_deg for x in (3.5, 6.5))
+
+    def in_gap(t_mid: float) -> bool:
+        return lo_deg <= math.degrees(acq.rig.world.stage.state(t_mid)[0]) <= hi_deg
 
     def on_progress(p) -> None:
-        if p.done == 1:
-            # 2 s of frames (about 4 trigger intervals) never reach the host
-            acq.rig.camera.source.drop_next(60)
+        if acq.rig is not None:  # from "moving to the start angle" on, before the sweep
+            acq.rig.camera.source.drop_when = in_gap
 
     acq = Acquisition(cfg, tmp_path / "s", max_frames=10, on_progress=on_progress)
     summary = acq.run()
-    f = open_session(tmp_path / "s").frames
+    s = open_session(tmp_path / "s")
+    f = s.frames
     assert summary.status == "complete", summary.reason
-    assert any("dropped_frames" in str(x) for x in f["flags"])
+    flagged = [int(i) for i, x in zip(f["index"], f["flags"], strict=True)
+               if "dropped_frames" in str(x)]
+    assert flagged == [4, 5, 6], f[["index", "camera_frame_counter", "flags"]]
+    assert f["camera_frame_counter"].nunique() == 8  # 4, 5 and 6 share the gap's first frame
     assert summary.dropped_frames > 0
+    gap_frames = (hi_deg - lo_deg) / a.speed_deg_s * cfg.camera.fps
+    assert s.meta.metadata["camera_dropped_frames"] >= math.floor(gap_frames)
 
 
 def test_stage_stops_answering_ends_cleanly(tmp_path: Path) -> None:

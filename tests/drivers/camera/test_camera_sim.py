@@ -238,6 +238,22 @@ def test_free_running_timeline_lazy_frames_and_records():
         assert dropped[0].counter - 2 in src.dropped_slots
 
 
+def test_drops_placed_on_the_world_timeline():
+    w = SimWorld.create(clock=ManualClock(0.0), seed=2)
+    src, cam = make_camera(w, mode="VGA")
+    # frames 30..35 (mid-exposure 1.0 s .. 1.167 s at 30 fps) are exposed inside the window
+    src.drop_when = lambda t_mid: 0.99 <= t_mid < 1.19
+    with cam:
+        cam.start()
+        run_clock(w, 1.5)
+        before = cam.frame_after(0.95, 1.0)
+        f = cam.frame_after(0.98, 1.0)
+    assert before.counter == 29 and before.dropped_before == 0
+    assert src.dropped_slots == list(range(30, 36))
+    assert f.counter == 36 and f.dropped_before == 6 == cam.dropped
+    assert f.host_time_s == pytest.approx(1.2, abs=1e-9)
+
+
 @pytest.mark.parametrize("fault, error", [("stall", DeviceTimeout), ("garbage_next", ProtocolError)])
 def test_faults_stall_and_garbage(fault, error):
     w = SimWorld.create(clock=ManualClock(0.0), seed=2)
