@@ -34,11 +34,37 @@ def test_monotonic_clock_is_real_time():
     assert time.monotonic() - t0 >= 0.02
 
 
-def test_pace_sleeps_host_seconds_on_a_running_clock_and_real_ones_on_a_manual_clock():
+class _RecordingClock:
+    """A running clock (50x) that records what it is asked to sleep, and sleeps not at all."""
+
+    def __init__(self) -> None:
+        self.slept: list[float] = []
+
+    def now(self) -> float:
+        return 0.0
+
+    def sleep(self, dt_s: float) -> None:
+        self.slept.append(dt_s)
+
+    def real_seconds(self, dt_s: float) -> float:
+        return dt_s / 50.0
+
+
+def test_pace_sleeps_host_seconds_on_a_running_clock_and_real_ones_on_a_manual_clock(monkeypatch):
+    # which sleep pace takes is checked on recording clocks (a bound on the wall time it took
+    # fails on a loaded machine, where a 20 ms sleep can last a second)
+    running = _RecordingClock()
+    real: list[float] = []
+    with monkeypatch.context() as m:
+        m.setattr(time, "sleep", real.append)
+        pace(running, 1.0)
+        pace(running, 0.0)  # nothing
+        pace(ManualClock(3.0), 0.02)
+    assert running.slept == [1.0] and real == [0.02]
     fast = SimClock(50.0)
-    t0 = time.monotonic()
-    pace(fast, 1.0)  # one simulated second: 20 ms real
-    assert 0.02 <= time.monotonic() - t0 < 0.5
+    s0 = fast.now()
+    pace(fast, 1.0)  # one simulated second (20 ms real)
+    assert fast.now() - s0 >= 1.0
     manual = ManualClock(3.0)
     t0 = time.monotonic()
     pace(manual, 0.02)
