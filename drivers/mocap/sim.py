@@ -177,6 +177,7 @@ class NatNetSimulator:
         self._stop = threading.Event()
         self._clients: dict[tuple[str, int], float] = {}
         self._lost: list[tuple[int, float, float]] = []  # (body id, start, end) world times
+        self._lost_when: list[tuple[int, Callable[[float], bool]]] = []  # (body id, condition)
         self._down_until: float | None = None
         self._truth: OrderedDict[int, float] = OrderedDict()
         self._last_frame_datagram: bytes | None = None
@@ -254,6 +255,15 @@ class NatNetSimulator:
         with self._lock:
             self._lost.append((b.id, t0, t0 + float(duration_s)))
         return t0, t0 + float(duration_s)
+
+    def lose_tracking_when(self, body: str | int, condition: Callable[[float], bool]) -> None:
+        """Body ``body`` is untracked in every frame whose mid-exposure world time ``t`` gives
+        ``condition(t)`` true (asked when the frame is built, at or after ``t``): an outage
+        placed on the world's timeline (while the stage turns through given angles, say),
+        however late the host reads the frames."""
+        b = self._body(body)
+        with self._lock:
+            self._lost_when.append((b.id, condition))
 
     def _body(self, body: str | int) -> SimBody:
         for b in self.bodies:
@@ -360,13 +370,15 @@ class NatNetSimulator:
         rbs, msets, lms = [], [], []
         with self._lock:
             lost = list(self._lost)
+            lost_when = list(self._lost_when)
         n_mk = sum(len(b.markers_body) for b in self.bodies)
         m = len(self.fixed_markers)
         # one draw per frame: the simulator keeps up with an accelerated world clock
         z = self.rng.standard_normal(7 * len(self.bodies) + 3 * (n_mk + m)).tolist()
         zi = 0
         for b in self.bodies:
-            tracked = not any(i == b.id and t0 <= t_mid < t1 for i, t0, t1 in lost)
+            tracked = not any(i == b.id and t0 <= t_mid < t1 for i, t0, t1 in lost) \
+                and not any(i == b.id and when(t_mid) for i, when in lost_when)
             T = np.asarray(b.pose(t_mid), dtype=float)
             R = T[:3, :3].tolist()
             px, py, pz = T[:3, 3].tolist()

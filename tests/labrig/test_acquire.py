@@ -119,32 +119,56 @@ def test_homing_refused_when_not_allowed(tmp_path: Path) -> None:
     assert not (tmp_path / "s").exists()
 
 
+def _while_stage_between(acq: Acquisition, frame_a: float, frame_b: float):
+    """A condition on world time: the stage is between the trigger angles of (fractional)
+    frames ``frame_a`` and ``frame_b``. A fault placed with it sits on the world's timeline,
+    not on the host's progress, which lags the stage by seconds (up to 12 s of world time)
+    on a loaded machine: a fault injected when frame 1 or 2 was written then fell after
+    the last trigger."""
+    a = acq.cfg.acquisition
+    lo_deg, hi_deg = (a.start_deg + x * a.step_deg for x in (frame_a, frame_b))
+
+    def between(t: float) -> bool:
+        return lo_deg <= math.degrees(acq.rig.world.stage.state(t)[0]) <= hi_deg
+
+    return between
+
+
 def test_faults_are_recorded_per_frame(tmp_path: Path) -> None:
     cfg = rig_config()
-    injected = {}
+    built: list[tuple[float, bool]] = []  # (mocap frame's mid-exposure, target lost)
+    placed: list[bool] = []
 
     def on_progress(p) -> None:
-        rig = acq.rig
-        if p.done == 2 and "lost" not in injected:
-            # the simulated devices run on the world clock, which may be ahead of the
-            # frames being written: lose the target for 1.5 s (about 3 frame intervals)
-            injected["lost"] = rig.simulators["mocap"].lose_tracking(cfg.mocap.target_body, 1.5)
+        if acq.rig is not None and not placed:  # "moving to the start angle", before the sweep
+            between = _while_stage_between(acq, 3.5, 6.5)
 
-    # on a loaded 2-core machine the frames are written up to ~5 s of world time after
-    # their exposure (9 frame intervals), so the outage, which starts at the world's "now",
-    # must be followed by enough frames: 22 after the injection cover 12 s
-    acq = Acquisition(cfg, tmp_path / "s", max_frames=24, on_progress=on_progress)
+            def lost(t: float) -> bool:
+                built.append((t, between(t)))
+                return built[-1][1]
+
+            acq.rig.simulators["mocap"].lose_tracking_when(cfg.mocap.target_body, lost)
+            placed.append(True)
+
+    # the target is lost while the stage turns from the trigger angle of frame 3.5 to that of
+    # frame 6.5 (1.7 s): the exposures of frames 4, 5 and 6 lie inside, those of 3 and 7 are
+    # 0.28 s (0.42 deg) outside, far more than max_gap_s and a frame period (1/30 s)
+    acq = Acquisition(cfg, tmp_path / "s", max_frames=10, on_progress=on_progress)
     summary = acq.run()
     assert summary.status == "complete", summary.reason
     f = open_session(tmp_path / "s").frames
     flags = [set(x.split(";")) if isinstance(x, str) and x else set() for x in f["flags"]]
-    assert any("target_untracked" in fl for fl in flags)
+    untracked = [int(i) for i, fl in zip(f["index"], flags, strict=True) if "target_untracked" in fl]
+    assert untracked == [4, 5, 6], f[["index", "exposure_host_time_s", "flags"]]
+    # the outage as the mocap frames had it: from the first lost frame to the next tracked one
+    t_lost = [t for t, is_lost in built if is_lost]
+    t0 = min(t_lost)
+    t1 = min(t for t, is_lost in built if not is_lost and t > max(t_lost))
     lost = f.loc[~f["target_valid"]]
-    t0, t1 = injected["lost"]
     # frames whose exposure lies inside the outage are invalid (bounded by max_gap_s)
     inside = (f["exposure_host_time_s"] > t0 + cfg.mocap.max_gap_s) & \
         (f["exposure_host_time_s"] < t1 - cfg.mocap.max_gap_s)
-    assert inside.sum() >= 1
+    assert list(f.loc[inside, "index"]) == [4, 5, 6]
     assert (~f.loc[inside, "target_valid"]).all()
     assert lost["target_x_m"].isna().all()
     assert f["support_valid"].all()
@@ -155,21 +179,15 @@ def test_faults_are_recorded_per_frame(tmp_path: Path) -> None:
 def test_camera_drops_flagged(tmp_path: Path) -> None:
     cfg = rig_config()
     a = cfg.acquisition
-    # The camera drops every frame exposed while the stage is between the trigger angles of
-    # frames 3.5 and 6.5 (2.5 deg, 1.7 s of sweep, 50 frames at 30 fps): the fault sits on the
-    # world's timeline, not on the host's progress, which lags the stage by seconds on a
-    # loaded machine (a fault injected when frame 1 was written then fell after the last
-    # trigger). Triggers 4, 5 and 6 fall inside the gap and get its first frame; triggers 3
-    # and 7 are 0.42 deg (0.28 s) from its ends, far more than a frame period (0.05 deg).
-    lo_deg, hi_deg = (a.start_deg + x * a.step_deg for x in (3.5, 6.5))
-
-    def in_gap(t_mid: float) -> bool:
-        return lo_deg <= math.degrees(acq.rig.world.stage.state(t_mid)[0]) <= hi_deg
 
     def on_progress(p) -> None:
         if acq.rig is not None:  # from "moving to the start angle" on, before the sweep
-            acq.rig.camera.source.drop_when = in_gap
+            acq.rig.camera.source.drop_when = _while_stage_between(acq, 3.5, 6.5)
 
+    # the camera drops every frame exposed while the stage turns from the trigger angle of
+    # frame 3.5 to that of frame 6.5 (2.5 deg, 1.7 s, 50 frames at 30 fps): triggers 4, 5 and
+    # 6 fall inside the gap and get its first frame; triggers 3 and 7 are 0.42 deg (0.28 s)
+    # from its ends, far more than a frame period (0.05 deg)
     acq = Acquisition(cfg, tmp_path / "s", max_frames=10, on_progress=on_progress)
     summary = acq.run()
     s = open_session(tmp_path / "s")
@@ -180,7 +198,7 @@ def test_camera_drops_flagged(tmp_path: Path) -> None:
     assert flagged == [4, 5, 6], f[["index", "camera_frame_counter", "flags"]]
     assert f["camera_frame_counter"].nunique() == 8  # 4, 5 and 6 share the gap's first frame
     assert summary.dropped_frames > 0
-    gap_frames = (hi_deg - lo_deg) / a.speed_deg_s * cfg.camera.fps
+    gap_frames = 3 * a.step_deg / a.speed_deg_s * cfg.camera.fps
     assert s.meta.metadata["camera_dropped_frames"] >= math.floor(gap_frames)
 
 

@@ -75,6 +75,17 @@ def test_tracking_loss_interval():
         sim.lose_tracking("nobody", 1.0)
 
 
+def test_tracking_loss_by_a_condition_on_world_time():
+    sim = _sim()
+    asked = []
+    sim.lose_tracking_when("cubesat", lambda t: asked.append(t) or 5.0 <= t < 6.0)
+    assert [sim.build_frame(i, t, t).rigid_bodies[0].tracking_valid
+            for i, t in enumerate((4.99, 5.0, 5.99, 6.0))] == [True, False, False, True]
+    assert asked == [4.99, 5.0, 5.99, 6.0]  # each frame's mid-exposure, once
+    with pytest.raises(KeyError, match="cubesat"):
+        sim.lose_tracking_when("nobody", lambda t: True)
+
+
 def _ask(sock, addr, msg, version=(4, 1)):
     """Send a command, return the reply (frames streamed to us meanwhile are skipped)."""
     sock.sendto(msg if isinstance(msg, bytes) else nn.encode(msg, version), addr)
