@@ -333,6 +333,26 @@ class ZedCamera(Camera):
         with self._cond:
             return self._frames_grabbed
 
+    def grabbed_before(self, host_time_s: float) -> tuple[int, int] | None:
+        """(frames grabbed, frames dropped) among those exposed before ``host_time_s``.
+
+        Counted on the frames' own mid-exposure times, so a grabber that the host's
+        scheduler held back counts the same frames once it has caught up. None until the
+        grabber holds a frame exposed at or after ``host_time_s`` (ask again); a
+        :class:`DeviceStateError` when the ring buffer no longer reaches back to that time
+        (ask sooner after it).
+        """
+        with self._cond:
+            if not self._buffer or self._buffer[-1].mid_s < host_time_s:
+                return None
+            if self._last_evicted_mid is not None and self._last_evicted_mid >= host_time_s:
+                raise DeviceStateError(
+                    f"the frames exposed around t={host_time_s:.6f} s have left the ring "
+                    f"buffer ({self.buffer_frames} frames): ask sooner after that time")
+            later = [item for item in self._buffer if item.mid_s >= host_time_s]
+            return (self._frames_grabbed - len(later),
+                    self._dropped - sum(item.dropped_before for item in later))
+
     @property
     def read_failures(self) -> int:
         """Reads that returned no frame since the camera was opened."""

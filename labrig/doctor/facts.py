@@ -168,7 +168,8 @@ class CalibrationFacts:
 class CameraFacts:
     """The camera: its node, identity, calibration and a short run of frames.
 
-    Rates are counted over ``window_s`` seconds of the host clock.
+    Rates are counted over ``window_s`` seconds of the host clock: the frames exposed in
+    that window (by their mid-exposure stamps), grabbed or dropped.
     """
 
     simulated: bool = False
@@ -190,7 +191,8 @@ class MocapFacts:
     """The NatNet stream: the server's answer, the bodies, the frames, the clock echoes.
 
     ``echoes`` are clock round trips ``(host_send_s, host_receive_s, server_s)``;
-    frames arriving are counted over ``window_s`` seconds of the host clock;
+    frames arriving are counted over ``window_s`` seconds of the host clock (those
+    exposed in it, by the server's clock, when a body is recorded);
     ``server_rate_hz`` is the server's own frame rate over that window (frame
     numbers per second of its clock: free of network and scheduling bunching).
     """

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 
 from drivers.camera import open_camera
 from drivers.camera.zed_calibration import load_zed_conf
@@ -613,29 +614,89 @@ def _first_frame(cfg: RigConfig, camera: Any, clock: Clock,
 
 def _count_frames(camera: Any, client: Any, clock: Clock, window_s: float,
                   cam: CameraFacts) -> tuple[CameraFacts, dict[str, Any]]:
-    """Frames the camera grabbed and the mocap accepted over ``window_s`` host seconds."""
+    """Frames the camera grabbed and the mocap accepted, of those exposed within ``window_s``
+    host seconds.
+
+    Both are counted on the frames' own times (the camera's mid-exposure stamps, the
+    server's clock), not on when the host happened to handle them: a grabber or a receiver
+    that the host's scheduler held back at either end of the window has caught up with the
+    same frames once each device has one exposed after that end.
+    """
     streaming = camera is not None and cam.frame_error is None
     if not streaming and client is None:
         return cam, {}
     t0 = clock.now()
-    c0 = camera.frames_grabbed if streaming else 0
-    d0 = camera.dropped if streaming else 0
+    c0 = _camera_mark(camera, t0) if streaming else (0, 0)
     m0 = client.stats().frames if client is not None else 0
     n0 = _server_frame(client)
     clock.sleep(window_s)
     t1 = clock.now()
+    c1 = _camera_mark(camera, t1) if streaming else (0, 0)
     n1 = _server_frame(client)
     dt = t1 - t0 if math.isfinite(t1 - t0) else 0.0
     if streaming:
-        cam = dataclasses.replace(cam, frames_in_window=camera.frames_grabbed - c0,
-                                  dropped_in_window=camera.dropped - d0, window_s=dt,
+        cam = dataclasses.replace(cam, frames_in_window=c1[0] - c0[0],
+                                  dropped_in_window=c1[1] - c0[1], window_s=dt,
                                   read_failures=camera.read_failures)
     counts = {}
     if client is not None:
-        counts = {"frames_in_window": client.stats().frames - m0, "window_s": dt}
+        exposed = _mocap_frames_between(client, t0, t1)
+        counts = {"frames_in_window": client.stats().frames - m0 if exposed is None else exposed,
+                  "window_s": dt}
         if n0 is not None and n1 is not None and n1[1] > n0[1] and n1[0] > n0[0]:
             counts["server_rate_hz"] = (n1[0] - n0[0]) / (n1[1] - n0[1])
     return cam, counts
+
+
+#: real seconds a count waits at each end of its window for the first frame exposed after it
+_MARK_WAIT_S = 2.0
+
+
+def _camera_mark(camera: Any, t: float) -> tuple[int, int]:
+    """(frames grabbed, frames dropped) of the camera, of those exposed before host time ``t``.
+
+    Waits (at most :data:`_MARK_WAIT_S` real seconds, plus two frame periods) until the
+    grabber holds a frame exposed after ``t``; a camera that gives no such count, or no
+    such frame in time: what it grabbed and dropped so far.
+    """
+    before = getattr(camera, "grabbed_before", None)
+    period_s = getattr(camera, "period_s", 0.0)
+    deadline = time.monotonic() + _MARK_WAIT_S + camera.clock.real_seconds(2 * period_s)
+    while before is not None:
+        try:
+            counts = before(t)
+        except Exception:  # noqa: BLE001 - those frames left its buffer: count them as grabbed
+            break
+        if counts is not None:
+            return counts
+        if time.monotonic() > deadline:
+            break
+        time.sleep(0.005)
+    return camera.frames_grabbed, camera.dropped
+
+
+def _mocap_frames_between(client: Any, t0: float, t1: float) -> int | None:
+    """Frames the client accepted of those exposed between host times ``t0`` and ``t1`` (the
+    samples of its first body, on the server's clock), once one exposed after ``t1`` has
+    arrived (at most :data:`_MARK_WAIT_S` real seconds); None without a body or a clock
+    estimate, or when none arrives."""
+    body = next(iter(client.bodies), None)
+    if body is None:
+        return None
+    deadline = time.monotonic() + _MARK_WAIT_S
+    while True:
+        est = client.clock_estimate
+        if est is not None:
+            try:
+                s = np.asarray(client.samples(body)["server_time_s"])
+            except Exception:  # noqa: BLE001
+                return None
+            s0, s1 = (float(x) for x in est.to_server(np.array([t0, t1])))
+            if len(s) and s.max() >= s1:
+                return int(np.count_nonzero((s >= s0) & (s < s1)))
+        if time.monotonic() > deadline:
+            return None
+        time.sleep(0.005)
 
 
 def _server_frame(client: Any) -> tuple[int, float] | None:

@@ -644,9 +644,14 @@ def test_doctor_reads_the_simulated_rig_without_moving_the_stage(tmp_path):
     assert f.camera.frame_shape == (1080, 1920, 3) and f.camera.encoded_frame_bytes > 0
     assert set(f.mocap.described_bodies) >= {"cubesat", "camera_support"}
     assert len(f.mocap.echoes) >= 4 and f.mocap.clock_source == "echo"
-    # the frames were counted over 0.5 s of the world clock at the configured rates
-    assert f.camera.frames_in_window == pytest.approx(15, abs=3)
-    assert f.mocap.frames_in_window == pytest.approx(60, abs=12)
+    # the frames exposed in the counting window (0.5 s of the world clock, and however long
+    # the host took around it) at the configured rates, to the window's rounding to a frame
+    # (and, for the mocap, its clock estimate's error, well under a frame on loopback)
+    dt = f.camera.window_s
+    assert dt >= 0.5 and f.mocap.window_s == dt
+    assert f.camera.frames_in_window == pytest.approx(SIM.camera.fps * dt, abs=1)
+    assert f.camera.dropped_in_window == 0
+    assert f.mocap.frames_in_window == pytest.approx(SIM.mocap.rate_hz * dt, abs=2)
     assert f.mocap.server_rate_hz == pytest.approx(120, rel=0.05)
 
 
@@ -722,7 +727,8 @@ def test_doctor_on_a_natnet_server_with_other_body_names_and_no_echo(tmp_path):
     assert v["mocap.bodies"].status == "FAIL" and "CubeSat" in v["mocap.bodies"].summary
     assert v["mocap.stream"].status == "OK", v["mocap.stream"].summary
     assert v["mocap.clock"].status == "WARN" and "one-way" in v["mocap.clock"].summary
-    assert report.facts.mocap.frames_in_window == pytest.approx(50, abs=10)
+    m = report.facts.mocap
+    assert m.window_s >= 0.5 and m.frames_in_window == pytest.approx(100 * m.window_s, abs=2)
     assert report.facts.mocap.server_rate_hz == pytest.approx(100, rel=0.05)
 
 

@@ -154,6 +154,20 @@ def test_a_frame_that_left_the_ring_buffer_is_reported():
         assert cam.frame_after(mid(16) + 1e-6, timeout_s=1.0).counter == 17
 
 
+def test_frames_grabbed_before_a_time_count_on_the_frames_own_times():
+    src, cam = make(regular_shots(20, period=PERIOD, t0=T0, skip=(5, 9, 10)), buffer_frames=6)
+    with cam:
+        cam.start()
+        assert cam.grabbed_before(mid(30)) is None  # no frame that late yet: ask again
+        cam.frame_after(mid(19), timeout_s=1.0)
+        # 17 frames grabbed (0-19 less 5, 9 and 10); the buffer holds the last 6: 14..19
+        assert cam.grabbed_before(mid(19) + 1e-6) is None  # nothing grabbed after it yet
+        assert cam.grabbed_before(mid(15)) == (12, 3)  # 0-14 less the 3 dropped
+        assert cam.grabbed_before(mid(14)) == (11, 3)
+        with pytest.raises(DeviceStateError, match="left the ring buffer"):
+            cam.grabbed_before(mid(12))  # 13 has left the buffer: ask sooner
+
+
 def test_frame_after_waits_for_a_future_frame():
     src, cam = make(regular_shots(10, period=PERIOD, t0=T0), gate=True)
     out = {}
