@@ -17,6 +17,7 @@ order of 0.002 px here.
 from __future__ import annotations
 
 import math
+import time
 
 import cv2
 import numpy as np
@@ -218,7 +219,12 @@ def test_free_running_timeline_lazy_frames_and_records():
         assert f.host_time_s == pytest.approx(src.slot_mid(k), abs=1e-9)
         assert src.slot_mid(k) >= t > src.slot_mid(k - 1)
         assert f.image.shape == (720, 1280, 3)
-        assert cam.frames_grabbed >= 50  # the camera ran at 30 fps meanwhile...
+        # the camera ran at 30 fps meanwhile (the grabber reads every frame up to the clock's
+        # 2 s, on its own thread: wait for it, a loaded machine can hold it for seconds)...
+        deadline = time.monotonic() + 30.0
+        while cam.frames_grabbed < 50 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert cam.frames_grabbed >= 50
         rec = w.render_record(k)  # ...but only the frame taken was rendered
         assert len(w.renders) == n_before + 1
         assert rec.exposure_mid_s == pytest.approx(f.host_time_s, abs=1e-12)
