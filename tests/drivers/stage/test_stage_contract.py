@@ -260,8 +260,9 @@ class TestStageContract:
                             raise
                         except DeviceError:
                             pass  # the loss itself, reported once more by another thread
-        # bounded: the worst case is a reply timeout with one retry, plus scheduling slack
-        assert time.monotonic() - t0 < 4 * TIMEOUT_S + 2.0
+        # bounded: the worst case is a reply timeout with one retry (0.6 s), never the 30 s
+        # motion wait; the bound leaves room for a loaded machine's stalls (3.7 s seen in CI)
+        assert time.monotonic() - t0 < 15.0
         sim.clear_faults()
         if fault == "stall":
             stage.clear_fault()

@@ -131,14 +131,16 @@ def test_truncated_frame_then_silence_is_a_protocol_error() -> None:
     """APT has no checksum: a frame cut short is caught when the rest never comes."""
     axis = standalone_axis(10.0, homed=True)
     with running("apt", axis, "K10CR1") as sim:
-        stage = AptStage(sim.link_path, clock=axis.clock, timeout_s=1.5, purge_dwell_s=0,
+        # a reply timeout far longer than the link's 0.5 s truncation timer, so that the two
+        # are told apart by more than a loaded machine's scheduling stall (3.7 s seen in CI)
+        stage = AptStage(sim.link_path, clock=axis.clock, timeout_s=10.0, purge_dwell_s=0,
                          status_updates=False, query_retries=0)
         try:
             sim.inject(Fault.TRUNCATE)  # half a frame, then silence
             t0 = time.monotonic()
             with pytest.raises(ProtocolError, match="truncated"):
                 stage.status()
-            assert time.monotonic() - t0 < 1.5  # the link's 0.5 s truncation timer, not the timeout
+            assert time.monotonic() - t0 < 5.0  # the truncation timer, not the reply timeout
             sim.clear_faults()
             assert not stage.status().moving
         finally:
