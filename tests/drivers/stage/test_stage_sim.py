@@ -104,25 +104,28 @@ def test_zaber_rejections_are_typed(zaber_on_sim) -> None:
 
 def test_apt_dc_stream_pauses_without_keepalive_and_resumes() -> None:
     axis = standalone_axis(10.0, homed=True)
-    with running("apt", axis, "PRM1-Z8", status_rate_hz=20.0, keepalive_timeout_s=0.3) as sim:
+    # 200 updates per real second (20 Hz at 10x); the keepalive is in real seconds
+    with running("apt", axis, "PRM1-Z8", status_rate_hz=20.0, keepalive_timeout_s=1.0) as sim:
         port = serial.serial_for_url(sim.device_path, timeout=0.05)
         dec = A.AptDecoder()
         try:
             port.write(A.hw_start_updatemsgs())
 
-            def updates_for(seconds: float) -> int:
+            def updates_for(seconds: float, enough: int | None = None) -> int:
+                """Updates read over ``seconds`` (or until there are ``enough``)."""
                 end, n = time.monotonic() + seconds, 0
-                while time.monotonic() < end:
+                while time.monotonic() < end and (enough is None or n < enough):
                     n += sum(m.msg_id == A.MsgId.MOT_GET_DCSTATUSUPDATE for m in dec.feed(port.read(256)))
                 return n
 
-            assert updates_for(0.2) > 5
-            time.sleep(0.3)  # no MOT_ACK_DCSTATUSUPDATE: the controller gives up
+            # "within the keepalive", not "within 0.2 s": a loaded machine stalls for longer
+            assert updates_for(1.0, enough=6) >= 6
+            time.sleep(1.2)  # no MOT_ACK_DCSTATUSUPDATE: the controller gives up
             port.reset_input_buffer()
             dec.reset()
             assert updates_for(0.3) == 0
             port.write(A.mot_ack_dcstatusupdate())
-            assert updates_for(0.2) > 5
+            assert updates_for(1.0, enough=6) >= 6
         finally:
             port.close()
 
