@@ -13,6 +13,7 @@ import logging
 import os
 import shutil
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,9 @@ from rigcore.errors import ConfigError
 from sessions import open_session, validate_session
 from sessions.results import read_results
 
-pytestmark = pytest.mark.timeout(240)
+# a hang guard, not a time check: the worker runs at nice +10, so a loaded machine starves it
+# (under 4 busy loops on the 2 cores the calibration test took 233 s, the resume test 133 s)
+pytestmark = pytest.mark.timeout(480)
 
 
 def rig_config(**live) -> cfgmod.RigConfig:
@@ -123,8 +126,16 @@ def test_resume_resumes_the_live_results(tmp_path, methods):
     acq: Acquisition | None = None
 
     def stop_once_some_are_done(p) -> None:
-        # stop once the worker has written a frame (its start takes seconds on a busy machine)
-        if p.done >= 3 and acq.live is not None and acq.live.stats["markers"].processed >= 1:
+        # stop at frame 3 once the worker has written a frame. Its start takes seconds, far
+        # more on a loaded machine, where the sweep went on recording meanwhile (up to all 40
+        # frames) and the resumed run's backlog of them ran past the test's timeout: so wait
+        # for it here (the acquisition waits too) and the first run records about 3 frames
+        if p.done >= 3 and not stop.is_set() and acq.live is not None:
+            deadline = time.monotonic() + 180.0
+            while (acq.live.alive and acq.live.stats["markers"].processed < 1
+                   and time.monotonic() < deadline):
+                time.sleep(0.05)
+                acq.live.poll()
             stop.set("test stop")
 
     acq = Acquisition(rig_config(), out, max_frames=40, live=LiveOptions(methods=("markers",)),
