@@ -118,7 +118,10 @@ def test_run_standalone_serves_until_stopped():
         sim = ready[0]
         with NatNetClient(NatNetOptions(command_port=sim.command_port, bodies=("cubesat",))) as c:
             assert c.wait_for_frames(10, 2.0)
-            T0 = c.pose_at("cubesat", time.monotonic() - 0.05)
+            # at a received sample's time (50 ms before "now" may be after the newest sample
+            # when the host held the receiving thread back)
+            t_newest = float(c.samples("cubesat")["host_time_s"].max())
+            T0 = c.pose_at("cubesat", t_newest - 0.015)
             assert T0.valid
     finally:
         stop.set()
