@@ -472,6 +472,9 @@ class Acquisition:
         self._flagged = 0
         # a frame taken for a crossing whose exposure the stage track does not reach yet
         self._pending_frame: tuple[int, Any] | None = None
+        #: the camera frame whose dropped_before is counted in progress.dropped: triggers that
+        #: fall in one gap share the frame after it, and its drops are counted once
+        self._drops_counted_at: int | None = None
         self._preflight_notes: list[str] = []
 
     # ------------------------------------------------------------------ session
@@ -820,7 +823,9 @@ class Acquisition:
         flags = []
         if frame.dropped_before:
             flags.append("dropped_frames")
-            self.progress.dropped += int(frame.dropped_before)
+            if frame.counter != self._drops_counted_at:
+                self._drops_counted_at = frame.counter
+                self.progress.dropped += int(frame.dropped_before)
         row: dict[str, Any] = {
             "nominal_angle_deg": float("nan") if nominal_deg is None else nominal_deg,
             "angle_deg": float("nan") if angle_deg is None else angle_deg,

@@ -197,9 +197,10 @@ def test_camera_drops_flagged(tmp_path: Path) -> None:
                if "dropped_frames" in str(x)]
     assert flagged == [4, 5, 6], f[["index", "camera_frame_counter", "flags"]]
     assert f["camera_frame_counter"].nunique() == 8  # 4, 5 and 6 share the gap's first frame
-    assert summary.dropped_frames > 0
+    # the gap's frames, counted once (not once per trigger that fell in it)
     gap_frames = 3 * a.step_deg / a.speed_deg_s * cfg.camera.fps
-    assert s.meta.metadata["camera_dropped_frames"] >= math.floor(gap_frames)
+    assert summary.dropped_frames == s.meta.metadata["camera_dropped_frames"]
+    assert summary.dropped_frames in (math.floor(gap_frames), math.ceil(gap_frames))
 
 
 def test_stage_stops_answering_ends_cleanly(tmp_path: Path) -> None:
