@@ -859,11 +859,13 @@ class Acquisition:
             p = rig.mocap.pose_at(body, t_exp)
             if p.valid or time.monotonic() > deadline:
                 return p
-            if rig.clock.now() < t_exp + self.cfg.mocap.max_gap_s:
-                time.sleep(0.002)
-                continue
-            # the latest samples are past the exposure: invalid means a real gap
-            return p
+            # the exposure is after the last tracked sample and no sample says tracking was
+            # lost: the samples after it have not arrived yet (the clock being past it says
+            # nothing of the samples: a host that holds the receiving thread back delays them)
+            waiting = p.extrapolated_s > 0 and p.reason != "tracking lost"
+            if rig.clock.now() >= t_exp + self.cfg.mocap.max_gap_s and not waiting:
+                return p  # samples past the exposure give no pose: a real gap
+            time.sleep(0.002)
 
     # ------------------------------------------------------------------ calibration set
     def _calibration(self, rig: Rig, rec: _Recorder, first: int, total: int) -> None:

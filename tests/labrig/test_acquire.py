@@ -203,21 +203,63 @@ def test_camera_drops_flagged(tmp_path: Path) -> None:
     assert summary.dropped_frames in (math.floor(gap_frames), math.ceil(gap_frames))
 
 
+def test_the_pose_at_an_exposure_waits_for_late_samples_and_not_for_a_real_outage() -> None:
+    """The mocap's samples reach the host late when its receiving thread is held back: the
+    clock being past the exposure does not mean the samples are (the demo's calibration
+    session lost 4 of 6 support poses under load that way)."""
+    import types
+
+    from drivers.mocap.history import BodyPose
+
+    class LateMocap:
+        """The samples after the exposure arrive at the ``arrive``-th question."""
+
+        def __init__(self, arrive: int, lost: bool = False) -> None:
+            self.asked, self.arrive, self.lost = 0, arrive, lost
+
+        def pose_at(self, body, t):
+            self.asked += 1
+            if self.asked < self.arrive:
+                return BodyPose(False, np.eye(4), "0.050 s after the last tracked sample", t, 0.05)
+            if self.lost:
+                return BodyPose(False, np.eye(4), "tracking lost", t, 0.0)
+            return BodyPose(True, np.eye(4), "ok", t)
+
+    acq = Acquisition(rig_config(), Path("unused"))
+    clock = types.SimpleNamespace(now=lambda: 100.0)  # long past the exposure at 10 s
+    late = LateMocap(arrive=20)
+    assert acq._pose_at_exposure(types.SimpleNamespace(mocap=late, clock=clock), "b", 10.0).valid
+    assert late.asked == 20
+    # a real outage (samples after the exposure say tracking was lost) is said at once
+    lost = LateMocap(arrive=1, lost=True)
+    p = acq._pose_at_exposure(types.SimpleNamespace(mocap=lost, clock=clock), "b", 10.0)
+    assert not p.valid and p.reason == "tracking lost" and lost.asked == 1
+    # samples that never come: invalid after the bounded wait (1 s at most)
+    t0 = time.monotonic()
+    never = LateMocap(arrive=10**9)
+    assert not acq._pose_at_exposure(types.SimpleNamespace(mocap=never, clock=clock), "b", 10.0).valid
+    assert time.monotonic() - t0 >= min(1.0, acq.cfg.mocap.timeout_s)
+
+
 def test_stage_stops_answering_ends_cleanly(tmp_path: Path) -> None:
     cfg = rig_config()
     cfg = dataclasses.replace(cfg, stage=dataclasses.replace(cfg.stage, timeout_s=0.5))
 
+    fault_at: list[float] = []
+
     def on_progress(p) -> None:
         if p.done == 3:
             acq.rig.simulators["stage"].inject("no_reply")
+            fault_at.append(time.monotonic())
 
     # Status samples queue up while the host writes frames; on a loaded machine the queue held
     # 13 frames' worth at the moment of the fault, so a short sweep could finish from the queue
     # alone. 200 frames (112 s of simulated sweep) is far more than any queue holds.
-    t0 = time.monotonic()
     acq = Acquisition(cfg, tmp_path / "s", max_frames=200, on_progress=on_progress)
     summary = acq.run()
-    assert time.monotonic() - t0 < 60
+    # bounded from the fault on (the set-up before it takes a minute on a loaded machine):
+    # the queued frames, then the 0.5 s stage timeout, not a hang
+    assert time.monotonic() - fault_at[0] < 60
     assert summary.status == "interrupted", summary.reason
     assert "stage" in summary.reason.lower()
     s = open_session(tmp_path / "s")
