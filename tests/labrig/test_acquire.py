@@ -244,27 +244,28 @@ def test_the_pose_at_an_exposure_waits_for_late_samples_and_not_for_a_real_outag
 def test_stage_stops_answering_ends_cleanly(tmp_path: Path) -> None:
     cfg = rig_config()
     cfg = dataclasses.replace(cfg, stage=dataclasses.replace(cfg.stage, timeout_s=0.5))
-
-    fault_at: list[float] = []
+    fault_deg: list[float] = []
 
     def on_progress(p) -> None:
         if p.done == 3:
             acq.rig.simulators["stage"].inject("no_reply")
-            fault_at.append(time.monotonic())
+            fault_deg.append(math.degrees(acq.rig.world.stage.state()[0]))
 
     # Status samples queue up while the host writes frames; on a loaded machine the queue held
     # 13 frames' worth at the moment of the fault, so a short sweep could finish from the queue
-    # alone. 200 frames (112 s of simulated sweep) is far more than any queue holds.
+    # alone. 200 frames (112 s of simulated sweep) is far more than any queue holds. The run
+    # writes the frames of the samples sent before the fault, then stops: how long that takes
+    # depends on the host (30 s, 2 minutes under load), which frames it writes does not; a
+    # run that does not end is the suite's timeout (300 s)
     acq = Acquisition(cfg, tmp_path / "s", max_frames=200, on_progress=on_progress)
     summary = acq.run()
-    # bounded from the fault on (the set-up before it takes a minute on a loaded machine):
-    # the queued frames, then the 0.5 s stage timeout, not a hang
-    assert time.monotonic() - fault_at[0] < 60
     assert summary.status == "interrupted", summary.reason
     assert "stage" in summary.reason.lower()
     s = open_session(tmp_path / "s")
     assert s.status == "interrupted" and s.meta.reason
     assert 3 <= len(s.frames) < 200
+    # no frame after the fault: every one was triggered by a sample the stage sent before it
+    assert s.frames["nominal_angle_deg"].max() <= fault_deg[0]
     assert validate_session(tmp_path / "s").ok
 
 

@@ -14,7 +14,9 @@ SMALL_GRID = {"silhouette": {"grid": {"ranges_mm": [1600.0], "elevations_deg": [
                                       "azimuth_step_deg": 30.0}}}
 
 
-@pytest.mark.timeout(240)
+# a hang guard, not a time check: the live worker runs at nice +10, and under 4 busy loops on
+# the 2 cores its backlog was still running at 240 s (the calibration and sweep were done)
+@pytest.mark.timeout(480)
 def test_short_demo_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setenv("LABRIG_CACHE_DIR", str(tmp_path / "cache"))  # the view database
     lines: list[str] = []
