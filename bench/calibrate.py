@@ -90,12 +90,14 @@ def simcam_rig(seed: int, n_images: int, noise: NoiseModel | None = None
 
 def subset(rig: SyntheticCalibration, n: int) -> SyntheticCalibration:
     """The first ``n`` images of a rig (the first ``n`` views of the plan)."""
-    cut = [getattr(rig, f)[:n] if f in ("T_world_support", "images", "truth_T_world_support",
-                                          "truth_centres_uv") and getattr(rig, f) is not None
-           else getattr(rig, f) for f in ("camera", "T_world_support", "markers_world", "images",
-                                         "truth_T_support_cam", "truth_T_world_support",
-                                         "truth_markers_world", "truth_centres_uv")]
-    return SyntheticCalibration(*cut)
+    fields = ("camera", "T_world_support", "markers_world", "images", "truth_T_support_cam",
+              "truth_T_world_support", "truth_markers_world", "truth_centres_uv", "truth_visible",
+              "support_sigma")
+    per_image = ("T_world_support", "images", "truth_T_world_support", "truth_centres_uv",
+                 "truth_visible", "support_sigma")
+    cut = {f: getattr(rig, f)[:n] if f in per_image and getattr(rig, f) is not None
+           else getattr(rig, f) for f in fields}
+    return SyntheticCalibration(**cut)
 
 
 PEERS = ("ours (joint LM)", "per-image resection, robust mean", "cv2 Li (RobotWorldHandEye)",
@@ -117,6 +119,7 @@ class Tally:
     intr_z: list = field(default_factory=list)  # (est - true) / reported sigma, per intrinsic
     intr_obs: list = field(default_factory=list)
     intr_given_z: list = field(default_factory=list)  # (given - true) / prior sigma
+    factors: list = field(default_factory=list)  # the joint solution's variance factors
     fails: int = 0
     problems: int = 0
 
@@ -124,13 +127,16 @@ class Tally:
 def evaluate(t: Tally, rig: SyntheticCalibration, cam: CameraModel, seed: int, centres: bool,
              options: CalibrationOptions | None = None) -> None:
     t0, c0 = time.perf_counter(), time.process_time()
-    res = calibrate(rig.images, rig.T_world_support, rig.markers_world, cam, PRIOR, options, rng=seed)
+    res = calibrate(rig.images, rig.T_world_support, rig.markers_world, cam, PRIOR, options, rng=seed,
+                    support_sigma=rig.support_sigma)
     t.times.append(time.perf_counter() - t0)
     t.cpu.append(time.process_time() - c0)
     if not res.has_transform:
         t.fails += 1
         return
     t.problems += bool(res.problems)
+    if res.joint is not None:
+        t.factors.append(dict(res.joint.variance_factors))
     if centres:
         opts = MarkerDetectorOptions()
         for rep, img, uv in zip(res.images, rig.images, rig.truth_centres_uv, strict=True):
@@ -211,6 +217,12 @@ def report(title: str, t: Tally, n_images: int) -> None:
           f"(per axis: {', '.join(f'{100 * v:.0f}' for v in ax.mean(axis=0))})")
     print(f"  the bounds themselves: position median {1e3 * np.median(B[:, 0]):.3f} mm, angle median "
           f"{np.degrees(np.median(B[:, 1])):.4f} deg")
+    if t.factors and t.factors[0]:
+        print("  mocap noise estimated from the views over the stated (variance factors, median "
+              "[10th, 90th percentile]): " + ", ".join(
+                  f"{k} {np.median([f[k] for f in t.factors]):.2f} "
+                  f"[{np.percentile([f[k] for f in t.factors], 10):.2f}, "
+                  f"{np.percentile([f[k] for f in t.factors], 90):.2f}]" for k in t.factors[0]))
     if t.intr_z:
         Z, G, Ob = np.array(t.intr_z), np.array(t.intr_given_z), np.array(t.intr_obs)
         print("camera model: error over the reported sigma (RMS; 1 if the sigmas are honest), "
@@ -233,16 +245,33 @@ def main() -> None:
     ap.add_argument("--markers", type=int, default=10, help="markers of the synthetic field")
     ap.add_argument("--camera", choices=["synthetic", "sim"], default="sim")
     ap.add_argument("--mocap-rotation-deg", type=float, default=math.degrees(NoiseModel.mocap_rotation_rad),
-                    help="the simulated mocap's support-rotation noise (1 sigma per axis), also "
-                         "given to the calibration (the angle's floor: this / sqrt(images))")
+                    help="the simulated mocap's white rotation jitter of each sample (1 sigma per axis)")
+    ap.add_argument("--mocap-systematic-deg", type=float, default=0.01,
+                    help="the simulated mocap's per-view systematic rotation error (1 sigma per "
+                         "axis; the simulation setting mocap_rotation_systematic_deg), also "
+                         "stated to the calibration")
+    ap.add_argument("--mocap-systematic-mm", type=float, default=0.1,
+                    help="the per-view systematic position error (mocap_position_systematic_mm)")
+    ap.add_argument("--dwell-samples", type=int, default=100,
+                    help="mocap samples averaged per view (the acquisition's 1 s dwell at 100 Hz; "
+                         "1: one sample, as the acquisition took before)")
     a = ap.parse_args()
     # one core, as the target says: OpenCV's own threads (blur, morphology, Hough) off, BLAS is
     # single-threaded inside the calibration already
     cv2.setNumThreads(1)
-    rot = math.radians(a.mocap_rotation_deg)
-    noise = NoiseModel(mocap_rotation_rad=rot)
-    # the calibration is told the noise (a floor keeps the prior's weight finite)
-    options = CalibrationOptions(solve=SolveOptions(mocap_rotation_sigma_rad=max(rot, math.radians(1e-4))))
+    rot, sys_r = math.radians(a.mocap_rotation_deg), math.radians(a.mocap_systematic_deg)
+    jit_t, sys_t = NoiseModel.mocap_position_m, a.mocap_systematic_mm * 1e-3
+    noise = NoiseModel(mocap_rotation_rad=rot, mocap_rotation_systematic_rad=sys_r,
+                       mocap_position_systematic_m=sys_t, mocap_samples=a.dwell_samples)
+    # the calibration is told the noise as a rig's configuration states it: one sample's
+    # whole error, and the systematic part that a dwell mean keeps (floors keep the priors'
+    # weights finite); the dwell means' standard errors come with the data
+    tiny_r, tiny_t = math.radians(1e-4), 1e-7
+    options = CalibrationOptions(solve=SolveOptions(
+        mocap_rotation_sigma_rad=max(math.hypot(rot, sys_r), tiny_r),
+        mocap_position_sigma_m=max(math.hypot(jit_t, sys_t), tiny_t),
+        mocap_rotation_systematic_rad=max(sys_r, tiny_r),
+        mocap_position_systematic_m=max(sys_t, tiny_t)))
     t_start = time.perf_counter()
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     sizes = sorted(set(a.images))
@@ -262,8 +291,11 @@ def main() -> None:
                      f"exact), seeds {seeds.start}-{seeds.stop - 1}")
         else:
             title = (f"simulated ZED, {n} images, 12-marker field, the session's FACTORY intrinsics "
-                     f"corrected with their uncertainty as the prior (default), mocap rotation "
-                     f"noise {a.mocap_rotation_deg:g} deg, seeds {seeds.start}-{seeds.stop - 1}")
+                     f"corrected with their uncertainty as the prior (default), support pose the "
+                     f"mean of {a.dwell_samples} mocap sample(s) (jitter {a.mocap_rotation_deg:g} "
+                     f"deg, {1e3 * jit_t:g} mm per sample; systematic {a.mocap_systematic_deg:g} "
+                     f"deg, {a.mocap_systematic_mm:g} mm per view), seeds "
+                     f"{seeds.start}-{seeds.stop - 1}")
         report(title, tallies[n], n)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak memory (max RSS): {peak:.0f} MB; whole benchmark {time.perf_counter() - t_start:.0f} s")

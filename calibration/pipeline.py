@@ -162,6 +162,7 @@ def calibrate(
     options: CalibrationOptions | None = None,
     rng: np.random.Generator | int | None = None,
     detections: list[MarkerDetections] | None = None,
+    support_sigma: ArrayLike | None = None,
 ) -> CalibrationResult:
     """Calibrate ``T_support_cam`` from images of the marker field (see the module docstring).
 
@@ -176,6 +177,10 @@ def calibrate(
     options : settings.
     rng : seed or generator (RANSAC, Monte Carlo).
     detections : precomputed detections (one per image) instead of ``images``.
+    support_sigma : (N, 2) measured 1-sigma per axis of each support pose, (position m,
+        rotation rad): the standard error of its mean over the view's dwell (recorded by
+        the acquisition); None (or a NaN row) for support poses of one mocap sample
+        (:func:`calibration.solve.support_sigmas`).
 
     Returns
     -------
@@ -194,6 +199,12 @@ def calibrate(
     n = len(detections)
     log.debug("markers detected per image: %s", [len(d) for d in detections])
     Tws, X = _check_inputs(T_world_support, markers_world, n)
+    sup = None
+    if support_sigma is not None:
+        sup = np.asarray(support_sigma, dtype=float)
+        if sup.shape != (n, 2) or np.any(sup < 0) or np.any(np.isinf(sup)):
+            raise ValueError(f"support_sigma must be ({n}, 2) values >= 0 (NaN: one sample), "
+                             f"got {sup.shape}")
     res = CalibrationResult(False, images=[ImageReport(i, False, detections=d, n_detections=len(d))
                                            for i, d in enumerate(detections)])
     field_problem = marker_field_problem(X)
@@ -219,7 +230,8 @@ def calibrate(
         res.problems.append(f"too few usable images: {len(used)} of {n}, need at least "
                             f"{o.solve.min_images}; record more images with the markers in view")
         return res
-    sol = _adjust(res, detections, used, Tws, X, camera, T_init, o.solve)
+    sol = _adjust(res, detections, used, Tws, X, camera, T_init, o.solve,
+                  None if sup is None else sup[used])
     _uncertainty(res, sol, o.solve, r)
     res.success = not res.problems
     return res
@@ -313,20 +325,23 @@ def _consistent_images(res: CalibrationResult, Tws: Array, poses: list[int],
 
 def _adjust(res: CalibrationResult, detections: list[MarkerDetections], used: list[int],
             Tws: Array, X: Array, camera: CameraModel, T_init: Array,
-            options: SolveOptions) -> JointSolution:
+            options: SolveOptions, support_sigma: Array | None = None) -> JointSolution:
     """Step (3b): the joint adjustment over the used images' kept markers.
 
     Puts the transform, its covariance and the pixel noise in ``res``, each used image's
     inliers and RMS, and the residual statistics.
     """
-    uv_l, mk_l = [], []
+    uv_l, mk_l, rms_l = [], [], []
     for i in used:
         mi = res.images[i].marker_index
         det = np.flatnonzero(mi >= 0)
         uv_l.append(detections[i].centres_uv[det])
         mk_l.append(mi[det])
-    obs = Observations.from_lists(uv_l, mk_l)
-    sol = solve_joint(obs, Tws[used], X, camera, T_init, options)
+        e = detections[i].edge_rms_px
+        rms_l.append(e[det] if len(e) == len(mi) else np.zeros(len(det)))
+    scales = centre_noise_scale(rms_l, options.centre_noise_power)
+    obs = Observations.from_lists(uv_l, mk_l, scales)
+    sol = solve_joint(obs, Tws[used], X, camera, T_init, options, support_sigma)
     res.joint = sol
     res.T_support_cam = sol.T_support_cam
     res.covariance = sol.covariance
@@ -372,6 +387,32 @@ def _uncertainty(res: CalibrationResult, sol: JointSolution, options: SolveOptio
             "with markers".format(rep_b["position_norm"][1] * 1e3, np.degrees(rep_b["angle_norm"][1]),
                                   options.max_position_bound_m * 1e3,
                                   np.degrees(options.max_angle_bound_rad)))
+
+
+def centre_noise_scale(edge_rms_per_image: list[ArrayLike], power: float) -> list[Array] | None:
+    """Each marker centre's noise relative to a typical one's, from its ellipse fit (per image).
+
+    A marker whose rim is touched by clutter or partly hidden fits its ellipse worse, and
+    its centre is off by more: on the simulated ZED's calibration views (tuning seeds 0-49,
+    12 500 centres) the centre error's RMS is 0.015 px where the fit's edge RMS is at most
+    the session's median, 0.03 px at 1.2-1.5 times it, 0.06 px at 1.5-1.75, 0.11 px at
+    2-2.5 and beyond. The scale is ``max(1, edge_rms / median) ** power`` (``power`` 2
+    follows those figures to within their spread); None when the fits give no edge RMS
+    (the centroid refinement) or ``power`` is 0, so every centre counts alike.
+    """
+    if power <= 0 or not edge_rms_per_image:
+        return None
+    allv = np.concatenate([np.asarray(e, dtype=float).reshape(-1) for e in edge_rms_per_image])
+    ok = np.isfinite(allv) & (allv > 0)
+    if not ok.any():
+        return None
+    ref = float(np.median(allv[ok]))
+    out = []
+    for e in edge_rms_per_image:
+        v = np.asarray(e, dtype=float).reshape(-1)
+        ratio = np.where(np.isfinite(v) & (v > 0), v / ref, 1.0)
+        out.append(np.maximum(1.0, ratio) ** power)
+    return out
 
 
 def _image_problems(res: CalibrationResult) -> str:

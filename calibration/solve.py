@@ -130,13 +130,23 @@ class SolveOptions:
     ----------
     ransac_threshold_px : inlier threshold of the per-image P3P-RANSAC.
     min_image_inliers : fewest inlier markers of a usable image.
-    mocap_position_sigma_m, mocap_rotation_sigma_rad : noise of each measured support
-        pose (1 sigma per axis).
+    mocap_position_sigma_m, mocap_rotation_sigma_rad : error of a support pose from one
+        mocap sample (1 sigma per axis): jitter and systematic error together.
+    mocap_position_systematic_m, mocap_rotation_systematic_rad : error of a support pose
+        that is the mean of a static view's samples (``solve_joint(support_sigma=...)``)
+        beyond the mean's measured standard error: what the samples of one placement share
+        (the mocap's volume-calibration residual and marker-visibility pattern there), which
+        no averaging removes. The defaults: 0.1 mm, and 0.01 deg (a 0.1 mm volume error
+        varying over ~0.5 m differs by ~0.03 mm across a 0.15 m support body).
     marker_position_sigma_m : noise of each measured marker position (1 sigma per axis).
     pixel_sigma_px : image noise per coordinate; None estimates it from the residuals.
     huber_k : the Huber loss bends at this many pixel sigmas.
     outlier_sigma : residual norms beyond this many sigmas are rejected.
-    min_outlier_px : ... but never below this many pixels.
+    min_outlier_px : ... but never below this many pixels (a floor for a noise estimate
+        near zero; the simulated ZED's centres are good to ~0.012 px, and a floor of
+        0.25 px let centres 20 sigma off, a marker's rim touched by clutter or partly
+        hidden, keep their full weight: 5 sigma without it was 4-9 % more accurate on the
+        tuning seeds 0-49, bench/calibrate.py).
     max_iterations : LM iterations per round.
     image_consistency_m, image_consistency_rad : an image whose own ``T_support_cam``
         is further than this from the robust mean of all images is rejected.
@@ -159,17 +169,30 @@ class SolveOptions:
     observable_ratio : an intrinsic whose posterior sigma is below this fraction of its
         prior sigma is reported as observable (the views constrain it); otherwise the
         prior alone stands.
+    centre_noise_power : a marker centre's noise grows with its ellipse fit's edge RMS over
+        the session's median to this power (:func:`calibration.pipeline.centre_noise_scale`;
+        0: every centre alike).
+    variance_components : groups of priors whose noise is estimated from the data as well
+        (``support_position``, ``support_rotation``, ``markers``): the stated sigmas of a
+        group are multiplied by its variance factor (:func:`_prior_variance_factors`), so
+        a mocap whose per-view error is larger than stated (a systematic part that the
+        dwell's samples cannot show) widens the bounds by what the views reveal.
+    min_component_redundancy : a group whose redundancy is below this keeps its stated sigmas.
+    min_variance_factor : the estimated factors never go below this (1: the stated noise
+        is a lower bound, the data may only widen it).
     """
 
     ransac_threshold_px: float = field(default=2.0, metadata=limits(gt=0, unit='px'))
     min_image_inliers: int = field(default=6, metadata=limits(ge=4))
     mocap_position_sigma_m: float = field(default=1e-4, metadata=limits(gt=0, unit='m'))
     mocap_rotation_sigma_rad: float = field(default=math.radians(0.03), metadata=limits(gt=0, unit='rad'))
+    mocap_position_systematic_m: float = field(default=1e-4, metadata=limits(gt=0, unit='m'))
+    mocap_rotation_systematic_rad: float = field(default=math.radians(0.01), metadata=limits(gt=0, unit='rad'))
     marker_position_sigma_m: float = field(default=1e-4, metadata=limits(gt=0, unit='m'))
     pixel_sigma_px: float | None = field(default=None, metadata=limits(gt=0, unit='px'))
     huber_k: float = field(default=3.0, metadata=limits(gt=0))
     outlier_sigma: float = field(default=5.0, metadata=limits(gt=0))
-    min_outlier_px: float = 0.25
+    min_outlier_px: float = field(default=0.05, metadata=limits(ge=0, unit="px"))
     max_iterations: int = 30
     image_consistency_m: float = field(default=0.02, metadata=limits(gt=0, unit='m'))
     image_consistency_rad: float = field(default=math.radians(1.0), metadata=limits(gt=0, unit='rad'))
@@ -180,6 +203,10 @@ class SolveOptions:
     intrinsics_sigma: tuple[float, float, float, float, float, float] | None = ZED_FACTORY_SIGMA
     intrinsics_sigma_width_px: int = field(default=1920, metadata=limits(gt=0, unit='px'))
     observable_ratio: float = field(default=0.7, metadata=limits(gt=0, le=1))
+    centre_noise_power: float = field(default=2.0, metadata=limits(ge=0))
+    variance_components: tuple[str, ...] = ("support_position", "support_rotation")
+    min_component_redundancy: float = field(default=10.0, metadata=limits(gt=0))
+    min_variance_factor: float = field(default=1.0, metadata=limits(gt=0))
 
     def __post_init__(self) -> None:
         # ranges declared with the fields (rigcore.config.check_limits); the six sigmas here
@@ -270,26 +297,37 @@ class Observations:
     image : (L,) image index of each observation.
     marker : (L,) marker index.
     uv : (L, 2) measured centres, distorted pixels.
+    scale : (L,) each centre's noise relative to the others' (None: all alike): the pixel
+        sigma of an observation is ``sigma_px * scale`` (see
+        :func:`calibration.pipeline.centre_noise_scale`).
     """
 
     image: NDArray[np.intp]
     marker: NDArray[np.intp]
     uv: Array
+    scale: Array | None = None
 
     @classmethod
-    def from_lists(cls, uv_per_image: list[ArrayLike], marker_per_image: list[ArrayLike]) -> Observations:
-        im, mk, uv = [], [], []
-        for i, (u, m) in enumerate(zip(uv_per_image, marker_per_image, strict=True)):
+    def from_lists(cls, uv_per_image: list[ArrayLike], marker_per_image: list[ArrayLike],
+                   scale_per_image: list[ArrayLike] | None = None) -> Observations:
+        im, mk, uv, sc = [], [], [], []
+        scales = scale_per_image if scale_per_image is not None else [None] * len(uv_per_image)
+        for i, (u, m, c) in enumerate(zip(uv_per_image, marker_per_image, scales, strict=True)):
             u = np.asarray(u, dtype=float).reshape(-1, 2)
             m = np.asarray(m, dtype=np.intp).reshape(-1)
             if len(u) != len(m):
                 raise ValueError(f"image {i}: {len(u)} centres for {len(m)} marker indices")
+            c = np.ones(len(m)) if c is None else np.asarray(c, dtype=float).reshape(-1)
+            if len(c) != len(m) or not np.all(np.isfinite(c)) or np.any(c <= 0):
+                raise ValueError(f"image {i}: the noise scales must be {len(m)} finite values > 0")
             im.append(np.full(len(m), i, dtype=np.intp))
             mk.append(m)
             uv.append(u)
+            sc.append(c)
         if not im:
             return cls(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros((0, 2)))
-        return cls(np.concatenate(im), np.concatenate(mk), np.concatenate(uv))
+        return cls(np.concatenate(im), np.concatenate(mk), np.concatenate(uv),
+                   None if scale_per_image is None else np.concatenate(sc))
 
 
 @dataclass
@@ -321,7 +359,7 @@ class _Problem:
     """
 
     def __init__(self, obs: Observations, Tws_meas: Array, X_meas: Array, camera: CameraModel,
-                 sig_t: float, sig_r: float, sig_m: float,
+                 sig_t: ArrayLike, sig_r: ArrayLike, sig_m: float,
                  intrinsics_sigma: ArrayLike | None = None) -> None:
         self.obs = obs
         self.n = len(Tws_meas)
@@ -330,7 +368,10 @@ class _Problem:
         self.t_meas = Tws_meas[:, :3, 3].copy()
         self.X_meas = X_meas.copy()
         self.camera = camera
-        self.sig_t, self.sig_r, self.sig_m = sig_t, sig_r, sig_m
+        # per-image 1-sigma of the support poses (n,) and of the marker positions
+        self.sig_t = np.broadcast_to(np.asarray(sig_t, dtype=float), (self.n,)).copy()
+        self.sig_r = np.broadcast_to(np.asarray(sig_r, dtype=float), (self.n,)).copy()
+        self.sig_m = float(sig_m)
         sig_k = np.zeros(6) if intrinsics_sigma is None else np.asarray(intrinsics_sigma, dtype=float)
         self.free = np.flatnonzero(sig_k > 0)  # the intrinsics that are parameters
         self.q = len(self.free)
@@ -344,9 +385,32 @@ class _Problem:
             o_img + 6 * obs.image[:, None] + np.arange(6),
             o_img + 6 * self.n + 3 * obs.marker[:, None] + np.arange(3),
         ], axis=1).astype(np.intp)  # (L, 15 + q)
-        self.prior_weights = np.r_[1.0 / self.sig_k,
-                                   np.tile(np.r_[np.full(3, 1 / sig_t), np.full(3, 1 / sig_r)], self.n),
-                                   np.full(3 * self.m, 1 / sig_m)]  # (P - 6,)
+        self._set_prior_weights()
+
+    def _set_prior_weights(self) -> None:
+        """``prior_weights`` (P - 6,): one over the prior sigmas, in the parameters' order."""
+        pose = np.column_stack([np.repeat(1 / self.sig_t[:, None], 3, axis=1),
+                                np.repeat(1 / self.sig_r[:, None], 3, axis=1)]).ravel()
+        self.prior_weights = np.r_[1.0 / self.sig_k, pose, np.full(3 * self.m, 1 / self.sig_m)]
+
+    def prior_groups(self) -> dict[str, NDArray[np.intp]]:
+        """Indices into ``prior_residuals`` / ``prior_weights`` of each group of prior rows:
+        the support positions, the support rotations, the markers (the intrinsics' prior is
+        the camera model's stated uncertainty and is not re-estimated)."""
+        o = self.q + 6 * np.arange(self.n)[:, None]
+        return {"support_position": (o + np.arange(3)).ravel(),
+                "support_rotation": (o + 3 + np.arange(3)).ravel(),
+                "markers": self.q + 6 * self.n + np.arange(3 * self.m)}
+
+    def scale_priors(self, factors: dict[str, float]) -> _Problem:
+        """The same problem with the prior sigmas of groups (:meth:`prior_groups`) times ``factors``."""
+        p = object.__new__(_Problem)
+        p.__dict__.update(self.__dict__)
+        p.sig_t = self.sig_t * factors.get("support_position", 1.0)
+        p.sig_r = self.sig_r * factors.get("support_rotation", 1.0)
+        p.sig_m = self.sig_m * factors.get("markers", 1.0)
+        p._set_prior_weights()
+        return p
 
     def camera_at(self, s: _State) -> CameraModel:
         """The camera model with the state's intrinsics corrections applied."""
@@ -359,14 +423,17 @@ class _Problem:
         """The same problem with other measured values (and intrinsics prior), for the Monte Carlo."""
         p = object.__new__(_Problem)
         p.__dict__.update(self.__dict__)
-        p.obs = Observations(self.obs.image, self.obs.marker, uv)
+        p.obs = Observations(self.obs.image, self.obs.marker, uv, self.obs.scale)
         p.R_meas, p.t_meas, p.X_meas = R_meas, t_meas, X_meas
         if k_meas is not None:
             p.k_meas = np.asarray(k_meas, dtype=float)
         return p
 
     def pixel_residuals(self, s: _State, active: NDArray[np.bool_], jac: bool):
-        """Residuals (La, 2) px of the active observations and, with ``jac``, blocks (La, 2, 15 + q)."""
+        """Residuals (La, 2) px of the active observations and, with ``jac``, blocks (La, 2, 15 + q).
+
+        With ``obs.scale`` the residuals and blocks are divided by each observation's noise
+        scale (whitened: a pixel sigma then means that of a scale-1 centre)."""
         o = self.obs
         i, j = o.image[active], o.marker[active]
         Ri, ti = s.Ri[i], s.ti[i]
@@ -375,8 +442,10 @@ class _Problem:
         dq = q - s.ts
         p = dq @ s.Rs  # R_s^T (q - t_s), row form
         cam = self.camera_at(s)
+        sc = None if o.scale is None else o.scale[active]
         if not jac:
-            return cam.project(p) - o.uv[active], None
+            r = cam.project(p) - o.uv[active]
+            return (r if sc is None else r / sc[:, None]), None
         uv, Jp = pnp.projection_jacobian(p, cam)
         r = uv - o.uv[active]
         RsT = s.Rs.T
@@ -389,6 +458,8 @@ class _Problem:
         if self.q:
             blocks.append(intrinsics_jacobian(p, uv, cam)[:, :, self.free])
         J = np.concatenate(blocks + [-A_X, A_X @ skew(dX), A_X], axis=2)
+        if sc is not None:  # whitened: each observation in units of its own noise scale
+            return r / sc[:, None], J / sc[:, None, None]
         return r, J
 
     def jacobian_dense(self, s: _State, active: NDArray[np.bool_]) -> Array:
@@ -409,8 +480,8 @@ class _Problem:
         translations and markers; for the rotations the first-order term at the small
         corrections the priors allow).
         """
-        tau = (s.ti - self.t_meas) / self.sig_t
-        phi = so3_log(s.Ri @ np.swapaxes(self.R_meas, 1, 2)) / self.sig_r
+        tau = (s.ti - self.t_meas) / self.sig_t[:, None]
+        phi = so3_log(s.Ri @ np.swapaxes(self.R_meas, 1, 2)) / self.sig_r[:, None]
         eps = (s.X - self.X_meas) / self.sig_m
         kap = (s.dk[self.free] - self.k_meas) / self.sig_k
         return np.concatenate([kap, np.column_stack([tau, phi]).ravel(), eps.ravel()])
@@ -576,6 +647,11 @@ class JointSolution:
     covariance_exact_camera : (6, 6) the covariance of ``T_support_cam`` if the intrinsics
         were exactly the estimated ones (for comparison: ``covariance`` includes their
         uncertainty).
+    support_position_sigma_m, support_rotation_sigma_rad : (N,) the support poses' prior
+        1-sigma per axis used in the covariance (stated, measured, and the variance factor).
+    marker_sigma_m : the marker positions' prior 1-sigma used.
+    variance_factors : group -> factor applied to its stated sigmas, estimated from the
+        data (``SolveOptions.variance_components``).
     """
 
     T_support_cam: Array
@@ -590,6 +666,10 @@ class JointSolution:
     condition: float
     intrinsics: IntrinsicsEstimate | None = None
     covariance_exact_camera: Array | None = None
+    support_position_sigma_m: Array | None = None
+    support_rotation_sigma_rad: Array | None = None
+    marker_sigma_m: float = float("nan")
+    variance_factors: dict = field(default_factory=dict)
     _problem: _Problem | None = field(default=None, repr=False)
     _state: _State | None = field(default=None, repr=False)
 
@@ -602,6 +682,7 @@ def solve_joint(
     camera: CameraModel,
     T_support_cam_init: ArrayLike,
     options: SolveOptions | None = None,
+    support_sigma: ArrayLike | None = None,
 ) -> JointSolution:
     """Joint robust adjustment of ``T_support_cam`` over all images (see the module docstring).
 
@@ -613,6 +694,11 @@ def solve_joint(
     camera : the camera model (distorted pixels); with ``options.intrinsics_sigma`` its
         ``fx, fy, cx, cy, k1, k2`` are the prior of their corrections (errors in variables).
     T_support_cam_init : (4, 4) starting value (e.g. the robust mean of the per-image ones).
+    support_sigma : (N, 2) the measured 1-sigma (per axis) of each support pose, ``(position
+        m, rotation rad)``: the standard error of the mean of the mocap samples over the
+        view's dwell (:func:`rigcore.geometry.robust_mean_pose`), combined with the options'
+        ``mocap_*_systematic_*`` (:func:`support_sigmas`). None (or NaN rows): poses of one
+        sample, whose error is the options' ``mocap_*_sigma_*``.
 
     Raises
     ------
@@ -632,8 +718,9 @@ def solve_joint(
         raise ValueError("observation image or marker index out of range")
     if len(obs.uv) < 3:
         raise ValueError(f"the joint problem needs at least 3 observations, got {len(obs.uv)}")
-    prob = _Problem(obs, Tws, X, camera, o.mocap_position_sigma_m, o.mocap_rotation_sigma_rad,
-                    o.marker_position_sigma_m, o.intrinsics_sigma_for(camera))
+    sig_t, sig_r = support_sigmas(o, len(Tws), support_sigma)
+    prob = _Problem(obs, Tws, X, camera, sig_t, sig_r, o.marker_position_sigma_m,
+                    o.intrinsics_sigma_for(camera))
     s = _State(T0[:3, :3].copy(), T0[:3, 3].copy(), Tws[:, :3, :3].copy(), Tws[:, :3, 3].copy(), X.copy())
     active = np.ones(len(obs.uv), dtype=bool)
     r0, _ = prob.pixel_residuals(s, active, jac=False)
@@ -659,10 +746,29 @@ def solve_joint(
     # final least-squares polish on the inliers (no robust weights) and covariance
     s, it = _lm(prob, s, active, sigma, None, o.max_iterations)
     iters += it
-    if o.pixel_sigma_px is None:
+    stated = prob
+    factors: dict[str, float] = {}
+    groups = [k for k in o.variance_components if k in prob.prior_groups()]
+    for _vc in range(4 if groups else 1):
+        if o.pixel_sigma_px is None:
+            sigma = _estimate_sigma(prob, s, active, sigma)
+        if not groups:
+            break
+        new = _prior_variance_factors(prob, s, active, sigma, groups, o.min_component_redundancy)
+        new = {k: max(o.min_variance_factor, factors.get(k, 1.0) * v) for k, v in new.items()}
+        moved = max((abs(new[k] / factors.get(k, 1.0) - 1.0) for k in new), default=0.0)
+        factors = new
+        prob = stated.scale_priors(factors)
+        s, it = _lm(prob, s, active, sigma, None, o.max_iterations)
+        iters += it
+        if moved < 0.01:
+            break
+    if groups and o.pixel_sigma_px is None:
         sigma = _estimate_sigma(prob, s, active, sigma)
     cov, cond, red, Hi, H = _covariance(prob, s, active, sigma)
     r_all, _ = prob.pixel_residuals(s, np.ones(len(active), dtype=bool), jac=False)
+    if obs.scale is not None:
+        r_all = r_all * obs.scale[:, None]  # in pixels again
     Tws_adj = np.tile(np.eye(4), (prob.n, 1, 1))
     Tws_adj[:, :3, :3], Tws_adj[:, :3, 3] = s.Ri, s.ti
     intr, cov_exact = None, None
@@ -670,7 +776,57 @@ def solve_joint(
         intr = _intrinsics_estimate(prob, s, Hi, o.observable_ratio)
         cov_exact = _covariance_without(H, slice(6, 6 + prob.q))
     return JointSolution(g.make_transform(s.Rs, s.ts), cov, sigma, active, r_all, Tws_adj, s.X.copy(),
-                         iters, red, cond, intr, cov_exact, prob, s)
+                         iters, red, cond, intr, cov_exact, prob.sig_t.copy(), prob.sig_r.copy(),
+                         prob.sig_m, dict(factors), prob, s)
+
+
+def support_sigmas(options: SolveOptions, n: int, support_sigma: ArrayLike | None = None
+                   ) -> tuple[Array, Array]:
+    """Per-image prior 1-sigma (n,) of the support positions (m) and rotations (rad).
+
+    A support pose from one mocap sample: the options' ``mocap_position_sigma_m`` /
+    ``mocap_rotation_sigma_rad``. A dwell mean (a finite row of ``support_sigma`` (n, 2),
+    the measured standard error of the mean): that, and in quadrature the per-view error
+    that no averaging removes, ``mocap_position_systematic_m`` /
+    ``mocap_rotation_systematic_rad``. A NaN row: that image's pose is one sample.
+    """
+    sig_t = np.full(n, float(options.mocap_position_sigma_m))
+    sig_r = np.full(n, float(options.mocap_rotation_sigma_rad))
+    if support_sigma is not None:
+        m = np.asarray(support_sigma, dtype=float)
+        if m.shape != (n, 2) or np.any(m < 0) or np.any(np.isinf(m)):
+            raise ValueError(f"support_sigma must be ({n}, 2) values >= 0 (NaN: one sample), "
+                             f"got shape {m.shape}")
+        dwell = np.all(np.isfinite(m), axis=1)
+        sig_t[dwell] = np.hypot(options.mocap_position_systematic_m, m[dwell, 0])
+        sig_r[dwell] = np.hypot(options.mocap_rotation_systematic_rad, m[dwell, 1])
+    return sig_t, sig_r
+
+
+def _prior_variance_factors(prob: _Problem, s: _State, active, sigma: float, groups: list[str],
+                            min_redundancy: float) -> dict[str, float]:
+    """Variance component estimates of the prior groups (:meth:`_Problem.prior_groups`).
+
+    For a group G of prior rows (each a correction over its stated sigma, Jacobian
+    ``diag(d_G)``), ``s_G^2 = sum r_G^2 / (|G| - sum_k Hi_kk d_k^2)``: the weighted sum of
+    its squared residuals over its redundancy (Koch 1999, Sec. 3.6). ``s_G`` is the
+    factor by which the stated sigmas of that group are too small (> 1) or too large;
+    1.0 where the redundancy is below ``min_redundancy`` (the views cannot tell).
+    """
+    ne = _normal(prob, s, active, sigma, None)
+    Hi = _inverse_normal(ne.H)
+    out = {k: 1.0 for k in groups}
+    if not np.all(np.isfinite(Hi)):
+        return out
+    r = prob.prior_residuals(s)
+    d = prob.prior_weights
+    diag = np.diag(Hi)[6:]
+    for k in groups:
+        idx = prob.prior_groups()[k]
+        red = float(len(idx) - np.sum(diag[idx] * d[idx] ** 2))
+        if red >= min_redundancy:
+            out[k] = math.sqrt(float(np.sum(r[idx] ** 2)) / red)
+    return out
 
 
 def _intrinsics_estimate(prob: _Problem, s: _State, Hi: Array, ratio: float) -> IntrinsicsEstimate:
@@ -762,8 +918,10 @@ def monte_carlo(
     """Monte Carlo propagation of pixel, marker, mocap and camera-model noise to ``T_support_cam``.
 
     Draws ``n_samples`` sets of measurements around the adjusted values (pixel
-    noise ``sol.sigma_px``, mocap and marker noise from ``options``, and, when the
-    intrinsics were parameters, their prior's centre off by its sigma) and solves
+    noise ``sol.sigma_px``, the support poses' and markers' noise the solution used
+    (``sol.support_*_sigma_*``, ``sol.marker_sigma_m``: stated, measured and scaled by the
+    variance factors; ``options`` is not needed), and, when the intrinsics were parameters,
+    their prior's centre off by its sigma) and solves
     the joint problem again for each, on the same inliers, starting from the
     solution. The solver is the simplified (chord) Gauss-Newton method: the
     residuals are re-evaluated at every iteration but the normal matrix is the
@@ -772,7 +930,7 @@ def monte_carlo(
     deviations (n_samples, 6) in the ``(v [m], w [rad])`` parameterisation of the
     module docstring.
     """
-    o = options or SolveOptions()
+    del options  # the noise is the solution's own (stated, measured, variance factors)
     r = np.random.default_rng(rng)
     prob, s0 = sol._problem, sol._state
     if prob is None or s0 is None or n_samples <= 0:
@@ -785,14 +943,15 @@ def monte_carlo(
     Jw = J / sigma**2
     cols = prob.cols[active]
     uv_all = prob.obs.uv.copy()
-    uv_pred = uv_all[active] + ne.r_pix
+    sc = np.ones(int(active.sum())) if prob.obs.scale is None else prob.obs.scale[active]
+    uv_pred = uv_all[active] + ne.r_pix * sc[:, None]  # ne.r_pix is whitened
     d = prob.prior_weights
     out = np.zeros((n_samples, 6))
     for k in range(n_samples):
-        uv_all[active] = uv_pred + r.normal(0, sigma, uv_pred.shape)
-        R_k = so3_exp(r.normal(0, o.mocap_rotation_sigma_rad, (prob.n, 3))) @ s0.Ri
-        t_k = s0.ti + r.normal(0, o.mocap_position_sigma_m, (prob.n, 3))
-        X_k = s0.X + r.normal(0, o.marker_position_sigma_m, s0.X.shape)
+        uv_all[active] = uv_pred + r.normal(0, sigma, uv_pred.shape) * sc[:, None]
+        R_k = so3_exp(r.normal(0.0, 1.0, (prob.n, 3)) * prob.sig_r[:, None]) @ s0.Ri
+        t_k = s0.ti + r.normal(0.0, 1.0, (prob.n, 3)) * prob.sig_t[:, None]
+        X_k = s0.X + r.normal(0, prob.sig_m, s0.X.shape)
         # the camera model "measured" (the factory file) is off by its own errors
         k_k = s0.dk[prob.free] + r.normal(0.0, prob.sig_k) if prob.q else None
         pk = prob.with_measurements(uv_all, R_k, t_k, X_k, k_k)

@@ -127,8 +127,19 @@ def _polygon_area(p: Array) -> float:
 class NoiseModel:
     """Measurement noise of a simulated calibration session (1 sigma, per axis).
 
+    The mocap's error of a support pose has two parts, as the NatNet simulator's
+    (:mod:`drivers.mocap.sim`): white jitter, drawn anew for every sample, and a systematic
+    part that every sample of one placement shares (drawn once per view: the views are
+    further apart than the simulator's correlation lengths, 0.2 m and 10 deg). A view's
+    measured pose is the robust mean of ``mocap_samples`` samples
+    (:func:`rigcore.geometry.robust_mean_pose`, as the acquisition takes it over the view's
+    dwell), with its measured standard error; one sample is the pose alone.
+
     pixel_noise_dn : image read noise, DN.
-    mocap_position_m, mocap_rotation_rad : noise of each measured support pose.
+    mocap_position_m, mocap_rotation_rad : white jitter of each mocap sample of a support pose.
+    mocap_position_systematic_m, mocap_rotation_systematic_rad : the per-view systematic part
+        (0 by default: the tests' rigs, one sample of 0.1 mm and 0.03 deg).
+    mocap_samples : samples averaged per view (1: the pose is one sample).
     marker_position_m : noise of each measured marker position (mocap labeled markers).
     """
 
@@ -136,6 +147,40 @@ class NoiseModel:
     mocap_position_m: float = 1e-4
     mocap_rotation_rad: float = float(np.radians(0.03))
     marker_position_m: float = 1e-4
+    mocap_position_systematic_m: float = 0.0
+    mocap_rotation_systematic_rad: float = 0.0
+    mocap_samples: int = 1
+
+
+def measure_support_poses(T_world_support_true: ArrayLike, noise: NoiseModel, rng: np.random.Generator
+                          ) -> tuple[Array, Array | None]:
+    """The mocap's measurement of static support poses (N, 4, 4) under ``noise``.
+
+    Returns ``(T_world_support (N, 4, 4), support_sigma (N, 2) or None)``: each view's
+    robust mean of ``noise.mocap_samples`` samples and its measured standard error
+    (position m, rotation rad, per axis), or the one sample and None. With one sample and
+    no systematic part the draws are :func:`perturb_pose`'s, one per view.
+    """
+    Tws = np.asarray(T_world_support_true, dtype=float).reshape(-1, 4, 4)
+    n_s = int(noise.mocap_samples)
+    if n_s < 1:
+        raise ValueError(f"mocap_samples must be >= 1, got {n_s}")
+    sys_t, sys_r = noise.mocap_position_systematic_m, noise.mocap_rotation_systematic_rad
+    if n_s == 1 and not sys_t and not sys_r:
+        return np.stack([perturb_pose(T, noise.mocap_position_m, noise.mocap_rotation_rad, rng)
+                         for T in Tws]), None
+    out, sem = [], []
+    for T in Tws:
+        held = perturb_pose(T, sys_t, sys_r, rng)  # what this placement keeps
+        samples = np.stack([perturb_pose(held, noise.mocap_position_m, noise.mocap_rotation_rad, rng)
+                            for _ in range(n_s)])
+        if n_s == 1:
+            out.append(samples[0])
+            continue
+        pm = g.robust_mean_pose(samples)
+        out.append(pm.T)
+        sem.append((pm.position_sem_m, pm.rotation_sem_rad))
+    return np.stack(out), (np.array(sem) if sem else None)
 
 
 @dataclass
@@ -155,6 +200,9 @@ class SyntheticCalibration:
     truth_markers_world: Array
     truth_centres_uv: list[Array] = field(default_factory=list)
     truth_visible: list[NDArray[np.bool_]] = field(default_factory=list)
+    #: (N, 2) measured standard error (position m, rotation rad) of each support pose when
+    #: it is a mean of samples (:func:`measure_support_poses`); None for single samples
+    support_sigma: Array | None = None
 
 
 def perturb_pose(T: ArrayLike, sigma_t_m: float, sigma_r_rad: float, rng: np.random.Generator) -> Array:
@@ -205,10 +253,10 @@ def simulate_calibration(
             uv = camera.project(g.transform_points(T_cam_world, X))
             centres.append(uv)
             visible.append(camera.in_image(uv, margin_px=10.0))
-    Tws_meas = np.stack([perturb_pose(T, noise.mocap_position_m, noise.mocap_rotation_rad, r) for T in Tws])
+    Tws_meas, sup = measure_support_poses(Tws, noise, r)
     X_meas = X + r.normal(0, noise.marker_position_m, X.shape)
     return SyntheticCalibration(camera, Tws_meas, X_meas, images, Tsc.copy(), Tws.copy(), X.copy(),
-                                centres, visible)
+                                centres, visible, sup)
 
 
 # =========================================================================== calibration boards

@@ -24,7 +24,9 @@ marker field, spread across the image, the depth and the viewing direction so th
 the calibration can correct the camera model (:mod:`rigcore.viewplan`); on the
 simulated rig the world moves the camera support between images, on the real rig the
 operator is asked to, view by view (where the field should sit in the image, how far,
-from which side, how rolled).
+from which side, how rolled). Each view is static: its support pose is the robust mean
+of the mocap samples over the view's dwell (``acquisition.calibration_dwell_s``), and
+the samples' spread goes to the ``support_dwell`` stream (:meth:`Acquisition._dwell_pose`).
 
 Units at this edge: degrees and seconds (``*_deg``, ``*_s``); poses in metres.
 """
@@ -64,6 +66,14 @@ from rigcore.viewplan import calibration_views
 from sessions import SessionWriter, open_session
 
 log = logging.getLogger(__name__)
+
+#: the ``support_dwell`` stream of a calibration session: one row per view, the statistics
+#: of the support samples over its dwell (their robust mean is the frame's support pose)
+DWELL_COLUMNS = {
+    "index": "int", "start_host_time_s": "float", "end_host_time_s": "float", "samples": "int",
+    "used": "int", "n_effective": "float", "position_std_m": "float", "rotation_std_rad": "float",
+    "position_sem_m": "float", "rotation_sem_rad": "float",
+}
 
 # =========================================================================== trigger logic (pure)
 
@@ -476,6 +486,7 @@ class Acquisition:
         #: fall in one gap share the frame after it, and its drops are counted once
         self._drops_counted_at: int | None = None
         self._preflight_notes: list[str] = []
+        self._dwell_stream: Any = None  # the support_dwell stream (calibration plans)
 
     # ------------------------------------------------------------------ session
     def _open_session(self) -> tuple[Any, int]:
@@ -818,7 +829,8 @@ class Acquisition:
         return True
 
     def _write_frame(self, rig: Rig, rec: _Recorder, index: int, frame: Any,
-                     nominal_deg: float | None, angle_deg: float | None, trigger_s: float) -> None:
+                     nominal_deg: float | None, angle_deg: float | None, trigger_s: float,
+                     support_dwell: tuple[float, float] | None = None) -> None:
         t_exp = frame.host_time_s
         flags = []
         if frame.dropped_before:
@@ -837,6 +849,13 @@ class Acquisition:
             flags.append("angle_unknown")
         for role, body in (("target", self.cfg.mocap.target_body),
                            ("support", self.cfg.mocap.support_body)):
+            mean = None
+            if role == "support" and support_dwell is not None:
+                mean = self._dwell_pose(rig, rec, index, *support_dwell)
+            if mean is not None:  # a calibration view: the mean over its dwell
+                row.update(_pose_columns(role, mean.T, True))
+                self.progress.support_tracked = True
+                continue
             p = self._pose_at_exposure(rig, body, t_exp)
             row.update(_pose_columns(role, p.T_world_body, p.valid))
             setattr(self.progress, f"{role}_tracked", bool(p.valid))
@@ -884,14 +903,48 @@ class Acquisition:
             elif self.prompt is not None:
                 self.prompt(f"Move the camera to view {i + 1} of {total} ({views[i].instruction()}), "
                             "keep it still, then press Enter")
-            # let the mocap see the new placement for a few frames before the exposure
+            # let the mocap see the new placement for a few frames before the dwell starts
             _sleep_host(rig, max(0.1, 5.0 / self.cfg.mocap.rate_hz))
             t = rig.clock.now()
             frame = rig.camera.frame_after(t, timeout_s=self.cfg.camera.frame_timeout_s)
-            _sleep_host(rig, 3.0 / self.cfg.mocap.rate_hz + self.cfg.mocap.max_gap_s)
-            self._write_frame(rig, rec, i, frame, None, None, t)
+            # the view's dwell: from t on, calibration_dwell_s long and past the exposure
+            t_end = max(t + self.cfg.acquisition.calibration_dwell_s,
+                        frame.host_time_s + 3.0 / self.cfg.mocap.rate_hz)
+            _sleep_host(rig, t_end - rig.clock.now() + self.cfg.mocap.max_gap_s)
+            self._write_frame(rig, rec, i, frame, None, None, t, support_dwell=(t, t_end))
             self.progress.done = i + 1
             self.on_progress(self.progress)
+
+    def _dwell_pose(self, rig: Rig, rec: _Recorder, index: int, t0: float, t1: float) -> Any:
+        """The support pose of a calibration view: the robust mean of its dwell's samples.
+
+        The camera is held still over the dwell, and the mocap's white jitter (0.03 deg per
+        sample on the simulated rig) averages down as one over the square root of the
+        samples; what the samples share (the systematic error of that placement) stays, and
+        the calibration states it apart (``SolveOptions.mocap_*_systematic_*``). The mean's
+        standard error, from the samples' spread and serial correlation
+        (:func:`rigcore.geometry.robust_mean_pose`), is recorded in the ``support_dwell``
+        stream, one row per view, for ``labrig calibrate`` to propagate. None (and the pose
+        at the exposure is taken instead) when fewer than 3 samples were tracked.
+        """
+        body = self.cfg.mocap.support_body
+        try:
+            times, T = rig.mocap.samples_between(body, t0, t1)
+        except (KeyError, ValueError, LabrigError):
+            return None
+        if len(times) < 3:
+            return None
+        pm = g.robust_mean_pose(T)
+        with rec.lock:
+            if self._dwell_stream is None:
+                self._dwell_stream = self.writer.stream("support_dwell", DWELL_COLUMNS)
+            self._dwell_stream.append({
+                "index": index, "start_host_time_s": t0, "end_host_time_s": t1,
+                "samples": pm.n_samples, "used": pm.n_used, "n_effective": pm.n_effective,
+                "position_std_m": float(np.sqrt(np.mean(pm.position_std_m ** 2))),
+                "rotation_std_rad": float(np.sqrt(np.mean(pm.rotation_std_rad ** 2))),
+                "position_sem_m": pm.position_sem_m, "rotation_sem_rad": pm.rotation_sem_rad})
+        return pm
 
 
 def _resumed_world(cfg: RigConfig, session_path: Path) -> Any:

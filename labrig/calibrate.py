@@ -65,6 +65,10 @@ class CalibrationInputs:
     #: the camera model's 1-sigma errors the session's rig configuration states
     #: (``camera.intrinsics_sigma``; None: exact)
     intrinsics_sigma: tuple[float, ...] | None = ZED_FACTORY_SIGMA
+    #: (N, 2) the measured standard error (position m, rotation rad, per axis) of each
+    #: image's support pose, the mean over its view's dwell (the ``support_dwell`` stream);
+    #: NaN rows for poses of one sample; None when the session has no such stream
+    support_sigma: Array | None = None
 
 
 def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) -> CalibrationInputs:
@@ -123,6 +127,7 @@ def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) 
         idx.append(i)
     if not images:
         raise CalibrationError(f"{session_path}: no frame has both an image and a valid support pose")
+    support_sigma = _dwell_sigmas(s, idx, notes)
     sigma = ZED_FACTORY_SIGMA
     rig_camera = (s.meta.rig or {}).get("camera") or {}
     if "intrinsics_sigma" in rig_camera:
@@ -130,7 +135,30 @@ def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) 
             sigma = parse_intrinsics_sigma(rig_camera["intrinsics_sigma"])
         except ValueError as e:
             raise CalibrationError(f"{session_path}: session.yaml rig.camera.intrinsics_sigma: {e}") from None
-    return CalibrationInputs(images, np.stack(poses), X, camera, idx, prior, notes, sigma)
+    return CalibrationInputs(images, np.stack(poses), X, camera, idx, prior, notes, sigma,
+                             support_sigma)
+
+
+def _dwell_sigmas(s: Any, frame_indices: list[int], notes: list[str]) -> Array | None:
+    """(N, 2) standard errors of the frames' support poses from the ``support_dwell`` stream
+    (the acquisition's dwell means); NaN for a frame without a row; None without the stream."""
+    if "support_dwell" not in s.stream_names():
+        return None
+    try:
+        df = s.stream("support_dwell")
+        by_index = {int(i): (float(p), float(r)) for i, p, r in zip(
+            df["index"], df["position_sem_m"], df["rotation_sem_rad"], strict=True)}
+    except (KeyError, ValueError, TypeError, LabrigError) as e:
+        notes.append(f"streams/support_dwell.csv cannot be read ({e}): each support pose is "
+                     "taken as one mocap sample")
+        return None
+    out = np.array([by_index.get(i, (np.nan, np.nan)) for i in frame_indices], dtype=float)
+    out[~np.all(np.isfinite(out) & (out >= 0), axis=1)] = np.nan
+    missing = [i for i, row in zip(frame_indices, out, strict=True) if not np.isfinite(row).all()]
+    if missing:
+        notes.append(f"frames {missing}: no dwell statistics, their support poses are taken as "
+                     "one mocap sample")
+    return out
 
 
 def _flag(value: Any, default: bool) -> bool:
@@ -220,6 +248,16 @@ def result_data(res: Any, inputs: CalibrationInputs, session_path: str | Path, f
             "pixel_sigma_source": "given" if so.pixel_sigma_px else "estimated from the residuals",
             "mocap_position_sigma_mm": so.mocap_position_sigma_m * 1e3,
             "mocap_rotation_sigma_deg": math.degrees(so.mocap_rotation_sigma_rad),
+            "mocap_position_systematic_mm": so.mocap_position_systematic_m * 1e3,
+            "mocap_rotation_systematic_deg": math.degrees(so.mocap_rotation_systematic_rad),
+            "support_poses": ("dwell means (support_dwell stream): prior sigma = systematic (+) "
+                              "measured standard error" if inputs.support_sigma is not None
+                              else "one mocap sample each: prior sigma = mocap_*_sigma"),
+            "variance_factors": ({k: round(float(v), 4) for k, v in res.joint.variance_factors.items()}
+                                 if res.joint is not None else {}),
+            "support_rotation_sigma_deg_median": (
+                round(math.degrees(float(np.median(res.joint.support_rotation_sigma_rad))), 6)
+                if res.joint is not None else None),
             "marker_position_sigma_mm": so.marker_position_sigma_m * 1e3,
             "intrinsics_sigma": (None if so.intrinsics_sigma is None else dict(zip(
                 ("fx_px", "fy_px", "cx_px", "cy_px", "k1", "k2"), map(float, so.intrinsics_sigma),
@@ -333,7 +371,7 @@ def run_calibration(
         log.info("calibrating %s: %d images, %d markers, seed %d", session_path,
                  len(inputs.images), len(inputs.markers_world), seed)
         res = calibrate(inputs.images, inputs.T_world_support, inputs.markers_world, inputs.camera,
-                        inputs.prior, options, seed)
+                        inputs.prior, options, seed, support_sigma=inputs.support_sigma)
         listing = "\n  ".join(res.problems)
         for p in res.problems:
             log.warning("calibration problem: %s", p)

@@ -432,6 +432,10 @@ class AcquisitionConfig:
         doc="stage acceleration"))
     settle_s: float = field(default=0.0, metadata=limits(ge=0, le=60, unit="s",
         doc="wait at the run-up angle before the sweep starts"))
+    calibration_dwell_s: float = field(default=1.0, metadata=limits(gt=0, le=60, unit="s",
+        doc="a calibration view's support pose is the robust mean of the mocap samples over "
+            "this long around its exposure (the camera held still), with their spread; "
+            "100 samples at 100 Hz take the mocap's jitter down tenfold"))
     range_prior_mm: float | None = field(default=1630.0, metadata=limits(
         gt=0, le=100000, unit="mm",
         doc="coarse camera-to-target range given to the pose initializers, a hint they take "
@@ -485,6 +489,16 @@ class SimulationConfig:
         doc="noise of the simulated mocap positions, 1 sigma"))
     mocap_rotation_noise_deg: float = field(default=0.03, metadata=limits(ge=0, le=5, unit="deg",
         doc="noise of the simulated mocap rotations, 1 sigma"))
+    mocap_position_systematic_mm: float = field(default=0.1, metadata=limits(
+        ge=0, le=10, unit="mm", doc=(
+            "systematic error of a simulated mocap position, 1 sigma per axis: the same while "
+            "a body stays put, another after it moved (a volume calibration's residual); "
+            "averaging samples does not reduce it")))
+    mocap_rotation_systematic_deg: float = field(default=0.01, metadata=limits(
+        ge=0, le=5, unit="deg", doc=(
+            "systematic error of a simulated mocap rotation, 1 sigma per axis, as "
+            "mocap_position_systematic_mm: a 0.1 mm volume error that varies over ~0.5 m "
+            "differs by ~0.03 mm across a 0.15 m rigid body, which turns it by ~0.01 deg")))
     clutter: bool = field(default=True, metadata=limits(doc=(
         "draw the lab's clutter (background: clutter); false: a plain dark wall")))
     motion_blur: bool = field(default=True, metadata=limits(doc=(

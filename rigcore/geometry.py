@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -427,3 +428,88 @@ def mean_rotation(Rs: Sequence[ArrayLike]) -> Array:
     """Chordal L2 mean of rotation matrices (3x3 or 4x4 upper-left), as a 3x3 matrix."""
     M = np.asarray(Rs, dtype=float)[..., :3, :3]
     return Rotation.from_matrix(M).mean().as_matrix()
+
+
+@dataclass(frozen=True)
+class PoseMean:
+    """The robust mean of a static body's pose samples and their spread (:func:`robust_mean_pose`).
+
+    Attributes
+    ----------
+    T : (4, 4) the mean pose ``T_world_body``.
+    n_samples, n_used : samples given, samples kept (the others were far from the median).
+    n_effective : ``n_used`` corrected for the samples' serial correlation (lag-1
+        autocorrelation ``rho``: ``n (1 - rho) / (1 + rho)``, at most ``n_used``).
+    position_std_m, rotation_std_rad : (3,) spread of the kept samples per world axis (1
+        sigma): positions, and rotation vectors of ``R_k R_mean^T`` (left, world axes).
+    position_sem_m, rotation_sem_rad : standard error of the mean per axis (RMS over the
+        three axes of ``std / sqrt(n_effective)``): what the jitter leaves in the mean.
+    """
+
+    T: Array
+    n_samples: int
+    n_used: int
+    n_effective: float
+    position_std_m: Array
+    rotation_std_rad: Array
+    position_sem_m: float
+    rotation_sem_rad: float
+
+
+def robust_mean_pose(T_samples: ArrayLike, reject: float = 3.0, iterations: int = 3) -> PoseMean:
+    """Robust mean of pose samples (K, 4, 4) of a body held still: SO(3) mean, spread, SEM.
+
+    Start from the chordal mean rotation and the median position; samples whose rotation
+    or position deviation is more than ``reject`` times the median deviation (for
+    Gaussian jitter about 4.6 sigma of a 3-axis norm) are dropped (a mislabelled marker,
+    a tracking glitch); then the Karcher (geodesic) mean of the kept rotations, found by
+    ``iterations`` Gauss-Newton steps ``R <- exp(mean_k log(R_k R^T)) R``, and the mean of
+    the kept positions. The spread of the kept samples about the mean and their serial
+    correlation give the standard error of the mean (:class:`PoseMean`).
+
+    Raises
+    ------
+    ValueError : no samples, or samples that are not finite (4, 4) transforms.
+
+    References
+    ----------
+    Hartley, Trumpf, Dai and Li, "Rotation averaging", IJCV 103, 2013 (Sec. 5, the
+    geodesic L2 mean); Bartlett, 1946 (effective sample size of a correlated series).
+    """
+    T = np.asarray(T_samples, dtype=float)
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) == 0 or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_samples must be (K >= 1, 4, 4) finite transforms, got {T.shape}")
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    R_m = mean_rotation(R)
+    t_m = np.median(t, axis=0)
+    keep = np.ones(len(T), dtype=bool)
+    if len(T) >= 5:
+        dr = np.linalg.norm(so3_log(R @ R_m.T), axis=1)
+        dt = np.linalg.norm(t - t_m, axis=1)
+        lim_r = reject * max(float(np.median(dr)), 1e-12)
+        lim_t = reject * max(float(np.median(dt)), 1e-12)
+        keep = (dr <= lim_r) & (dt <= lim_t)
+        if keep.sum() < max(3, len(T) // 2):  # a degenerate spread: keep everything
+            keep[:] = True
+    Rk, tk = R[keep], t[keep]
+    for _ in range(iterations):
+        R_m = so3_exp(so3_log(Rk @ R_m.T).mean(axis=0)) @ R_m
+    t_m = tk.mean(axis=0)
+    n = int(keep.sum())
+    dev = np.column_stack([tk - t_m, so3_log(Rk @ R_m.T)])  # (n, 6), in time order
+    if n >= 2:
+        std = dev.std(axis=0, ddof=1)
+    else:
+        std = np.zeros(6)
+    n_eff = float(n)
+    if n >= 8:
+        z = dev - dev.mean(axis=0)
+        den = np.sum(z * z, axis=0)
+        ok = den > 0
+        if ok.any():
+            rho = float(np.mean(np.sum(z[1:] * z[:-1], axis=0)[ok] / den[ok]))
+            if rho > 0:
+                n_eff = max(1.0, n * (1.0 - rho) / (1.0 + rho))
+    sem = std / math.sqrt(n_eff)
+    return PoseMean(make_transform(R_m, t_m), len(T), n, n_eff, std[:3], std[3:],
+                    float(np.sqrt(np.mean(sem[:3] ** 2))), float(np.sqrt(np.mean(sem[3:] ** 2))))

@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration.synthetic import NoiseModel, SyntheticCalibration, perturb_pose
+from calibration.synthetic import NoiseModel, SyntheticCalibration, measure_support_poses
 from drivers.camera.zed import ZED_MODES, zed_mode
 from drivers.camera.zed_calibration import ZedCalibration, format_zed_conf, parse_zed_conf
 from drivers.world import ManualClock, RenderRecord, SimWorld
@@ -476,7 +476,8 @@ def simulated_calibration(seed: int, n_images: int, noise: NoiseModel | None = N
         images.append(renderer.render_eye(renderer.snapshot(t, counter=i, scene="calibration")).image)
         centres.append(renderer.camera.project(g.transform_points(g.invert(T @ T_support_cam), X)))
     r = np.random.default_rng(seed + 2000)
-    Tws = np.stack([perturb_pose(T, noise.mocap_position_m, noise.mocap_rotation_rad, r) for T in poses])
+    Tws, sup = measure_support_poses(poses, noise, r)
     rig = SyntheticCalibration(renderer.camera, Tws, X + r.normal(0, noise.marker_position_m, X.shape),
-                               images, T_support_cam.copy(), poses, X.copy(), centres)
+                               images, T_support_cam.copy(), poses, X.copy(), centres,
+                               support_sigma=sup)
     return rig, world

@@ -65,7 +65,9 @@ def open_mocap(
     noise = {}
     if simulation is not None:
         noise = dict(position_noise_m=simulation.mocap_position_noise_mm / 1000.0,
-                     rotation_noise_rad=math.radians(simulation.mocap_rotation_noise_deg))
+                     rotation_noise_rad=math.radians(simulation.mocap_rotation_noise_deg),
+                     systematic_position_m=simulation.mocap_position_systematic_mm / 1000.0,
+                     systematic_rotation_rad=math.radians(simulation.mocap_rotation_systematic_deg))
     sim = NatNetSimulator.from_world(
         world, target_body=cfg.target_body, support_body=cfg.support_body,
         version=cfg.version, rate_hz=cfg.rate_hz, host="127.0.0.1", command_port=0,

@@ -137,6 +137,17 @@ class Mocap(abc.ABC):
         T, valid, _, _ = self._do_poses_at(body, h)
         return T, valid
 
+    def samples_between(self, body: str | int, start_s: float, end_s: float
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The tracked samples of ``body`` with host times in ``[start_s, end_s]``, as
+        recorded (not interpolated): ``(host_time_s (K,), T_world_body (K, 4, 4))`` in time
+        order; empty arrays when there are none (a calibration view's dwell, for its mean)."""
+        self._check_started("samples_between")
+        t0, t1 = finite(start_s, "start_s"), finite(end_s, "end_s")
+        if t1 < t0:
+            raise ValueError(f"end_s ({t1}) is before start_s ({t0})")
+        return self._do_samples_between(body, t0, t1)
+
     def stats(self) -> MocapStats:
         """A snapshot of the stream counters."""
         return self._do_stats()
@@ -183,6 +194,10 @@ class Mocap(abc.ABC):
                                 NDArray[np.float64]]:
         """``(T_world_body (M, 4, 4), valid (M,), reasons (M,), extrapolated_s (M,))``;
         a KeyError that lists the recorded bodies for an unknown ``body``."""
+
+    @abc.abstractmethod
+    def _do_samples_between(self, body: str | int, start_s: float, end_s: float
+                            ) -> tuple[NDArray[np.float64], NDArray[np.float64]]: ...
 
     @abc.abstractmethod
     def _do_stats(self) -> MocapStats: ...

@@ -37,6 +37,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from drivers.mocap import natnet
 from drivers.mocap.base import Gap, Mocap, MocapIdentity, MocapStats
@@ -352,6 +353,21 @@ class NatNetClient(Mocap):
         host = est.to_host(t) if est is not None else np.full(len(t), np.nan)
         return {"host_time_s": np.asarray(host), "server_time_s": t, "position_m": p,
                 "quat_xyzw": q, "tracked": ok}
+
+    def _do_samples_between(self, body, start_s, end_s):
+        """The tracked samples whose host time (present clock estimate) is in the window."""
+        _, hist = self._history(body)
+        est = self.clock_model.estimate
+        if est is None:
+            return np.zeros(0), np.zeros((0, 4, 4))
+        t, p, q, ok = hist.snapshot()
+        host = np.asarray(est.to_host(t), dtype=float) if len(t) else np.zeros(0)
+        sel = ok & (host >= start_s) & (host <= end_s)
+        T = np.tile(np.eye(4), (int(sel.sum()), 1, 1))
+        if sel.any():
+            T[:, :3, :3] = Rotation.from_quat(q[sel]).as_matrix()
+            T[:, :3, 3] = p[sel]
+        return host[sel], T
 
     def _do_labeled_markers(self, model_id: int | None, frames: int, with_ids: bool):
         """Markers not occluded, averaged per id; ``model_id`` is ``id >> 16``."""

@@ -7,10 +7,18 @@ command channel (``NAT_CONNECT`` with ``NAT_SERVERINFO``, model definitions, the
 unicast clients (the address each one connected from) or to a multicast group.
 
 What it sends is what a camera system would measure: each body's pose at the
-frame's mid-exposure time, with Gaussian position noise (``position_noise_m``,
-per axis) and a Gaussian rotation-vector perturbation (``rotation_noise_rad``,
-per axis, applied in the body frame); calibration markers and the bodies'
-markers as labeled markers. Frames leave ``latency_s`` after their
+frame's mid-exposure time, with two errors. The jitter is white, drawn anew for every
+frame: Gaussian position noise (``position_noise_m``, per axis) and a Gaussian
+rotation-vector perturbation (``rotation_noise_rad``, per axis, applied in the body
+frame), the centroid noise of the markers' images in the mocap's cameras. The
+systematic error (``systematic_position_m``, ``systematic_rotation_rad``, 1 sigma per
+axis; 0 by default here, :func:`drivers.mocap.open_mocap` passes the simulation
+settings) does not average out over frames: it is a smooth random function of the body's
+pose (:class:`SystematicField`, correlation lengths ``systematic_length_m`` and
+``systematic_length_rad``), the same for as long as the body stays put and a different
+one after it moved by more than those lengths, as the residual of a real volume
+calibration and the marker-visibility pattern of a placement are. Calibration markers
+and the bodies' markers are labeled markers (with the jitter). Frames leave ``latency_s`` after their
 mid-exposure. The server's high-resolution clock runs at ``tick_hz`` and reads
 ``clock_offset_s + (1 + clock_drift_ppm * 1e-6) * t`` seconds at world time
 ``t``: the client must recover that mapping from echo round trips.
@@ -67,6 +75,39 @@ class SimBody:
     markers_body: Array = field(default_factory=lambda: np.zeros((0, 3)))
 
 
+class SystematicField:
+    """A smooth, seeded random error of a tracked body's pose as a function of that pose.
+
+    ``error(T)`` is ``(dp (3,) m, dw (3,) rad)``: a Gaussian random field (random Fourier
+    features of a squared-exponential kernel, ``n_features`` of them) over the body's
+    position (over ``length_m``) and orientation (its first two axes, over
+    ``length_rad``), with the given 1-sigma per axis. It models what a static body's mean
+    pose keeps however long it is averaged: the mocap's volume-calibration residual (smooth
+    over the volume) and the pattern of which cameras see which markers at one placement.
+
+    References
+    ----------
+    Rahimi and Recht, "Random features for large-scale kernel machines", NIPS 2007.
+    """
+
+    def __init__(self, rng: np.random.Generator, position_sigma_m: float, rotation_sigma_rad: float,
+                 length_m: float = 0.2, length_rad: float = math.radians(10.0),
+                 n_features: int = 256) -> None:
+        if position_sigma_m < 0 or rotation_sigma_rad < 0 or length_m <= 0 or length_rad <= 0:
+            raise ValueError("systematic sigmas must be >= 0 and correlation lengths > 0")
+        self._scale = np.r_[1.0 / length_m * np.ones(3), 1.0 / length_rad * np.ones(6)]
+        self._W = rng.standard_normal((n_features, 9))
+        self._b = rng.uniform(0.0, 2.0 * math.pi, n_features)
+        amp = np.r_[np.full(3, position_sigma_m), np.full(3, rotation_sigma_rad)]
+        self._A = rng.standard_normal((n_features, 6)) * amp * math.sqrt(2.0 / n_features)
+
+    def error(self, T_world_body: Array) -> tuple[Array, Array]:
+        T = np.asarray(T_world_body, dtype=float)
+        x = np.r_[T[:3, 3], T[:3, 0], T[:3, 1]] * self._scale
+        e = np.cos(self._W @ x + self._b) @ self._A
+        return e[:3], e[3:]
+
+
 @dataclass(frozen=True)
 class Faults:
     """Probabilities (per frame datagram, 0 to 1) of each injected fault."""
@@ -111,7 +152,11 @@ class NatNetSimulator:
         server switches to any supported version on a ``Bitstream`` command.
     rate_hz : frame rate. host, command_port, data_port : where to serve (0: an
         ephemeral port; in multicast, ``data_port`` is the group's port).
-    position_noise_m, rotation_noise_rad : per-axis standard deviations.
+    position_noise_m, rotation_noise_rad : per-axis standard deviations of the white
+        per-frame jitter.
+    systematic_position_m, systematic_rotation_rad, systematic_length_m,
+    systematic_length_rad : the pose-dependent systematic error (:class:`SystematicField`,
+        one per body): 1 sigma per axis and correlation lengths.
     latency_s : mid-exposure to transmission. clock_offset_s, clock_drift_ppm,
         tick_hz : the server clock. rng : noise and fault draws (seeded).
     answer_echo : False simulates a server that does not answer echo requests.
@@ -132,6 +177,10 @@ class NatNetSimulator:
         multicast_group: str = DEFAULT_MULTICAST_GROUP,
         position_noise_m: float = 1e-4,
         rotation_noise_rad: float = math.radians(0.03),
+        systematic_position_m: float = 0.0,
+        systematic_rotation_rad: float = 0.0,
+        systematic_length_m: float = 0.2,
+        systematic_length_rad: float = math.radians(10.0),
         latency_s: float = 0.004,
         clock_offset_s: float = 1234.5,
         clock_drift_ppm: float = 20.0,
@@ -171,6 +220,13 @@ class NatNetSimulator:
         self.answer_echo = bool(answer_echo)  # False: an older server without echo
         self.rng = np.random.default_rng(rng)
         self._fault_rng = np.random.default_rng(self.rng.integers(2**63))
+        self.systematic_position_m = float(systematic_position_m)
+        self.systematic_rotation_rad = float(systematic_rotation_rad)
+        field_rng = np.random.default_rng(self.rng.integers(2**63))
+        self._systematic = {
+            b.id: SystematicField(field_rng, self.systematic_position_m, self.systematic_rotation_rad,
+                                  systematic_length_m, systematic_length_rad)
+            for b in self.bodies} if (self.systematic_position_m or self.systematic_rotation_rad) else {}
         self.faults = Faults()
         self._stats = SimStats()
         self._lock = threading.RLock()
@@ -385,8 +441,13 @@ class NatNetSimulator:
             nz = z[zi:zi + 7]
             zi += 7
             if tracked:
-                q = _quat_mul(_quat_from_matrix(R),
-                              _quat_from_rotvec(sr * nz[3], sr * nz[4], sr * nz[5]))
+                q = _quat_from_matrix(R)
+                field = self._systematic.get(b.id)
+                if field is not None:  # the error this placement keeps, frame after frame
+                    dp, dw = field.error(T)
+                    px, py, pz = px + dp[0], py + dp[1], pz + dp[2]
+                    q = _quat_mul(q, _quat_from_rotvec(*dw.tolist()))
+                q = _quat_mul(q, _quat_from_rotvec(sr * nz[3], sr * nz[4], sr * nz[5]))
                 if q[3] < 0:
                     q = (-q[0], -q[1], -q[2], -q[3])
                 err = abs(sp * (1.0 + 0.2 * nz[6]))

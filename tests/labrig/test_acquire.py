@@ -312,6 +312,48 @@ def test_calibration_plan(tmp_path: Path) -> None:
     assert np.min(np.linalg.norm(np.diff(xyz, axis=0), axis=1)) > 0.01
 
 
+def test_calibration_views_take_the_mean_of_their_dwell(tmp_path: Path) -> None:
+    """Each view's support pose is the robust mean of the mocap samples over its dwell.
+
+    The simulated mocap's jitter (0.03 deg and 0.1 mm per sample) averages down over the
+    dwell's samples; the placement's systematic error (0.01 deg, 0.1 mm) does not: the
+    mean is that far from the truth, and the spread recorded is the jitter's.
+    """
+    from drivers.world import SimWorld
+
+    cfg = rig_config()
+    acq, summary = run(cfg, tmp_path / "c", plan="calibration", images=3)
+    assert summary.status == "complete", summary.reason
+    s = open_session(tmp_path / "c")
+    d = s.stream("support_dwell")
+    assert list(d["index"]) == [0, 1, 2]
+    rate, dwell = acq.cfg.mocap.rate_hz, cfg.acquisition.calibration_dwell_s
+    # every sample of the dwell (one period either end, and a loaded machine's slack)
+    n = d["used"].to_numpy()
+    assert np.all(n >= 0.8 * rate * dwell) and np.all(d["samples"] <= rate * dwell + 2), d
+    sim = cfg.simulation
+    jit_r, jit_t = math.radians(sim.mocap_rotation_noise_deg), sim.mocap_position_noise_mm * 1e-3
+    # n samples tell the per-axis spread to ~1/sqrt(2 * 3 n) (RMS over 3 axes); 4 of those
+    tol = 4 / np.sqrt(6 * n)
+    assert np.all(np.abs(d["rotation_std_rad"] / jit_r - 1) < tol), d["rotation_std_rad"]
+    assert np.all(np.abs(d["position_std_m"] / jit_t - 1) < tol), d["position_std_m"]
+    # white jitter: no serial correlation to speak of; the standard error is spread / sqrt(n)
+    assert np.all(d["n_effective"] >= 0.7 * n)
+    np.testing.assert_allclose(d["rotation_sem_rad"], d["rotation_std_rad"] / np.sqrt(d["n_effective"]),
+                               rtol=1e-9)
+    # the frames' support poses are those means: off the truth by the systematic part (and
+    # the mean's error), 4.5 sigma of a 3-axis norm
+    truth = SimWorld.from_config(acq.cfg).calibration_support_poses(3)
+    sys_r, sys_t = math.radians(sim.mocap_rotation_systematic_deg), sim.mocap_position_systematic_mm * 1e-3
+    cols = ["support_x_m", "support_y_m", "support_z_m", "support_qx", "support_qy", "support_qz",
+            "support_qw"]
+    for row, T_true, sem_r, sem_t in zip(s.frames[cols].to_numpy(), truth, d["rotation_sem_rad"],
+                                         d["position_sem_m"], strict=True):
+        T = g.from_quat_xyzw(row[3:], row[:3])
+        assert g.rotation_error_rad(T, T_true) < 4.5 * math.hypot(sys_r, sem_r)
+        assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 4.5 * math.hypot(sys_t, sem_t)
+
+
 def test_print_config_round_trip(tmp_path: Path, capsys) -> None:
     assert main(["acquire", "--print-config"]) == 0
     text = capsys.readouterr().out

@@ -251,6 +251,14 @@ def test_end_to_end_acquire_then_calibrate(tmp_path, capsys):
     assert np.linalg.norm(e[:3]) < 3e-3, e
     assert np.degrees(np.linalg.norm(e[3:])) < 0.15, e
     assert all(im["used"] for im in cal.data["images"])
+    # each view's support pose is its dwell's mean, and the calibration takes its measured
+    # standard error with the stated systematic part (0.01 deg): the rotation prior of a
+    # view is then near that, not one sample's 0.03 deg
+    nm = cal.data["noise_model"]
+    assert nm["support_poses"].startswith("dwell means")
+    assert nm["mocap_rotation_systematic_deg"] == pytest.approx(0.01)
+    assert 0.01 <= nm["support_rotation_sigma_deg_median"] < 0.03
+    assert set(nm["variance_factors"]) == {"support_position", "support_rotation"}
     # the factory calibration's errors are the prior of the corrections, and in the bounds
     assert cal.data["noise_model"]["intrinsics_sigma"]["cx_px"] == 1.0
     intr = cal.data["intrinsics"]

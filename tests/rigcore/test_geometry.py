@@ -271,3 +271,30 @@ def test_sphere_rim_rays_are_tangent_to_the_sphere():
     cones = g.cone_rays(axes, np.array([0.1, 0.2]), 8)
     np.testing.assert_allclose(np.arccos(np.einsum("knj,kj->kn", cones, axes)),
                                [[0.1] * 8, [0.2] * 8], atol=1e-9)
+
+
+def test_robust_mean_pose_of_a_static_body():
+    """White jitter averages as 1/sqrt(n); a glitch is dropped; serial correlation is counted."""
+    T0 = g.from_rotvec([0.3, 0.2, -1.0], [1.0, 2.0, 3.0])
+    sr, sp, n = math.radians(0.03), 1e-4, 200
+    r = np.random.default_rng(4)
+    S = np.stack([g.compose(g.translation(r.normal(0, sp, 3)), T0, g.from_rotvec(r.normal(0, sr, 3)))
+                  for _ in range(n)])
+    S[17] = T0 @ g.from_rotvec([0.0, 0.0, 0.1])  # a tracking glitch, 6 deg off
+    m = g.robust_mean_pose(S)
+    assert (m.n_samples, m.n_used) == (n, n - 1)
+    # n samples: the spread is known to ~1/sqrt(2n) = 5 %, the mean to sigma/sqrt(n)
+    assert np.allclose(m.rotation_std_rad, sr, rtol=0.25) and np.allclose(m.position_std_m, sp, rtol=0.25)
+    assert m.rotation_sem_rad == pytest.approx(sr / math.sqrt(n), rel=0.25)
+    assert g.rotation_error_rad(m.T, T0) < 4 * math.sqrt(3) * sr / math.sqrt(n)
+    assert np.linalg.norm(m.T[:3, 3] - T0[:3, 3]) < 4 * math.sqrt(3) * sp / math.sqrt(n)
+    # AR(1) jitter with rho = 0.8: about n (1 - rho) / (1 + rho) = n / 9 independent samples
+    e = np.zeros((2000, 3))
+    for k in range(1, len(e)):
+        e[k] = 0.8 * e[k - 1] + r.normal(0, sr, 3)
+    m2 = g.robust_mean_pose(np.stack([T0 @ g.from_rotvec(v) for v in e]))
+    assert m2.n_effective == pytest.approx(2000 / 9, rel=0.3)
+    one = g.robust_mean_pose(S[:1])
+    assert np.allclose(one.T, S[0]) and one.rotation_sem_rad == 0.0
+    with pytest.raises(ValueError):
+        g.robust_mean_pose(np.zeros((0, 4, 4)))

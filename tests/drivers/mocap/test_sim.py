@@ -54,6 +54,38 @@ def test_measurement_noise_has_the_stated_spread():
     assert np.allclose(mk.mean(axis=0), g.transform_points(T_BODY, MARKERS), atol=2e-5)
 
 
+def test_systematic_error_stays_with_a_placement_and_changes_with_another():
+    """A static body's frames share one systematic error (the mean of 2000 frames keeps it);
+    over many placements further apart than the correlation lengths it has the stated spread."""
+    sp, sr = 1e-4, math.radians(0.01)
+    sim = _sim(position_noise_m=1e-4, rotation_noise_rad=math.radians(0.03),
+               systematic_position_m=sp, systematic_rotation_rad=sr)
+    frames = [sim.build_frame(i, 0.01 * i, 0.01 * i) for i in range(2000)]
+    rb = np.array([f.rigid_bodies[0][1:8] for f in frames])
+    field = sim._systematic[3]
+    dp, dw = field.error(T_BODY)
+    # the mean keeps the systematic error: the jitter's mean is 0.1 mm / sqrt(2000) = 2.2 um
+    assert np.allclose(rb[:, :3].mean(axis=0) - T_BODY[:3, 3], dp, atol=4 * 1e-4 / math.sqrt(2000))
+    R_mean = g.mean_rotation(Rotation.from_quat(rb[:, 3:]).as_matrix())
+    w = g.so3_log(T_BODY[:3, :3].T @ R_mean)  # body frame, as applied
+    assert np.allclose(w, dw, atol=4 * math.radians(0.03) / math.sqrt(2000))
+    # the field over 3000 random placements: its spread is the stated one (a field of 256
+    # random features has its own spread off by ~1 / sqrt(2 * 256) = 4.4 %; 4 of those)
+    rng = np.random.default_rng(2)
+    E = np.array([np.r_[field.error(g.make_transform(Rotation.random(random_state=k).as_matrix(),
+                                                     rng.uniform(-2, 2, 3)))]
+                  for k in range(3000)])
+    assert np.allclose(E[:, :3].std(axis=0), sp, rtol=0.18)
+    assert np.allclose(E[:, 3:].std(axis=0), sr, rtol=0.18)
+    # smooth: 1 mm and 0.05 deg away, almost the same error (lengths 0.2 m, 10 deg)
+    T2 = g.compose(g.translation([1e-3, 0, 0]), T_BODY, g.from_rotvec([0, 0, math.radians(0.05)]))
+    dp2, dw2 = field.error(T2)
+    assert np.linalg.norm(dp2 - dp) < 0.05 * sp * math.sqrt(3)
+    assert np.linalg.norm(dw2 - dw) < 0.05 * sr * math.sqrt(3)
+    # none by default
+    assert not _sim()._systematic
+
+
 def test_stamps_follow_the_server_clock():
     sim = _sim(clock_offset_s=100.0, clock_drift_ppm=50.0, tick_hz=1_000_000, latency_s=0.004)
     f = sim.build_frame(7, 10.0, 10.005)
