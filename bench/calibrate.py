@@ -3,7 +3,13 @@
 Default (``--camera sim``): the simulated ZED (:mod:`drivers.camera.sim`) renders the
 world's calibration scene (the 12-marker field, the dimmed target with its own markers,
 the lab behind) at the calibration plan's views (:mod:`rigcore.viewplan`); the mocap
-measures the support poses and the markers with its noise; and the calibration is given
+measures the markers with its noise, and each view's support pose as the acquisition takes
+it (the bench draws it itself rather than running the acquisition, with the same physics
+as the NatNet simulator, :func:`calibration.synthetic.measure_support_poses`): the robust
+mean of ``--dwell-samples`` samples (100: a 1 s dwell at 100 Hz) of white jitter (0.03 deg,
+0.1 mm per sample) around a per-view systematic error (``--mocap-systematic-deg`` 0.01,
+``--mocap-systematic-mm`` 0.1: the simulator's defaults, stated to the calibration), with
+the mean's measured standard error passed on; and the calibration is given
 the camera model a recorded session carries: the simulated factory file
 ``SN<serial>.conf`` (:func:`drivers.camera.sim.sim_factory_calibration`), off from the true
 camera by a factory calibration's errors (focal lengths 1.5 px, principal point 1 px, k1
@@ -29,10 +35,12 @@ also prints the marker-centre errors of the raw Hough and the refined centres.
 
 Run:  nice -n 15 python bench/calibrate.py [--seeds 50] [--first-seed 100] [--images 12 30]
       [--camera sim|synthetic] [--markers 10] [--mocap-rotation-deg 0.03]
+      [--mocap-systematic-deg 0.01] [--mocap-systematic-mm 0.1] [--dwell-samples 100]
 
-``--mocap-rotation-deg 0`` switches the simulated mocap's support-rotation noise off: the
-angle's floor (that noise over the square root of the images) then goes, and what is left is
-the camera side's.
+The angle's floor is the support rotation's per-view error over the square root of the
+images: ``sqrt(systematic^2 + jitter^2 / samples)``. ``--dwell-samples 1`` is the pose of one
+sample (the acquisition before the dwell mean); ``--mocap-systematic-deg`` states how much of
+the mocap's error a placement keeps (the figure a real rig's mocap decides).
 """
 
 from __future__ import annotations
