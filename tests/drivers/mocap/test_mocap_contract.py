@@ -130,6 +130,24 @@ class TestMocapContract:
         assert p.valid and p.reason == "ok" and p.host_time_s == ts[0]
         assert g.position_error(p.T_world_body[:3, 3], support_pose(ts[0])[:3, 3]) < pos_tol
 
+    def test_samples_between_are_the_recorded_samples(self, started):
+        """A window of the stream: every tracked sample in it, as recorded, in time order."""
+        m = started.mocap
+        rec = m.samples("camera_support")
+        newest = rec["host_time_s"].max()
+        t, T = m.samples_between("camera_support", newest - 0.2, newest)
+        inside = (rec["host_time_s"] >= newest - 0.2) & (rec["host_time_s"] <= newest) & rec["tracked"]
+        assert len(t) == int(inside.sum()) >= 3 and np.all(np.diff(t) > 0)
+        np.testing.assert_allclose(T[:, :3, 3], rec["position_m"][inside])
+        pos_tol, rot_tol = _tolerances(started)
+        for Tk, tk in zip(T, t, strict=True):
+            assert g.position_error(Tk[:3, 3], support_pose(tk)[:3, 3]) < pos_tol
+            assert g.rotation_error_rad(Tk[:3, :3], support_pose(tk)[:3, :3]) < rot_tol
+        t0, T0 = m.samples_between(2, newest + 10.0, newest + 11.0)  # by id; nothing there
+        assert t0.shape == (0,) and T0.shape == (0, 4, 4)
+        with pytest.raises(ValueError, match="before"):
+            m.samples_between("camera_support", 1.0, 0.0)
+
     def test_bad_queries_are_clear_errors(self, started):
         m = started.mocap
         with pytest.raises(KeyError, match="recorded bodies"):
