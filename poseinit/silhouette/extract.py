@@ -342,6 +342,12 @@ def _candidate(mag: NDArray, thr: float, o: ExtractionOptions, border: NDArray,
     return cands, cut_area
 
 
+def _bounding_box(mask: NDArray[np.bool_]) -> tuple[int, int, int, int]:
+    """``(column, row, width, height)`` of a boolean mask's set pixels (zeros when none):
+    ``cv2.boundingRect`` on the mask's bytes, without the index arrays of ``np.nonzero``."""
+    return tuple(int(x) for x in cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8)))
+
+
 def _body_and_appendages(mask: NDArray[np.bool_], body_radius: int,
                          appendage_px: int) -> NDArray[np.bool_]:
     """The solid body plus the thin appendages attached to it (see ``ExtractionOptions``).
@@ -353,12 +359,12 @@ def _body_and_appendages(mask: NDArray[np.bool_], body_radius: int,
     """
     # everything happens within the mask's box (the opening only shrinks it): work on
     # that box, a small part of the ROI, and put the result back
-    rr, cc = np.nonzero(mask)
-    if len(rr) == 0:
+    bc, br, bw, bh = _bounding_box(mask)
+    if bw == 0:
         return mask
     m = int(appendage_px) + 2  # the opening's border handling must see zeros
-    r0, r1 = max(int(rr.min()) - m, 0), min(int(rr.max()) + m + 1, mask.shape[0])
-    c0, c1 = max(int(cc.min()) - m, 0), min(int(cc.max()) + m + 1, mask.shape[1])
+    r0, r1 = max(br - m, 0), min(br + bh + m, mask.shape[0])
+    c0, c1 = max(bc - m, 0), min(bc + bw + m, mask.shape[1])
     if (r1 - r0) * (c1 - c0) < mask.size:
         out = np.zeros(mask.shape, dtype=bool)
         out[r0:r1, c0:c1] = _body_and_appendages(mask[r0:r1, c0:c1], body_radius,
@@ -508,9 +514,8 @@ def extract_in_roi(
     for _, thr, m in scored:
         if len(cands) >= o.max_candidates:
             break
-        rr, cc = np.nonzero(m)
-        key = (int(m.sum()) // 50, int(rr.min()) // 4, int(cc.min()) // 4, int(rr.max()) // 4,
-               int(cc.max()) // 4)
+        c0, r0, bw, bh = _bounding_box(m)
+        key = (int(m.sum()) // 50, r0 // 4, c0 // 4, (r0 + bh - 1) // 4, (c0 + bw - 1) // 4)
         if key in seen:
             continue
         seen.add(key)
