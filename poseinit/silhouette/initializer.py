@@ -53,6 +53,7 @@ eq. (1) (P3P-RANSAC + LM), Sec. IV (view grid, range from the ROI size).
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field, replace
 
@@ -428,10 +429,23 @@ class SilhouetteInitializer(InitializerBase):
         self._shell: NDArray | None = None
         self._rolls_cache: dict = {}
         self._contours: tuple[NDArray, NDArray] | None = None
-        # stage 1's results of the frame being estimated, by (box, expected area)
-        self._frame_memo: dict | None = None
+        # the results of the frame being estimated that both searches of a prior use, per
+        # thread (one initializer may serve several threads, e.g. a Dask worker's): the
+        # frame's memo by thread id, present only while that thread estimates a frame
+        self._frame_memos: dict[int, dict] = {}
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def _frame_memo(self) -> dict | None:
+        return self._frame_memos.get(threading.get_ident())
+
+    @_frame_memo.setter
+    def _frame_memo(self, memo: dict | None) -> None:
+        if memo is None:
+            self._frame_memos.pop(threading.get_ident(), None)
+        else:
+            self._frame_memos[threading.get_ident()] = memo
+
     def _memo(self, key: tuple, make):
         """``make()``, or its value already computed for this frame under ``key`` (the two
         searches of a prior repeat the steps that do not depend on the range window)."""

@@ -227,3 +227,29 @@ def test_the_two_searches_of_a_prior_extract_the_silhouette_once(init, scene, mo
     assert len(calls) == len(set(calls)) == 1
     np.testing.assert_array_equal(res.T_cam_model, before.T_cam_model)
     assert init._frame_memo is None
+
+
+def test_threads_sharing_an_initializer_keep_their_frames_apart(init, scene):
+    """One initializer estimating two frames at once in two threads (a threaded Dask worker
+    holds one per method): each thread's frame memo is its own, so each frame gets the pose
+    it gets alone."""
+    import threading
+
+    frames = [scene(16.0, 147.0, 18.0, seed=147)[0], scene(-15.0, 94.0, 90.0, seed=94)[0]]
+    alone = [init.estimate(f, range_prior_m=1.63) for f in frames]
+    out: dict[int, object] = {}
+    go = threading.Barrier(2)
+
+    def run(k: int) -> None:
+        go.wait()
+        out[k] = init.estimate(frames[k], range_prior_m=1.63)
+
+    th = [threading.Thread(target=run, args=(k,)) for k in range(2)]
+    for t in th:
+        t.start()
+    for t in th:
+        t.join(timeout=300)
+    for k in range(2):
+        assert out[k].success == alone[k].success
+        np.testing.assert_allclose(out[k].T_cam_model, alone[k].T_cam_model, atol=1e-9)
+    assert not init._frame_memos
