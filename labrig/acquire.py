@@ -873,10 +873,17 @@ class Acquisition:
 
     def _pose_at_exposure(self, rig: Rig, body: str, t_exp: float) -> Any:
         """The mocap pose at the exposure time; waits (bounded) for samples after it to arrive."""
-        deadline = time.monotonic() + min(1.0, self.cfg.mocap.timeout_s)
+        now = time.monotonic()
+        deadline = now + min(1.0, self.cfg.mocap.timeout_s)
+        # a stream that stopped (server or network down) delivers nothing new: its frames are
+        # flagged after this long without a new sample, not after the whole bound (two bodies
+        # a frame, and the camera's ring buffer holds a quarter of a second)
+        stalled_s = max(0.1, 10.0 / self.cfg.mocap.rate_hz)
+        last_ext, progress_t = None, now
         while True:
             p = rig.mocap.pose_at(body, t_exp)
-            if p.valid or time.monotonic() > deadline:
+            now = time.monotonic()
+            if p.valid or now > deadline:
                 return p
             # the exposure is after the last tracked sample and no sample says tracking was
             # lost: the samples after it have not arrived yet (the clock being past it says
@@ -884,6 +891,10 @@ class Acquisition:
             waiting = p.extrapolated_s > 0 and p.reason != "tracking lost"
             if rig.clock.now() >= t_exp + self.cfg.mocap.max_gap_s and not waiting:
                 return p  # samples past the exposure give no pose: a real gap
+            if last_ext is None or p.extrapolated_s < last_ext:
+                last_ext, progress_t = p.extrapolated_s, now  # a newer sample came
+            elif now - progress_t > stalled_s:
+                return p  # no new sample for a while: the stream stopped, not late
             time.sleep(0.002)
 
     # ------------------------------------------------------------------ calibration set

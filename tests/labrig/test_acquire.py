@@ -203,24 +203,41 @@ def test_camera_drops_flagged(tmp_path: Path) -> None:
     assert summary.dropped_frames in (math.floor(gap_frames), math.ceil(gap_frames))
 
 
-def test_the_pose_at_an_exposure_waits_for_late_samples_and_not_for_a_real_outage() -> None:
+def test_the_pose_at_an_exposure_waits_for_late_samples_and_not_for_a_real_outage(
+        monkeypatch) -> None:
     """The mocap's samples reach the host late when its receiving thread is held back: the
     clock being past the exposure does not mean the samples are (the demo's calibration
-    session lost 4 of 6 support poses under load that way)."""
+    session lost 4 of 6 support poses under load that way). The wait runs on a fake
+    monotonic clock, 2 ms a question, so the bounds are checked without real time."""
     import types
+
+    import labrig.acquire as acq_mod
+
+    fake = types.SimpleNamespace(t=0.0)
+
+    def monotonic() -> float:
+        fake.t += 0.002
+        return fake.t
+
+    monkeypatch.setattr(acq_mod.time, "monotonic", monotonic)
+    monkeypatch.setattr(acq_mod.time, "sleep", lambda s: None)
 
     from drivers.mocap.history import BodyPose
 
     class LateMocap:
         """The samples after the exposure arrive at the ``arrive``-th question."""
 
-        def __init__(self, arrive: int, lost: bool = False) -> None:
-            self.asked, self.arrive, self.lost = 0, arrive, lost
+        def __init__(self, arrive: int, lost: bool = False, trickle: bool = False) -> None:
+            self.asked, self.arrive, self.lost, self.trickle = 0, arrive, lost, trickle
 
         def pose_at(self, body, t):
             self.asked += 1
             if self.asked < self.arrive:
-                return BodyPose(False, np.eye(4), "0.050 s after the last tracked sample", t, 0.05)
+                # trickle: a newer sample each time, always short of the exposure (a late but
+                # live stream); else the same last sample (a stream that stopped)
+                ext = 0.05 * (1 + 1 / self.asked) if self.trickle else 0.05
+                return BodyPose(False, np.eye(4), f"{ext:.3f} s after the last tracked sample",
+                                t, ext)
             if self.lost:
                 return BodyPose(False, np.eye(4), "tracking lost", t, 0.0)
             return BodyPose(True, np.eye(4), "ok", t)
@@ -234,11 +251,21 @@ def test_the_pose_at_an_exposure_waits_for_late_samples_and_not_for_a_real_outag
     lost = LateMocap(arrive=1, lost=True)
     p = acq._pose_at_exposure(types.SimpleNamespace(mocap=lost, clock=clock), "b", 10.0)
     assert not p.valid and p.reason == "tracking lost" and lost.asked == 1
-    # samples that never come: invalid after the bounded wait (1 s at most)
-    t0 = time.monotonic()
-    never = LateMocap(arrive=10**9)
+    # samples that keep coming but never reach the exposure: invalid after the bounded wait
+    # (1 s at most)
+    bound = min(1.0, acq.cfg.mocap.timeout_s)
+    t0 = fake.t
+    never = LateMocap(arrive=10**9, trickle=True)
     assert not acq._pose_at_exposure(types.SimpleNamespace(mocap=never, clock=clock), "b", 10.0).valid
-    assert time.monotonic() - t0 >= min(1.0, acq.cfg.mocap.timeout_s)
+    assert bound <= fake.t - t0 <= bound + 0.01
+    # a stream that stopped (no newer sample at all): said well before the bound, so a frame
+    # whose two bodies are both silent does not hold the next trigger's frame past the
+    # camera's ring buffer
+    stalled = max(0.1, 10.0 / acq.cfg.mocap.rate_hz)
+    t0 = fake.t
+    dead = LateMocap(arrive=10**9)
+    assert not acq._pose_at_exposure(types.SimpleNamespace(mocap=dead, clock=clock), "b", 10.0).valid
+    assert stalled <= fake.t - t0 <= stalled + 0.01 < bound
 
 
 def test_stage_stops_answering_ends_cleanly(tmp_path: Path) -> None:
