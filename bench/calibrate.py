@@ -256,10 +256,17 @@ def main() -> None:
                     help="the simulated mocap's white rotation jitter of each sample (1 sigma per axis)")
     ap.add_argument("--mocap-systematic-deg", type=float, default=0.01,
                     help="the simulated mocap's per-view systematic rotation error (1 sigma per "
-                         "axis; the simulation setting mocap_rotation_systematic_deg), also "
-                         "stated to the calibration")
+                         "axis; the simulation setting mocap_rotation_systematic_deg)")
     ap.add_argument("--mocap-systematic-mm", type=float, default=0.1,
                     help="the per-view systematic position error (mocap_position_systematic_mm)")
+    ap.add_argument("--stated-systematic-deg", type=float,
+                    default=math.degrees(SolveOptions.mocap_rotation_systematic_rad),
+                    help="the per-view systematic rotation error the calibration is TOLD (the "
+                         "solver's default, what labrig calibrate assumes); set it apart from "
+                         "--mocap-systematic-deg to see the bounds under a misstated mocap")
+    ap.add_argument("--stated-systematic-mm", type=float,
+                    default=1e3 * SolveOptions.mocap_position_systematic_m,
+                    help="the per-view systematic position error the calibration is told")
     ap.add_argument("--dwell-samples", type=int, default=100,
                     help="mocap samples averaged per view (the acquisition's 1 s dwell at 100 Hz; "
                          "1: one sample, as the acquisition took before)")
@@ -274,12 +281,16 @@ def main() -> None:
     # the calibration is told the noise as a rig's configuration states it: one sample's
     # whole error, and the systematic part that a dwell mean keeps (floors keep the priors'
     # weights finite); the dwell means' standard errors come with the data
+    # (the stated systematic part is the solver's default unless --stated-* say otherwise:
+    # by default it equals the simulated one, so the bounds are checked with a correctly
+    # stated mocap; --stated-* apart from --mocap-systematic-* checks a misstated one)
     tiny_r, tiny_t = math.radians(1e-4), 1e-7
+    st_r, st_t = math.radians(a.stated_systematic_deg), a.stated_systematic_mm * 1e-3
     options = CalibrationOptions(solve=SolveOptions(
-        mocap_rotation_sigma_rad=max(math.hypot(rot, sys_r), tiny_r),
-        mocap_position_sigma_m=max(math.hypot(jit_t, sys_t), tiny_t),
-        mocap_rotation_systematic_rad=max(sys_r, tiny_r),
-        mocap_position_systematic_m=max(sys_t, tiny_t)))
+        mocap_rotation_sigma_rad=max(math.hypot(rot, st_r), tiny_r),
+        mocap_position_sigma_m=max(math.hypot(jit_t, st_t), tiny_t),
+        mocap_rotation_systematic_rad=max(st_r, tiny_r),
+        mocap_position_systematic_m=max(st_t, tiny_t)))
     t_start = time.perf_counter()
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     sizes = sorted(set(a.images))
