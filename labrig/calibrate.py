@@ -69,6 +69,9 @@ class CalibrationInputs:
     #: image's support pose, the mean over its view's dwell (the ``support_dwell`` stream);
     #: NaN rows for poses of one sample; None when the session has no such stream
     support_sigma: Array | None = None
+    #: the mocap's systematic error of a static body the rig configuration states
+    #: (``mocap.systematic_position_mm`` / ``systematic_rotation_deg``): (m, rad), per axis
+    mocap_systematic: tuple[float, float] = (1e-4, math.radians(0.01))
 
 
 def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) -> CalibrationInputs:
@@ -135,14 +138,25 @@ def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) 
             sigma = parse_intrinsics_sigma(rig_camera["intrinsics_sigma"])
         except ValueError as e:
             raise CalibrationError(f"{session_path}: session.yaml rig.camera.intrinsics_sigma: {e}") from None
+    rig_mocap = (s.meta.rig or {}).get("mocap") or {}
+    try:
+        mocap_sys = (float(rig_mocap.get("systematic_position_mm", 0.1)) * 1e-3,
+                     math.radians(float(rig_mocap.get("systematic_rotation_deg", 0.01))))
+    except (TypeError, ValueError) as e:
+        raise CalibrationError(f"{session_path}: session.yaml rig.mocap.systematic_*: {e}") from None
+    if not all(math.isfinite(v) and v > 0 for v in mocap_sys):
+        raise CalibrationError(f"{session_path}: session.yaml rig.mocap.systematic_position_mm "
+                               "and systematic_rotation_deg must be positive numbers")
     return CalibrationInputs(images, np.stack(poses), X, camera, idx, prior, notes, sigma,
-                             support_sigma)
+                             support_sigma, mocap_sys)
 
 
 def _dwell_sigmas(s: Any, frame_indices: list[int], notes: list[str]) -> Array | None:
     """(N, 2) standard errors of the frames' support poses from the ``support_dwell`` stream
     (the acquisition's dwell means); NaN for a frame without a row; None without the stream."""
     if "support_dwell" not in s.stream_names():
+        notes.append("no streams/support_dwell.csv (a session recorded before the dwell mean): "
+                     "each support pose is taken as one mocap sample")
         return None
     try:
         df = s.stream("support_dwell")
@@ -364,7 +378,10 @@ def run_calibration(
     """
     inputs = load_inputs(session_path, prior_path)
     if options is None:  # the camera model's uncertainty the session's rig configuration states
-        options = CalibrationOptions(solve=SolveOptions(intrinsics_sigma=inputs.intrinsics_sigma))
+        pos_sys, rot_sys = inputs.mocap_systematic
+        options = CalibrationOptions(solve=SolveOptions(
+            intrinsics_sigma=inputs.intrinsics_sigma, mocap_position_systematic_m=pos_sys,
+            mocap_rotation_systematic_rad=rot_sys))
     with contextlib.ExitStack() as logs:
         with contextlib.suppress(OSError):  # a log that cannot be written stops nothing
             logs.enter_context(run_log(session_path, "calibrate"))

@@ -414,6 +414,13 @@ class MocapConfig:
         doc="longest gap between samples across which a pose is interpolated; beyond it the pose is invalid"))
     timeout_s: float = field(default=2.0, metadata=limits(gt=0, le=60, unit="s",
         doc="longest wait for the server's answers and for tracked bodies"))
+    systematic_position_mm: float = field(default=0.1, metadata=limits(gt=0, le=10, unit="mm",
+        doc=("the mocap's systematic position error of a static body (1 sigma per axis), "
+             "which averaging over a calibration view's dwell does not remove; the calibration's "
+             "bounds assume it: state your system's (from repeated placements of a body)")))
+    systematic_rotation_deg: float = field(default=0.01, metadata=limits(gt=0, le=5, unit="deg",
+        doc=("the mocap's systematic rotation error of a static body (1 sigma per axis); "
+             "as systematic_position_mm")))
 
 
 @dataclass(frozen=True)

@@ -278,3 +278,34 @@ def test_end_to_end_acquire_then_calibrate(tmp_path, capsys):
     exact = load_calibration(tmp_path / "exact.yaml")
     assert not exact.data["intrinsics"]["estimated"] and exact.data["noise_model"]["intrinsics_sigma"] is None
     assert run([s, "--intrinsics-sigma", "1,2,3"], capsys)[0] == 2
+
+
+def test_the_rig_states_the_mocaps_systematic_error(rig, tmp_path):
+    """The mocap's systematic error of a static body comes from the session's rig
+    configuration (mocap.systematic_*), not from the simulator: the calibration uses and
+    records the stated one; a session without dwell statistics (recorded before the dwell
+    mean) says its poses are one sample each; a malformed value is refused by name."""
+    from labrig.calibrate import load_inputs
+
+    imgs, T_ws = rig.images, rig.T_world_support
+    a = write_session(tmp_path / "a", imgs, T_ws, rig.markers_world)
+    b = write_session(tmp_path / "b", imgs, T_ws, rig.markers_world,
+                      rig_config={"mocap": {"systematic_rotation_deg": 0.2,
+                                            "systematic_position_mm": 1.0}})
+    ia, ib = load_inputs(a), load_inputs(b)
+    assert ia.mocap_systematic == pytest.approx((1e-4, np.radians(0.01)))
+    assert ib.mocap_systematic == pytest.approx((1e-3, np.radians(0.2)))
+    assert any("support_dwell" in n for n in ia.notes)
+    models = []
+    for ses in (a, b):
+        out = tmp_path / f"{ses.name}.yaml"
+        assert main(["calibrate", str(ses), "--out", str(out)]) == 0
+        models.append(load_calibration(out).data["noise_model"])
+    assert models[0]["mocap_rotation_systematic_deg"] == pytest.approx(0.01)
+    assert models[1]["mocap_rotation_systematic_deg"] == pytest.approx(0.2)
+    assert models[1]["mocap_position_systematic_mm"] == pytest.approx(1.0)
+    assert all(m["support_poses"].startswith("one mocap sample") for m in models)
+    bad = write_session(tmp_path / "bad", imgs, T_ws, rig.markers_world,
+                        rig_config={"mocap": {"systematic_rotation_deg": "small"}})
+    with pytest.raises(Exception, match="systematic"):
+        load_inputs(bad)
