@@ -121,7 +121,7 @@ def silhouette_initializer(model: Any, camera: Any, *, grid: Mapping[str, Any] |
         396 views (one range, elevations -50..50 deg).
     database : fields of :class:`poseinit.silhouette.database.DatabaseOptions`.
     cache_dir : where :mod:`labrig.dbcache` keeps built databases.
-    options : fields of :class:`poseinit.silhouette.initializer.SilhouetteOptions`.
+    options : fields of :class:`poseinit.silhouette.options.SilhouetteOptions` (nested: one record per stage).
 
     The database (hundreds of renders) is built once per model, camera, grid and options
     and kept by :mod:`labrig.dbcache`, so the workers of a run, and later runs, load it.

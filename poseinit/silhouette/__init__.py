@@ -3,8 +3,8 @@
 Public entry points (imported lazily, so ``import poseinit.silhouette`` stays cheap):
 
 * :class:`~poseinit.silhouette.initializer.SilhouetteInitializer` and
-  :class:`~poseinit.silhouette.initializer.SilhouetteOptions`: ``estimate(image,
-  range_prior_m=None, debug=False) -> PoseInitResult``;
+  :class:`~poseinit.silhouette.options.SilhouetteOptions` (one record per stage):
+  ``estimate(image, range_prior_m=None, debug=False) -> PoseInitResult``;
 * :func:`~poseinit.silhouette.database.build_database`,
   :class:`~poseinit.silhouette.database.ViewDatabase` (``to_bytes`` / ``from_bytes``),
   :class:`~poseinit.silhouette.database.ViewGrid`,
@@ -22,7 +22,7 @@ from typing import Any
 
 _EXPORTS = {
     "SilhouetteInitializer": "poseinit.silhouette.initializer",
-    "SilhouetteOptions": "poseinit.silhouette.initializer",
+    "SilhouetteOptions": "poseinit.silhouette.options",
     "build_database": "poseinit.silhouette.database",
     "ViewDatabase": "poseinit.silhouette.database",
     "ViewGrid": "poseinit.silhouette.database",

@@ -12,8 +12,15 @@ from calibration.solve import SolveOptions
 from poseinit.roi import RoiOptions
 from poseinit.silhouette.database import DatabaseOptions
 from poseinit.silhouette.extract import ExtractionOptions
-from poseinit.silhouette.initializer import SilhouetteOptions
 from poseinit.silhouette.matching import MatchOptions
+from poseinit.silhouette.options import (
+    EdgeRankOptions,
+    GateOptions,
+    RangeOptions,
+    RegionOptions,
+    ResectionOptions,
+    VerifyOptions,
+)
 from poseinit.silhouette.shape_context import ShapeContextParams
 from poseinit.silhouette.signature import SignatureParams
 from poseinit.silhouette.wireframe import WireframeOptions
@@ -27,7 +34,8 @@ from rigcore.errors import ConfigError
 
 RECORDS = [RoiOptions, PreprocessOptions, FeatureOptions, GroupingOptions, HypothesisOptions,
            ScoreOptions, SvdOptions, ExtractionOptions, MatchOptions, WireframeOptions,
-           DatabaseOptions, ShapeContextParams, SignatureParams, SilhouetteOptions,
+           DatabaseOptions, ShapeContextParams, SignatureParams, RangeOptions, RegionOptions,
+           ResectionOptions, EdgeRankOptions, VerifyOptions, GateOptions,
            SolveOptions]
 
 
@@ -56,6 +64,6 @@ def test_every_declared_limit_is_checked_and_named(cls):
 
 def test_silhouette_options_check_what_relates_two_fields():
     with pytest.raises(ValueError, match="n_refined_max must be >= n_refined"):
-        SilhouetteOptions(n_refined=3, n_refined_max=2)
-    with pytest.raises(ValueError, match="range_limits_m must be 0 < lo < hi"):
-        SilhouetteOptions(range_limits_m=(4.0, 1.0))
+        VerifyOptions(n_refined=3, n_refined_max=2)
+    with pytest.raises(ValueError, match="limits_m must be 0 < lo < hi"):
+        RangeOptions(limits_m=(4.0, 1.0))

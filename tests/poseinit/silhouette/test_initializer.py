@@ -9,7 +9,10 @@ import numpy as np
 import pytest
 from silkit import TEST_GRID
 
-from poseinit.silhouette.initializer import RangeWindow, SilhouetteInitializer, SilhouetteOptions
+from poseinit.silhouette.hypotheses import exhaustive
+from poseinit.silhouette.initializer import SilhouetteInitializer, SilhouetteOptions
+from poseinit.silhouette.options import RangeOptions, RangeWindow, ResectionOptions
+from poseinit.silhouette.regions import silhouette_and_matches
 from rigcore import geometry as g
 
 
@@ -44,7 +47,7 @@ def test_recovers_the_poses(init, scene):
         for key in ("inliers", "inlier_ratio", "reprojection_rms_px", "shape_distance", "iou",
                     "chamfer_px", "edge_support"):
             assert key in q
-        assert q["chamfer_px"] <= init.options.max_chamfer_px and q["iou"] > 0.6
+        assert q["chamfer_px"] <= init.options.gates.max_chamfer_px and q["iou"] > 0.6
         assert set(res.timings_s) >= {"extract", "match", "pose", "refine", "total"}
     # the as-built target differs from the nominal model by tenths of a millimetre and a
     # bent antenna, the images are sharp: on average about a centimetre and a degree or two
@@ -125,14 +128,14 @@ def test_bad_input_is_a_reason_per_frame(init, nominal, built, camera, database)
     with pytest.raises(ValueError, match="not built for this model"):
         SilhouetteInitializer(nominal, replace(camera, fx=camera.fx + 5), database)
     with pytest.raises(ValueError):
-        SilhouetteOptions(n_pose_hypotheses=0)
+        ResectionOptions(n_hypotheses=0)
     assert database.grid == TEST_GRID
 
 
 def _sym_error_deg(init, T, T_true):
     """Rotation error up to the body's symmetries (what the view and roll search can tell)."""
     return min(math.degrees(g.rotation_error_rad(T @ g.make_transform(S), T_true))
-               for S in init._symmetries)
+               for S in init.context.symmetries)
 
 
 def test_second_round_finds_the_view_where_the_target_is(init, scene):
@@ -141,12 +144,12 @@ def test_second_round_finds_the_view_where_the_target_is(init, scene):
     from poseinit.roi import to_gray
 
     img, T = scene(-12.0, 57.0, 35.0, seed=21)
-    st = init._silhouette_and_matches(img, 1.63, {})
+    st = silhouette_and_matches(init.context, img, 1.63, {})
     assert st.chamfer is not None
     T_off = g.make_transform(g.from_rotvec([0.9, -0.6, 0.4])[:3, :3] @ T[:3, :3], T[:3, 3])
     assert _sym_error_deg(init, T_off, T) > 30
-    hyps = init._exhaustive(T_off, st.chamfer, RangeWindow.fixed(1.63))
-    assert len(hyps) == init.options.n_exhaustive_hypotheses
+    hyps = exhaustive(init.context, T_off, st.chamfer, RangeWindow.fixed(1.63))
+    assert len(hyps) == init.options.edge_ranking.n_exhaustive
     assert min(_sym_error_deg(init, h.T, T) for h in hyps) < 12.0
     # every hypothesis is at the range and where T_off put the target
     o_ref = init.pinhole.project(T_off[:3, 3][None], distort=False)[0]
@@ -178,7 +181,7 @@ def test_the_next_cluster_is_tried_when_the_first_gives_nothing(init, scene, cam
     assert g.position_error(res.T_cam_model[:3, 3], T[:3, 3]) < 0.03
     # with the best cluster only, the image fails with the first cluster's reason
     one = FirstWrong(init.model, camera, init.database,
-                     replace(init.options, max_roi_candidates=1))
+                     replace(init.options, regions=replace(init.options.regions, max_candidates=1)))
     r1 = one.estimate(img, range_prior_m=1.63)
     assert not r1.success and r1.reason and r1.quality["regions_tried"] == 1.0
 
@@ -190,7 +193,7 @@ def test_a_prior_mode_stops_at_its_first_success(nominal, camera, database, scen
     unknown mode is refused by name."""
     img, T = scene(16.0, 147.0, 18.0, seed=147)
     fast = SilhouetteInitializer(nominal, camera, database,
-                                 SilhouetteOptions(prior_modes=modes))
+                                 SilhouetteOptions(ranges=RangeOptions(prior_modes=modes)))
     res = fast.estimate(img, range_prior_m=1.63)
     assert res.success, res.reason
     assert res.quality["range_mode"] == 0.0
@@ -199,18 +202,18 @@ def test_a_prior_mode_stops_at_its_first_success(nominal, camera, database, scen
     assert (lo == hi == pytest.approx(1.63)) == (modes == "fixed_first")
     # at the prior, the depth as in test_recovers_the_poses; searched over the window, within
     # one step of the range grid (range_step, 5 % of 1.63 m) and the 5 cm of a known range
-    bound = 0.05 if modes == "fixed_first" else 0.05 + fast.options.range_step * 1.63
+    bound = 0.05 if modes == "fixed_first" else 0.05 + fast.options.ranges.step * 1.63
     assert g.position_error(res.T_cam_model[:3, 3], T[:3, 3]) < bound
     assert math.degrees(g.rotation_error_rad(res.T_cam_model, T)) < 10.0
     with pytest.raises(ValueError, match="prior_modes"):
-        SilhouetteOptions(prior_modes="fastest")
+        RangeOptions(prior_modes="fastest")
 
 
 def test_the_two_searches_of_a_prior_extract_the_silhouette_once(init, scene, monkeypatch):
     """With a prior both searches run (at the prior's range, over its window) on the same
     region with the same expected area: the silhouette is extracted once per region, the
     result is the one of two extractions, and nothing of the frame is kept afterwards."""
-    import poseinit.silhouette.initializer as mod
+    import poseinit.silhouette.regions as mod
 
     img, _ = scene(16.0, 147.0, 18.0, seed=147)
     before = init.estimate(img, range_prior_m=1.63)
@@ -226,7 +229,7 @@ def test_the_two_searches_of_a_prior_extract_the_silhouette_once(init, scene, mo
     assert res.success and res.quality["regions_tried"] == 1.0
     assert len(calls) == len(set(calls)) == 1
     np.testing.assert_array_equal(res.T_cam_model, before.T_cam_model)
-    assert init._frame_memo is None
+    assert init.context.frame_memo is None
 
 
 def test_threads_sharing_an_initializer_keep_their_frames_apart(init, scene):
@@ -252,4 +255,4 @@ def test_threads_sharing_an_initializer_keep_their_frames_apart(init, scene):
     for k in range(2):
         assert out[k].success == alone[k].success
         np.testing.assert_allclose(out[k].T_cam_model, alone[k].T_cam_model, atol=1e-9)
-    assert not init._frame_memos
+    assert not init.context._frame_memos
