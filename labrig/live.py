@@ -234,7 +234,14 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the acquisition's: it stops us
     with contextlib.suppress(OSError):
         os.nice(int(spec.nice))
-    from labrig.process import METHODS, Processing, limit_threads, no_image_row, run_frame
+    from labrig.process import (
+        METHODS,
+        Processing,
+        limit_threads,
+        no_image_row,
+        read_frame_image,
+        run_frame,
+    )
     from labrig.runlog import run_log
 
     limit_threads(1)  # one core: the acquisition (and a simulated rig) need the other
@@ -261,12 +268,18 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any) -> None:
         rows = session.frames.index[session.frames["index"] == index]
         if len(rows) == 0:
             return
-        has_image = bool(session.frames.loc[rows[0], "image"])
-        for m in job.names:
-            if index in job.done[m] or index in tried[m]:
-                continue
+        todo = [m for m in job.names if index not in job.done[m] and index not in tried[m]]
+        if not todo:
+            return
+        image, failed = None, None
+        if bool(session.frames.loc[rows[0], "image"]):
+            # read once for every method (the session just read has the frame: not reread)
+            image, failed = read_frame_image(session, index)
+        else:
+            failed = no_image_row(index)
+        for m in todo:
             cpu0 = time.process_time()  # one thread: the process's CPU time is the frame's
-            r = run_frame(job.task(m, index)) if has_image else no_image_row(index)
+            r = dict(failed) if failed is not None else run_frame(job.task(m, index), image)
             msg: dict[str, Any] = {"kind": "frame", "method": m, "index": index,
                                    "cpu_s": time.process_time() - cpu0}
             if "error" in r:

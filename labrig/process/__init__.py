@@ -15,10 +15,10 @@ Work is spread over
   ``distributed.Client``); the workers must see the session folder at the same path;
 * ``executor="serial"``: this process, one frame after the other (debugging, tests).
 
-Each task is one frame: the worker reads that one image (never a whole session), runs the
-initializer it built once (per worker process and thread, from the session's recorded camera
-model and the NOMINAL target model) and returns a small result; the parent writes rows in
-frame order. Algorithms get the image, the intrinsics, the target model and the coarse range
+Each task is one frame (every method still to do on it): the worker reads that one image
+once (never a whole session), runs each method's initializer it built once (per worker
+process and thread, from the session's recorded camera model and the NOMINAL target model)
+and returns a small result per method; the parent writes rows in frame order. Algorithms get the image, the intrinsics, the target model and the coarse range
 prior of the rig configuration (``acquisition.range_prior_mm``), never the ground truth.
 
 Methods are registered in :data:`METHODS` as ``name -> "module:attribute"`` of a factory
@@ -58,12 +58,19 @@ from labrig.process.methods import (
     svd_initializer,
 )
 from labrig.process.run import MethodRun, Processing, no_image_row, process_session, range_prior_m
-from labrig.process.worker import FrameTask, _build_state, run_frame
+from labrig.process.worker import (
+    FrameTask,
+    _build_state,
+    read_frame_image,
+    run_frame,
+    run_frame_tasks,
+)
 
 __all__ = [
     "DEFAULT_METHODS", "EXECUTORS", "METHODS", "FrameTask", "MethodEvaluation", "MethodRun",
     "Processing", "SessionEvaluation", "_build_state", "dataclass_options", "evaluate_session",
-    "limit_threads", "no_image_row", "nominal_model", "process_session", "range_prior_m", "register_method",
-    "resolve_methods", "run_frame", "session_T_support_cam", "silhouette_initializer",
+    "limit_threads", "no_image_row", "nominal_model", "process_session", "range_prior_m",
+    "read_frame_image", "register_method", "resolve_methods", "run_frame", "run_frame_tasks",
+    "session_T_support_cam", "silhouette_initializer",
     "svd_initializer",
 ]

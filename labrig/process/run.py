@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from labrig.process.executors import _make_pool
 from labrig.process.methods import METHODS, _import, nominal_model, resolve_methods
-from labrig.process.worker import _STATES, FrameTask, run_frame
+from labrig.process.worker import _STATES, FrameTask, run_frame_tasks
 from labrig.runlog import run_log
 from rigcore.errors import LabrigError, SessionError
 from sessions import open_session
@@ -242,8 +242,8 @@ def process_session(
         (they estimate the range from the image).
     debug : ask the initializers for debug images and store them (``results/<m>/debug/``).
     progress : show a tqdm bar (True), nothing (False), or call ``progress(method, done, total)``.
-    max_in_flight : tasks submitted ahead (default: 2 per worker, or per Dask thread, + 2);
-        bounds memory.
+    max_in_flight : tasks (frames, each with every method still to do on it) submitted
+        ahead (default: 2 per worker, or per Dask thread, + 2); bounds memory.
 
     Returns
     -------
@@ -263,7 +263,8 @@ def process_session(
     indices = [int(i) for i in frames["index"]]
     has_image = {int(i): bool(img) for i, img in zip(frames["index"], frames["image"], strict=True)}
 
-    todo: list[FrameTask] = []
+    # one task per frame with every method still to do on it: the image is read once
+    by_frame: dict[int, list[FrameTask]] = {}
     reorder: dict[str, _Reorder] = {}
     no_image_rows: dict[str, list[dict]] = {}
     for m in names:
@@ -273,10 +274,11 @@ def process_session(
         no_image_rows[m] = []
         for i in pending:
             if has_image[i]:
-                todo.append(job.task(m, i))
+                by_frame.setdefault(i, []).append(job.task(m, i))
             else:
                 no_image_rows[m].append(no_image_row(i))
-    total = len(todo) + sum(len(v) for v in no_image_rows.values())
+    todo = [by_frame[i] for i in indices if i in by_frame]
+    total = sum(len(g) for g in todo) + sum(len(v) for v in no_image_rows.values())
     logs = contextlib.ExitStack()
     with contextlib.suppress(OSError):  # a log that cannot be written stops nothing
         logs.enter_context(run_log(root, "process"))
@@ -292,34 +294,35 @@ def process_session(
                 _accept(r, m, job, reorder)
                 report(m, 1)
         if todo:
-            job.prepare({t.method for t in todo})
+            job.prepare({t.method for g in todo for t in g})
             pool = _make_pool(executor, workers, scheduler)
             slots = pool.capacity(workers) if hasattr(pool, "capacity") else workers
             window = max_in_flight or (2 * slots + 2)
             it = iter(todo)
-            inflight: dict[Any, FrameTask] = {}
+            inflight: dict[Any, list[FrameTask]] = {}
             exhausted = False
             while inflight or not exhausted:
                 while not exhausted and len(inflight) < window:
-                    task = next(it, None)
-                    if task is None:
+                    group = next(it, None)
+                    if group is None:
                         exhausted = True
                         break
-                    inflight[pool.submit(run_frame, task)] = task
+                    inflight[pool.submit(run_frame_tasks, group)] = group
                 if not inflight:
                     break
                 done, _ = pool.wait_any(set(inflight))
                 for f in done:
-                    task = inflight.pop(f)
+                    group = inflight.pop(f)
                     try:
-                        r = f.result()  # a failure to build the initializer propagates
+                        rows = f.result()  # a failure to build the initializer propagates
                     except cf.BrokenExecutor:
                         raise LabrigError(
                             "a worker process died while processing (killed, or out of "
                             "memory?): the frames done so far are kept; rerun to resume, with "
                             "fewer --workers if memory is short") from None
-                    _accept(r, task.method, job, reorder)
-                    report(task.method, 1)
+                    for task, r in zip(group, rows, strict=True):
+                        _accept(r, task.method, job, reorder)
+                        report(task.method, 1)
     except KeyboardInterrupt:
         status, reason = "interrupted", "interrupted by the user (Ctrl-C)"
         raise

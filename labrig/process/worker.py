@@ -2,7 +2,10 @@
 
 The worker reads that one image (never a whole session), runs the initializer it built once
 (per worker process and thread, from the session's recorded camera model and the NOMINAL
-target model) and returns a small result.
+target model) and returns a small result. :func:`run_frame_tasks` runs several methods on
+one frame with the image read once (its PNG decode is about 0.07 s of CPU for a 1080p
+side-by-side frame, as much as a tenth of a method's time); each method gets the same array
+and none may write into it (the initializers only read their input).
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,16 +47,17 @@ _STATES: dict[tuple, _WorkerState] = {}
 _STATES_LOCK = threading.Lock()
 
 
-def _state_for(task: FrameTask) -> _WorkerState:
+def _state_for(task: FrameTask, refresh: bool = True) -> _WorkerState:
     """The worker's session and initializer for this task, built on first use.
 
     Keyed by thread too: an initializer may keep per-call buffers, and a Dask worker runs
-    several threads in one process.
+    several threads in one process. ``refresh``: reread a session that has grown past the
+    frames it was read with (False when the caller already holds the frame's image).
     """
     key = (task.session, task.method, task.factory, task.options_json, threading.get_ident())
     st = _STATES.get(key)
     if st is not None:
-        if task.index > st.session.last_index:
+        if refresh and task.index > st.session.last_index:
             # a session still being recorded (labrig acquire --live): read its new rows
             st.session = open_session(task.session)
         return st
@@ -82,19 +87,46 @@ def _build_state(task: FrameTask) -> _WorkerState:
     return _WorkerState(session, init)
 
 
-def run_frame(task: FrameTask) -> dict[str, Any]:
+def read_frame_image(session: Any, index: int) -> tuple[Any, dict[str, Any] | None]:
+    """``(image, None)``, or ``(None, failed row)`` for a frame whose image cannot be read
+    (a failed frame, reason ``image: ...``, as :func:`run_frame` records it)."""
+    try:
+        return session.image(index), None
+    except SessionError as e:
+        return None, {"index": int(index), "success": False, "reason": f"image: {e}",
+                      "quality": {}, "time_s": 0.0}
+
+
+def run_frame_tasks(tasks: Sequence[FrameTask]) -> list[dict[str, Any]]:
+    """Several methods on ONE frame (runs in a worker): the image is read once.
+
+    ``tasks`` are the same frame of the same session (ValueError otherwise); returns one
+    row per task, in order, each as :func:`run_frame` returns it.
+    """
+    if not tasks:
+        return []
+    first = tasks[0]
+    if any(t.session != first.session or t.index != first.index for t in tasks):
+        raise ValueError("run_frame_tasks takes the tasks of one frame of one session")
+    image, failed = read_frame_image(_state_for(first).session, first.index)
+    if failed is not None:
+        return [dict(failed) for _ in tasks]
+    return [run_frame(t, image) for t in tasks]
+
+
+def run_frame(task: FrameTask, image: Any = None) -> dict[str, Any]:
     """Process one frame (runs in a worker): returns its result row and debug images.
 
-    A frame whose image cannot be read is a failed frame (reason ``image: ...``); an
-    exception inside the initializer is returned as ``error`` so the parent can report it
-    without writing the frame (a later run retries it).
+    ``image``: the frame's image when the caller has read it already (the session is then
+    not reread); None reads it. A frame whose image cannot be read is a failed frame
+    (reason ``image: ...``); an exception inside the initializer is returned as ``error``
+    so the parent can report it without writing the frame (a later run retries it).
     """
-    st = _state_for(task)
-    try:
-        image = st.session.image(task.index)
-    except SessionError as e:
-        return {"index": task.index, "success": False, "reason": f"image: {e}", "quality": {},
-                "time_s": 0.0}
+    st = _state_for(task, refresh=image is None)
+    if image is None:
+        image, failed = read_frame_image(st.session, task.index)
+        if failed is not None:
+            return failed
     t0 = time.perf_counter()
     try:
         res = st.initializer.estimate(image, range_prior_m=task.range_prior_m, debug=task.debug)

@@ -326,3 +326,33 @@ def test_method_options_fill_nested_dataclasses_and_name_bad_keys():
     from poseinit.svd.initializer import SvdOptions
 
     assert P.dataclass_options(SvdOptions, {"refine_top": 2}, "svd").refine_top == 2
+
+
+def test_each_frame_image_is_read_once_for_all_methods(sweep, tmp_path, monkeypatch):
+    from sessions.reader import Session
+
+    P.register_method("markers2", "processkit:make_marker_initializer")
+    alone = _copy(sweep, tmp_path / "alone")
+    P.process_session(alone, "markers", executor="serial", options=OPTS, progress=False)
+    both = _copy(sweep, tmp_path / "both")
+    (both / open_session(both).frames.set_index("index").loc[7, "image"]).unlink()  # unreadable
+    reads: list[int] = []
+    real = Session.image
+    monkeypatch.setattr(Session, "image", lambda self, i: (reads.append(int(i)), real(self, i))[1])
+    runs = P.process_session(both, "markers,markers2", executor="serial",
+                             options={**OPTS, "markers2": OPTS["markers"]}, progress=False)
+    assert runs["markers"].processed == runs["markers2"].processed == N
+    # one read per frame with an image (frame 3 has none), whatever the number of methods
+    assert sorted(reads) == [i for i in range(N) if i != 3]
+    a, b = _table(both, "markers"), _table(both, "markers2")
+    assert a.equals(b)
+    assert a.loc[7, "reason"].startswith("image: ") and not a.loc[7, "success"]
+    ref = _table(alone).drop(index=7)
+    assert a.drop(index=7).equals(ref)
+
+
+def test_run_frame_tasks_takes_one_frame_only(sweep):
+    job = P.Processing(sweep.path, "markers", options=OPTS)
+    assert P.run_frame_tasks([]) == []
+    with pytest.raises(ValueError, match="one frame"):
+        P.run_frame_tasks([job.task("markers", 0), job.task("markers", 1)])
