@@ -12,12 +12,19 @@ parameters, the same resumability, so that ``labrig process`` afterwards finds n
 do. The worker writes nothing else: never the recorded data.
 
 While the queue is empty the worker takes frames it skipped (the backlog); after the
-sweep it finishes every frame of the session still without results (the backlog, and on
-``--resume`` whatever an earlier run left) before ``acquire`` returns
-(:meth:`LiveWorker.finish`, with a progress bar).
+sweep every frame of the session still without results (the backlog, and on ``--resume``
+whatever an earlier run left) is finished before ``acquire`` returns
+(:meth:`LiveWorker.finish`, with a progress bar): by the worker itself when one frame is
+left or ``backlog_workers`` is 1, else by ``labrig process``'s pool, which the ACQUISITION
+process runs once the worker has closed its results (:func:`_pooled_backlog`), so that the
+pool gets the acquisition's priority rather than the niceness the worker took for the
+sweep. (Measured on a session of 20 frames with other work on the 2 cores, the pool's
+processes, spawned by the worker at +10 as before, spent 2/3 of their time runnable but
+waiting for a CPU and no more CPU per frame than ``labrig process``: its pace is set by
+the CPU share it gets, and a process cannot take back niceness it gave up.)
 
-After each frame the worker judges it (:class:`_Judge`), apart from the algorithm and after
-it has returned: with a calibration file, the error against the mocap ground truth
+After each frame the worker (for the pool's frames, the acquisition process) judges it
+(:class:`_Judge`), apart from the algorithm and after it has returned: with a calibration file, the error against the mocap ground truth
 (:func:`sessions.groundtruth.session_ground_truth`, :func:`rigcore.evaluate.frame_errors`,
 the rule of ``labrig report``); with confidence models (``labrig report --train`` writes
 ``confidence_<method>.yaml``), whether the pose is confident. The parent sums these into
@@ -153,7 +160,8 @@ class _Judge:
     """Judges a frame's result after the method returned it: errors and confidence.
 
     The ground truth (mocap poses + the calibration) and the confidence models are read
-    here, in the worker, and never handed to the initializer.
+    here, in the worker (or the acquisition process, for the pool's frames), and never
+    handed to the initializer.
     """
 
     def __init__(self, spec: _Spec, session: Any) -> None:
@@ -335,11 +343,10 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any) -> None:
             rest = backlog(None)
             outbox.put({"kind": "backlog", "frames": len(rest)})
             if len(rest) > 1 and spec.backlog_workers > 1:
-                job.close("interrupted", "the backlog is finished by labrig process's pool")
-                job = _pooled_backlog(spec, job, judge, frames.refresh(), outbox, stop,
-                                      parent_gone)
-                status = job.status
-                reason = job.reason
+                # the parent runs labrig process's pool on them, at ITS priority: a pool
+                # started here would inherit this process's niceness for no reason now that
+                # triggering is over (other work on the machine then starves it)
+                status, reason = "pooled", POOLED_REASON
             else:
                 for index in rest:
                     if stop.is_set() or parent_gone():
@@ -355,44 +362,57 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any) -> None:
             n = len(frames.refresh().frames)
             for run in job.runs.values():
                 run.frames = n
-        if isinstance(job, Processing):
-            job.close(status, reason)
+        # handed to the pool: closed interrupted (resumable) for process_session to resume
+        job.close("interrupted" if status == "pooled" else status, reason)
         peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         with contextlib.suppress(Exception):
             outbox.put({"kind": "closed", "status": status, "reason": reason,
                         "peak_rss_mb": peak_kb / 1024.0,
-                        "runs": {m: r.describe() for m, r in job.runs.items()}})
+                        "runs": {m: r.describe() for m, r in job.runs.items()},
+                        "method_runs": dict(job.runs)})
         logs.close()
 
 
-def _pooled_backlog(spec: _Spec, live_job: Any, judge: _Judge, session: Any, outbox: Any,
-                    stop: Any, parent_gone: Callable[[], bool]) -> Any:
+POOLED_REASON = "the backlog is finished by labrig process's pool"
+
+
+class _Stopped(KeyboardInterrupt):
+    """The acquisition asked the pool to stop (SIGTERM, a timeout): not the user's Ctrl-C."""
+
+
+def _pooled_backlog(spec: _Spec, before: Mapping[str, set[int]], judge: _Judge, session: Any,
+                    put: Callable[[Mapping[str, Any]], None],
+                    stopped: Callable[[], bool]) -> tuple[dict[str, Any], str, str]:
     """Finish the backlog with :func:`labrig.process.process_session` on ``backlog_workers``
     processes (it resumes the live results: same parameters), then report each new frame.
 
-    Returns an object with the ``runs``, ``status`` and ``reason`` of the whole live run.
+    Runs in the ACQUISITION process, after the live worker has closed its results: the
+    pool's processes get the acquisition's priority, not the live worker's niceness.
+    ``before``: per method, the frames already reported; ``put`` takes each message as the
+    worker's would be; ``stopped()`` True stops the pool (results closed interrupted).
+    Returns ``(runs, status, reason)``, ``runs`` the pool's :class:`MethodRun` per method.
+    A Ctrl-C (KeyboardInterrupt) propagates, after the frames done are reported.
     """
-    import types
-
     from labrig.process import process_session
     from sessions.results import read_results
     from sessions.schema import RESULT_COLUMNS
 
     fixed = {c.name for c in RESULT_COLUMNS}
-
-    before = {m: set(d) for m, d in live_job.done.items()}
+    before = {m: set(d) for m, d in before.items()}
 
     def progress(method: str, done: int, total: int) -> None:
-        if stop.is_set() or parent_gone():
-            raise KeyboardInterrupt("stopped while finishing the backlog")
-        outbox.put({"kind": "backlog_progress", "done": done, "total": total})
+        if stopped():
+            raise _Stopped("stopped while finishing the backlog")
+        put({"kind": "backlog_progress", "done": done, "total": total})
 
-    status, reason = "complete", ""
+    status, reason, runs, interrupt = "complete", "", {}, None
     try:
         runs = process_session(spec.session, list(spec.methods), workers=spec.backlog_workers,
                                options=spec.options, progress=progress)
+    except _Stopped as e:
+        status, reason = "interrupted", str(e)
     except KeyboardInterrupt as e:
-        status, reason, runs = "interrupted", str(e) or "stopped", {}
+        status, reason, interrupt = "interrupted", "interrupted by the user (Ctrl-C)", e
     for m in spec.methods:  # judge the frames the pool did, from their written results
         with contextlib.suppress(Exception):
             res = read_results(spec.session, m)
@@ -408,15 +428,14 @@ def _pooled_backlog(spec: _Spec, live_job: Any, judge: _Judge, session: Any, out
                      "quality": {c: float(getattr(row, c)) for c in quality}}
                 if ok[k]:
                     r["T_cam_model"] = T[k]
-                outbox.put({"kind": "frame", "method": m, "index": i, "pose": bool(ok[k]),
-                            "cpu_s": float("nan"), **judge(m, r, session)})
-    for m, r in runs.items():
-        live_job.runs[m].processed += r.processed
-        live_job.runs[m].poses += r.poses
-        live_job.runs[m].errors += r.errors
+                put({"kind": "frame", "method": m, "index": i, "pose": bool(ok[k]),
+                     "cpu_s": float("nan"), **judge(m, r, session)})
+    for r in runs.values():
         if r.status != "complete" and status == "complete":
             status, reason = r.status, r.reason
-    return types.SimpleNamespace(runs=live_job.runs, status=status, reason=reason)
+    if interrupt is not None:
+        raise interrupt
+    return runs, status, reason
 
 
 # =========================================================================== the parent side
@@ -528,7 +547,7 @@ class LiveWorker:
         self._inbox = ctx.Queue(maxsize=int(options.queue_frames))
         self._outbox = ctx.Queue()
         self._stop = ctx.Event()
-        spec = _Spec(str(Path(session).resolve()), tuple(self.methods),
+        self._spec = spec = _Spec(str(Path(session).resolve()), tuple(self.methods),
                      {m: METHODS[m] for m in self.methods},
                      {m: dict(v) for m, v in (options.options or {}).items()},
                      options.calibration, options.confidence, int(options.nice), os.getpid(),
@@ -545,6 +564,8 @@ class LiveWorker:
         self._warned_behind = False
         self._ended = False
         self._closed = False
+        self._pool_pending = False  # the worker handed the backlog to us (labrig process's pool)
+        self._worker_runs: dict[str, Any] = {}  # its MethodRun per method, then
         self._t0 = time.perf_counter()
         self.proc = ctx.Process(target=live_main, args=(spec, self._inbox, self._outbox, self._stop),
                                 name="labrig-live")  # not daemonic: its backlog pool has children
@@ -606,7 +627,10 @@ class LiveWorker:
                         "without live results", msg["text"])
         elif kind == "closed":
             self._closed = True
-            if self.summary.status == "complete":
+            if msg["status"] == "pooled":  # the backlog is ours to finish (finish())
+                self._pool_pending = True
+                self._worker_runs = dict(msg.get("method_runs") or {})
+            elif self.summary.status == "complete":
                 self.summary.status = msg["status"]
                 self.summary.reason = msg["reason"]
             self.summary.peak_rss_mb = float(msg["peak_rss_mb"])
@@ -709,9 +733,14 @@ class LiveWorker:
                     self._stop.set()
                 self.proc.join(timeout=0.2)
             self.poll()
+            if self._pool_pending:
+                self._pool_pending = False
+                self._run_pool(stop, progress, t0, timeout_s)
         except KeyboardInterrupt:
             self._stop.set()
             self.proc.join(timeout=30)
+            if self.summary.status == "complete":
+                self.summary.status, self.summary.reason = "interrupted", "interrupted by the user (Ctrl-C)"
             raise
         finally:
             if progress is not None:
@@ -727,6 +756,45 @@ class LiveWorker:
                  f" ({self.summary.reason})" if self.summary.reason else "", self.done_frames,
                  self.summary.skipped, self.summary.finish_s)
         return self.summary
+
+
+    def _run_pool(self, stop: Callable[[], bool], progress: Any, t0: float,
+                  timeout_s: float | None) -> None:
+        """The backlog the worker handed over, on labrig process's pool from this process
+        (:func:`_pooled_backlog`), judged here as the worker would have; the summary's
+        runs are the worker's and the pool's together."""
+        from sessions import open_session
+
+        def stopped() -> bool:
+            return bool(stop()) or self._stop.is_set() or (
+                timeout_s is not None and time.perf_counter() - t0 > timeout_s)
+
+        def put(msg: Mapping[str, Any]) -> None:
+            self._message(msg)
+            if progress is not None:
+                progress.total = self._backlog_total
+                progress.n = min(self._backlog_done, self._backlog_total)
+                progress.set_postfix_str(" | ".join(s.text() for s in self.stats.values()),
+                                         refresh=True)
+
+        session = open_session(self._spec.session)
+        judge = _Judge(self._spec, session)  # the ground truth, never handed to the pool
+        runs: dict[str, Any] = {}
+        status, reason = "interrupted", "interrupted by the user (Ctrl-C)"
+        try:
+            runs, status, reason = _pooled_backlog(self._spec, self._done, judge, session,
+                                                   put, stopped)
+        finally:
+            if self.summary.status == "complete":
+                self.summary.status, self.summary.reason = status, reason
+            for m, r in self._worker_runs.items():
+                if m in runs:
+                    r.processed += runs[m].processed
+                    r.poses += runs[m].poses
+                    r.errors += runs[m].errors
+                    r.first_error = r.first_error or runs[m].first_error
+                    r.status, r.reason = runs[m].status, runs[m].reason
+                self.summary.runs[m] = r.describe()
 
 
 def live_table(session: str | Path, calibration: str | Path, methods: Sequence[str]) -> str:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -208,3 +209,17 @@ class SlowInitializer(MarkerInitializer):
 
 def make_slow_initializer(model, camera, **options) -> SlowInitializer:
     return SlowInitializer(model, camera, **options)
+
+
+class NicenessInitializer(SlowInitializer):
+    """The slow initializer reporting the niceness of the process it ran in (quality
+    ``niceness``): which process did a frame, the live worker or the backlog pool."""
+
+    def estimate(self, image, range_prior_m=None, debug: bool = False) -> PoseInitResult:
+        r = super().estimate(image, range_prior_m, debug)
+        r.quality["niceness"] = float(os.nice(0))
+        return r
+
+
+def make_niceness_initializer(model, camera, **options) -> NicenessInitializer:
+    return NicenessInitializer(model, camera, **options)

@@ -229,3 +229,28 @@ def test_command_line(tmp_path, methods, capsys):
     rc = main(["acquire", "--config", str(cfg_path), "--out", str(tmp_path / "c"), "--plan",
                "calibration", "--live", "svd"])
     assert rc == 2 and "not on a calibration set" in capsys.readouterr().err
+
+
+def test_the_backlog_pool_runs_at_the_acquisitions_priority(tmp_path, methods):
+    # the worker takes live.nice for the sweep; the pool that finishes the backlog after it
+    # is the acquisition's child, so it does not inherit that (other work would starve it)
+    mine = os.nice(0)
+    if mine + 1 > 19:
+        pytest.skip("no niceness left to add")
+    P.register_method("niceness", "processkit:make_niceness_initializer")
+    out = tmp_path / "s"
+    _, summary = _acquire(out, 8, LiveOptions(methods=("niceness",), queue_frames=1, nice=10,
+                                              backlog_workers=2))
+    assert summary.status == "complete" and summary.live.status == "complete"
+    live = summary.live
+    assert live.backlog_after_sweep > 1  # 0.5 s per frame against 0.19 s between frames
+    res = read_results(out, "niceness")
+    est = res.estimates
+    assert sorted(est["index"]) == list(range(8)) and res.run["status"] == "complete"
+    worker, pool = min(mine + 10, 19), mine
+    assert set(est["niceness"]) <= {worker, pool}
+    # the frames still to do when the worker got the sweep's end (less the one it was on)
+    assert (est["niceness"] == pool).sum() >= max(1, live.backlog_after_sweep - 1)
+    # every frame reported and judged once; the run's figures are the worker's and the pool's
+    assert live.methods["niceness"].processed == 8
+    assert live.runs["niceness"].startswith("niceness: 8 frames processed")
