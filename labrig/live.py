@@ -237,8 +237,12 @@ class _Frames:
         return self.session
 
 
-def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any) -> None:
-    """The worker process: frame indices in, ``results/<method>/`` written, messages out."""
+def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None) -> None:
+    """The worker process: frame indices in, ``results/<method>/`` written, messages out.
+
+    ``swept`` (an Event) set: the sweep is over and the session closed. The frames still
+    queued are then not done here one by one: they join the backlog (the pool's, when
+    ``backlog_workers`` > 1) after the frame in progress."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the acquisition's: it stops us
     with contextlib.suppress(OSError):
         os.nice(int(spec.nice))
@@ -323,6 +327,9 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any) -> None:
             if stop.is_set() or parent_gone():
                 status, reason = "interrupted", "the acquisition stopped" if stop.is_set() \
                     else "the acquisition process died"
+                break
+            if swept is not None and swept.is_set():
+                ended = True
                 break
             try:
                 index = inbox.get(timeout=0.2)
@@ -547,6 +554,7 @@ class LiveWorker:
         self._inbox = ctx.Queue(maxsize=int(options.queue_frames))
         self._outbox = ctx.Queue()
         self._stop = ctx.Event()
+        self._swept = ctx.Event()  # the sweep is over: the queued frames join the backlog
         self._spec = spec = _Spec(str(Path(session).resolve()), tuple(self.methods),
                      {m: METHODS[m] for m in self.methods},
                      {m: dict(v) for m, v in (options.options or {}).items()},
@@ -567,8 +575,9 @@ class LiveWorker:
         self._pool_pending = False  # the worker handed the backlog to us (labrig process's pool)
         self._worker_runs: dict[str, Any] = {}  # its MethodRun per method, then
         self._t0 = time.perf_counter()
-        self.proc = ctx.Process(target=live_main, args=(spec, self._inbox, self._outbox, self._stop),
-                                name="labrig-live")  # not daemonic: its backlog pool has children
+        self.proc = ctx.Process(target=live_main, args=(spec, self._inbox, self._outbox, self._stop,
+                                                         self._swept),
+                                name="labrig-live")  # not daemonic: joined at exit, never killed mid-write
         self.proc.start()
         log.info("live worker started (pid %d): %s, queue of %d frames", self.proc.pid,
                  ", ".join(self.methods), options.queue_frames)
@@ -704,15 +713,11 @@ class LiveWorker:
         if interrupted:
             self._stop.set()
         elif self.alive:
-            while True:  # the end message: the queue may be full, the worker may die
-                try:
-                    self._inbox.put(_END, timeout=0.2)
-                    break
-                except queue.Full:
-                    self.poll()
-                    if not self.alive or stop():
-                        self._stop.set()
-                        break
+            # the frames still queued are not left to the worker alone (up to queue_frames
+            # of them, one core, while the pool could take both): they join the backlog
+            self._swept.set()
+            with contextlib.suppress(queue.Full):  # wakes a worker waiting for a frame
+                self._inbox.put_nowait(_END)
         progress = None
         if bar and self.alive and not self._stop.is_set():
             from tqdm import tqdm

@@ -233,16 +233,18 @@ def test_command_line(tmp_path, methods, capsys):
 
 def test_the_backlog_pool_runs_at_the_acquisitions_priority(tmp_path, methods):
     # the worker takes live.nice for the sweep; the pool that finishes the backlog after it
-    # is the acquisition's child, so it does not inherit that (other work would starve it)
+    # is the acquisition's child, so it does not inherit that (other work would starve it),
+    # and it takes the frames still queued at the sweep's end too (not the worker alone)
     mine = os.nice(0)
     if mine + 1 > 19:
         pytest.skip("no niceness left to add")
     P.register_method("niceness", "processkit:make_niceness_initializer")
     out = tmp_path / "s"
-    _, summary = _acquire(out, 8, LiveOptions(methods=("niceness",), queue_frames=1, nice=10,
+    _, summary = _acquire(out, 8, LiveOptions(methods=("niceness",), queue_frames=32, nice=10,
                                               backlog_workers=2))
     assert summary.status == "complete" and summary.live.status == "complete"
     live = summary.live
+    assert live.skipped == 0  # every frame was queued
     assert live.backlog_after_sweep > 1  # 0.5 s per frame against 0.19 s between frames
     res = read_results(out, "niceness")
     est = res.estimates
