@@ -24,7 +24,8 @@ waiting for a CPU and no more CPU per frame than ``labrig process``: its pace is
 the CPU share it gets, and a process cannot take back niceness it gave up.)
 
 After each frame the worker (for the pool's frames, the acquisition process) judges it
-(:class:`_Judge`), apart from the algorithm and after it has returned: with a calibration file, the error against the mocap ground truth
+(:class:`_Judge`), apart from the algorithm and after it has returned: with a calibration
+file, the error against the mocap ground truth
 (:func:`sessions.groundtruth.session_ground_truth`, :func:`rigcore.evaluate.frame_errors`,
 the rule of ``labrig report``); with confidence models (``labrig report --train`` writes
 ``confidence_<method>.yaml``), whether the pose is confident. The parent sums these into
@@ -573,7 +574,7 @@ class LiveWorker:
         self._ended = False
         self._closed = False
         self._pool_pending = False  # the worker handed the backlog to us (labrig process's pool)
-        self._worker_runs: dict[str, Any] = {}  # its MethodRun per method, then
+        self._worker_runs: dict[str, Any] = {}  # its MethodRun per method, when it hands over
         self._t0 = time.perf_counter()
         self.proc = ctx.Process(target=live_main, args=(spec, self._inbox, self._outbox, self._stop,
                                                          self._swept),
