@@ -38,7 +38,7 @@ import numpy as np
 import yaml
 from matplotlib.figure import Figure
 
-from labrig.process import evaluate_session, nominal_model
+from labrig.process import evaluate_session, nominal_model, processing_camera
 from rigcore import geometry as g
 from rigcore.confidence import (
     NEIGHBOUR_FEATURE,
@@ -521,7 +521,8 @@ def build_report(
              ", ".join(ev.methods), ev.calibration_source, len(train), out)
     out.mkdir(parents=True, exist_ok=True)
     model = nominal_model(ev.session)
-    camera = ev.session.camera_model()
+    # the camera model the results were made with: a calibration's corrected intrinsics
+    camera, _ = processing_camera(ev.session, calibration)
 
     figures: dict[str, Path] = {}
     pngs: dict[str, bytes] = {}

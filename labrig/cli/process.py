@@ -37,9 +37,12 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from labrig.process import evaluate_session, process_session
 
+    # the initializers run with the calibration's corrected camera model when it has one
+    # (labrig.process.processing_camera)
     runs = process_session(session, method, workers=workers, force=force, executor=executor,
                            scheduler=scheduler, options=options, range_prior_mm=range_prior_mm,
-                           no_range_prior=no_range_prior, debug=debug, progress=progress)
+                           no_range_prior=no_range_prior, debug=debug, progress=progress,
+                           calibration=calibration)
     for r in runs.values():
         echo(r.describe())
         if r.dropped_quality:
@@ -71,7 +74,9 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
               help="svd, silhouette, all, or a comma-separated list.")
 @click.option("--calibration", type=click.Path(dir_okay=False, exists=True, path_type=Path),
               help="calibration.yaml (labrig calibrate) to evaluate against the mocap ground "
-                   "truth; recorded in the session (results/calibration.yaml) for later reports.")
+                   "truth; recorded in the session (results/calibration.yaml) for later reports. "
+                   "Its corrected camera model, when it has one, is the one the initializers "
+                   "run with.")
 @click.option("--workers", type=click.IntRange(1, 512), default=None,
               help="Worker processes of the local executor (default: the CPU count).")
 @click.option("--force", is_flag=True, help="Redo every frame (replaces these methods' results).")

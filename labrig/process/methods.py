@@ -12,13 +12,21 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import logging
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from labrig import dbcache
 from rigcore.errors import ConfigError, LabrigError
+from rigcore.optics import CameraModel
 from rigcore.target import load_target
+from sessions.calibration_file import load_calibration, session_calibration
 from sessions.schema import check_name
+
+log = logging.getLogger(__name__)
 
 # the factories are named through the package (labrig.process), as before the split: the
 # name is stored in each run's params (run.yaml), so results made earlier still resume
@@ -169,3 +177,39 @@ def nominal_model(session: Any) -> Any:
     """The NOMINAL target model named by the session (what the algorithms may know)."""
     name = session.meta.target or session.rig_config().target
     return load_target(name)
+
+
+def processing_camera(session: Any, calibration: str | Path | np.ndarray | None = None
+                      ) -> tuple[CameraModel, str]:
+    """The camera model the initializers run with, and where it came from (for people).
+
+    A calibration whose joint adjustment corrected the camera model (``calibration.yaml:
+    intrinsics.camera_corrected``, written by ``labrig calibrate``) knows the camera better
+    than the session's recorded intrinsics (the factory file's: a principal point off by
+    1 px turns every estimate by 1/f rad, 0.04 deg on the ZED at 1080p). So: the corrected
+    model of the given calibration file, else (nothing given) that of the calibration
+    recorded in the session (``results/calibration.yaml``, as ``labrig process
+    --calibration`` leaves it), else the session's intrinsics. A 4x4 array, a calibration
+    without corrections, or corrections for another image size than the session's (logged)
+    leave the session's intrinsics.
+
+    Raises
+    ------
+    SessionError : the session records no intrinsics.
+    CalibrationError : the given calibration file cannot be read.
+    """
+    own = session.camera_model()
+    if isinstance(calibration, np.ndarray):
+        return own, "the session's intrinsics"
+    if calibration is not None:
+        cal, where = load_calibration(calibration), f"calibration file {calibration}"
+    else:
+        cal, where = session_calibration(session.path), "the calibration recorded in the session"
+    corrected = None if cal is None else cal.camera_corrected
+    if corrected is None:
+        return own, "the session's intrinsics"
+    if corrected.size != own.size:
+        log.warning("the camera model corrected by %s is for %dx%d images, the session's are "
+                    "%dx%d: the session's intrinsics are used", where, *corrected.size, *own.size)
+        return own, "the session's intrinsics"
+    return corrected, f"the session's intrinsics corrected by {where}"

@@ -24,7 +24,13 @@ import numpy as np
 from tqdm import tqdm
 
 from labrig.process.executors import _make_pool
-from labrig.process.methods import METHODS, _import, nominal_model, resolve_methods
+from labrig.process.methods import (
+    METHODS,
+    _import,
+    nominal_model,
+    processing_camera,
+    resolve_methods,
+)
 from labrig.process.worker import _STATES, FrameTask, run_frame_tasks
 from labrig.runlog import run_log
 from rigcore.errors import LabrigError, SessionError
@@ -224,6 +230,7 @@ def process_session(
     debug: bool = False,
     progress: bool | Callable[[str, int, int], None] = True,
     max_in_flight: int | None = None,
+    calibration: str | Path | np.ndarray | None = None,
 ) -> dict[str, MethodRun]:
     """Run ``methods`` on every frame of the session and write their results.
 
@@ -244,6 +251,9 @@ def process_session(
     progress : show a tqdm bar (True), nothing (False), or call ``progress(method, done, total)``.
     max_in_flight : tasks (frames, each with every method still to do on it) submitted
         ahead (default: 2 per worker, or per Dask thread, + 2); bounds memory.
+    calibration : a calibration file (``labrig calibrate``) whose corrected camera model the
+        initializers run with (:func:`labrig.process.methods.processing_camera`); None: the
+        one recorded in the session, if it has corrections, else the session's intrinsics.
 
     Returns
     -------
@@ -256,7 +266,8 @@ def process_session(
     LabrigError : unknown method, unloadable initializer, unreachable Dask scheduler.
     """
     job = Processing(session_path, methods, force=force, options=options,
-                     range_prior_mm=range_prior_mm, no_range_prior=no_range_prior, debug=debug)
+                     range_prior_mm=range_prior_mm, no_range_prior=no_range_prior, debug=debug,
+                     calibration=calibration)
     root, names, prior = job.root, job.names, job.prior
     workers = max(1, int(workers or os.cpu_count() or 1))
     frames = job.session.frames
@@ -282,9 +293,9 @@ def process_session(
     logs = contextlib.ExitStack()
     with contextlib.suppress(OSError):  # a log that cannot be written stops nothing
         logs.enter_context(run_log(root, "process"))
-    log.info("processing %s: %s, %d frames to do of %d, executor %s (%d workers), range prior %s",
-             root, ", ".join(names), total, len(indices) * len(names), executor, workers,
-             "none" if prior is None else f"{prior:.3f} m")
+    log.info("processing %s: %s, %d frames to do of %d, executor %s (%d workers), range prior %s, "
+             "camera model: %s", root, ", ".join(names), total, len(indices) * len(names), executor,
+             workers, "none" if prior is None else f"{prior:.3f} m", job.camera_source)
     bar, report = _progress(progress, total)
     status, reason = "complete", ""
     pool = None
@@ -356,16 +367,25 @@ class Processing:
     Opening checks the session (camera intrinsics, nominal model), the methods and,
     for results already there, that they were made with the same parameters
     (SessionError otherwise, unless ``force``).
+
+    The camera model is :func:`labrig.process.methods.processing_camera`'s: a calibration's
+    corrected intrinsics when it has them (``calibration``, else the one recorded in the
+    session), else the session's (``camera`` and ``camera_source``). Corrected intrinsics
+    are part of the results' parameters (``run.yaml: params.camera``), so results made with
+    other intrinsics are not mixed with them.
     """
 
     def __init__(self, session_path: str | Path, methods: str | Sequence[str] = "all", *,
                  force: bool = False, options: Mapping[str, Mapping[str, Any]] | None = None,
                  range_prior_mm: float | None = None, no_range_prior: bool = False,
-                 debug: bool = False) -> None:
+                 debug: bool = False, calibration: str | Path | np.ndarray | None = None) -> None:
         self.root = Path(session_path).resolve()
         self.session = open_session(self.root)
         self.names = resolve_methods(methods)
-        self.session.camera_model()  # SessionError now, not in every worker
+        # SessionError now (no intrinsics), not in every worker
+        self.camera, self.camera_source = processing_camera(self.session, calibration)
+        own = self.camera == self.session.camera_model()
+        self._camera_json = "" if own else json.dumps(self.camera.to_dict(), sort_keys=True)
         nominal_model(self.session)
         self.prior = range_prior_m(self.session, range_prior_mm, no_range_prior)
         self.opts = {m: dict((options or {}).get(m, {})) for m in self.names}
@@ -376,6 +396,8 @@ class Processing:
         self.writers: dict[str, _MethodWriter] = {}
         for m in self.names:
             params = {"factory": METHODS[m], "options": self.opts[m], "range_prior_m": self.prior}
+            if not own:  # the session's own intrinsics are implied (results made before stay valid)
+                params["camera"] = self.camera.to_dict()
             self.writers[m] = _MethodWriter(self.root, m, params, force, self.runs[m])
         #: per method, the frames in its results (earlier runs' and this run's)
         self.done: dict[str, set[int]] = {m: set(w.done) for m, w in self.writers.items()}
@@ -384,11 +406,12 @@ class Processing:
     def task(self, method: str, index: int) -> FrameTask:
         """The worker's task for frame ``index`` of ``method``."""
         return FrameTask(str(self.root), method, METHODS[method], self._opts_json[method],
-                         int(index), self.prior, self.debug)
+                         int(index), self.prior, self.debug, self._camera_json)
 
     def prepare(self, methods: Iterable[str] | None = None) -> None:
         """Run the factories' ``prepare`` hooks (e.g. build the silhouette view database)."""
-        _prepare(set(self.names if methods is None else methods), self.session, self.opts)
+        _prepare(set(self.names if methods is None else methods), self.session, self.opts,
+                 self.camera)
 
     def write(self, r: dict, method: str) -> None:
         """Write a worker's result row (:func:`labrig.process.worker.run_frame`) of ``method``."""
@@ -427,15 +450,16 @@ def no_image_row(index: int) -> dict:
             "reason": "no image (see the frame's flags)", "time_s": 0.0}
 
 
-def _prepare(methods: set[str], session: Any, opts: Mapping[str, Mapping[str, Any]]) -> None:
+def _prepare(methods: set[str], session: Any, opts: Mapping[str, Mapping[str, Any]],
+             camera: Any) -> None:
     """Run the ``prepare`` hook of each factory that has one (e.g. build a shared cache)."""
-    model = camera = None
+    model = None
     for m in sorted(methods):
         prep = getattr(_import(METHODS[m]), "prepare", None)
         if prep is None:
             continue
         if model is None:
-            model, camera = nominal_model(session), session.camera_model()
+            model = nominal_model(session)
         prep(model, camera, **opts.get(m, {}))
 
 

@@ -1,8 +1,9 @@
 """The worker side of :mod:`labrig.process`: one task is one frame of one method.
 
 The worker reads that one image (never a whole session), runs the initializer it built once
-(per worker process and thread, from the session's recorded camera model and the NOMINAL
-target model) and returns a small result. :func:`run_frame_tasks` runs several methods on
+(per worker process and thread, from the task's camera model, by default the session's
+recorded one (:func:`labrig.process.methods.processing_camera`), and the NOMINAL target
+model) and returns a small result. :func:`run_frame_tasks` runs several methods on
 one frame with the image read once (its PNG decode is about 0.07 s of CPU for a 1080p
 side-by-side frame, as much as a tenth of a method's time); each method gets the same array
 and none may write into it (the initializers only read their input).
@@ -21,6 +22,7 @@ import numpy as np
 
 from labrig.process.methods import _import, nominal_model
 from rigcore.errors import LabrigError, SessionError
+from rigcore.optics import CameraModel
 from sessions import open_session
 
 
@@ -35,6 +37,8 @@ class FrameTask:
     index: int
     range_prior_m: float | None
     debug: bool = False
+    #: the camera model as JSON (``CameraModel.to_dict``); "" for the session's recorded one
+    camera_json: str = ""
 
 
 @dataclass
@@ -54,7 +58,8 @@ def _state_for(task: FrameTask, refresh: bool = True) -> _WorkerState:
     several threads in one process. ``refresh``: reread a session that has grown past the
     frames it was read with (False when the caller already holds the frame's image).
     """
-    key = (task.session, task.method, task.factory, task.options_json, threading.get_ident())
+    key = (task.session, task.method, task.factory, task.options_json, task.camera_json,
+           threading.get_ident())
     st = _STATES.get(key)
     if st is not None:
         if refresh and task.index > st.session.last_index:
@@ -72,7 +77,8 @@ def _state_for(task: FrameTask, refresh: bool = True) -> _WorkerState:
 def _build_state(task: FrameTask) -> _WorkerState:
     session = open_session(task.session)
     model = nominal_model(session)
-    camera = session.camera_model()
+    camera = (CameraModel.from_dict(json.loads(task.camera_json)) if task.camera_json
+              else session.camera_model())
     factory = _import(task.factory)
     try:
         init = factory(model, camera, **json.loads(task.options_json))

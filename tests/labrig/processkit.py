@@ -44,6 +44,7 @@ def extra_methods():
     saved = dict(P.METHODS)
     P.register_method("markers", "processkit:make_marker_initializer")
     P.register_method("broken", "processkit:BrokenInitializer")
+    P.register_method("camera_probe", "processkit:CameraProbe")
     try:
         yield
     finally:
@@ -197,6 +198,17 @@ class BrokenInitializer(MarkerInitializer):
         if int(np.asarray(image).sum()) % 2:
             raise RuntimeError("bug")
         return super().estimate(image, range_prior_m, debug)
+
+
+class CameraProbe:
+    """Says which camera model it was built with (in each frame's reason), finds no pose."""
+
+    def __init__(self, model, camera, **options) -> None:
+        self.camera = camera
+
+    def estimate(self, image, range_prior_m=None, debug: bool = False) -> PoseInitResult:
+        c = self.camera
+        return PoseInitResult.failure("camera_probe", f"fx={c.fx!r} cx={c.cx!r} {c.width}x{c.height}")
 
 
 class SlowInitializer(MarkerInitializer):

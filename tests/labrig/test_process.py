@@ -356,3 +356,50 @@ def test_run_frame_tasks_takes_one_frame_only(sweep):
     assert P.run_frame_tasks([]) == []
     with pytest.raises(ValueError, match="one frame"):
         P.run_frame_tasks([job.task("markers", 0), job.task("markers", 1)])
+
+
+def test_the_initializers_run_with_a_calibrations_corrected_intrinsics(sweep, tmp_path):
+    """``labrig calibrate`` corrects the session's factory intrinsics (calibration.yaml:
+    intrinsics.camera_corrected); processing with that calibration runs the initializers
+    with the corrected model, and results made with other intrinsics are not mixed."""
+    import dataclasses
+
+    from processkit import CAMERA
+
+    from sessions.calibration_file import record_session_calibration, write_calibration
+
+    def reasons(path):
+        return set(read_results(path, "camera_probe").estimates["reason"]) - {
+            "no image (see the frame's flags)"}
+
+    def cal_file(name, camera):
+        return write_calibration(tmp_path / name, {
+            "T_support_cam": {"matrix": sweep.T_support_cam.tolist()},
+            "covariance": {"matrix": (np.eye(6) * 1e-8).tolist()},
+            "intrinsics": {"estimated": True, "camera_corrected": camera.to_dict()}})
+
+    fixed = dataclasses.replace(CAMERA, fx=CAMERA.fx + 2.5, cx=CAMERA.cx - 1.25)
+    cal = cal_file("cal.yaml", fixed)
+    a = _copy(sweep, tmp_path / "a")
+    P.process_session(a, "camera_probe", executor="serial", progress=False, calibration=cal)
+    assert reasons(a) == {f"fx={fixed.fx!r} cx={fixed.cx!r} 640x360"}
+    assert read_results(a, "camera_probe").run["params"]["camera"] == pytest.approx(fixed.to_dict())
+    # no calibration anywhere: the session's own intrinsics, and no camera in the parameters
+    b = _copy(sweep, tmp_path / "b")
+    P.process_session(b, "camera_probe", executor="serial", progress=False)
+    assert reasons(b) == {f"fx={CAMERA.fx!r} cx={CAMERA.cx!r} 640x360"}
+    assert "camera" not in read_results(b, "camera_probe").run["params"]
+    # recorded in the session, the calibration's intrinsics are the processing's from then on:
+    # results made with the factory's are not resumed with the corrected ones
+    record_session_calibration(b, cal)
+    assert P.processing_camera(open_session(b))[0] == fixed
+    with pytest.raises(SessionError, match="other parameters"):
+        P.process_session(b, "camera_probe", executor="serial", progress=False)
+    P.process_session(b, "camera_probe", executor="serial", progress=False, force=True)
+    assert reasons(b) == {f"fx={fixed.fx!r} cx={fixed.cx!r} 640x360"}
+    # a bare T_support_cam, or corrections for another image size: the session's intrinsics
+    s = open_session(a)
+    assert P.processing_camera(s, sweep.T_support_cam)[0] == CAMERA
+    other = cal_file("other.yaml", dataclasses.replace(fixed, width=1280, height=720))
+    cam, source = P.processing_camera(s, other)
+    assert cam == CAMERA and source == "the session's intrinsics"
