@@ -26,7 +26,8 @@ time per calibration (detection, association, resection, adjustment, Monte Carlo
 < 5 s); the camera-model corrections against the true camera (error over the reported
 sigma); peak memory. Beside ours, on the same per-image resections: the per-image
 ``T_support_cam`` composed from each image's resection and robustly averaged
-(:func:`calibration.solve.robust_mean_transform`, the joint problem's starting value),
+(:func:`rigcore.geometry.robust_mean_pose` with the image-consistency limits, the joint
+problem's starting value),
 ``cv2.calibrateRobotWorldHandEye`` (Li) and ``cv2.calibrateHandEye`` (Park).
 
 ``--camera synthetic`` renders the marker spheres with :mod:`calibration.synthetic`
@@ -68,7 +69,6 @@ from calibration.solve import (  # noqa: E402
     error_vector,
     hand_eye_li,
     hand_eye_park,
-    robust_mean_transform,
     support_cam_per_image,
 )
 from calibration.synthetic import (  # noqa: E402
@@ -169,8 +169,8 @@ def evaluate(t: Tally, rig: SyntheticCalibration, cam: CameraModel, seed: int, c
     Tws = np.stack([rig.T_world_support[rep.index] for rep in used])
     Tcw = np.stack([rep.T_cam_world for rep in used])
     so = (options or CalibrationOptions()).solve
-    T_mean, _ = robust_mean_transform(support_cam_per_image(Tws, Tcw), so.image_consistency_m,
-                                      so.image_consistency_rad)
+    T_mean = g.robust_mean_pose(support_cam_per_image(Tws, Tcw), max_position_m=so.image_consistency_m,
+                                max_rotation_rad=so.image_consistency_rad).T
     for name, T in zip(PEERS, (res.T_support_cam, T_mean, hand_eye_li(Tws, Tcw), hand_eye_park(Tws, Tcw)),
                        strict=True):
         t.errors[name].append(error_vector(T, truth))

@@ -34,7 +34,6 @@ from calibration.solve import (
     SolveOptions,
     bounds,
     monte_carlo,
-    robust_mean_transform,
     single_threaded_blas,
     solve_image_pose,
     solve_joint,
@@ -309,8 +308,9 @@ def _consistent_images(res: CalibrationResult, Tws: Array, poses: list[int],
     Marks those images used and says why the others are not; returns ``(T_init, used)``.
     """
     Tsc_i = support_cam_per_image(Tws[poses], np.stack([res.images[i].T_cam_world for i in poses]))
-    T_init, keep = robust_mean_transform(Tsc_i, options.image_consistency_m,
-                                         options.image_consistency_rad)
+    mean = g.robust_mean_pose(Tsc_i, max_position_m=options.image_consistency_m,
+                              max_rotation_rad=options.image_consistency_rad)
+    T_init, keep = mean.T, mean.kept
     for i, k in zip(poses, keep, strict=True):
         if not k:
             rep = res.images[i]

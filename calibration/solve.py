@@ -3,7 +3,8 @@
 Per image, P3P-RANSAC + Levenberg-Marquardt (:mod:`rigcore.pnp`) gives
 ``T_cam_world`` from the associated markers; with the support pose the mocap
 measured, each image alone gives ``T_support_cam_i = inv(T_world_support_i) @
-inv(T_cam_world_i)``. Their robust mean starts the joint problem, and images far
+inv(T_cam_world_i)``. Their robust mean (:func:`rigcore.geometry.robust_mean_pose` with
+``SolveOptions.image_consistency_*`` as absolute limits) starts the joint problem, and images far
 from it are rejected (the support moved during the exposure, a wrong association).
 
 The joint problem (:func:`solve_joint`) is an errors-in-variables adjustment of
@@ -267,22 +268,6 @@ def support_cam_per_image(T_world_support: ArrayLike, T_cam_world: ArrayLike) ->
     Tws = np.asarray(T_world_support, dtype=float).reshape(-1, 4, 4)
     Tcw = np.asarray(T_cam_world, dtype=float).reshape(-1, 4, 4)
     return g.invert(Tws) @ g.invert(Tcw)
-
-
-def robust_mean_transform(Ts: ArrayLike, max_m: float, max_rad: float) -> tuple[Array, NDArray[np.bool_]]:
-    """Mean of transforms (N, 4, 4) after dropping those far from their median; (mean, kept mask)."""
-    T = np.asarray(Ts, dtype=float).reshape(-1, 4, 4)
-    t_med = np.median(T[:, :3, 3], axis=0)
-    R_med = g.mean_rotation(T[:, :3, :3])
-    for _ in range(2):
-        dt = np.linalg.norm(T[:, :3, 3] - t_med, axis=1)
-        dr = g.rotation_error_rad(T[:, :3, :3], np.broadcast_to(R_med, (len(T), 3, 3)))
-        keep = (dt <= max_m) & (dr <= max_rad)
-        if not keep.any():
-            break
-        t_med = T[keep, :3, 3].mean(axis=0)
-        R_med = g.mean_rotation(T[keep, :3, :3])
-    return g.make_transform(R_med, t_med), keep
 
 
 # =========================================================================== joint problem

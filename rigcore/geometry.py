@@ -432,11 +432,11 @@ def mean_rotation(Rs: Sequence[ArrayLike]) -> Array:
 
 @dataclass(frozen=True)
 class PoseMean:
-    """The robust mean of a static body's pose samples and their spread (:func:`robust_mean_pose`).
+    """The robust mean of pose samples and their spread (:func:`robust_mean_pose`).
 
     Attributes
     ----------
-    T : (4, 4) the mean pose ``T_world_body``.
+    T : (4, 4) the mean pose (e.g. ``T_world_body`` of a static body).
     n_samples, n_used : samples given, samples kept (the others were far from the median).
     n_effective : ``n_used`` corrected for the samples' serial correlation (lag-1
         autocorrelation ``rho``: ``n (1 - rho) / (1 + rho)``, at most ``n_used``).
@@ -444,6 +444,7 @@ class PoseMean:
         sigma): positions, and rotation vectors of ``R_k R_mean^T`` (left, world axes).
     position_sem_m, rotation_sem_rad : standard error of the mean per axis (RMS over the
         three axes of ``std / sqrt(n_effective)``): what the jitter leaves in the mean.
+    kept : (n_samples,) which samples the mean is of.
     """
 
     T: Array
@@ -454,22 +455,35 @@ class PoseMean:
     rotation_std_rad: Array
     position_sem_m: float
     rotation_sem_rad: float
+    kept: NDArray[np.bool_] | None = None
 
 
-def robust_mean_pose(T_samples: ArrayLike, reject: float = 3.0, iterations: int = 3) -> PoseMean:
-    """Robust mean of pose samples (K, 4, 4) of a body held still: SO(3) mean, spread, SEM.
+def robust_mean_pose(T_samples: ArrayLike, reject: float = 3.0, iterations: int = 3, *,
+                     max_position_m: float | None = None, max_rotation_rad: float | None = None
+                     ) -> PoseMean:
+    """Robust mean of pose samples (K, 4, 4): SO(3) mean, spread, standard error, kept mask.
 
-    Start from the chordal mean rotation and the median position; samples whose rotation
-    or position deviation is more than ``reject`` times the median deviation (for
-    Gaussian jitter about 4.6 sigma of a 3-axis norm) are dropped (a mislabelled marker,
-    a tracking glitch); then the Karcher (geodesic) mean of the kept rotations, found by
-    ``iterations`` Gauss-Newton steps ``R <- exp(mean_k log(R_k R^T)) R``, and the mean of
-    the kept positions. The spread of the kept samples about the mean and their serial
-    correlation give the standard error of the mean (:class:`PoseMean`).
+    Start from the chordal mean rotation and the median position. Samples are then dropped
+    by one of two rules:
+
+    * relative (the default; a body held still): those whose rotation or position deviation
+      is more than ``reject`` times the median deviation (for Gaussian jitter about 4.6 sigma
+      of a 3-axis norm: a mislabelled marker, a tracking glitch), with at least 5 samples;
+      if fewer than ``max(3, K // 2)`` would stay the spread is degenerate and all are kept;
+    * absolute (``max_position_m`` and ``max_rotation_rad`` given; e.g. the per-image
+      ``T_support_cam`` of a calibration, where a wrong image is off by centimetres): those
+      further than the limits from the start, then, once more, from the mean of those kept.
+      None may be kept (``n_used`` 0; ``T`` is then the start).
+
+    Then the Karcher (geodesic) mean of the kept rotations, found by ``iterations``
+    Gauss-Newton steps ``R <- exp(mean_k log(R_k R^T)) R``, and the mean of the kept
+    positions. The spread of the kept samples about the mean and their serial correlation
+    give the standard error of the mean (:class:`PoseMean`).
 
     Raises
     ------
-    ValueError : no samples, or samples that are not finite (4, 4) transforms.
+    ValueError : no samples, samples that are not finite (4, 4) transforms, or only one of
+        the two absolute limits.
 
     References
     ----------
@@ -479,11 +493,22 @@ def robust_mean_pose(T_samples: ArrayLike, reject: float = 3.0, iterations: int 
     T = np.asarray(T_samples, dtype=float)
     if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) == 0 or not np.all(np.isfinite(T)):
         raise ValueError(f"T_samples must be (K >= 1, 4, 4) finite transforms, got {T.shape}")
+    if (max_position_m is None) != (max_rotation_rad is None):
+        raise ValueError("give both max_position_m and max_rotation_rad, or neither")
     R, t = T[:, :3, :3], T[:, :3, 3]
     R_m = mean_rotation(R)
     t_m = np.median(t, axis=0)
     keep = np.ones(len(T), dtype=bool)
-    if len(T) >= 5:
+    if max_position_m is not None:
+        for _ in range(2):
+            dr = np.linalg.norm(so3_log(R @ R_m.T), axis=1)
+            dt = np.linalg.norm(t - t_m, axis=1)
+            keep = (dt <= max_position_m) & (dr <= max_rotation_rad)
+            if not keep.any():
+                return PoseMean(make_transform(R_m, t_m), len(T), 0, 0.0, np.full(3, np.nan),
+                                np.full(3, np.nan), float("nan"), float("nan"), keep)
+            R_m, t_m = mean_rotation(R[keep]), t[keep].mean(axis=0)
+    elif len(T) >= 5:
         dr = np.linalg.norm(so3_log(R @ R_m.T), axis=1)
         dt = np.linalg.norm(t - t_m, axis=1)
         lim_r = reject * max(float(np.median(dr)), 1e-12)
@@ -512,4 +537,5 @@ def robust_mean_pose(T_samples: ArrayLike, reject: float = 3.0, iterations: int 
                 n_eff = max(1.0, n * (1.0 - rho) / (1.0 + rho))
     sem = std / math.sqrt(n_eff)
     return PoseMean(make_transform(R_m, t_m), len(T), n, n_eff, std[:3], std[3:],
-                    float(np.sqrt(np.mean(sem[:3] ** 2))), float(np.sqrt(np.mean(sem[3:] ** 2))))
+                    float(np.sqrt(np.mean(sem[:3] ** 2))), float(np.sqrt(np.mean(sem[3:] ** 2))),
+                    keep)

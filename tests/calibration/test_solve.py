@@ -24,7 +24,6 @@ from calibration.solve import (
     hand_eye_li,
     hand_eye_park,
     monte_carlo,
-    robust_mean_transform,
     solve_image_pose,
     solve_joint,
     support_cam_per_image,
@@ -192,8 +191,14 @@ def test_per_image_transforms_and_robust_mean(point_rig):
     noisy = np.stack([_perturbed(T, 5e-4, 0.02, k) for k, T in enumerate(Tsc)])
     noisy[4] = _perturbed(noisy[4], 0.05, 0.0, 99)  # the support moved: 5 cm off
     noisy[9] = g.compose(noisy[9], g.rot_x(math.radians(3.0)))  # a wrong association: 3 deg off
-    T_mean, keep = robust_mean_transform(noisy, 0.02, math.radians(1.0))
-    assert set(np.flatnonzero(~keep)) == {4, 9}
+    mean = g.robust_mean_pose(noisy, max_position_m=0.02, max_rotation_rad=math.radians(1.0))
+    T_mean, keep = mean.T, mean.kept
+    assert set(np.flatnonzero(~keep)) == {4, 9} and mean.n_used == len(noisy) - 2
+    # limits nothing meets: none kept, said so
+    none = g.robust_mean_pose(noisy, max_position_m=1e-9, max_rotation_rad=1e-9)
+    assert none.n_used == 0 and not none.kept.any()
+    with pytest.raises(ValueError, match="both"):
+        g.robust_mean_pose(noisy, max_position_m=0.02)
     e = error_vector(T_mean, rig.truth_T_support_cam)
     assert np.linalg.norm(e[:3]) < 5e-4 and np.degrees(np.linalg.norm(e[3:])) < 0.02
 
