@@ -7,9 +7,11 @@ measures the markers with its noise, and each view's support pose as the acquisi
 it (the bench draws it itself rather than running the acquisition, with the same physics
 as the NatNet simulator, :func:`calibration.synthetic.measure_support_poses`): the robust
 mean of ``--dwell-samples`` samples (100: a 1 s dwell at 100 Hz) of white jitter (0.03 deg,
-0.1 mm per sample) around a per-view systematic error (``--mocap-systematic-deg`` 0.01,
-``--mocap-systematic-mm`` 0.1: the simulator's defaults, stated to the calibration), with
-the mean's measured standard error passed on; and the calibration is given
+0.1 mm per sample) around a systematic error that the view's placement keeps
+(``--mocap-systematic-deg`` 0.01, ``--mocap-systematic-mm`` 0.1 per axis: the simulator's
+defaults, stated to the calibration; drawn from the NatNet simulator's field over the
+support's pose, :class:`drivers.mocap.sim.SystematicField`, so nearby views share part of
+it), with the mean's measured standard error passed on; and the calibration is given
 the camera model a recorded session carries: the simulated factory file
 ``SN<serial>.conf`` (:func:`drivers.camera.sim.sim_factory_calibration`), off from the true
 camera by a factory calibration's errors (focal lengths 1.5 px, principal point 1 px, k1
@@ -119,6 +121,7 @@ class Tally:
     errors: dict = field(default_factory=lambda: {k: [] for k in PEERS})
     inside: list = field(default_factory=list)
     inside_axes: list = field(default_factory=list)
+    mahal: list = field(default_factory=list)  # squared Mahalanobis distances (position, angle)
     bounds: list = field(default_factory=list)
     times: list = field(default_factory=list)
     cpu: list = field(default_factory=list)
@@ -165,6 +168,9 @@ def evaluate(t: Tally, rig: SyntheticCalibration, cam: CameraModel, seed: int, c
     t.inside.append((np.linalg.norm(e[:3]) <= b["position_norm"][1],
                      np.linalg.norm(e[3:]) <= b["angle_norm"][1]))
     t.inside_axes.append(np.abs(e) <= b["k2"])
+    C = res.covariance
+    t.mahal.append((float(e[:3] @ np.linalg.solve(C[:3, :3], e[:3])),
+                    float(e[3:] @ np.linalg.solve(C[3:, 3:], e[3:]))))
     used = [rep for rep in res.images if rep.used]
     Tws = np.stack([rig.T_world_support[rep.index] for rep in used])
     Tcw = np.stack([rep.T_cam_world for rep in used])
@@ -223,6 +229,10 @@ def report(title: str, t: Tally, n_images: int) -> None:
     print(f"  position-norm bound {100 * ins[:, 0].mean():6.1f} %   angle-norm bound "
           f"{100 * ins[:, 1].mean():6.1f} %   per-axis k=2 (mean of 6) {100 * ax.mean():6.1f} %  "
           f"(per axis: {', '.join(f'{100 * v:.0f}' for v in ax.mean(axis=0))})")
+    M = np.array(t.mahal)
+    print(f"  squared Mahalanobis distance of the error under the covariance, mean (3 if it is "
+          f"honest; +-{np.sqrt(6 / n):.2f} is the sampling error of {n} seeds): position "
+          f"{M[:, 0].mean():.2f}, angle {M[:, 1].mean():.2f}")
     print(f"  the bounds themselves: position median {1e3 * np.median(B[:, 0]):.3f} mm, angle median "
           f"{np.degrees(np.median(B[:, 1])):.4f} deg")
     if t.factors and t.factors[0]:

@@ -20,6 +20,7 @@ images are indexed ``[row, col]``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -129,8 +130,10 @@ class NoiseModel:
 
     The mocap's error of a support pose has two parts, as the NatNet simulator's
     (:mod:`drivers.mocap.sim`): white jitter, drawn anew for every sample, and a systematic
-    part that every sample of one placement shares (drawn once per view: the views are
-    further apart than the simulator's correlation lengths, 0.2 m and 10 deg). A view's
+    part that every sample of one placement shares: drawn once per view, or taken from the
+    simulator's field (:func:`measure_support_poses`' ``systematic``, correlation lengths
+    0.2 m and 10 deg; between the calibration plan's views its correlations are below 0.06,
+    and the variance of a 30-view mean is within 1 % of independent draws'). A view's
     measured pose is the robust mean of ``mocap_samples`` samples
     (:func:`rigcore.geometry.robust_mean_pose`, as the acquisition takes it over the view's
     dwell), with its measured standard error; one sample is the pose alone.
@@ -152,7 +155,8 @@ class NoiseModel:
     mocap_samples: int = 1
 
 
-def measure_support_poses(T_world_support_true: ArrayLike, noise: NoiseModel, rng: np.random.Generator
+def measure_support_poses(T_world_support_true: ArrayLike, noise: NoiseModel, rng: np.random.Generator,
+                          systematic: Callable[[Array], tuple[Array, Array]] | None = None,
                           ) -> tuple[Array, Array | None]:
     """The mocap's measurement of static support poses (N, 4, 4) under ``noise``.
 
@@ -160,18 +164,29 @@ def measure_support_poses(T_world_support_true: ArrayLike, noise: NoiseModel, rn
     robust mean of ``noise.mocap_samples`` samples and its measured standard error
     (position m, rotation rad, per axis), or the one sample and None. With one sample and
     no systematic part the draws are :func:`perturb_pose`'s, one per view.
+
+    ``systematic``: the error a static pose keeps, ``T -> (dp (3,) m, dw (3,) rad)`` (the
+    NatNet simulator's field, :meth:`drivers.mocap.sim.SystematicField.error`: correlated
+    between nearby poses, the rotation applied in the body frame, as the simulator does);
+    None draws it independently per view from ``noise.mocap_*_systematic_*``.
     """
     Tws = np.asarray(T_world_support_true, dtype=float).reshape(-1, 4, 4)
     n_s = int(noise.mocap_samples)
     if n_s < 1:
         raise ValueError(f"mocap_samples must be >= 1, got {n_s}")
     sys_t, sys_r = noise.mocap_position_systematic_m, noise.mocap_rotation_systematic_rad
-    if n_s == 1 and not sys_t and not sys_r:
+    if n_s == 1 and not sys_t and not sys_r and systematic is None:
         return np.stack([perturb_pose(T, noise.mocap_position_m, noise.mocap_rotation_rad, rng)
                          for T in Tws]), None
     out, sem = [], []
     for T in Tws:
-        held = perturb_pose(T, sys_t, sys_r, rng)  # what this placement keeps
+        if systematic is None:
+            held = perturb_pose(T, sys_t, sys_r, rng)  # what this placement keeps
+        else:
+            dp, dw = systematic(T)
+            held = T.copy()
+            held[:3, :3] = T[:3, :3] @ g.from_rotvec(np.asarray(dw, dtype=float))[:3, :3]
+            held[:3, 3] = T[:3, 3] + np.asarray(dp, dtype=float)
         samples = np.stack([perturb_pose(held, noise.mocap_position_m, noise.mocap_rotation_rad, rng)
                             for _ in range(n_s)])
         if n_s == 1:

@@ -17,13 +17,14 @@ from conftest import noisy_centres
 
 from calibration.solve import Observations, SolveOptions, error_vector, solve_joint, support_sigmas
 from calibration.synthetic import NoiseModel, measure_support_poses, perturb_pose
+from rigcore.geometry import so3_log
 
 JITTER_RAD = math.radians(0.03)
 SYS_RAD = math.radians(0.01)
 
 
-def _obs(rig, r):
-    per = noisy_centres(rig, 0.05, r)
+def _obs(rig, r, sigma_px=0.05):
+    per = noisy_centres(rig, sigma_px, r)
     return Observations.from_lists([uv for uv, _ in per], [m for _, m in per])
 
 
@@ -65,16 +66,19 @@ def test_dwell_means_and_their_standard_errors_reach_the_covariance(point_rig):
     assert np.all(ratio < 0.6), ratio
 
 
-def _repeat(rig, stated_rad, true_rad, n, variance_components):
-    """Mahalanobis distances of the rotation error and the rotation variance factors."""
-    o = SolveOptions(pixel_sigma_px=0.05, mocap_rotation_sigma_rad=stated_rad,
+def _repeat(rig, stated_rad, true_rad, n, variance_components, sigma_px=0.02):
+    """Mahalanobis distances of the rotation error and the rotation variance factors.
+
+    The centres' noise is 0.02 px (the simulated ZED's are good to ~0.015 px), so that the
+    rotation is the mocap's and a misstated mocap shows in it."""
+    o = SolveOptions(pixel_sigma_px=sigma_px, mocap_rotation_sigma_rad=stated_rad,
                      variance_components=variance_components)
     r = np.random.default_rng(11)
     d2, f = [], []
     for _ in range(n):
         Tws = np.stack([perturb_pose(T, 1e-4, true_rad, r) for T in rig.truth_T_world_support])
         X = rig.truth_markers_world + r.normal(0, 1e-4, rig.truth_markers_world.shape)
-        sol = solve_joint(_obs(rig, r), Tws, X, rig.camera, rig.truth_T_support_cam, o)
+        sol = solve_joint(_obs(rig, r, sigma_px), Tws, X, rig.camera, rig.truth_T_support_cam, o)
         e = error_vector(sol.T_support_cam, rig.truth_T_support_cam)[3:]
         d2.append(float(e @ np.linalg.solve(sol.covariance[3:, 3:], e)))
         f.append(sol.variance_factors.get("support_rotation", 1.0))
@@ -97,3 +101,18 @@ def test_understated_mocap_noise_is_found_from_the_views(point_rig):
 def test_stated_noise_is_a_floor(point_rig):
     _, f = _repeat(point_rig, JITTER_RAD, JITTER_RAD, 6, ("support_position", "support_rotation"))
     assert np.all(f >= 1.0) and np.median(f) < 1.25, f
+
+
+def test_a_systematic_field_is_what_every_sample_of_a_placement_keeps(point_rig):
+    """``systematic`` (the NatNet simulator's field): the dwell mean lands on the pose plus
+    the field's error there (within the jitter's standard error), the rotation in the body
+    frame; no per-view draws are made of ``noise.mocap_*_systematic_*``."""
+    Tws_true = point_rig.truth_T_world_support[:4]
+    dp, dw = np.array([2e-4, -1e-4, 3e-4]), np.radians([0.02, -0.01, 0.015])
+    noise = NoiseModel(mocap_samples=400, mocap_position_systematic_m=1.0,
+                       mocap_rotation_systematic_rad=1.0)  # ignored: the field is given
+    Tws, sem = measure_support_poses(Tws_true, noise, np.random.default_rng(5), lambda T: (dp, dw))
+    for T, Tt, s in zip(Tws, Tws_true, sem, strict=True):
+        assert np.all(np.abs(T[:3, 3] - Tt[:3, 3] - dp) < 5 * s[0])
+        w = so3_log(Tt[:3, :3].T @ T[:3, :3])  # body frame
+        assert np.all(np.abs(w - dw) < 5 * s[1] + 1e-9), (w, dw)
