@@ -516,8 +516,8 @@ class SimWorld:
         """``n`` support poses of the calibration plan (:func:`rigcore.viewplan.calibration_views`).
 
         The views put the marker field in the middle, the corners and at the edges of
-        the image, at 0.8 to 1.25 times the nominal distance, seen from up to 20 deg
-        aside and rolled up to 30 deg, scattered (jitter 0.5, seeded) as an operator
+        the image, at 0.7 to 1.3 times the nominal distance, seen from up to 30 deg
+        aside and rolled up to 90 deg, scattered (jitter 0.5, seeded) as an operator
         would place them: a set in which the camera model's errors are observable.
         """
         r = np.random.default_rng(self.seed + 1 if rng is None else rng)

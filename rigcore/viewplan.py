@@ -11,6 +11,20 @@ into the rotation. So the plan's views put the field in different parts of the i
 distance) and seen from different directions and rolled about the optical axis (the
 distortion and the two focal lengths separately).
 
+Once the camera model is corrected, what limits ``T_support_cam`` is the mocap's error of
+each placement of the support that no dwell averages out (0.1 mm and 0.01 deg per view in
+the simulated lab, independent between views that differ by more than ~0.2 m or ~10 deg):
+its rotation part enters the angle as its mean over the views (``0.01 deg / sqrt(n)`` per
+axis), its position part through the resection, where a camera shifted sideways and one
+turned look alike. Rolls over a wider range (to 90 deg: the camera on its side, which a
+tripod head's notch gives) and views nearer, further and further aside separate the two:
+on the joint adjustment's covariance over tuning worlds 0-19 (noise-free centres at
+0.015 px, the factory prior, the dwell means), rolls 0/+-15/30 deg, distances 0.8-1.25 and
+directions +-20 deg gave 95.45 % bounds of 0.171 mm and 0.0102 deg with 30 views (0.269 mm,
+0.0163 deg with 12); rolls 0/+-45/90 deg, distances 0.7-1.3 and directions +-30 deg give
+0.132 mm and 0.0091 deg (0.220 mm, 0.0149 deg). With no systematic mocap error at all, the
+same views give 0.059 mm and 0.0042 deg: the mocap's repeatability is the floor.
+
 :func:`calibration_views` gives the plan as :class:`CalibrationView` records (what the
 operator is asked to do on the real rig, :meth:`CalibrationView.instruction`);
 :func:`view_camera_pose` turns a view into a camera pose for the simulated rig.
@@ -34,11 +48,11 @@ Array = NDArray[np.float64]
 IMAGE_POSITIONS = ((0.0, 0.0), (-1.0, -1.0), (1.0, 1.0), (1.0, -1.0), (-1.0, 1.0),
                    (0.0, -1.0), (1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))
 #: distance from the field as a multiple of the nominal one
-DEPTHS = (1.0, 0.8, 1.25)
+DEPTHS = (1.0, 0.7, 1.3)
 #: viewing direction turned about the field (azimuth, elevation), degrees
-DIRECTIONS_DEG = ((0.0, 0.0), (20.0, 5.0), (-20.0, -5.0), (10.0, -10.0), (-10.0, 10.0))
-#: roll about the optical axis, degrees
-ROLLS_DEG = (0.0, 15.0, -15.0, 30.0)
+DIRECTIONS_DEG = ((0.0, 0.0), (30.0, 8.0), (-30.0, -8.0), (15.0, -15.0), (-15.0, 15.0))
+#: roll about the optical axis, degrees (90: the camera on its side, a tripod head's notch)
+ROLLS_DEG = (0.0, 45.0, -45.0, 90.0)
 
 
 @dataclass(frozen=True)
@@ -120,7 +134,10 @@ def view_camera_pose(view: CalibrationView, T_world_cam_nominal: ArrayLike, fiel
     ``view.depth``, the nominal direction turned by the view's azimuth about the world's
     z axis and its elevation), looks at the centre, is rolled about its optical axis and
     then turned so that the centre lands at the view's place in the image; that place is
-    pulled towards the middle until every marker is ``margin_px`` inside the image.
+    pulled towards the middle (to half-way at most) until every marker is ``margin_px``
+    inside the image. Where that does not hold the whole field (a near view rolled onto the
+    image's short side), the camera steps back by 5 % at a time until it does, as an
+    operator would; past 50 % further, the place is pulled in all the way.
     """
     T0 = np.asarray(T_world_cam_nominal, dtype=float)
     X = np.asarray(field_world, dtype=float).reshape(-1, 3)
@@ -136,21 +153,22 @@ def view_camera_pose(view: CalibrationView, T_world_cam_nominal: ArrayLike, fiel
     if np.linalg.norm(side) > 1e-9:
         side /= np.linalg.norm(side)
         back = g.from_rotvec(side * -math.radians(view.elevation_deg))[:3, :3] @ back
-    eye = centre + dist * back
-    T_cw = g.look_at(eye, centre)
     R_roll = g.from_rotvec([0.0, 0.0, math.radians(view.roll_deg)])[:3, :3]
     half_w, half_h = camera.width / 2.0, camera.height / 2.0
-    frac = 1.0
-    for _ in range(12):
-        a = view.image_x * frac * half_w / camera.fx
-        b = view.image_y * frac * half_h / camera.fy
-        v = np.array([a, b, 1.0]) / math.sqrt(a * a + b * b + 1.0)
-        axis = np.cross([0.0, 0.0, 1.0], v)
-        s = np.linalg.norm(axis)
-        R_shift = np.eye(3) if s < 1e-12 else g.from_rotvec(axis / s * math.atan2(s, v[2]))[:3, :3]
-        T = g.make_transform(R_shift @ R_roll) @ T_cw
-        uv = camera.project(g.transform_points(T, X))
-        if np.all(np.isfinite(uv)) and bool(camera.in_image(uv, margin_px).all()):
-            break
-        frac *= 0.85
+    for step_back in range(11):
+        eye = centre + dist * (1.0 + 0.05 * step_back) * back
+        T_cw = g.look_at(eye, centre)
+        frac = 1.0
+        for _ in range(5 if step_back < 10 else 12):
+            a = view.image_x * frac * half_w / camera.fx
+            b = view.image_y * frac * half_h / camera.fy
+            v = np.array([a, b, 1.0]) / math.sqrt(a * a + b * b + 1.0)
+            axis = np.cross([0.0, 0.0, 1.0], v)
+            s = np.linalg.norm(axis)
+            R_shift = np.eye(3) if s < 1e-12 else g.from_rotvec(axis / s * math.atan2(s, v[2]))[:3, :3]
+            T = g.make_transform(R_shift @ R_roll) @ T_cw
+            uv = camera.project(g.transform_points(T, X))
+            if np.all(np.isfinite(uv)) and bool(camera.in_image(uv, margin_px).all()):
+                return g.invert(T)
+            frac *= 0.85
     return g.invert(T)

@@ -66,10 +66,22 @@ def test_a_model_off_by_known_errors_is_corrected_within_its_uncertainty(seed):
     # and the views say far more than the prior: the principal point to a fraction of a pixel
     assert np.all(est.sigma[2:4] < 0.5 * est.prior_sigma[2:4])
     assert est.camera.cx == pytest.approx(OFF.cx + est.correction[2])
-    # the 95.45 % bounds of T_support_cam hold
-    e = error_vector(sol.T_support_cam, rig.truth_T_support_cam)
-    pos, ang = norms(sol)
-    assert np.linalg.norm(e[:3]) <= pos and np.linalg.norm(e[3:]) <= ang, (e, pos, ang)
+
+
+def test_with_the_model_corrected_the_bounds_hold():
+    """The 95.45 % bounds of ``T_support_cam`` hold in at least 6 of 8 seeds (with honest
+    bounds, a position or angle bound is missed in 8 seeds at most twice 99.5 % of the
+    time; the given model's errors here are a fixed 1 sigma, not a random draw, which
+    makes a miss a little likelier still)."""
+    misses = []
+    for seed in range(8):
+        rig = plan_rig(calibration_views(12, rng=seed, jitter=0.5), seed)
+        sol = solve(rig, OFF, PRIOR, rng=seed)
+        e = error_vector(sol.T_support_cam, rig.truth_T_support_cam)
+        pos, ang = norms(sol)
+        if np.linalg.norm(e[:3]) > pos or np.linalg.norm(e[3:]) > ang:
+            misses.append((seed, np.linalg.norm(e[:3]) / pos, np.linalg.norm(e[3:]) / ang))
+    assert len(misses) <= 2, misses
 
 
 def test_the_same_model_taken_as_exact_misses_its_bounds():

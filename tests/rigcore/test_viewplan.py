@@ -13,7 +13,7 @@ from rigcore.viewplan import IMAGE_POSITIONS, CalibrationView, calibration_views
 def test_twelve_views_hold_every_position_depth_direction_and_roll():
     views = calibration_views(12)
     assert {(round(v.image_x / 0.85), round(v.image_y / 0.85)) for v in views} == set(IMAGE_POSITIONS)
-    assert {round(v.depth, 2) for v in views} == {0.8, 1.0, 1.25}
+    assert {round(v.depth, 2) for v in views} == {0.7, 1.0, 1.3}
     assert len({(v.azimuth_deg, v.elevation_deg) for v in views}) == 5
     assert len({v.roll_deg for v in views}) == 4
     # jitter scatters the views, seeded
@@ -26,7 +26,7 @@ def test_twelve_views_hold_every_position_depth_direction_and_roll():
 
 
 def test_instructions_say_where_how_far_and_how_turned():
-    v = CalibrationView(-0.85, -0.85, 0.8, 20.0, 5.0, 15.0)
+    v = CalibrationView(-0.85, -0.85, 0.7, 20.0, 5.0, 15.0)
     text = v.instruction()
     assert "upper left" in text and "closer" in text and "20 deg right" in text and "+15 deg" in text
     assert CalibrationView(0, 0, 1.0, 0, 0, 0).instruction() == (
@@ -47,7 +47,7 @@ def test_the_simulated_views_put_the_field_where_the_plan_says_and_keep_it_in_th
         for got, want in ((u, view.image_x), (v, view.image_y)):
             if abs(want) > 0.5:
                 assert np.sign(got) == np.sign(want) and abs(got) > 0.2, (got, want)
-    # the camera turns: distances from 0.8 to 1.25 of the nominal, rolls up to 30 deg
+    # the camera turns: distances from 0.7 to 1.3 of the nominal, rolls up to 90 deg
     d = [np.linalg.norm((T @ T_sc)[:3, 3] - X.mean(axis=0)) for T in poses]
     assert max(d) / min(d) > 1.4
 
