@@ -20,10 +20,11 @@ turned look alike. Rolls over a wider range (to 90 deg: the camera on its side, 
 tripod head's notch gives) and views nearer, further and further aside separate the two:
 on the joint adjustment's covariance over tuning worlds 0-19 (noise-free centres at
 0.015 px, the factory prior, the dwell means), rolls 0/+-15/30 deg, distances 0.8-1.25 and
-directions +-20 deg gave 95.45 % bounds of 0.171 mm and 0.0102 deg with 30 views (0.269 mm,
-0.0163 deg with 12); rolls 0/+-45/90 deg, distances 0.7-1.3 and directions +-30 deg give
-0.132 mm and 0.0091 deg (0.220 mm, 0.0149 deg). With no systematic mocap error at all, the
-same views give 0.059 mm and 0.0042 deg: the mocap's repeatability is the floor.
+directions +-20 deg give 95.45 % bounds of 0.165 mm and 0.0104 deg with 30 views (0.256 mm,
+0.0166 deg with 12); rolls 0/+-45/90 deg, distances 0.7-1.3 and directions +-30 deg give
+0.123 mm and 0.0088 deg (0.196 mm, 0.0145 deg). With no systematic mocap error at all the
+same views give 0.048 mm and 0.0041 deg, with its rotation part alone 0.0066 deg, with its
+position part alone 0.0064 deg (30 views): the mocap's repeatability is the floor.
 
 :func:`calibration_views` gives the plan as :class:`CalibrationView` records (what the
 operator is asked to do on the real rig, :meth:`CalibrationView.instruction`);
@@ -102,9 +103,11 @@ def calibration_views(n: int, rng: np.random.Generator | int | None = None,
     """``n`` views spread across the image, the depth and the viewing direction.
 
     The first nine put the field's centre once in the middle, in each corner and at each
-    edge; depths, directions and rolls cycle with periods 3, 5 and 4, so that no two of
-    them go together (every 12 views hold every image position and every depth, direction
-    and roll at least once). ``jitter`` (0 .. 1) scatters the views by that fraction of
+    edge; directions and rolls cycle with periods 5 and 4, depths with period 3 shifted by
+    one every nine views (3 divides 9: unshifted, each image position would always come at
+    the same depth), so that no two of them go together (every 12 views hold every image
+    position and every depth, direction and roll at least once; 27 views every pair of
+    image position and depth). ``jitter`` (0 .. 1) scatters the views by that fraction of
     their spacing (``rng``), as an operator would place them.
     """
     if n < 0:
@@ -120,7 +123,7 @@ def calibration_views(n: int, rng: np.random.Generator | int | None = None,
         out.append(CalibrationView(
             image_x=float(np.clip(ix * 0.85 + 0.15 * j[0], -1, 1)),
             image_y=float(np.clip(iy * 0.85 + 0.15 * j[1], -1, 1)),
-            depth=float(DEPTHS[k % len(DEPTHS)] * (1.0 + 0.05 * j[2])),
+            depth=float(DEPTHS[(k + k // len(IMAGE_POSITIONS)) % len(DEPTHS)] * (1.0 + 0.05 * j[2])),
             azimuth_deg=float(az + 5.0 * j[3]), elevation_deg=float(el + 3.0 * j[4]),
             roll_deg=float(ROLLS_DEG[k % len(ROLLS_DEG)] + 5.0 * j[5])))
     return out
@@ -134,10 +137,10 @@ def view_camera_pose(view: CalibrationView, T_world_cam_nominal: ArrayLike, fiel
     ``view.depth``, the nominal direction turned by the view's azimuth about the world's
     z axis and its elevation), looks at the centre, is rolled about its optical axis and
     then turned so that the centre lands at the view's place in the image; that place is
-    pulled towards the middle (to half-way at most) until every marker is ``margin_px``
-    inside the image. Where that does not hold the whole field (a near view rolled onto the
-    image's short side), the camera steps back by 5 % at a time until it does, as an
-    operator would; past 50 % further, the place is pulled in all the way.
+    pulled towards the middle until every marker is ``margin_px`` inside the image. Where
+    even the middle does not hold the whole field (a near view rolled onto the image's
+    short side), the camera steps back by 5 % at a time until it does, as an operator
+    would.
     """
     T0 = np.asarray(T_world_cam_nominal, dtype=float)
     X = np.asarray(field_world, dtype=float).reshape(-1, 3)
@@ -159,7 +162,7 @@ def view_camera_pose(view: CalibrationView, T_world_cam_nominal: ArrayLike, fiel
         eye = centre + dist * (1.0 + 0.05 * step_back) * back
         T_cw = g.look_at(eye, centre)
         frac = 1.0
-        for _ in range(5 if step_back < 10 else 12):
+        for _ in range(12):
             a = view.image_x * frac * half_w / camera.fx
             b = view.image_y * frac * half_h / camera.fy
             v = np.array([a, b, 1.0]) / math.sqrt(a * a + b * b + 1.0)

@@ -42,14 +42,21 @@ def test_the_simulated_views_put_the_field_where_the_plan_says_and_keep_it_in_th
         assert cam.in_image(uv, 39.0).all()
         centres.append(cam.project(g.transform_points(g.invert(T @ T_sc), X.mean(axis=0)[None]))[0])
     c = (np.array(centres) - [cam.width / 2, cam.height / 2]) / [cam.width / 2, cam.height / 2]
-    # each view's field centre lies on its side of the image (pulled in only to fit)
+    # each view's field centre lies on its side of the image (pulled in only to fit; a near
+    # view's field fills the image)
     for (u, v), view in zip(c, views, strict=True):
+        if view.depth < 0.9:
+            continue
         for got, want in ((u, view.image_x), (v, view.image_y)):
             if abs(want) > 0.5:
                 assert np.sign(got) == np.sign(want) and abs(got) > 0.2, (got, want)
     # the camera turns: distances from 0.7 to 1.3 of the nominal, rolls up to 90 deg
-    d = [np.linalg.norm((T @ T_sc)[:3, 3] - X.mean(axis=0)) for T in poses]
-    assert max(d) / min(d) > 1.4
+    d = np.array([np.linalg.norm((T @ T_sc)[:3, 3] - X.mean(axis=0)) for T in poses])
+    assert max(d) / min(d) > 1.6
+    # ... at the distances asked: the camera steps back only where the field cannot fit
+    d0 = np.linalg.norm((poses[0] @ T_sc)[:3, 3] - X.mean(axis=0)) / views[0].depth
+    ratio = d / (d0 * np.array([v.depth for v in views]))
+    assert np.all(ratio > 0.999) and np.median(ratio) < 1.001 and ratio.max() < 1.25, ratio
 
 
 def test_a_view_pose_looks_at_the_field_from_the_asked_distance():
