@@ -127,7 +127,10 @@ def calibration_views(world: SimWorld, renderer: SimRenderer, path: Path) -> Non
         world.move_support(pose, at_s=t - 0.5)
         img = renderer.render_eye(renderer.snapshot(t, counter=10 + k, scene="calibration")).image
         img = cv2.resize(img, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
-        label(img, f"view {k + 1}: " + ", ".join(plan[k].instruction().split(", ")[:2]), scale=0.6)
+        parts = plan[k].instruction().split(", ")
+        label(img, f"view {k + 1}: " + ", ".join(parts[:2]), scale=0.6)
+        if parts[2:]:  # the direction and the roll, on a second line
+            label(img, ", ".join(parts[2:]), (12, 56), scale=0.6)
         tiles.append(img)
     cv2.imwrite(str(path), np.vstack([np.hstack(tiles[:2]), np.hstack(tiles[2:])]))
 
