@@ -249,8 +249,11 @@ def test_intrinsics_uncertainty_is_in_the_covariance_and_the_monte_carlo(point_r
     covariance of T_support_cam grows over the exact camera's, the Monte Carlo (which draws
     the prior's centre too) agrees with it, and the views tell cx better than the prior."""
     rig = point_rig
-    exact = _solved_at_truth(rig, 0.05, 9, SolveOptions(intrinsics_sigma=None))
-    o = SolveOptions(intrinsics_sigma=(0, 0, 1.0, 0, 0, 0))
+    # the same noise in both (given, not estimated from each one's residuals), so that the
+    # covariances differ by the camera model alone
+    same = {"pixel_sigma_px": 0.05, "variance_components": ()}
+    exact = _solved_at_truth(rig, 0.05, 9, SolveOptions(intrinsics_sigma=None, **same))
+    o = SolveOptions(intrinsics_sigma=(0, 0, 1.0, 0, 0, 0), **same)
     sol = _solved_at_truth(rig, 0.05, 9, o)
     assert exact.intrinsics is None and exact.covariance_exact_camera is None
     est = sol.intrinsics
