@@ -8,8 +8,10 @@ spawned process at a lower CPU priority, one thread) reads each frame from the s
 with the :mod:`sessions` reader and runs the initializers through exactly the code
 ``labrig process`` uses (:class:`labrig.process.Processing`,
 :func:`labrig.process.run_frame`): the same ``results/<method>/`` format, the same
-parameters, the same resumability, so that ``labrig process`` afterwards finds nothing to
-do. The worker writes nothing else: never the recorded data.
+parameters (with a calibration, its corrected camera model, recorded in the session as
+``labrig process --calibration`` records it: ``results/calibration.yaml``), the same
+resumability, so that ``labrig process`` afterwards finds nothing to do. The worker writes
+nothing else: never the recorded data.
 
 While the queue is empty the worker takes frames it skipped (the backlog); after the
 sweep every frame of the session still without results (the backlog, and on ``--resume``
@@ -263,7 +265,15 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
     with contextlib.suppress(OSError):
         logs.enter_context(run_log(spec.session, "live"))
     try:
-        job = Processing(spec.session, list(spec.methods), options=spec.options)
+        if spec.calibration is not None:
+            # the session remembers it, as `labrig process --calibration` does: its corrected
+            # camera model is the processing's (labrig.process.processing_camera), and a
+            # later `labrig process SESSION` resumes with the same parameters
+            from sessions.calibration_file import record_session_calibration
+
+            record_session_calibration(spec.session, spec.calibration)
+        job = Processing(spec.session, list(spec.methods), options=spec.options,
+                         calibration=spec.calibration)
         frames = _Frames(spec.session)
         judge = _Judge(spec, frames.session)
         job.prepare()
