@@ -27,6 +27,7 @@ import pandas as pd
 from labrig.process import (
     evaluate_session,
     nominal_model,
+    processing_camera,
     range_prior_m,
     silhouette_initializer,
     svd_initializer,
@@ -48,8 +49,10 @@ def initializer(method: str, session: Session | str | Path | None = None, *,
                 **options: Any) -> Any:
     """The ``svd`` or ``silhouette`` initializer for a session's camera and nominal target.
 
-    Give a ``session`` (its recorded intrinsics and target), or ``camera`` and ``target``
-    (a bundled target name or a file). ``options`` are the method's, as in ``labrig
+    Give a ``session`` (its target, and the camera model ``labrig process`` would use: the
+    corrected one of the calibration recorded in it, else its recorded intrinsics, see
+    :func:`labrig.process.processing_camera`), or ``camera`` and ``target`` (a bundled
+    target name or a file). ``options`` are the method's, as in ``labrig
     process --options``. The result has ``estimate(image, range_prior_m=None)``.
     """
     if method not in INITIALIZERS:
@@ -58,7 +61,7 @@ def initializer(method: str, session: Session | str | Path | None = None, *,
     if camera is None:
         if s is None:
             raise ValueError("give a session, or a camera model and a target")
-        camera = s.camera_model()
+        camera = processing_camera(s)[0]
     if target is not None:
         model = load_target(target)
     elif s is not None:
@@ -113,7 +116,8 @@ def errors_table(session: Session | str | Path, calibration: str | Path | np.nda
 
 def overlay(image: np.ndarray, session: Session | str | Path, T_cam_model: np.ndarray,
             colour: tuple[int, int, int] = (0, 255, 0), thickness: int = 2) -> np.ndarray:
-    """A BGR copy of ``image`` with the session's nominal target drawn at ``T_cam_model``."""
+    """A BGR copy of ``image`` with the session's nominal target drawn at ``T_cam_model``
+    (through the camera model the initializers ran with, :func:`labrig.process.processing_camera`)."""
     from labrig.report import draw_wireframe
 
     s = _session(session)
@@ -121,7 +125,7 @@ def overlay(image: np.ndarray, session: Session | str | Path, T_cam_model: np.nd
     if out.ndim == 2:
         out = np.repeat(out[:, :, None], 3, axis=2)
     return draw_wireframe(out, nominal_model(s), np.asarray(T_cam_model, dtype=float),
-                          s.camera_model(), colour, thickness)
+                          processing_camera(s)[0], colour, thickness)
 
 
 def pose_text(T_cam_model: np.ndarray | None) -> str:

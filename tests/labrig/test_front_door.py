@@ -65,6 +65,36 @@ def test_a_notebook_session(processed):
     assert len(labrig.load_target("cubesat_2u").segments) > 0
 
 
+def test_the_notebook_initializer_uses_the_processing_camera(processed, tmp_path):
+    """labrig.initializer and labrig.overlay see the camera model labrig process runs with:
+    a calibration's corrected intrinsics once it is recorded in the session."""
+    import dataclasses
+    import shutil
+
+    from processkit import CAMERA
+
+    from labrig import api
+
+    d = tmp_path / "sweep"
+    shutil.copytree(processed.path, d)
+    assert api.initializer("svd", d).camera == CAMERA
+    fixed = dataclasses.replace(CAMERA, fx=CAMERA.fx + 2.5, cx=CAMERA.cx - 1.25)
+    cal = write_calibration(tmp_path / "cal.yaml", {
+        "T_support_cam": {"matrix": processed.T_support_cam.tolist()},
+        "covariance": {"matrix": (np.eye(6) * 1e-8).tolist()},
+        "intrinsics": {"estimated": True, "camera_corrected": fixed.to_dict()}})
+    record_session_calibration(d, cal)
+    assert api.initializer("svd", d).camera == fixed
+    assert api.initializer("svd", d, camera=CAMERA).camera == CAMERA
+    # the overlay draws through the same model: a pose straight ahead lands on (cx, cy)
+    img = np.zeros((CAMERA.height, CAMERA.width), np.uint8)
+    T = np.eye(4)
+    T[2, 3] = 1.6
+    a = api.overlay(img, processed.path, T)
+    b = api.overlay(img, d, T)
+    assert a.shape == (CAMERA.height, CAMERA.width, 3) and not np.array_equal(a, b)
+
+
 def _run(script: str, *args: str) -> str:
     out = subprocess.run([sys.executable, str(EXAMPLES / script), *args], capture_output=True,
                          text=True, timeout=240, env={"MPLBACKEND": "Agg", **__import__("os").environ})
