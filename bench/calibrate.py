@@ -92,7 +92,8 @@ def synthetic_rig(seed: int, n_images: int, n_markers: int) -> SyntheticCalibrat
 def simcam_rig(seed: int, n_images: int, noise: NoiseModel | None = None
                ) -> tuple[SyntheticCalibration, CameraModel]:
     """Images from the simulated ZED; (rig with the TRUE camera, the factory calibration's model)."""
-    from drivers.camera.sim import sim_factory_calibration, simulated_calibration
+    from drivers.camera.sim import sim_factory_calibration
+    from labrig.simcal import simulated_calibration
 
     rig, world = simulated_calibration(seed, n_images, noise)
     return rig, sim_factory_calibration(world).camera_model("HD1080", "left")

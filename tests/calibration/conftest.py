@@ -37,8 +37,8 @@ def noisy_centres(rig, sigma_px: float, rng):
 
 
 def simcam_rig(seed: int, n_images: int, noise: NoiseModel | None = None):
-    """A calibration set from the simulated ZED (:func:`drivers.camera.sim.simulated_calibration`):
+    """A calibration set from the simulated ZED (:func:`labrig.simcal.simulated_calibration`):
     (SyntheticCalibration with the world's TRUE camera, the world)."""
-    from drivers.camera.sim import simulated_calibration
+    from labrig.simcal import simulated_calibration
 
     return simulated_calibration(seed, n_images, noise)
