@@ -38,7 +38,7 @@ from calibration.pipeline import CalibrationOptions, calibrate
 from calibration.solve import INTRINSICS, SolveOptions
 from labrig.runlog import run_log
 from rigcore import geometry as g
-from rigcore.config import ZED_FACTORY_SIGMA, parse_intrinsics_sigma
+from rigcore.config import ZED_FACTORY_SIGMA, MocapConfig, parse_intrinsics_sigma
 from rigcore.errors import CalibrationError, LabrigError
 from rigcore.optics import CameraModel
 from sessions import open_session
@@ -139,11 +139,21 @@ def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) 
         except ValueError as e:
             raise CalibrationError(f"{session_path}: session.yaml rig.camera.intrinsics_sigma: {e}") from None
     rig_mocap = (s.meta.rig or {}).get("mocap") or {}
+    default = MocapConfig()
     try:
-        mocap_sys = (float(rig_mocap.get("systematic_position_mm", 0.1)) * 1e-3,
-                     math.radians(float(rig_mocap.get("systematic_rotation_deg", 0.01))))
+        sys_mm = float(rig_mocap.get("systematic_position_mm", default.systematic_position_mm))
+        sys_deg = float(rig_mocap.get("systematic_rotation_deg", default.systematic_rotation_deg))
     except (TypeError, ValueError) as e:
         raise CalibrationError(f"{session_path}: session.yaml rig.mocap.systematic_*: {e}") from None
+    mocap_sys = (sys_mm * 1e-3, math.radians(sys_deg))
+    if (sys_mm, sys_deg) == (default.systematic_position_mm, default.systematic_rotation_deg):
+        # the default is the simulated lab's value: a real system's may be larger, and the
+        # bounds are only as honest as this figure
+        notes.append(f"the mocap's systematic error of a static body is the configuration's "
+                     f"default ({sys_mm:g} mm, {sys_deg:g} deg per axis, the simulated lab's): "
+                     "state your system's in mocap.systematic_position_mm / "
+                     "systematic_rotation_deg (from repeated placements of a body); the bounds "
+                     "assume it")
     if not all(math.isfinite(v) and v > 0 for v in mocap_sys):
         raise CalibrationError(f"{session_path}: session.yaml rig.mocap.systematic_position_mm "
                                "and systematic_rotation_deg must be positive numbers")
