@@ -64,6 +64,7 @@ Park and Martin, "Robot sensor calibration", 1994 (the OpenCV baselines).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import math
@@ -389,8 +390,7 @@ class _Problem:
 
     def scale_priors(self, factors: dict[str, float]) -> _Problem:
         """The same problem with the prior sigmas of groups (:meth:`prior_groups`) times ``factors``."""
-        p = object.__new__(_Problem)
-        p.__dict__.update(self.__dict__)
+        p = copy.copy(self)
         p.sig_t = self.sig_t * factors.get("support_position", 1.0)
         p.sig_r = self.sig_r * factors.get("support_rotation", 1.0)
         p.sig_m = self.sig_m * factors.get("markers", 1.0)
@@ -406,8 +406,7 @@ class _Problem:
     def with_measurements(self, uv: Array, R_meas: Array, t_meas: Array, X_meas: Array,
                           k_meas: Array | None = None) -> _Problem:
         """The same problem with other measured values (and intrinsics prior), for the Monte Carlo."""
-        p = object.__new__(_Problem)
-        p.__dict__.update(self.__dict__)
+        p = copy.copy(self)
         p.obs = Observations(self.obs.image, self.obs.marker, uv, self.obs.scale)
         p.R_meas, p.t_meas, p.X_meas = R_meas, t_meas, X_meas
         if k_meas is not None:
