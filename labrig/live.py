@@ -628,7 +628,10 @@ class LiveWorker:
         if kind == "frame":
             m, i = msg["method"], int(msg["index"])
             self.stats[m].add(msg)
-            self._note_done(m, i)
+            if "error" not in msg:
+                # a frame the worker failed on has no results: the backlog pool retries it,
+                # and judges and counts it then
+                self._note_done(m, i)
         elif kind == "started":
             for m, done in msg["done"].items():
                 for i in done:
@@ -800,6 +803,13 @@ class LiveWorker:
         try:
             runs, status, reason = _pooled_backlog(self._spec, self._done, judge, session,
                                                    put, stopped)
+        except KeyboardInterrupt:
+            raise
+        except Exception as e:  # noqa: BLE001 - the recording is complete: say it, keep it
+            log.exception("the live backlog pool failed")
+            status, reason = "interrupted", (f"the live backlog failed ({type(e).__name__}: {e}); "
+                                             "the recording is complete: finish it with "
+                                             "labrig process SESSION")
         finally:
             if self.summary.status == "complete":
                 self.summary.status, self.summary.reason = status, reason
