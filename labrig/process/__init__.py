@@ -17,7 +17,8 @@ Work is spread over
 
 Each task is one frame (every method still to do on it): the worker reads that one image
 once (never a whole session), runs each method's initializer it built once (per worker
-process and thread, from the session's recorded camera model and the NOMINAL target model)
+process and thread, from the camera model :func:`processing_camera` chooses (a
+calibration's corrected one, else the session's recorded one) and the NOMINAL target model)
 and returns a small result per method; the parent writes rows in frame order. Algorithms get the image, the intrinsics, the target model and the coarse range
 prior of the rig configuration (``acquisition.range_prior_mm``), never the ground truth.
 

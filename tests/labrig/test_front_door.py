@@ -93,6 +93,12 @@ def test_the_notebook_initializer_uses_the_processing_camera(processed, tmp_path
     a = api.overlay(img, processed.path, T)
     b = api.overlay(img, d, T)
     assert a.shape == (CAMERA.height, CAMERA.width, 3) and not np.array_equal(a, b)
+    from labrig.report import draw_wireframe
+
+    grey = np.repeat(img[:, :, None], 3, axis=2)
+    model = P.nominal_model(labrig.open_session(d))
+    np.testing.assert_array_equal(b, draw_wireframe(grey.copy(), model, T, fixed, (0, 255, 0), 2))
+    np.testing.assert_array_equal(a, draw_wireframe(grey.copy(), model, T, CAMERA, (0, 255, 0), 2))
 
 
 def _run(script: str, *args: str) -> str:
