@@ -334,8 +334,9 @@ def process_session(
                     for task, r in zip(group, rows, strict=True):
                         _accept(r, task.method, job, reorder)
                         report(task.method, 1)
-    except KeyboardInterrupt:
-        status, reason = "interrupted", "interrupted by the user (Ctrl-C)"
+    except KeyboardInterrupt as e:
+        # a stop asked by the caller (the live backlog's SIGTERM or timeout) says which
+        status, reason = "interrupted", str(e) or "interrupted by the user (Ctrl-C)"
         raise
     except BaseException as e:
         status, reason = "interrupted", f"{type(e).__name__}: {e}"
