@@ -265,18 +265,20 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
     with contextlib.suppress(OSError):
         logs.enter_context(run_log(spec.session, "live"))
     try:
-        if spec.calibration is not None:
-            # the session remembers it, as `labrig process --calibration` does: its corrected
-            # camera model is the processing's (labrig.process.processing_camera), and a
-            # later `labrig process SESSION` resumes with the same parameters
-            from sessions.calibration_file import record_session_calibration
-
-            record_session_calibration(spec.session, spec.calibration)
         job = Processing(spec.session, list(spec.methods), options=spec.options,
                          calibration=spec.calibration)
         frames = _Frames(spec.session)
         judge = _Judge(spec, frames.session)
         job.prepare()
+        if spec.calibration is not None:
+            # the session remembers it, as `labrig process --calibration` does: its corrected
+            # camera model is the processing's (labrig.process.processing_camera), and a
+            # later `labrig process SESSION` resumes with the same parameters; recorded only
+            # once the processing accepted it (a resume whose results were made with other
+            # intrinsics refuses, and the session is left as it was)
+            from sessions.calibration_file import record_session_calibration
+
+            record_session_calibration(spec.session, spec.calibration)
     except Exception as e:  # noqa: BLE001 - reported to the parent, which goes on without us
         log.exception("the live worker could not start")
         outbox.put({"kind": "error", "text": f"{type(e).__name__}: {e}"})
