@@ -6,7 +6,7 @@ the lab behind) at the calibration plan's views (:mod:`rigcore.viewplan`); the m
 measures the markers with its noise, and each view's support pose as the acquisition takes
 it (the bench draws it itself rather than running the acquisition, with the same physics
 as the NatNet simulator, :func:`calibration.synthetic.measure_support_poses`): the robust
-mean of ``--dwell-samples`` samples (100: a 1 s dwell at 100 Hz) of white jitter (0.03 deg,
+mean of ``--dwell-samples`` samples (100; the acquisition's 1 s dwell at Motive's default 120 Hz averages about 120, so the figures are slightly conservative) of white jitter (0.03 deg,
 0.1 mm per sample) around a systematic error that the view's placement keeps
 (``--mocap-systematic-deg`` 0.01, ``--mocap-systematic-mm`` 0.1 per axis: the simulator's
 defaults, stated to the calibration; drawn from the NatNet simulator's field over the
@@ -279,7 +279,7 @@ def main() -> None:
                     default=1e3 * SolveOptions.mocap_position_systematic_m,
                     help="the per-view systematic position error the calibration is told")
     ap.add_argument("--dwell-samples", type=int, default=100,
-                    help="mocap samples averaged per view (the acquisition's 1 s dwell at 100 Hz; "
+                    help="mocap samples averaged per view (100 by default, fewer than the acquisition's 1 s dwell at 120 Hz gives; "
                          "1: one sample, as the acquisition took before)")
     a = ap.parse_args()
     # one core, as the target says: OpenCV's own threads (blur, morphology, Hough) off, BLAS is
