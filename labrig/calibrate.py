@@ -74,6 +74,19 @@ class CalibrationInputs:
     mocap_systematic: tuple[float, float] = (1e-4, math.radians(0.01))
 
 
+def _support_pose_text(support_sigma: Array | None) -> str:
+    """How the support poses' prior sigmas were made, for calibration.yaml: dwell means
+    (how many of the images), one sample each, or both."""
+    n_dwell = 0 if support_sigma is None else int(np.isfinite(support_sigma).all(axis=1).sum())
+    n = 0 if support_sigma is None else len(support_sigma)
+    if n_dwell == 0:
+        return "one mocap sample each: prior sigma = mocap_*_sigma"
+    text = ("dwell means (support_dwell stream): prior sigma = systematic (+) measured "
+            "standard error")
+    return text if n_dwell == n else (f"{text}, for {n_dwell} of {n} images; the others one "
+                                      "mocap sample each: prior sigma = mocap_*_sigma")
+
+
 def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) -> CalibrationInputs:
     """Read a calibration session (see the module docstring for where each input comes from).
 
@@ -274,9 +287,7 @@ def result_data(res: Any, inputs: CalibrationInputs, session_path: str | Path, f
             "mocap_rotation_sigma_deg": math.degrees(so.mocap_rotation_sigma_rad),
             "mocap_position_systematic_mm": so.mocap_position_systematic_m * 1e3,
             "mocap_rotation_systematic_deg": math.degrees(so.mocap_rotation_systematic_rad),
-            "support_poses": ("dwell means (support_dwell stream): prior sigma = systematic (+) "
-                              "measured standard error" if inputs.support_sigma is not None
-                              else "one mocap sample each: prior sigma = mocap_*_sigma"),
+            "support_poses": _support_pose_text(inputs.support_sigma),
             "variance_factors": ({k: round(float(v), 4) for k, v in res.joint.variance_factors.items()}
                                  if res.joint is not None else {}),
             "support_rotation_sigma_deg_median": (
