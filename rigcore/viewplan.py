@@ -33,6 +33,7 @@ operator is asked to do on the real rig, :meth:`CalibrationView.instruction`);
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -41,6 +42,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from rigcore import geometry as g
 from rigcore.optics import CameraModel
+
+log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
@@ -140,7 +143,7 @@ def view_camera_pose(view: CalibrationView, T_world_cam_nominal: ArrayLike, fiel
     pulled towards the middle until every marker is ``margin_px`` inside the image. Where
     even the middle does not hold the whole field (a near view rolled onto the image's
     short side), the camera steps back by 5 % at a time until it does, as an operator
-    would.
+    would (at most 50 %; beyond, the last try is returned with a logged warning).
     """
     T0 = np.asarray(T_world_cam_nominal, dtype=float)
     X = np.asarray(field_world, dtype=float).reshape(-1, 3)
@@ -174,4 +177,7 @@ def view_camera_pose(view: CalibrationView, T_world_cam_nominal: ArrayLike, fiel
             if np.all(np.isfinite(uv)) and bool(camera.in_image(uv, margin_px).all()):
                 return g.invert(T)
             frac *= 0.85
+    log.warning("calibration view %s: the marker field does not fit %g px inside the image "
+                "even 50 %% farther back and centred; the pose of the last try is used (some "
+                "markers will be near or past the border)", view, margin_px)
     return g.invert(T)
