@@ -77,6 +77,13 @@ def main() -> None:
         default=None,
         help="niceness added to the live worker (default: the rig configuration's live.nice, 10)",
     )
+    ap.add_argument(
+        "--idle-helpers",
+        type=int,
+        default=None,
+        help="live helper processes at SCHED_IDLE (default: the rig configuration's "
+        "live.idle_helpers, 1; 0 for the worker alone)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="keep the sessions here")
     args = ap.parse_args()
 
@@ -117,6 +124,7 @@ def main() -> None:
         methods=methods,
         calibration=str(cal),
         nice=cfg.live.nice if args.live_nice is None else args.live_nice,
+        idle_helpers=cfg.live.idle_helpers if args.idle_helpers is None else args.idle_helpers,
     )
     with_live, cpu_live, wall_live = _run(cfg, root / "with", expected, live_opts)
     fig_live = _sweep_figures(root / "with")
@@ -205,7 +213,7 @@ def main() -> None:
         ),
         ("peak RSS, live worker process (MiB)", f"{lv.peak_rss_mb:.0f}", ""),
         (
-            "CPU per frame in the live worker (s), per method",
+            "CPU per frame in the live processes (s), per method",
             " ".join(
                 f"{s.cpu_s / s.cpu_frames:.2f}" if s.cpu_frames else "-"
                 for s in lv.methods.values()
@@ -213,9 +221,14 @@ def main() -> None:
             f"frame period {cfg.acquisition.step_deg / cfg.acquisition.speed_deg_s / args.time_scale:.2f} s",
         ),
         (
-            "frames the live worker ran itself, per method",
+            "frames the live processes ran, per method",
             " ".join(str(s.cpu_frames) for s in lv.methods.values()),
             "(the rest: the backlog pool)",
+        ),
+        (
+            "  of which the idle helpers ran",
+            " ".join(str(s.helper_frames) for s in lv.methods.values()),
+            f"({live_opts.idle_helpers} helper(s) at SCHED_IDLE)",
         ),
     ]
     for name, v, t in live_rows:

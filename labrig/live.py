@@ -86,12 +86,14 @@ class LiveOptions:
     nice: int = 10
     options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     backlog_workers: int = 2
+    idle_helpers: int = 1
 
     @classmethod
     def from_config(cls, live: Any) -> LiveOptions:
         """From :class:`rigcore.config.LiveConfig`."""
         return cls(tuple(live.methods), live.calibration, live.confidence,
-                   int(live.queue_frames), int(live.nice), backlog_workers=int(live.backlog_workers))
+                   int(live.queue_frames), int(live.nice), backlog_workers=int(live.backlog_workers),
+                   idle_helpers=int(live.idle_helpers))
 
     @property
     def enabled(self) -> bool:
@@ -102,7 +104,7 @@ class LiveOptions:
         return {"methods": list(self.methods), "calibration": self.calibration,
                 "confidence": self.confidence, "queue_frames": self.queue_frames,
                 "nice": self.nice, "options": {m: dict(v) for m, v in self.options.items()},
-                "backlog_workers": self.backlog_workers}
+                "backlog_workers": self.backlog_workers, "idle_helpers": self.idle_helpers}
 
     @classmethod
     def recorded(cls, session: str | Path) -> LiveOptions | None:
@@ -115,7 +117,8 @@ class LiveOptions:
                 return None
             return cls(tuple(d["methods"]), d.get("calibration"), d.get("confidence"),
                        int(d.get("queue_frames", 32)), int(d.get("nice", 10)),
-                       dict(d.get("options") or {}), int(d.get("backlog_workers", 2)))
+                       dict(d.get("options") or {}), int(d.get("backlog_workers", 2)),
+                       int(d.get("idle_helpers", 1)))
         except (LabrigError, KeyError, TypeError, ValueError):
             return None
 
@@ -154,6 +157,7 @@ class _Spec:
     nice: int
     parent_pid: int
     backlog_workers: int = 1
+    idle_helpers: int = 0
 
 
 # =========================================================================== the worker process
@@ -240,6 +244,105 @@ class _Frames:
         return self.session
 
 
+class _IdleHelpers:
+    """Processes at the idle CPU priority that run frames for the live worker.
+
+    The acquisition (and on the simulated rig, its simulated devices) leaves part of the
+    cores idle even while the live worker runs; a helper takes that part only: under
+    ``SCHED_IDLE`` (Linux; elsewhere the lowest niceness) it runs when no other process
+    of the machine wants the CPU, so it cannot delay triggering. A helper computes a
+    frame's rows (:func:`labrig.process.run_frame_tasks`, reading the image from the
+    session itself, read-only) and hands them back: the live worker stays the only writer
+    of ``results/``. A helper that dies is a warning; its frames are done by the worker.
+    """
+
+    def __init__(self, n: int, factories: Mapping[str, str]) -> None:
+        import concurrent.futures as cf
+
+        self.n = max(0, int(n))
+        self.inflight: dict[Any, tuple[int, list[str]]] = {}  # future -> (frame, methods)
+        self.pool = None
+        if self.n:
+            self.pool = cf.ProcessPoolExecutor(
+                max_workers=self.n, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_helper_init, initargs=(dict(factories), os.getpid()))
+
+    @property
+    def free(self) -> bool:
+        """A helper can take a frame now."""
+        return self.pool is not None and len(self.inflight) < self.n
+
+    @property
+    def frames(self) -> set[int]:
+        """The frames the helpers have now."""
+        return {i for i, _ in self.inflight.values()}
+
+    def submit(self, index: int, methods: list[str], tasks: list[Any]) -> None:
+        from labrig.process import run_frame_tasks
+
+        self.inflight[self.pool.submit(run_frame_tasks, tasks)] = (index, methods)
+
+    def collect(self) -> list[tuple[int, list[str], list | None]]:
+        """The frames done so far (never waits): ``(index, methods, rows)``, rows None when
+        the helper failed (the frame is the worker's again)."""
+        if not self.inflight:
+            return []
+        done = [f for f in self.inflight if f.done()]
+        out = []
+        for f in done:
+            index, methods = self.inflight.pop(f)
+            try:
+                out.append((index, methods, f.result()))
+            except Exception as e:  # noqa: BLE001 - a helper died: the worker goes on alone
+                out.append((index, methods, None))
+                if self.pool is not None:
+                    log.warning("a live helper failed (%s: %s): the live worker goes on "
+                                "without helpers", type(e).__name__, e)
+                    self.close()
+        return out
+
+    def close(self) -> None:
+        """Stop the helpers now: their frames in progress are dropped (they have no results
+        yet, so they stay in the backlog). Killed, not waited for: under SCHED_IDLE a
+        helper gets no CPU at all while other work fills the cores, and it writes nothing."""
+        if self.pool is None:
+            return
+        pool, self.pool = self.pool, None
+        procs = list(getattr(pool, "_processes", {}).values())  # no public kill before 3.14
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            with contextlib.suppress(Exception):
+                p.kill()
+        for p in procs:
+            with contextlib.suppress(Exception):
+                p.join(timeout=5)
+        self.inflight.clear()
+
+
+def _helper_init(factories: Mapping[str, str], parent_pid: int) -> None:
+    """A helper process's start: idle priority, one thread, the parent's methods, and an
+    exit of its own when the live worker is gone (kill -9 leaves no one to stop it)."""
+    import threading
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the acquisition's
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):  # not Linux: the lowest niceness instead
+        with contextlib.suppress(OSError):
+            os.nice(19)
+    from labrig.process import METHODS, limit_threads
+
+    limit_threads(1)
+    METHODS.update(factories)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="live-helper-watch", daemon=True).start()
+
+
 def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None) -> None:
     """The worker process: frame indices in, ``results/<method>/`` written, messages out.
 
@@ -254,8 +357,7 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
         Processing,
         limit_threads,
         no_image_row,
-        read_frame_image,
-        run_frame,
+        run_frame_tasks,
     )
     from labrig.runlog import run_log
 
@@ -288,25 +390,25 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
     tried: dict[str, set[int]] = {m: set() for m in job.names}  # frames whose method raised
     seen = -1  # the newest frame index received
 
-    def do_frame(index: int) -> None:
+    helpers = _IdleHelpers(spec.idle_helpers, spec.factories)
+
+    def plan(index: int) -> tuple[Any, list[str], dict | None]:
+        """The session that has the frame, the methods still to do on it, and the failed
+        row of a frame recorded without an image (None: it has one)."""
         session = frames.get(index)
         rows = session.frames.index[session.frames["index"] == index]
         if len(rows) == 0:
-            return
+            return session, [], None
         todo = [m for m in job.names if index not in job.done[m] and index not in tried[m]]
-        if not todo:
-            return
-        image, failed = None, None
-        if bool(session.frames.loc[rows[0], "image"]):
-            # read once for every method (the session just read has the frame: not reread)
-            image, failed = read_frame_image(session, index)
-        else:
-            failed = no_image_row(index)
-        for m in todo:
-            cpu0 = time.process_time()  # one thread: the process's CPU time is the frame's
-            r = dict(failed) if failed is not None else run_frame(job.task(m, index), image)
+        failed = None if bool(session.frames.loc[rows[0], "image"]) else no_image_row(index)
+        return session, todo, failed
+
+    def record(index: int, todo: list[str], rows: list[dict], session: Any,
+               helper: bool) -> None:
+        """Write a frame's rows (this process is the only writer) and report them."""
+        for m, r in zip(todo, rows, strict=True):
             msg: dict[str, Any] = {"kind": "frame", "method": m, "index": index,
-                                   "cpu_s": time.process_time() - cpu0}
+                                   "cpu_s": float(r.get("cpu_s", math.nan)), "helper": helper}
             if "error" in r:
                 job.error(r, m)
                 tried[m].add(index)
@@ -317,15 +419,45 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
                 msg.update(judge(m, r, session))
             outbox.put(msg)
 
+    def run_here(index: int, todo: list[str], failed: dict | None, session: Any) -> None:
+        rows = ([dict(failed) for _ in todo] if failed is not None
+                else run_frame_tasks([job.task(m, index) for m in todo], session=session))
+        record(index, todo, rows, session, helper=False)
+
+    def do_frame(index: int) -> None:
+        """Frame ``index``: to a free helper, else here (the image read once for all)."""
+        if index in helpers.frames:
+            return
+        session, todo, failed = plan(index)
+        if not todo:
+            return
+        if failed is None and helpers.free:
+            helpers.submit(index, todo, [job.task(m, index) for m in todo])
+            return
+        run_here(index, todo, failed, session)
+
+    def collect() -> None:
+        """Record the frames the helpers finished (redone here when a helper failed)."""
+        for index, todo, rows in helpers.collect():
+            session = frames.get(index)
+            if rows is None:
+                _, todo, failed = plan(index)
+                if todo:
+                    run_here(index, todo, failed, session)
+            else:
+                record(index, todo, rows, session, helper=True)
+
     def backlog(upto: int | None) -> list[int]:
         """Frames of the session (up to ``upto``) some method has not done yet, oldest first."""
         session = frames.refresh()
+        busy = helpers.frames
         out = []
         for i in session.frames["index"]:
             i = int(i)
             if upto is not None and i > upto:
                 break
-            if any(i not in job.done[m] and i not in tried[m] for m in job.names):
+            if i not in busy and any(i not in job.done[m] and i not in tried[m]
+                                     for m in job.names):
                 out.append(i)
         return out
 
@@ -337,6 +469,7 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
         ended = False
         idle_backlog: list[int] = []
         while not ended:
+            collect()
             if stop.is_set() or parent_gone():
                 status, reason = "interrupted", "the acquisition stopped" if stop.is_set() \
                     else "the acquisition process died"
@@ -350,6 +483,8 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
                 # idle: a skipped frame (older than the newest received: no race with a put)
                 if not idle_backlog and seen >= 0:
                     idle_backlog = backlog(seen - 1)
+                while idle_backlog and helpers.free:  # the helpers' share first
+                    do_frame(idle_backlog.pop(0))
                 if idle_backlog:
                     do_frame(idle_backlog.pop(0))
                 continue
@@ -360,6 +495,10 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
             do_frame(int(index))
             idle_backlog = []  # recomputed at the next idle moment
         if ended:
+            # the helpers' frames done are written; those in progress join the backlog (a
+            # helper may get no CPU now: waiting for it could take forever)
+            collect()
+            helpers.close()
             rest = backlog(None)
             outbox.put({"kind": "backlog", "frames": len(rest)})
             if len(rest) > 1 and spec.backlog_workers > 1:
@@ -378,6 +517,7 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
         log.exception("the live worker stopped")
         raise
     finally:
+        helpers.close()
         with contextlib.suppress(Exception):  # the session grew while we worked
             n = len(frames.refresh().frames)
             for run in job.runs.values():
@@ -477,11 +617,12 @@ class LiveMethodStats:
     confident: int = 0
     confidence_known: int = 0
     last_index: int = -1  # the last frame reported
-    cpu_s: float = 0.0  # CPU time of the frames the live worker ran itself (s)
+    cpu_s: float = 0.0  # CPU time of the frames the live processes ran (worker, helpers; s)
     evaluated: int = 0
     successes: int = 0
     errors: int = 0  # frames whose method raised (a later run retries them)
     cpu_frames: int = 0
+    helper_frames: int = 0  # of the processed, those an idle helper ran
 
     def add(self, msg: Mapping[str, Any]) -> None:
         self.last_index = int(msg["index"])
@@ -490,6 +631,7 @@ class LiveMethodStats:
             return
         self.processed += 1
         self.poses += int(bool(msg.get("pose")))
+        self.helper_frames += int(bool(msg.get("helper")))
         if math.isfinite(msg.get("cpu_s", math.nan)):
             self.cpu_s += float(msg["cpu_s"])
             self.cpu_frames += 1
@@ -572,7 +714,7 @@ class LiveWorker:
                      {m: METHODS[m] for m in self.methods},
                      {m: dict(v) for m, v in (options.options or {}).items()},
                      options.calibration, options.confidence, int(options.nice), os.getpid(),
-                     int(options.backlog_workers))
+                     int(options.backlog_workers), int(options.idle_helpers))
         self.stats = {m: LiveMethodStats(m) for m in self.methods}
         self.summary = LiveSummary(self.stats)
         self._done: dict[str, set[int]] = {m: set() for m in self.methods}

@@ -542,6 +542,10 @@ class LiveConfig:
     nice: int = field(default=10, metadata=limits(ge=0, le=19, doc=(
         "niceness added to the live worker's process, so that the acquisition keeps the "
         "CPU it needs for triggering")))
+    idle_helpers: int = field(default=1, metadata=limits(ge=0, le=64, doc=(
+        "helper processes of the live worker at the idle CPU priority (SCHED_IDLE): they "
+        "take frames with the CPU that the acquisition and the worker leave unused, and "
+        "cannot delay triggering; 0: the worker alone")))
 
 
 @dataclass(frozen=True)

@@ -103,18 +103,22 @@ def read_frame_image(session: Any, index: int) -> tuple[Any, dict[str, Any] | No
                       "quality": {}, "time_s": 0.0}
 
 
-def run_frame_tasks(tasks: Sequence[FrameTask]) -> list[dict[str, Any]]:
+def run_frame_tasks(tasks: Sequence[FrameTask], session: Any = None) -> list[dict[str, Any]]:
     """Several methods on ONE frame (runs in a worker): the image is read once.
 
     ``tasks`` are the same frame of the same session (ValueError otherwise); returns one
-    row per task, in order, each as :func:`run_frame` returns it.
+    row per task, in order, each as :func:`run_frame` returns it. ``session``: an open
+    :class:`sessions.Session` that has the frame, to read its image from (the caller's,
+    e.g. the live worker's); None: this worker's own.
     """
     if not tasks:
         return []
     first = tasks[0]
     if any(t.session != first.session or t.index != first.index for t in tasks):
         raise ValueError("run_frame_tasks takes the tasks of one frame of one session")
-    image, failed = read_frame_image(_state_for(first).session, first.index)
+    if session is None:
+        session = _state_for(first).session
+    image, failed = read_frame_image(session, first.index)
     if failed is not None:
         return [dict(failed) for _ in tasks]
     return [run_frame(t, image) for t in tasks]
@@ -133,7 +137,7 @@ def run_frame(task: FrameTask, image: Any = None) -> dict[str, Any]:
         image, failed = read_frame_image(st.session, task.index)
         if failed is not None:
             return failed
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     try:
         res = st.initializer.estimate(image, range_prior_m=task.range_prior_m, debug=task.debug)
     except Exception as e:  # a bug or misuse in the method: reported, frame left undone
@@ -145,6 +149,9 @@ def run_frame(task: FrameTask, image: Any = None) -> dict[str, Any]:
         "reason": str(res.reason or ""),
         "quality": {str(k): _as_float(v) for k, v in (res.quality or {}).items()},
         "time_s": dt,
+        # this thread's CPU time (s): the method's own cost, whatever else shares the cores
+        # (not written to the results; the live worker reports it)
+        "cpu_s": time.thread_time() - c0,
     }
     if out["success"]:
         T = np.asarray(res.T_cam_model, dtype=float)

@@ -235,3 +235,17 @@ class NicenessInitializer(SlowInitializer):
 
 def make_niceness_initializer(model, camera, **options) -> NicenessInitializer:
     return NicenessInitializer(model, camera, **options)
+
+
+class SchedulingInitializer(SlowInitializer):
+    """The slow initializer reporting the scheduling policy of the process it ran in
+    (quality ``sched_policy``, ``os.SCHED_*``): the live worker or an idle helper."""
+
+    def estimate(self, image, range_prior_m=None, debug: bool = False) -> PoseInitResult:
+        r = super().estimate(image, range_prior_m, debug)
+        r.quality["sched_policy"] = float(os.sched_getscheduler(0))
+        return r
+
+
+def make_scheduling_initializer(model, camera, **options) -> SchedulingInitializer:
+    return SchedulingInitializer(model, camera, **options)

@@ -256,3 +256,64 @@ def test_the_backlog_pool_runs_at_the_acquisitions_priority(tmp_path, methods):
     # every frame reported and judged once; the run's figures are the worker's and the pool's
     assert live.methods["niceness"].processed == 8
     assert live.runs["niceness"].startswith("niceness: 8 frames processed")
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux's")
+def test_an_idle_helper_takes_frames_at_the_idle_priority(tmp_path, methods):
+    # the helper gets only CPU no one else wants: the sweep pauses at frame 4 (up to 120 s)
+    # until it has done one, so that a loaded machine cannot leave it without a frame
+    P.register_method("sched", "processkit:make_scheduling_initializer")
+    out = tmp_path / "s"
+    acq: Acquisition | None = None
+
+    def wait_for_a_helper_frame(p) -> None:
+        if p.done == 4 and acq.live is not None:
+            deadline = time.monotonic() + 120.0
+            while (acq.live.alive and acq.live.stats["sched"].helper_frames < 1
+                   and time.monotonic() < deadline):
+                time.sleep(0.05)
+                acq.live.poll()
+
+    acq = Acquisition(rig_config(), out, max_frames=10,
+                      live=LiveOptions(methods=("sched",), idle_helpers=1, backlog_workers=1),
+                      on_progress=wait_for_a_helper_frame)
+    summary = acq.run()
+    assert summary.status == "complete" and summary.live.status == "complete"
+    est = read_results(out, "sched").estimates
+    assert sorted(est["index"]) == list(range(10))  # every frame once, one writer
+    policy = est["sched_policy"].astype(int)
+    assert set(policy) <= {os.SCHED_OTHER, os.SCHED_IDLE}
+    stats = summary.live.methods["sched"]
+    assert stats.helper_frames >= 1 and stats.processed == 10
+    # the frames the helper ran are the idle-priority ones, and only those
+    assert (policy == os.SCHED_IDLE).sum() == stats.helper_frames
+
+
+def test_a_dead_helper_hands_its_frame_back(tmp_path, methods, caplog):
+    from labrig.live import _IdleHelpers
+
+    out = tmp_path / "s"
+    _acquire(out, 2, None)
+    job = P.Processing(out, ["slow"])
+    helpers = _IdleHelpers(1, {"slow": P.METHODS["slow"]})
+    try:
+        assert helpers.free
+        helpers.submit(0, ["slow"], [job.task("slow", 0)])
+        assert not helpers.free and helpers.frames == {0}
+        deadline = time.monotonic() + 120.0
+        while not helpers.pool._processes and time.monotonic() < deadline:
+            time.sleep(0.05)
+        for p in list(helpers.pool._processes.values()):
+            os.kill(p.pid, signal.SIGKILL)
+        got: list = []
+        with caplog.at_level(logging.WARNING, logger="labrig.live"):
+            while not got and time.monotonic() < deadline:
+                got = helpers.collect()
+                time.sleep(0.05)
+        # the frame comes back without rows (the worker does it), the helpers are gone
+        assert got == [(0, ["slow"], None)]
+        assert not helpers.free and helpers.pool is None
+        assert any("live helper failed" in r.getMessage() for r in caplog.records)
+    finally:
+        helpers.close()
+        job.close("interrupted")
