@@ -146,6 +146,12 @@ class SvdOptions:
         cluster's range estimate explains only a part of the cluster: it ranks below
         consistent fits, and the search is repeated in a crop of the pose's size around
         it, its range a hint (the target merged with clutter).
+    max_chamfer_rel : a pose whose model edges lie farther from the image edges than this
+        fraction of its image size on average (``q_chamfer_rel``,
+        :func:`poseinit.base.pose_quality`) fits clutter or a wrong view: its ROI
+        candidate ranks below the others (the next ones are searched) and it is never
+        returned. Chosen on the tuning labs (seeds 0-4, every 16th frame): the right poses
+        reached 0.0126, 14 of the 31 wrong ones lay above 0.013.
     """
 
     preprocess: PreprocessOptions = field(default_factory=PreprocessOptions)
@@ -170,6 +176,7 @@ class SvdOptions:
     marker_weight: float = 0.3
     core_range_below: float = 2.5
     roi_consistency: float = field(default=1.8, metadata=limits(gt=1))
+    max_chamfer_rel: float = field(default=0.013, metadata=limits(gt=0))
 
     def __post_init__(self) -> None:
         check_limits(self)
@@ -207,6 +214,7 @@ class _Attempt:
     hyps: list[Hypothesis]
     reason: str
     ev: EdgeEvidence | None = None
+    quality: dict[str, float] | None = None  # the best pose's shared quality keys, once
 
     @property
     def support(self) -> float:
@@ -287,8 +295,10 @@ class SvdInitializer(InitializerBase):
 
         def score(a: _Attempt) -> float:
             # a pose much smaller than its cluster explains a part of it only (clutter, or
-            # the target merged with clutter): it ranks below every consistent fit
-            return a.support if self._consistent(a, hint) else a.support - 1.0
+            # the target merged with clutter), and one far from the edges for its size fits
+            # clutter: they rank below every consistent fit
+            return (a.support if self._consistent(a, hint) and self._close_to_edges(a)
+                    else a.support - 1.0)
 
         best_a, attempts = try_candidates(
             [cands[i] for i in order], attempt, score,
@@ -326,21 +336,44 @@ class SvdInitializer(InitializerBase):
             "range_m": float(best.T[2, 3]),
         })
         quality["support_margin"] = float(best.support - best.runner_up)
-        smp = self.model.samples
-        vis = self.model.visible(best.T[None, :3, :3], best.T[None, :3, 3], smp)[0]
-        quality.update(pose_quality(
-            best.T, smp.points, self._sample_dirs, vis * smp.weight, self.pinhole, best_a.ev,
-            fit_rms_px=best.edge_rms, margin=quality["support_margin"],
-            range_roi_m=pre.range_roi_m, symmetries=self.model.symmetries,
-            visible=lambda T: self.model.visible(T[None, :3, :3], T[None, :3, 3], smp)[0]
-            * smp.weight))
+        quality.update(self._shared_quality(best_a))
         timings["total"] = time.perf_counter() - t0
         if best.support < o.min_support:
             return PoseInitResult(METHOD, False, None, (
                 f"best pose explains too few image edges: edge support {best.support:.2f} "
                 f"< min_support {o.min_support:.2f} (target not seen well enough, or not in "
                 "the ROI)"), quality, dbg, timings)
+        if not self._close_to_edges(best_a):
+            return PoseInitResult(METHOD, False, None, (
+                f"the best pose lies far from the image edges for its size (q_chamfer_rel "
+                f"{quality['q_chamfer_rel']:.4f} > max_chamfer_rel {o.max_chamfer_rel:.4f}): "
+                "it fits clutter or a wrong view"), quality, dbg, timings)
         return PoseInitResult(METHOD, True, best.T, "", quality, dbg, timings)
+
+    def _shared_quality(self, a: _Attempt) -> dict[str, float]:
+        """The shared quality keys (:func:`poseinit.base.pose_quality`) of an attempt's
+        best pose, computed once; ``q_margin`` is its support margin to the runner-up."""
+        if a.quality is None:
+            best = a.best
+            assert best is not None and self.model is not None
+            smp = self.model.samples
+            vis = self.model.visible(best.T[None, :3, :3], best.T[None, :3, 3], smp)[0]
+            a.quality = pose_quality(
+                best.T, smp.points, self._sample_dirs, vis * smp.weight, self.pinhole, a.ev,
+                fit_rms_px=best.edge_rms, margin=float(best.support - best.runner_up),
+                range_roi_m=a.pre.range_roi_m, symmetries=self.model.symmetries,
+                visible=lambda T: self.model.visible(T[None, :3, :3], T[None, :3, 3], smp)[0]
+                * smp.weight)
+        return a.quality
+
+    def _close_to_edges(self, a: _Attempt) -> bool:
+        """Whether an attempt's best pose lies on the image edges closely enough for its
+        image size (``q_chamfer_rel <= max_chamfer_rel``; True without a pose, or when
+        the pose is too far out of view to tell)."""
+        if a.best is None:
+            return True
+        c = self._shared_quality(a).get("q_chamfer_rel", float("nan"))
+        return not (c > self.options.max_chamfer_rel)
 
     # ------------------------------------------------------------------ the search
     def _attempt(self, pre: Preprocessed, hint: RangeHint | None,

@@ -177,3 +177,21 @@ def test_a_band_of_clutter_gets_a_window_of_its_width_at_its_densest_place(initi
     roi2 = RoiResult(ok=True, candidates=[compact], kinds=["cluster"], mask=mask, scale=k)
     same, none = initializer._with_windows(roi2)
     assert same is roi2 and none == {}
+
+
+def test_a_pose_far_from_the_edges_for_its_size_is_not_returned(initializer, scenes, nominal,
+                                                                 camera):
+    # the right pose of a clean scene lies close to the image edges; a gate below its own
+    # mean relative chamfer must refuse it (and say why) after trying the other candidates
+    T, img = scenes[0]
+    ok = initializer.estimate(img, range_prior_m=1.63)
+    assert ok.success, ok.reason
+    c = ok.quality["q_chamfer_rel"]
+    assert 0 < c <= SvdOptions().max_chamfer_rel
+    strict = SvdInitializer(nominal, camera, SvdOptions(max_chamfer_rel=0.5 * c))
+    res = strict.estimate(img, range_prior_m=1.63)
+    assert not res.success and res.T_cam_model is None
+    assert "far from the image edges" in res.reason and "max_chamfer_rel" in res.reason
+    assert res.quality["q_chamfer_rel"] > 0.5 * c
+    with pytest.raises(ValueError, match="max_chamfer_rel"):
+        SvdOptions(max_chamfer_rel=0.0)
