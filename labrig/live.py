@@ -277,28 +277,37 @@ class _IdleHelpers:
         """The frames the helpers have now."""
         return {i for i, _ in self.inflight.values()}
 
-    def submit(self, index: int, methods: list[str], tasks: list[Any]) -> None:
+    def submit(self, index: int, methods: list[str], tasks: list[Any]) -> bool:
+        """Hand a frame to a free helper; False (the helpers closed) when the pool cannot
+        take it: the caller does the frame itself."""
         from labrig.process import run_frame_tasks
 
-        self.inflight[self.pool.submit(run_frame_tasks, tasks)] = (index, methods)
+        try:
+            self.inflight[self.pool.submit(run_frame_tasks, tasks)] = (index, methods)
+        except Exception as e:  # noqa: BLE001 - a broken pool: the worker goes on alone
+            self._failed(e)
+            return False
+        return True
+
+    def _failed(self, e: BaseException) -> None:
+        if self.pool is not None:
+            log.warning("a live helper failed (%s: %s): the live worker goes on without "
+                        "helpers", type(e).__name__, e)
+            self.close()
 
     def collect(self) -> list[tuple[int, list[str], list | None]]:
         """The frames done so far (never waits): ``(index, methods, rows)``, rows None when
         the helper failed (the frame is the worker's again)."""
         if not self.inflight:
             return []
-        done = [f for f in self.inflight if f.done()]
+        done = [(f, *self.inflight.pop(f)) for f in list(self.inflight) if f.done()]
         out = []
-        for f in done:
-            index, methods = self.inflight.pop(f)
+        for f, index, methods in done:
             try:
                 out.append((index, methods, f.result()))
             except Exception as e:  # noqa: BLE001 - a helper died: the worker goes on alone
                 out.append((index, methods, None))
-                if self.pool is not None:
-                    log.warning("a live helper failed (%s: %s): the live worker goes on "
-                                "without helpers", type(e).__name__, e)
-                    self.close()
+                self._failed(e)  # the frames still in flight stay in the backlog
         return out
 
     def close(self) -> None:
@@ -431,8 +440,8 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
         session, todo, failed = plan(index)
         if not todo:
             return
-        if failed is None and helpers.free:
-            helpers.submit(index, todo, [job.task(m, index) for m in todo])
+        if failed is None and helpers.free and helpers.submit(
+                index, todo, [job.task(m, index) for m in todo]):
             return
         run_here(index, todo, failed, session)
 
