@@ -138,7 +138,8 @@ class SvdOptions:
         be (:attr:`SvdModel.max_aspect` times this) are searched last.
     marker_weight : weight of the marker spheres' support (:func:`~poseinit.svd.scoring.
         marker_support`) beside the edge support when the body's symmetric poses are told
-        apart (0: the antennas alone).
+        apart (0: the antennas alone). 0.6, chosen on the tuning labs (seeds 0-4, every
+        16th frame): 244 right / 18 wrong at 0.3, 246 / 16 at 0.6, 246 / 17 at 1.0.
     core_range_below : without a prior, the plausible ranges of a dense-core ROI candidate
         (a part of the target, :attr:`poseinit.roi.RoiResult.kinds`) are ``[r /
         core_range_below, r * roi_range_below]``.
@@ -173,7 +174,7 @@ class SvdOptions:
     prior_tolerance: float = field(default=DEFAULT_PRIOR_TOLERANCE, metadata=limits(gt=0, lt=1))
     prior_margin: float = field(default=1.1, metadata=limits(ge=1))
     aspect_tolerance: float = field(default=1.6, metadata=limits(ge=1))
-    marker_weight: float = 0.3
+    marker_weight: float = 0.6
     core_range_below: float = 2.5
     roi_consistency: float = field(default=1.8, metadata=limits(gt=1))
     max_chamfer_rel: float = field(default=0.013, metadata=limits(gt=0))
