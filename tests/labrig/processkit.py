@@ -224,28 +224,17 @@ def make_slow_initializer(model, camera, **options) -> SlowInitializer:
 
 
 class NicenessInitializer(SlowInitializer):
-    """The slow initializer reporting the niceness of the process it ran in (quality
-    ``niceness``): which process did a frame, the live worker or the backlog pool."""
+    """The slow initializer reporting the niceness and the scheduling policy (``os.SCHED_*``)
+    of the process it ran in (qualities ``niceness``, ``sched_policy``): which process did a
+    frame, the live worker, an idle helper or the backlog pool."""
 
     def estimate(self, image, range_prior_m=None, debug: bool = False) -> PoseInitResult:
         r = super().estimate(image, range_prior_m, debug)
         r.quality["niceness"] = float(os.nice(0))
+        r.quality["sched_policy"] = float(os.sched_getscheduler(0))
         return r
 
 
 def make_niceness_initializer(model, camera, **options) -> NicenessInitializer:
     return NicenessInitializer(model, camera, **options)
 
-
-class SchedulingInitializer(SlowInitializer):
-    """The slow initializer reporting the scheduling policy of the process it ran in
-    (quality ``sched_policy``, ``os.SCHED_*``): the live worker or an idle helper."""
-
-    def estimate(self, image, range_prior_m=None, debug: bool = False) -> PoseInitResult:
-        r = super().estimate(image, range_prior_m, debug)
-        r.quality["sched_policy"] = float(os.sched_getscheduler(0))
-        return r
-
-
-def make_scheduling_initializer(model, camera, **options) -> SchedulingInitializer:
-    return SchedulingInitializer(model, camera, **options)

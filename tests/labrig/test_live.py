@@ -251,8 +251,10 @@ def test_the_backlog_pool_runs_at_the_acquisitions_priority(tmp_path, methods):
     assert sorted(est["index"]) == list(range(8)) and res.run["status"] == "complete"
     worker, pool = min(mine + 10, 19), mine
     assert set(est["niceness"]) <= {worker, pool}
-    # the frames still to do when the worker got the sweep's end (less the one it was on)
-    assert (est["niceness"] == pool).sum() >= max(1, live.backlog_after_sweep - 1)
+    # the frames still to do when the worker got the sweep's end, less the one it was on
+    # and the idle helper's (written by the worker when it finished in time)
+    in_progress = 1 + LiveOptions().idle_helpers
+    assert (est["niceness"] == pool).sum() >= max(1, live.backlog_after_sweep - in_progress)
     # every frame reported and judged once; the run's figures are the worker's and the pool's
     assert live.methods["niceness"].processed == 8
     assert live.runs["niceness"].startswith("niceness: 8 frames processed")
@@ -262,7 +264,7 @@ def test_the_backlog_pool_runs_at_the_acquisitions_priority(tmp_path, methods):
 def test_an_idle_helper_takes_frames_at_the_idle_priority(tmp_path, methods):
     # the helper gets only CPU no one else wants: the sweep pauses at frame 4 (up to 120 s)
     # until it has done one, so that a loaded machine cannot leave it without a frame
-    P.register_method("sched", "processkit:make_scheduling_initializer")
+    P.register_method("sched", "processkit:make_niceness_initializer")
     out = tmp_path / "s"
     acq: Acquisition | None = None
 
