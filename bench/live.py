@@ -212,6 +212,7 @@ def main() -> None:
             f"(before the live run {rss_parent_before:.0f})",
         ),
         ("peak RSS, live worker process (MiB)", f"{lv.peak_rss_mb:.0f}", ""),
+        ("peak RSS, largest idle helper (MiB)", f"{lv.helper_peak_rss_mb:.0f}", ""),
         (
             "CPU per frame in the live processes (s), per method",
             " ".join(

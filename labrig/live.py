@@ -537,6 +537,10 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
         with contextlib.suppress(Exception):
             outbox.put({"kind": "closed", "status": status, "reason": reason,
                         "peak_rss_mb": peak_kb / 1024.0,
+                        # the helpers, killed and joined by now: the largest of them
+                        "helper_peak_rss_mb": (resource.getrusage(resource.RUSAGE_CHILDREN)
+                                               .ru_maxrss / 1024.0 if spec.idle_helpers
+                                               else float("nan")),
                         "runs": {m: r.describe() for m, r in job.runs.items()},
                         "method_runs": dict(job.runs)})
         logs.close()
@@ -688,6 +692,8 @@ class LiveSummary:
         ``failed`` (it could not start).
     reason : why, when not complete.
     peak_rss_mb : the worker's peak resident memory (MB).
+    helper_peak_rss_mb : the largest peak resident memory of its idle helpers (MB; NaN
+        without helpers).
     runs : per method, the worker's :meth:`labrig.process.MethodRun.describe`.
     """
 
@@ -699,6 +705,7 @@ class LiveSummary:
     status: str = "complete"
     reason: str = ""
     peak_rss_mb: float = float("nan")
+    helper_peak_rss_mb: float = float("nan")
     runs: dict[str, str] = field(default_factory=dict)
 
 
@@ -810,6 +817,7 @@ class LiveWorker:
                 self.summary.status = msg["status"]
                 self.summary.reason = msg["reason"]
             self.summary.peak_rss_mb = float(msg["peak_rss_mb"])
+            self.summary.helper_peak_rss_mb = float(msg.get("helper_peak_rss_mb", math.nan))
             self.summary.runs = dict(msg["runs"])
 
     def _note_done(self, method: str, index: int) -> None:

@@ -287,6 +287,8 @@ def test_an_idle_helper_takes_frames_at_the_idle_priority(tmp_path, methods):
     assert set(policy) <= {os.SCHED_OTHER, os.SCHED_IDLE}
     stats = summary.live.methods["sched"]
     assert stats.helper_frames >= 1 and stats.processed == 10
+    # the helpers' memory is reported (they import numpy and OpenCV: tens of MB at least)
+    assert summary.live.helper_peak_rss_mb > 20
     # the frames the helper ran are the idle-priority ones, and only those
     assert (policy == os.SCHED_IDLE).sum() == stats.helper_frames
 
