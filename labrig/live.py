@@ -25,6 +25,12 @@ processes, spawned by the worker at +10 as before, spent 2/3 of their time runna
 waiting for a CPU and no more CPU per frame than ``labrig process``: its pace is set by
 the CPU share it gets, and a process cannot take back niceness it gave up.)
 
+During the sweep the worker hands frames to its idle helpers (``live.idle_helpers``,
+:class:`_IdleHelpers`): processes at ``SCHED_IDLE`` that use only CPU no other process
+wants, so they cannot delay triggering. A helper returns a frame's rows and the worker
+writes them (one writer of ``results/``); helpers are killed, never waited for, at the
+sweep's end and on a stop, and their unfinished frames stay in the backlog.
+
 After each frame the worker (for the pool's frames, the acquisition process) judges it
 (:class:`_Judge`), apart from the algorithm and after it has returned: with a calibration
 file, the error against the mocap ground truth

@@ -182,7 +182,7 @@ def test_a_band_of_clutter_gets_a_window_of_its_width_at_its_densest_place(initi
 def test_a_pose_far_from_the_edges_for_its_size_is_not_returned(initializer, scenes, nominal,
                                                                  camera):
     # the right pose of a clean scene lies close to the image edges; a gate below its own
-    # mean relative chamfer must refuse it (and say why) after trying the other candidates
+    # mean relative chamfer must refuse it, and say why
     T, img = scenes[0]
     ok = initializer.estimate(img, range_prior_m=1.63)
     assert ok.success, ok.reason
