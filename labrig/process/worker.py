@@ -149,8 +149,9 @@ def run_frame(task: FrameTask, image: Any = None) -> dict[str, Any]:
         "reason": str(res.reason or ""),
         "quality": {str(k): _as_float(v) for k, v in (res.quality or {}).items()},
         "time_s": dt,
-        # this thread's CPU time (s): the method's own cost, whatever else shares the cores
-        # (not written to the results; the live worker reports it)
+        # this thread's CPU time (s): the method's own cost, whatever else shares the cores,
+        # where the method runs on one thread as in the live processes (an OpenCV or BLAS
+        # pool's other threads are not counted); not written to the results
         "cpu_s": time.thread_time() - c0,
     }
     if out["success"]:
