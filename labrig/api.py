@@ -117,7 +117,9 @@ def errors_table(session: Session | str | Path, calibration: str | Path | np.nda
 def overlay(image: np.ndarray, session: Session | str | Path, T_cam_model: np.ndarray,
             colour: tuple[int, int, int] = (0, 255, 0), thickness: int = 2) -> np.ndarray:
     """A BGR copy of ``image`` with the session's nominal target drawn at ``T_cam_model``
-    (through the camera model the initializers ran with, :func:`labrig.process.processing_camera`)."""
+    (through the camera model processing uses for the session now,
+    :func:`labrig.process.processing_camera`; for the model a method's existing results
+    were made with, :func:`labrig.process.results_camera`)."""
     from labrig.report import draw_wireframe
 
     s = _session(session)

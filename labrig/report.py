@@ -38,7 +38,7 @@ import numpy as np
 import yaml
 from matplotlib.figure import Figure
 
-from labrig.process import evaluate_session, nominal_model, processing_camera
+from labrig.process import evaluate_session, nominal_model, results_camera
 from rigcore import geometry as g
 from rigcore.confidence import (
     NEIGHBOUR_FEATURE,
@@ -521,8 +521,9 @@ def build_report(
              ", ".join(ev.methods), ev.calibration_source, len(train), out)
     out.mkdir(parents=True, exist_ok=True)
     model = nominal_model(ev.session)
-    # the camera model the results were made with: a calibration's corrected intrinsics
-    camera, _ = processing_camera(ev.session, calibration)
+    # the camera model each method's results were made with (run.yaml: params.camera)
+    cameras = {m: results_camera(ev.session, m) or ev.session.camera_model()
+               for m in ev.methods}
 
     figures: dict[str, Path] = {}
     pngs: dict[str, bytes] = {}
@@ -538,7 +539,7 @@ def build_report(
     keep("cdf", cdf_figure(ev))
     keep("confidence", confidence_figure(conf, target_precision))
     for m, me in ev.methods.items():
-        keep(f"overlays_{m}", overlays_figure(ev, me, model, camera, n_overlays))
+        keep(f"overlays_{m}", overlays_figure(ev, me, model, cameras[m], n_overlays))
 
     summaries = [me.summary for me in ev.methods.values()]
     table = comparison_table(summaries)

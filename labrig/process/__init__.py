@@ -56,6 +56,7 @@ from labrig.process.methods import (
     processing_camera,
     register_method,
     resolve_methods,
+    results_camera,
     silhouette_initializer,
     svd_initializer,
 )
@@ -71,7 +72,7 @@ from labrig.process.worker import (
 __all__ = [
     "DEFAULT_METHODS", "EXECUTORS", "METHODS", "FrameTask", "MethodEvaluation", "MethodRun",
     "Processing", "SessionEvaluation", "_build_state", "dataclass_options", "evaluate_session",
-    "limit_threads", "no_image_row", "nominal_model", "process_session", "processing_camera",
+    "limit_threads", "no_image_row", "nominal_model", "process_session", "processing_camera", "results_camera",
     "range_prior_m", "read_frame_image", "register_method", "resolve_methods", "run_frame",
     "run_frame_tasks", "session_T_support_cam", "silhouette_initializer",
     "svd_initializer",

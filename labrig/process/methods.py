@@ -179,6 +179,18 @@ def nominal_model(session: Any) -> Any:
     return load_target(name)
 
 
+def results_camera(session: Any, method: str) -> CameraModel | None:
+    """The camera model ``method``'s results in the session were made with (``run.yaml:
+    params.camera``; results without it used the session's own intrinsics); None when the
+    session has no results of ``method``. SessionError for unreadable results."""
+    from sessions.results import list_results, read_results
+
+    if method not in list_results(session.path):
+        return None
+    d = (read_results(session.path, method).run.get("params") or {}).get("camera")
+    return CameraModel.from_dict(d) if d else session.camera_model()
+
+
 def processing_camera(session: Any, calibration: str | Path | np.ndarray | None = None
                       ) -> tuple[CameraModel, str]:
     """The camera model the initializers run with, and where it came from (for people).

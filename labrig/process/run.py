@@ -108,8 +108,9 @@ class _MethodWriter:
                 raise SessionError(
                     f"the results of {method} in {session_path} were made with other parameters "
                     f"({json.dumps(old.get('params'), sort_keys=True, default=str)}; now "
-                    f"{json.dumps(params, sort_keys=True, default=str)}): rerun with --force to "
-                    "redo them")
+                    f"{json.dumps(params, sort_keys=True, default=str)}): rerun with the same "
+                    "options (--options, --range-prior-mm, and --calibration when the "
+                    "parameters name a camera) to resume them, or with --force to redo them")
             self.done = {int(i) for i in table.df["index"]}
 
     def add(self, row: dict) -> None:

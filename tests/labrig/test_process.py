@@ -403,3 +403,25 @@ def test_the_initializers_run_with_a_calibrations_corrected_intrinsics(sweep, tm
     other = cal_file("other.yaml", dataclasses.replace(fixed, width=1280, height=720))
     cam, source = P.processing_camera(s, other)
     assert cam == CAMERA and source == "the session's intrinsics"
+
+
+def test_results_camera_is_the_one_the_results_were_made_with(sweep, tmp_path):
+    """What ``labrig report`` draws its overlays with: per method, run.yaml's camera."""
+    import dataclasses
+
+    from processkit import CAMERA
+
+    from sessions.calibration_file import write_calibration
+
+    fixed = dataclasses.replace(CAMERA, fx=CAMERA.fx + 2.5, cx=CAMERA.cx - 1.25)
+    cal = write_calibration(tmp_path / "cal.yaml", {
+        "T_support_cam": {"matrix": sweep.T_support_cam.tolist()},
+        "covariance": {"matrix": (np.eye(6) * 1e-8).tolist()},
+        "intrinsics": {"estimated": True, "camera_corrected": fixed.to_dict()}})
+    s = _copy(sweep, tmp_path / "s")
+    assert P.results_camera(open_session(s), "camera_probe") is None  # no results yet
+    P.process_session(s, "camera_probe", executor="serial", progress=False)
+    assert P.results_camera(open_session(s), "camera_probe") == CAMERA
+    P.process_session(s, "camera_probe", executor="serial", progress=False, calibration=cal,
+                      force=True)
+    assert P.results_camera(open_session(s), "camera_probe") == fixed
