@@ -71,7 +71,9 @@ class CalibrationInputs:
     support_sigma: Array | None = None
     #: the mocap's systematic error of a static body the rig configuration states
     #: (``mocap.systematic_position_mm`` / ``systematic_rotation_deg``): (m, rad), per axis
-    mocap_systematic: tuple[float, float] = (1e-4, math.radians(0.01))
+    mocap_systematic: tuple[float, float] = field(default_factory=lambda: (
+        MocapConfig().systematic_position_mm * 1e-3,
+        math.radians(MocapConfig().systematic_rotation_deg)))
 
 
 def _support_pose_text(support_sigma: Array | None) -> str:

@@ -374,6 +374,7 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
         no_image_row,
         run_frame_tasks,
     )
+    from labrig.process.worker import failed_rows
     from labrig.runlog import run_log
 
     limit_threads(1)  # one core: the acquisition (and a simulated rig) need the other
@@ -435,7 +436,7 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
             outbox.put(msg)
 
     def run_here(index: int, todo: list[str], failed: dict | None, session: Any) -> None:
-        rows = ([dict(failed) for _ in todo] if failed is not None
+        rows = ([failed_rows(failed) for _ in todo] if failed is not None
                 else run_frame_tasks([job.task(m, index) for m in todo], session=session))
         record(index, todo, rows, session, helper=False)
 

@@ -473,7 +473,8 @@ def robust_mean_pose(T_samples: ArrayLike, reject: float = 3.0, iterations: int 
     * absolute (``max_position_m`` and ``max_rotation_rad`` given; e.g. the per-image
       ``T_support_cam`` of a calibration, where a wrong image is off by centimetres): those
       further than the limits from the start, then, once more, from the mean of those kept.
-      None may be kept (``n_used`` 0; ``T`` is then the start).
+      None may be kept (``n_used`` 0; ``T`` is then the centre they were tested against:
+      the start, or the first pass's mean when the second keeps none).
 
     Then the Karcher (geodesic) mean of the kept rotations, found by ``iterations``
     Gauss-Newton steps ``R <- exp(mean_k log(R_k R^T)) R``, and the mean of the kept

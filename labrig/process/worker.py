@@ -1,4 +1,6 @@
-"""The worker side of :mod:`labrig.process`: one task is one frame of one method.
+"""The worker side of :mod:`labrig.process`: a :class:`FrameTask` is one frame of one
+method, and a pool's unit of work is one frame with every method still to do on it
+(:func:`run_frame_tasks`).
 
 The worker reads that one image (never a whole session), runs the initializer it built once
 (per worker process and thread, from the task's camera model, by default the session's
@@ -120,8 +122,14 @@ def run_frame_tasks(tasks: Sequence[FrameTask], session: Any = None) -> list[dic
         session = _state_for(first).session
     image, failed = read_frame_image(session, first.index)
     if failed is not None:
-        return [dict(failed) for _ in tasks]
+        return [failed_rows(failed) for _ in tasks]
     return [run_frame(t, image) for t in tasks]
+
+
+def failed_rows(failed: dict[str, Any]) -> dict[str, Any]:
+    """A copy of a failed frame's row for one more method (its own quality dict: rows are
+    not to share mutable parts)."""
+    return {**failed, "quality": dict(failed.get("quality") or {})}
 
 
 def run_frame(task: FrameTask, image: Any = None) -> dict[str, Any]:
