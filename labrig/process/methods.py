@@ -208,7 +208,9 @@ def processing_camera(session: Any, calibration: str | Path | np.ndarray | None 
     Raises
     ------
     SessionError : the session records no intrinsics.
-    CalibrationError : the given calibration file cannot be read.
+    CalibrationError : the given calibration file cannot be read, or (none given) the one
+        recorded in the session (``results/calibration.yaml``) is damaged: it is not
+        passed over, since results made with its camera model would then not resume.
     """
     own = session.camera_model()
     if isinstance(calibration, np.ndarray):
