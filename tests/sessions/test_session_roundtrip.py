@@ -138,6 +138,47 @@ def test_images_round_trip_exactly(imgs, fmt):
             np.testing.assert_array_equal(got, img)
 
 
+
+def _png_row_filters(data: bytes) -> set[int]:
+    """The filter-type bytes of a non-interlaced PNG's rows (PNG spec, sections 5.3 and 7.3)."""
+    import struct
+    import zlib
+
+    pos, idat, header = 8, b"", None
+    while pos < len(data):
+        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        body = data[pos + 8:pos + 8 + n]
+        if kind == b"IHDR":
+            header = struct.unpack(">IIBBBBB", body)
+        elif kind == b"IDAT":
+            idat += body
+        pos += 12 + n
+    width, height, depth, colour = header[:4]
+    channels = {0: 1, 2: 3, 4: 2, 6: 4}[colour]
+    row = 1 + width * channels * depth // 8
+    raw = zlib.decompress(idat)
+    return {raw[k * row] for k in range(height)}
+
+
+@pytest.mark.parametrize("level", [0, 1, 3, 9])
+@pytest.mark.parametrize("dtype, channels", [(np.uint8, 3), (np.uint8, 1), (np.uint16, 4)])
+def test_png_levels_keep_pixels_and_use_one_row_filter(level, dtype, channels):
+    # the encoder's fixed filter (SUB when compressing, none when storing) is a speed choice:
+    # every level must still give the pixels back exactly
+    import cv2
+
+    from sessions.images import encode_image
+
+    rng = np.random.default_rng(level)
+    shape = (37, 53) if channels == 1 else (37, 53, channels)
+    ramp = np.arange(53.0).reshape((1, 53) + (1,) * (len(shape) - 2)) * 3  # rows worth filtering
+    img = (rng.normal(100, 20, shape) + ramp).clip(0, 255).astype(dtype)
+    data = encode_image(img, "png", level)
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED), img)
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+        assert _png_row_filters(data) == ({1} if level > 0 else {0})  # 1: SUB, 0: none
+
+
 def test_standard_streams_and_meta_round_trip(make_session):
     path = make_session(n=4)
     s = open_session(path)
