@@ -384,6 +384,8 @@ class SceneRenderer:
         self._clutter: NDArray[np.float32] | None = None
         self._bg_cache: OrderedDict = OrderedDict()
         self._noise_bank: NDArray[np.float32] | None = None
+        self._scratch_buf: NDArray[np.float32] | None = None
+        self._frame_buf: NDArray[np.float32] | None = None
         X, Y = ray_map(self.camera)
         self._X, self._Y = X, Y
         r2 = (X * self.camera.fx) ** 2 + (Y * self.camera.fy) ** 2
@@ -948,12 +950,13 @@ class SceneRenderer:
     # ---------------------------------------------------------------- noise
     _NOISE_PAD = 48
 
-    def _noise_field(self, seed: int) -> NDArray[np.float32]:
+    def _noise_field(self, seed: int) -> tuple[NDArray[np.float32], float]:
         """A standard-normal (H, W, 3) field for frame ``seed``: a window of a session bank.
 
         Drawing 6 M normals per frame would cost more than the rest of the frame, so a
         session draws one padded field once and each frame takes it at a seeded offset
-        and sign (4608 distinct fields, independent pixel to pixel).
+        and sign (4608 distinct fields, independent pixel to pixel). Returns the window
+        (a view of the bank: not to be written) and the sign (+1 or -1) to apply to it.
         """
         W, H = self.camera.size
         p = self._NOISE_PAD
@@ -963,17 +966,37 @@ class SceneRenderer:
         r = np.random.default_rng([self._seed & 0x7FFFFFFF, int(seed) & 0x7FFFFFFF])
         dy, dx = (int(v) for v in r.integers(0, p, 2))
         field = self._noise_bank[dy:dy + H, dx:dx + W]
-        return field if r.random() < 0.5 else -field
+        return field, (1.0 if r.random() < 0.5 else -1.0)
+
+    def _scratch(self, like: NDArray[np.float32]) -> NDArray[np.float32]:
+        """A float32 work array of ``like``'s shape, kept between frames (renders hold the lock).
+
+        A fresh 25 MB array per full-frame step costs its page faults on every frame.
+        """
+        buf = self._scratch_buf
+        if buf is None or buf.shape != like.shape:
+            buf = self._scratch_buf = np.empty(like.shape, np.float32)
+        return buf
 
     def _add_noise(self, img: NDArray[np.float32], seed: int) -> NDArray[np.uint8]:
-        """Shot noise (variance ``shot_noise_gain`` x signal) plus read noise, then 8 bits."""
+        """Shot noise (variance ``shot_noise_gain`` x signal) plus read noise, then 8 bits.
+
+        ``img`` (float32 DN) is consumed: it holds the noisy values afterwards. The steps
+        are done in place, in the same float32 operations as ``img + sign * field *
+        sqrt(max(img, 0) * gain + read**2)``: ``img - field * sigma`` for a negative sign,
+        which is the same number as ``img + (-field) * sigma`` (IEEE negation is exact).
+        """
         s = self.look
         if s.pixel_noise_dn <= 0 and s.shot_noise_gain <= 0:
-            return _to_uint8(img.copy())
-        noise = self._noise_field(seed)
-        sigma = cv2.sqrt(np.maximum(img, 0) * np.float32(s.shot_noise_gain)
-                         + np.float32(s.pixel_noise_dn ** 2))
-        out = cv2.add(img, cv2.multiply(noise, sigma))
+            return _to_uint8(img)
+        field, sign = self._noise_field(seed)
+        sigma = self._scratch(img)
+        np.maximum(img, 0, out=sigma)
+        sigma *= np.float32(s.shot_noise_gain)
+        sigma += np.float32(s.pixel_noise_dn ** 2)
+        cv2.sqrt(sigma, dst=sigma)
+        cv2.multiply(field, sigma, dst=sigma)
+        out = cv2.add(img, sigma, dst=img) if sign > 0 else cv2.subtract(img, sigma, dst=img)
         return _to_uint8(out)
 
     # ---------------------------------------------------------------- calibration scene
@@ -1039,7 +1062,12 @@ class SceneRenderer:
         s = self.look
         W, H = self.camera.size
         bg = self.background(view.T_world_cam, view.scene)
-        out = bg.copy()
+        # the frame is composed in a buffer kept between frames (nothing keeps it: the
+        # returned image is a new uint8 array), which spares a fresh 25 MB array's page faults
+        out = self._frame_buf
+        if out is None or out.shape != bg.shape:
+            out = self._frame_buf = np.empty(bg.shape, np.float32)
+        np.copyto(out, bg)
         mask = np.zeros((H, W), bool)
         calib = view.scene == "calibration"
         layer = None if self.target is None else \
@@ -1061,7 +1089,7 @@ class SceneRenderer:
         if calib:
             bg = out.copy()  # the markers' background: everything else, the dim target too
             views, full_scale = self._draw_calibration_markers(view, out, layer, target_views)
-        img = self._add_noise(out, view.counter) if noise else _to_uint8(out.copy())
+        img = self._add_noise(out, view.counter) if noise else _to_uint8(out)
         return SceneImage(img, bg, mask, roi, views or target_views, full_scale)
 
 

@@ -131,6 +131,48 @@ def test_seeded_and_one_pose_image_helper(built):
         render_target_image(built, np.eye(3), CAM)
 
 
+
+def test_frames_reuse_buffers_without_sharing_them_and_noise_follows_its_formula(built):
+    # renders compose and noise the frame in buffers kept between frames: each frame is
+    # still the same as rendered alone, an image handed out never changes afterwards, and
+    # the in-place noise is the formula img + sign * field * sqrt(max(img, 0) k + r^2)
+    import cv2
+
+    T1, T2 = facing((0.3, 0.0, -1.0)), facing((-0.2, 0.1, -1.0))
+    look = SceneLook()
+    r = SceneRenderer(CAM, built, look, 7)
+    v1 = SceneView(np.eye(4), (T1,), counter=3)
+    v2 = SceneView(np.eye(4), (T2,), counter=4)
+    a = r.render(v1).image
+    a_kept = a.copy()
+    b = r.render(v2).image
+    quiet_b = r.render(v2, noise=False).image
+    again = r.render(v1).image
+    assert np.array_equal(a, a_kept) and np.array_equal(again, a)
+    assert np.array_equal(b, SceneRenderer(CAM, built, look, 7).render(v2).image)
+    assert not np.array_equal(b, quiet_b)
+    # the reference: the clean frame in float, noised out of place (counters 3 and 4 draw
+    # the two signs of the noise window)
+    clean = SceneRenderer(CAM, built, look, 7)
+    signs = set()
+    for view, got in ((v1, a), (v2, b)):
+        img = clean.background(np.eye(4)).copy()
+        roi, colour, alpha = clean._target_layer(view, 1.0)[:3]
+        u0, v0, w, h = roi
+        colour = cv2.GaussianBlur(colour, (0, 0), look.psf_sigma_px)
+        alpha = cv2.GaussianBlur(alpha, (0, 0), look.psf_sigma_px)
+        sl = (slice(v0, v0 + h), slice(u0, u0 + w))
+        img[sl] = img[sl] * (1 - alpha[:, :, None]) + colour * clean._vignette[sl]
+        field, sign = clean._noise_field(view.counter)
+        signs.add(sign)
+        sigma = cv2.sqrt(np.maximum(img, 0) * np.float32(look.shot_noise_gain)
+                         + np.float32(look.pixel_noise_dn ** 2))
+        ref = cv2.add(img, cv2.multiply(field if sign > 0 else -field, sigma))
+        ref = (np.clip(ref, 0, 255) + np.float32(0.5)).astype(np.uint8)
+        assert np.array_equal(got, ref)
+    assert signs == {1.0, -1.0}
+
+
 @pytest.mark.parametrize("kw, match", [
     ({"lighting": "moon"}, "lighting"), ({"background": "sky"}, "background"),
     ({"exposure_ev": 9.0}, "exposure_ev"), ({"lamp_power": -1.0}, "lamp_power"),
