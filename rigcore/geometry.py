@@ -213,19 +213,45 @@ def to_rotvec(T: ArrayLike) -> tuple[Array, Array]:
     return so3_log(T[:3, :3]), T[:3, 3].copy()
 
 
+def _axis_rotation(axis: int, angle_rad: float) -> Array:
+    """``Rotation.from_euler("xyz"[axis], angle_rad).as_matrix()`` as a 4x4 transform, bit for bit.
+
+    The same numbers as scipy's (its unit quaternion, ``sin(a/2)`` on the axis and
+    ``cos(a/2)``, through its quaternion-to-matrix formula, term by term, signed zeros
+    included; tests/rigcore/test_geometry.py holds the two equal bitwise) without the
+    tens of microseconds of its array machinery: the simulated world turns the stage
+    through here for every mocap datagram and every camera exposure.
+    """
+    a = float(angle_rad)
+    if not math.isfinite(a):
+        return make_transform(Rotation.from_euler("xyz"[axis], a).as_matrix())
+    h = 0.5 * a
+    q = [0.0, 0.0, 0.0]
+    q[axis] = math.sin(h)
+    x, y, z = q
+    w = math.cos(h)
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    T = np.eye(4)
+    T[:3, :3] = [[x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
+                 [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
+                 [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2]]
+    return T
+
+
 def rot_x(angle_rad: float) -> Array:
     """Rotation about x as a 4x4 transform."""
-    return make_transform(Rotation.from_euler("x", angle_rad).as_matrix())
+    return _axis_rotation(0, angle_rad)
 
 
 def rot_y(angle_rad: float) -> Array:
     """Rotation about y as a 4x4 transform."""
-    return make_transform(Rotation.from_euler("y", angle_rad).as_matrix())
+    return _axis_rotation(1, angle_rad)
 
 
 def rot_z(angle_rad: float) -> Array:
     """Rotation about z as a 4x4 transform."""
-    return make_transform(Rotation.from_euler("z", angle_rad).as_matrix())
+    return _axis_rotation(2, angle_rad)
 
 
 def translation(t: ArrayLike) -> Array:

@@ -72,6 +72,22 @@ def test_transform_points_single_point_and_convention():
 # --------------------------------------------------------------------------- quaternions
 
 
+
+def test_axis_rotations_are_scipys_bit_for_bit():
+    # the simulated world's stage angle goes through rot_z for every mocap datagram and
+    # exposure: the recorded data keep their bits only if it equals scipy's conversion
+    # exactly (signed zeros included), not just to rounding
+    rng = np.random.default_rng(11)
+    angles = [*rng.uniform(-50, 50, 3000), *rng.normal(0, 1e-3, 500),
+              0.0, -0.0, math.pi, -math.pi, 2 * math.pi, 1e-300, -1e-300, math.inf, math.nan]
+    for axis, rot in enumerate((g.rot_x, g.rot_y, g.rot_z)):
+        for a in angles:
+            with np.errstate(invalid="ignore"):
+                T = np.eye(4)
+                T[:3, :3] = Rotation.from_euler("xyz"[axis], a).as_matrix()
+                assert rot(a).tobytes() == T.tobytes(), ("xyz"[axis], a)
+
+
 @SETTINGS
 @given(seed=seeds)
 def test_quaternion_round_trip(seed):
