@@ -103,7 +103,7 @@ class SystematicField:
 
     def error(self, T_world_body: Array) -> tuple[Array, Array]:
         T = np.asarray(T_world_body, dtype=float)
-        x = np.r_[T[:3, 3], T[:3, 0], T[:3, 1]] * self._scale
+        x = np.concatenate((T[:3, 3], T[:3, 0], T[:3, 1])) * self._scale  # np.r_ costs 30 us
         e = np.cos(self._W @ x + self._b) @ self._A
         return e[:3], e[3:]
 
