@@ -36,6 +36,7 @@ Sec. III-A (SVD features: edges and antennas).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -367,10 +368,11 @@ class TargetModel:
         norm = np.linalg.norm(n, axis=1, keepdims=True)
         return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
-    @property
+    @functools.cached_property
     def closed(self) -> bool:
         """Whether every mesh edge joins exactly two faces (then back-face culling in
-        :func:`rigcore.render.render` is exact: pass ``cull_backfaces=model.closed``)."""
+        :func:`rigcore.render.render` is exact: pass ``cull_backfaces=model.closed``).
+        Computed once per model (the mesh of a frozen model does not change)."""
         F = self.faces
         e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
         _, counts = np.unique(e, axis=0, return_counts=True)

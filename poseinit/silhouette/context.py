@@ -176,6 +176,16 @@ class SilhouetteContext:
             self._rolls = {"key": key, "value": (V, rolls, pts, nn)}
         return self._rolls["value"]
 
+    def roll_template_bins(self, range_m: float, chamfer: Any) -> NDArray:
+        """``chamfer.bins`` of the normals of :meth:`roll_templates` (``range_m``), kept
+        with them: they depend on the bin count alone, and every exhaustive search needs
+        them."""
+        nn = self.roll_templates(range_m)[3]
+        key = ("bins", int(chamfer.n_bins))
+        if key not in self._rolls:
+            self._rolls[key] = chamfer.bins(nn)
+        return self._rolls[key]
+
     # ------------------------------------------------------------------ undistortion
     def undistort_maps(self) -> tuple[NDArray, NDArray]:
         """The camera's undistortion maps (raw pixel of each undistorted pixel), once."""

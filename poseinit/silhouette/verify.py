@@ -120,13 +120,19 @@ def shared_quality(ctx: SilhouetteContext, T: NDArray, best: Hypothesis,
     The margin is the best pose's edge support minus the best support of a verified
     hypothesis more than 10 deg away from it (up to the body's symmetries)."""
     ie = sil.image_edges
-    gx, gy = sobel_gradients(np.asarray(crop, np.float32), ctx.options.extraction.edge_sigma_px)
-    em = np.zeros(crop.shape[:2], np.uint8)
-    if len(ie):
-        c = np.clip(np.rint(ie.points[:, 0] - box[0]).astype(np.intp), 0, crop.shape[1] - 1)
-        r = np.clip(np.rint(ie.points[:, 1] - box[1]).astype(np.intp), 0, crop.shape[0] - 1)
-        em[r, c] = 255
-    nem = NearestEdgeMap.build(box, em, gx, gy)
+
+    def edge_map() -> NearestEdgeMap:
+        gx, gy = sobel_gradients(np.asarray(crop, np.float32),
+                                 ctx.options.extraction.edge_sigma_px)
+        em = np.zeros(crop.shape[:2], np.uint8)
+        if len(ie):
+            c = np.clip(np.rint(ie.points[:, 0] - box[0]).astype(np.intp), 0, crop.shape[1] - 1)
+            r = np.clip(np.rint(ie.points[:, 1] - box[1]).astype(np.intp), 0, crop.shape[0] - 1)
+            em[r, c] = 255
+        return NearestEdgeMap.build(box, em, gx, gy)
+
+    # the two searches of a prior end on the same region's edges: one map per frame
+    nem = ctx.memo(("quality_edges", tuple(int(x) for x in box), id(ie)), edge_map)
     wf = ctx.wireframe
     others = [h.support for h in hyps if h is not best and h.support > 0
               and min(g.rotation_error_rad(h.T @ g.make_transform(S), T)

@@ -279,9 +279,10 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
     D = wf.dirs[sel]
     Rs = _step_rotations(float(step_deg)) @ T[:3, :3]  # (27, 3, 3), identity at 13
     _, x, n = project_with_normals(Rs, T[:3, 3], X, D, camera)  # (27, P, 2)
+    b = chamfer.bins(n)  # the orientation bins once for the three scorings below
     s = np.arange(-shift_px, shift_px + 1, shift_step_px, dtype=float)
     grid = np.stack(np.meshgrid(s, s, indexing="xy"), axis=-1).reshape(-1, 2)  # (G, 2)
-    sc0 = chamfer.score_shifted(x[13], n[13], grid).mean(axis=1)
+    sc0 = chamfer.score_shifted(x[13], None, grid, bins=b[13]).mean(axis=1)
     g0 = grid[int(np.argmin(sc0))]
     fine = np.stack(np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0]), -1).reshape(-1, 2)
     if range_steps:
@@ -290,18 +291,19 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
         ks = np.asarray(range_steps, dtype=float)
         xs = o + (x[13][None] - o) / (1.0 + ks)[:, None, None]  # (S, P, 2)
         offs = g0 + fine * shift_step_px
-        scs = chamfer.score_shifted(xs, n[13], offs).mean(axis=2)  # (S, 9)
+        scs = chamfer.score_shifted(xs, None, offs, bins=b[13]).mean(axis=2)  # (S, 9)
         si, ki = np.unravel_index(int(np.argmin(scs)), scs.shape)
         if float(scs[si, ki]) < float(sc0.min()):
             # the range that fits better: move along the line of sight, search from there
             T = np.array(T, dtype=float)
             T[:3, 3] *= 1.0 + float(ks[si])
             _, x, n = project_with_normals(Rs, T[:3, 3], X, D, camera)
+            b = chamfer.bins(n)
             sc0 = np.append(sc0, float(scs[si, ki]))
             g0 = offs[ki]
             grid = np.vstack([grid, g0])
     offs = g0 + fine * shift_step_px  # (9, 2)
-    sc = chamfer.score_shifted(x, n, offs).mean(axis=2)  # (27, 9)
+    sc = chamfer.score_shifted(x, None, offs, bins=b).mean(axis=2)  # (27, 9)
     r, k = np.unravel_index(int(np.argmin(sc)), sc.shape)
     best = float(sc[r, k])
     if best >= float(sc0.min()):
