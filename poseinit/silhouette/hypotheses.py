@@ -52,6 +52,8 @@ class Hypothesis:
         False: the similarity pose of the match, or an edge-ranked placement).
     search_score, chamfer_px, support, explained, appendage_support : the verification's
         scores (:func:`~poseinit.silhouette.wireframe.wireframe_scores`).
+    searched_only : the verification stopped after the local search (no hypothesis came
+        near the image edges, see ``VerifyOptions.max_search_px``): never a success.
     """
 
     match: ViewMatch
@@ -66,6 +68,7 @@ class Hypothesis:
     support: float = 0.0
     explained: float = float("-inf")
     appendage_support: float = float("nan")
+    searched_only: bool = False
 
     @classmethod
     def placed(cls, match: ViewMatch, T: NDArray) -> Hypothesis:

@@ -402,6 +402,11 @@ class SilhouetteInitializer(InitializerBase):
         elif o.verify.enabled and len(ie) < 20:
             reason = (f"too few image edges in the ROI ({len(ie)}) to verify the pose: the "
                       "target is too small, too dim or blurred")
+        elif o.verify.enabled and best.searched_only:
+            reason = (f"no pose hypothesis comes near the image edges (the best one, after "
+                      f"the local search, is {best.search_score:.2f} px from them on "
+                      f"average, max {o.verify.max_search_px:.2f}): wrong region, clutter "
+                      "merged with the target, or no target")
         elif o.verify.enabled and (best.chamfer_px > o.gates.max_chamfer_px
                                    or best.support < o.gates.min_support):
             reason = (f"the best pose fits the image edges poorly (chamfer "

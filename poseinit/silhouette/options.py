@@ -199,6 +199,13 @@ class VerifyOptions:
         wireframe it shows (:func:`~poseinit.silhouette.wireframe.explained_search`), each
         followed by an alignment, kept when the explained edge grows: they bring back a
         face with faint edges that the fit turned out of view.
+    max_search_px : a verification whose best hypothesis, after the local search, still
+        lies farther than this from the image edges (its mean capped directional chamfer
+        distance, px) stops there and fails: no alignment brings such a pose under the
+        gates. On the tuning labs (seeds 0-4) every verification that passed had a best
+        search score of at most 1.52 px (1.74 px before an exhaustive search rescued it),
+        the median failing one 2.5 px; the alignments of the failures were half of all
+        the CPU time.
     """
 
     enabled: bool = True
@@ -215,6 +222,7 @@ class VerifyOptions:
     final_fit_margin: float = 40.0
     polish_steps_deg: tuple[float, ...] = (2.0,)
     reveal_steps_deg: tuple[float, ...] = (6.0,)
+    max_search_px: float = field(default=2.0, metadata=limits(gt=0))
 
     def __post_init__(self) -> None:
         check_limits(self)

@@ -7,7 +7,9 @@ best few are aligned on the image edges by LM, the symmetric variant of the body
 antennas and markers support best is chosen, the hypothesis that explains most of the
 wireframe (:func:`~poseinit.silhouette.wireframe.wireframe_scores`: the mean chamfer would
 reward hiding a face with faint edges) is aligned once more, and searches around it (one
-of them scoring each pose by what it shows) keep what explains more.
+of them scoring each pose by what it shows) keep what explains more. A verification whose
+best hypothesis is still far from the image edges after the search
+(``VerifyOptions.max_search_px``) stops before the alignments and fails.
 
 Poses are ``T_cam_model`` (metres) in the undistorted camera's frame.
 """
@@ -44,7 +46,8 @@ def passes(ctx: SilhouetteContext, h: Hypothesis) -> bool:
     """Whether a verified hypothesis passes the quality gates of a success
     (:class:`~poseinit.silhouette.options.GateOptions`)."""
     o = ctx.options.gates
-    return bool(h.chamfer_px <= o.max_chamfer_px and h.support >= o.min_support
+    return bool(not h.searched_only and h.chamfer_px <= o.max_chamfer_px
+                and h.support >= o.min_support
                 and h.appendage_support >= o.min_appendage_support)
 
 
@@ -64,6 +67,15 @@ def verify(ctx: SilhouetteContext, hyps: list[Hypothesis], meas: MeasuredEdges,
                                                         if window.hi_m > window.lo_m
                                                         else ()))
     ranked = sorted(hyps, key=lambda h: h.search_score)
+    if ranked and ranked[0].search_score > o.max_search_px:
+        # nothing lies near the image edges: the alignments (the costly part) are not
+        # tried; the best searched pose is scored for the report and fails
+        best = ranked[0]
+        best.chamfer_px, best.support, best.explained = wireframe_scores(
+            best.T, wf, ctx.pinhole, meas, o.final_fit.cap_px, o.final_fit.agreement)
+        best.appendage_support = appendage_support(best.T, ctx.appendages, ctx.pinhole, meas)
+        best.searched_only = True
+        return best
     done: list[Hypothesis] = []
     for h in ranked:
         # adaptive effort: the first hypotheses always, more only while none fits well

@@ -173,8 +173,10 @@ def _project_samples(wf: Wireframe, T: NDArray, camera: CameraModel,
     X = wf.points[sel]
     P = g.transform_points(T, X)
     Q = P + 0.005 * (wf.dirs[sel] @ T[:3, :3].T)
-    x = camera.project(P, distort=False)
-    d = camera.project(Q, distort=False) - x
+    # the points and their tangent ends in one projection (the same per-point arithmetic)
+    xq = camera.project(np.concatenate([P, Q]), distort=False)
+    x = xq[: len(P)]
+    d = xq[len(P):] - x
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
     return X, x, np.column_stack([-d[:, 1], d[:, 0]])
 

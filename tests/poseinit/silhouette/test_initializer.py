@@ -256,3 +256,24 @@ def test_threads_sharing_an_initializer_keep_their_frames_apart(init, scene):
         assert out[k].success == alone[k].success
         np.testing.assert_allclose(out[k].T_cam_model, alone[k].T_cam_model, atol=1e-9)
     assert not init.context._frame_memos
+
+
+def test_a_search_far_from_the_edges_stops_before_the_alignments(init, nominal, camera,
+                                                                 database, scene):
+    """The search-score gate (VerifyOptions.max_search_px): a gate below what the right
+    pose's search reaches stops every verification after the local search, with its own
+    reason and the search score reported; the default gate lets the same frame through."""
+    img, T = scene(1.0, 342.0, -128.0, seed=342)
+    ok = init.estimate(img, range_prior_m=1.63)
+    assert ok.success, ok.reason
+    # the right pose's best search score sits above a gate of half of it
+    gate = 0.5 * ok.quality["search_score"]
+    o = init.options
+    tight = SilhouetteInitializer(nominal, camera, database, replace(
+        o, verify=replace(o.verify, max_search_px=gate)))
+    res = tight.estimate(img, range_prior_m=1.63)
+    assert not res.success and res.T_cam_model is None
+    assert "no pose hypothesis comes near the image edges" in res.reason
+    assert res.quality["search_score"] > gate
+    with pytest.raises(ValueError, match="max_search_px"):
+        replace(o.verify, max_search_px=0.0)
