@@ -377,6 +377,12 @@ class SilhouetteInitializer(InitializerBase):
         else:
             best = hyps[0]
         T = best.T
+        fit_reason = self._fit_reason(best, len(ie))
+        if stages is not None and fit_reason:
+            # a further region that fails is not reported (the first region's failure is):
+            # its rendering and quality signals would be thrown away
+            timings["refine"] = time.perf_counter() - t0
+            return failed(fit_reason, quality)
         rc = render_contour(ctx.render_model, T, self.pinhole, db.options.closing_px)
         sc = score_pose(rc, meas, 5.0) if rc is not None else {}
         timings["refine"] = time.perf_counter() - t0
@@ -396,11 +402,19 @@ class SilhouetteInitializer(InitializerBase):
         quality.update(shared_quality(ctx, T, best, hyps, crop, box, sil, roi))
         if debug:
             self._debug_matches(dbg_imgs, crop, box, sil, desc, best, rc, T)
+        reason = ("the best pose puts the model out of the image or behind the camera"
+                  if rc is None else fit_reason)
+        return PoseInitResult(method=METHOD, success=not reason,
+                              T_cam_model=None if reason else T, reason=reason,
+                              quality=quality, debug=dbg_imgs, timings_s=timings)
+
+    def _fit_reason(self, best: Hypothesis, n_edges: int) -> str:
+        """Why the verified hypothesis ``best`` (on a region with ``n_edges`` thin image
+        edges) is no success, "" when it passes the quality gates."""
+        o = self.options
         reason = ""
-        if rc is None:
-            reason = "the best pose puts the model out of the image or behind the camera"
-        elif o.verify.enabled and len(ie) < 20:
-            reason = (f"too few image edges in the ROI ({len(ie)}) to verify the pose: the "
+        if o.verify.enabled and n_edges < 20:
+            reason = (f"too few image edges in the ROI ({n_edges}) to verify the pose: the "
                       "target is too small, too dim or blurred")
         elif o.verify.enabled and best.searched_only:
             reason = (f"no pose hypothesis comes near the image edges (the best one, after "
@@ -420,9 +434,7 @@ class SilhouetteInitializer(InitializerBase):
                       "symmetric poses it is stays uncertain")
         elif not o.verify.enabled and not best.pnp_ok:
             reason = "the resection of the best view's correspondences failed"
-        return PoseInitResult(method=METHOD, success=not reason,
-                              T_cam_model=None if reason else T, reason=reason,
-                              quality=quality, debug=dbg_imgs, timings_s=timings)
+        return reason
 
     def _debug_matches(self, out: dict, crop: NDArray, box: Box, sil: Silhouette, desc,
                        best: Hypothesis, rc, T: NDArray) -> None:
