@@ -83,6 +83,7 @@ from poseinit.silhouette.options import RangeWindow, SilhouetteOptions
 from poseinit.silhouette.refine import MeasuredEdges, render_contour, score_pose
 from poseinit.silhouette.regions import (
     RegionStages,
+    complete_matches,
     edge_evidence,
     region_of_interest,
     silhouette_and_matches,
@@ -287,7 +288,8 @@ class SilhouetteInitializer(InitializerBase):
                 if roi_i.touches_border:
                     continue
                 st = silhouette_and_matches(self.context, image, range_prior_m, rt, roi=roi_i,
-                                                  gray=gray, fixed_range_m=fixed_range_m)
+                                            gray=gray, fixed_range_m=fixed_range_m,
+                                            with_matches=False)
                 add_times()
                 if st.reason or st.chamfer is None:
                     continue
@@ -301,6 +303,7 @@ class SilhouetteInitializer(InitializerBase):
             staged.sort(key=lambda x: (x[0], x[1]))
             for _, i, roi_i, st in staged[: max(1, int(o.regions.max_verified))]:
                 tried += 1
+                st = complete_matches(self.context, st, rt)
                 r = self._attempt(image, gray, roi_i, range_prior_m, rt, {}, False,
                                   failed, stages=st, fixed_range_m=fixed_range_m)
                 add_times()

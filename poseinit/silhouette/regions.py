@@ -35,7 +35,7 @@ from poseinit.silhouette.signature import roll_correlation
 from poseinit.silhouette.wireframe import DirectionalChamfer
 
 __all__ = ["RegionStages", "region_of_interest", "choose_silhouette", "edge_evidence",
-           "silhouette_and_matches"]
+           "silhouette_and_matches", "complete_matches"]
 
 
 @dataclass
@@ -54,6 +54,8 @@ class RegionStages:
     match_options : the matching options used (the pre-selection widened to the window).
     chamfer, measured : the region's directional chamfer maps and measured edges.
     window : the range window searched.
+    deferred : the shape-context matches are not computed yet (``matches`` is empty until
+        :func:`complete_matches`); ``pairs`` is never empty then.
     """
 
     reason: str = ""
@@ -70,6 +72,7 @@ class RegionStages:
     chamfer: DirectionalChamfer | None = None
     measured: MeasuredEdges | None = None
     window: RangeWindow | None = None
+    deferred: bool = False
 
 
 def region_of_interest(ctx: SilhouetteContext, gray: NDArray,
@@ -134,13 +137,15 @@ def edge_evidence(ctx: SilhouetteContext, desc: Any, dc: DirectionalChamfer,
 def silhouette_and_matches(ctx: SilhouetteContext, image: NDArray,
                            range_prior_m: float | None, timings: dict[str, float],
                            roi: RoiResult | None = None, gray: NDArray | None = None,
-                           fixed_range_m: float | None = None) -> RegionStages:
+                           fixed_range_m: float | None = None,
+                           with_matches: bool = True) -> RegionStages:
     """Stages 1 and 2: ROI (or the given one), undistorted crop, silhouette, its
     description, matches. ``range_prior_m`` is the prior (m) or None;
     ``fixed_range_m`` takes the range as known (the first search of a prior). Stage
-    times (s) are added to ``timings``."""
+    times (s) are added to ``timings``. ``with_matches`` False leaves the shape-context
+    matching, the costly part of stage 2, to :func:`complete_matches` (``deferred``):
+    of the further ROI regions only the most promising are verified."""
     o = ctx.options
-    db = ctx.database
     t0 = time.perf_counter()
     gray = to_gray(image) if gray is None else gray
     if roi is None:
@@ -206,14 +211,9 @@ def silhouette_and_matches(ctx: SilhouetteContext, image: NDArray,
     peaks = max(int(mopts.roll_peaks), int(o.edge_ranking.peaks))
     if pairs is None:
         pairs = ctx.roll_pairs(desc, mopts, rng_ref, peaks)
-    # the shape-context matches depend on the pairs alone: memoised with them when they
-    # are the candidate's own at rng_ref (they are whenever the window's centre is it)
-    if pairs is ctx.roll_pairs(desc, mopts, rng_ref, peaks):
-        matches = ctx.memo(("matches", id(desc), float(rng_ref),
-                            float(mopts.range_tolerance), peaks),
-                           lambda: match_views(desc, db, mopts, rng_ref, pairs=pairs))
-    else:
-        matches = match_views(desc, db, mopts, rng_ref, pairs=pairs)
+    # match_views gives one match per pair: with none, there is nothing to defer
+    deferred = not with_matches and bool(pairs)
+    matches = [] if deferred else _matches(ctx, desc, mopts, rng_ref, pairs, peaks)
     timings["match"] = time.perf_counter() - t0
     quality: dict[str, float] = {"silhouette_area_px": float(desc.moments.area),
                                  "range_roi_m": float(roi.range_m or float("nan")),
@@ -221,9 +221,39 @@ def silhouette_and_matches(ctx: SilhouetteContext, image: NDArray,
                                  "silhouette_score": cand_score,
                                  "silhouette_edge_score": (min(edge_scores) if edge_scores
                                                            else float("nan"))}
-    reason = "" if matches else ("no database view is compatible with the silhouette's "
-                                 "size and range")
+    reason = "" if matches or deferred else ("no database view is compatible with the "
+                                             "silhouette's size and range")
     return RegionStages(reason=reason, roi=roi, box=box, crop=crop, silhouette=sil,
                         description=desc, matches=matches, quality=quality,
                         descriptions=descs, pairs=pairs, match_options=mopts, chamfer=dc,
-                        measured=me, window=window)
+                        measured=me, window=window, deferred=deferred)
+
+
+def complete_matches(ctx: SilhouetteContext, st: RegionStages,
+                     timings: dict[str, float]) -> RegionStages:
+    """``st`` with its deferred shape-context matches (:func:`silhouette_and_matches`
+    with ``with_matches=False``) computed; ``st`` itself when nothing is deferred. The
+    matching time (s) is added to ``timings["match"]``."""
+    if not st.deferred:
+        return st
+    t0 = time.perf_counter()
+    o = ctx.options
+    peaks = max(int(st.match_options.roll_peaks), int(o.edge_ranking.peaks))
+    matches = _matches(ctx, st.description, st.match_options, st.window.centre_m, st.pairs,
+                       peaks)
+    timings["match"] = timings.get("match", 0.0) + time.perf_counter() - t0
+    return replace(st, matches=matches, quality={**st.quality,
+                                                  "candidates": float(len(matches))},
+                   deferred=False)
+
+
+def _matches(ctx: SilhouetteContext, desc: Any, mopts: MatchOptions, rng_ref: float,
+             pairs: list, peaks: int) -> list:
+    """The shape-context matches of a candidate's roll hypotheses ``pairs``, memoised with
+    them when they are the candidate's own at ``rng_ref`` (they are whenever the window's
+    centre is it): the matches depend on the pairs alone."""
+    if pairs is ctx.roll_pairs(desc, mopts, rng_ref, peaks):
+        return ctx.memo(("matches", id(desc), float(rng_ref), float(mopts.range_tolerance),
+                         peaks),
+                        lambda: match_views(desc, ctx.database, mopts, rng_ref, pairs=pairs))
+    return match_views(desc, ctx.database, mopts, rng_ref, pairs=pairs)
