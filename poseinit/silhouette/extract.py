@@ -332,13 +332,15 @@ def _candidate(mag: NDArray, thr: float, o: ExtractionOptions, border: NDArray,
         if o.erode_px > 0:
             keep = cv2.erode(keep, closing_kernel(o.erode_px))
         nk, lab_k, st_k, _ = cv2.connectedComponentsWithStats(keep, connectivity=8)
+        # the components with a thick part, from one pass over the image (a tangle of thin
+        # lines is no silhouette)
+        thick = np.zeros(nk, dtype=bool)
+        thick[lab_k[keep_thick & (keep > 0)]] = True
         for k in np.argsort(-st_k[1:, cv2.CC_STAT_AREA]) + 1:
             if st_k[k, cv2.CC_STAT_AREA] < o.min_area_px:
                 break
-            m = lab_k == k
-            if not (m & keep_thick).any():
-                continue  # a tangle of thin lines is no silhouette
-            cands.append(m)
+            if thick[k]:
+                cands.append(lab_k == k)
     return cands, cut_area
 
 
