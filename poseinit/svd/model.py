@@ -29,7 +29,7 @@ off-line); Chiodini et al., Fig. 2a (wireframe model of the CubeSat mock-up).
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -243,6 +243,14 @@ class Samples:
     segment: NDArray[np.intp]
     weight: Array
     antenna: NDArray[np.bool_]
+    #: indices and model points of the antenna samples (derived, for the occlusion test)
+    antenna_index: NDArray[np.intp] = field(init=False, repr=False, compare=False)
+    antenna_points: Array = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        ant = np.nonzero(self.antenna)[0]
+        object.__setattr__(self, "antenna_index", ant)
+        object.__setattr__(self, "antenna_points", self.points[ant])
 
 
 class SvdModel:
@@ -296,6 +304,9 @@ class SvdModel:
         self.used = self.is_edge | self.is_antenna | self.is_panel
         self.normals = normals
         self.has_normals = np.linalg.norm(self.normals, axis=2) > 0.5
+        # per-model constants of the visibility tests (computed once, not per pose)
+        self._mid = self.segments.mean(axis=1)  # (S, 3) segment mid-points
+        self._any_normal = self.has_normals.any(axis=1)  # (S,)
         self.groups = _all_groups(self.segments, kinds)
         ends = self.segments[self.is_edge].reshape(-1, 3)
         self.body_centre = ends.mean(axis=0)
@@ -378,11 +389,11 @@ class SvdModel:
         """
         Rk = np.asarray(R, dtype=float).reshape(-1, 3, 3)
         tk = np.asarray(t, dtype=float).reshape(-1, 3)
-        mid = np.matmul(self.segments.mean(axis=1)[None], np.swapaxes(Rk, 1, 2)) + tk[:, None]
+        mid = np.matmul(self._mid[None], np.swapaxes(Rk, 1, 2)) + tk[:, None]
         # n_cam . mid = n . (R^T mid): test in the model frame, no rotated normals needed
         mid_m = np.matmul(mid, Rk)  # (K, S, 3) = R^T mid per pose
         front = np.einsum("spj,ksj->ksp", self.normals, mid_m) < 0
-        out = (front & self.has_normals[None]).any(axis=2) | ~self.has_normals.any(axis=1)[None]
+        out = (front & self.has_normals[None]).any(axis=2) | ~self._any_normal[None]
         return out[0] if np.ndim(R) == 2 else out
 
     def occluded(self, points_model: Array, R: Array, t: Array,
@@ -408,7 +419,7 @@ class SvdModel:
         leave = np.where(den > 0, sv, np.inf).min(axis=2)
         # a face plane the segment runs parallel to: inside it or not at all
         outside_par = ((np.abs(den) < 1e-15) & (num[:, None, :] < 0)).any(axis=2)
-        L = np.linalg.norm(dirs, axis=2)
+        L = np.sqrt(np.add.reduce(dirs * dirs, axis=2))
         s_end = 1.0 - margin_m / np.maximum(L, 1e-12)
         enter = np.maximum(enter, 0.0)
         out = (~outside_par) & (enter < leave) & (enter < s_end)
@@ -423,12 +434,14 @@ class SvdModel:
         graze_cos = self.graze_cos if graze_cos is None else graze_cos
         Rk = np.asarray(R, dtype=float).reshape(-1, 3, 3)
         tk = np.asarray(t, dtype=float).reshape(-1, 3)
-        mid = np.matmul(self.segments.mean(axis=1)[None], np.swapaxes(Rk, 1, 2)) + tk[:, None]
-        mid_m = np.matmul(mid, Rk) / np.maximum(np.linalg.norm(mid, axis=2, keepdims=True), 1e-12)
+        mid = np.matmul(self._mid[None], np.swapaxes(Rk, 1, 2)) + tk[:, None]
+        # |mid| as np.linalg.norm computes it, without its overhead (this runs per pose)
+        L = np.sqrt(np.add.reduce(mid * mid, axis=2, keepdims=True))
+        mid_m = np.matmul(mid, Rk) / np.maximum(L, 1e-12)
         cos = -np.einsum("spj,ksj->ksp", self.normals, mid_m)  # (K, S, 2)
         cos = np.where(self.has_normals[None], cos, -1.0).max(axis=2)
-        w = np.clip(cos / max(graze_cos, 1e-9), 0.0, 1.0)
-        return np.where(self.has_normals.any(axis=1)[None], w, 1.0)
+        w = np.minimum(np.maximum(cos / max(graze_cos, 1e-9), 0.0), 1.0)
+        return np.where(self._any_normal[None], w, 1.0)
 
     def visible(self, R: Array, t: Array, samples: Samples | None = None) -> Array:
         """Visibility weights (K, M) in [0, 1] of the sample points at K poses (R (K, 3, 3),
@@ -441,9 +454,9 @@ class SvdModel:
         Rk = np.asarray(R, dtype=float).reshape(-1, 3, 3)
         tk = np.asarray(t, dtype=float).reshape(-1, 3)
         vis = self.facing_weight(Rk, tk)[:, smp.segment]  # (K, M)
-        if smp.antenna.any():
-            ant = np.nonzero(smp.antenna)[0]
-            occ = self.occluded(smp.points[ant], Rk, tk)
+        ant = smp.antenna_index
+        if len(ant):
+            occ = self.occluded(smp.antenna_points, Rk, tk)
             vis[:, ant] *= ~occ
         return vis
 
