@@ -36,6 +36,7 @@ between image and model features).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -334,6 +335,21 @@ def refine_edges(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: E
     return EdgeFit(R, t, rms, frac, it)
 
 
+@lru_cache(maxsize=64)
+def _search_grid(r: float, prior_sigma: float) -> tuple[float, int, Array, Array, Array, Array]:
+    """The line search's grid at radius ``r`` (px), which depends on ``r`` only:
+    ``(step, m, tau, A, B, prior)`` (see :func:`_edge_step`), read-only."""
+    step = max(1.0, r / 6.0)
+    m = max(2, int(np.ceil(r / step)))
+    tau = np.arange(-m, m + 1) * step
+    A_, B_ = np.meshgrid(tau, tau, indexing="ij")
+    A_, B_ = A_.ravel(), B_.ravel()
+    prior = np.exp(-0.5 * (A_**2 + B_**2) / (prior_sigma * r) ** 2)
+    for a in (tau, A_, B_, prior):
+        a.flags.writeable = False
+    return step, m, tau, A_, B_, prior
+
+
 def _edge_step(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: EdgeEvidence,
                o: ScoreOptions, r: float, cos_tol: float, smp: Samples):
     """One search-and-solve step of :func:`refine_edges` at search radius ``r`` (px).
@@ -345,81 +361,103 @@ def _edge_step(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: Edg
     away). Each sample's residual is then the sub-pixel position of its own gradient peak
     next to that line.
     """
+    # this runs some thousand times per frame: small-array numpy idioms are chosen for
+    # their overhead, computing the same values as the plain ones
     X = smp.points
-    seg_all = smp.segment
     u0, v0, W, H = ev.box
     visw = model.visible(R[None], t[None], smp)[0]
     vis = visw > 0
-    q = X[vis] @ R.T  # rotated model points
+    Xv = X[vis]
+    q = Xv @ R.T  # rotated model points
     P = q + t
-    if len(P) < 6 or np.any(P[:, 2] <= 1e-6):
+    if len(P) < 6 or (P[:, 2] <= 1e-6).any():
         return None
     uv = project_pinhole(P, camera)
-    seg = seg_all[vis]
+    seg = smp.segment[vis]
     ends_uv = project_pinhole(np.einsum("ij,spj->spi", R, model.segments) + t, camera)  # (S, 2, 2)
     d = ends_uv[:, 1] - ends_uv[:, 0]
-    Ls = np.linalg.norm(d, axis=1)
+    Ls = np.sqrt(np.add.reduce(d * d, axis=1))
     d = d / np.maximum(Ls, 1e-9)[:, None]
-    nrm_s = np.column_stack([-d[:, 1], d[:, 0]])
+    nrm_s = np.empty_like(d)
+    nrm_s[:, 0] = -d[:, 1]
+    nrm_s[:, 1] = d[:, 0]
     nrm = nrm_s[seg]
     frac = np.einsum("ij,ij->i", uv - ends_uv[seg, 0], d[seg]) / np.maximum(Ls[seg], 1e-9)
-    frac = np.clip(frac, 0.0, 1.0)
-    wv = visw[vis] * smp.weight[vis] * np.where(smp.antenna[vis], o.refine_antenna_weight, 1.0)
-    step = max(1.0, r / 6.0)
-    m = max(2, int(np.ceil(r / step)))
-    tau = np.arange(-m, m + 1) * step
-    qu = uv[:, None, 0] - u0 + tau[None, :] * nrm[:, None, 0]
-    qv = uv[:, None, 1] - v0 + tau[None, :] * nrm[:, None, 1]
+    frac = np.minimum(np.maximum(frac, 0.0), 1.0)
+    ant_v = smp.antenna[vis]
+    wv = visw[vis] * smp.weight[vis] * np.where(ant_v, o.refine_antenna_weight, 1.0)
+    step, m, tau, A_, B_, prior = _search_grid(float(r), float(o.refine_prior_sigma))
+    n0, n1 = nrm[:, 0, None], nrm[:, 1, None]
+    qu = uv[:, None, 0] - u0 + tau[None, :] * n0
+    qv = uv[:, None, 1] - v0 + tau[None, :] * n1
     gxs = _bilinear(ev.gx, qu, qv)
     gys = _bilinear(ev.gy, qu, qv)
-    resp = np.abs(gxs * nrm[:, None, 0] + gys * nrm[:, None, 1])
+    resp = np.abs(gxs * n0 + gys * n1)
     mag = np.hypot(gxs, gys)
     resp = np.where((resp >= o.refine_min_gradient) & (resp >= cos_tol * mag), resp, 0.0)
     inside = (qu[:, m] >= 1) & (qu[:, m] < W - 2) & (qv[:, m] >= 1) & (qv[:, m] < H - 2)
     resp[~inside] = 0.0
     # per segment: best (a, b) on the grid; tau_i = a (1 - f_i) + b f_i
     na = len(tau)
-    A_, B_ = np.meshgrid(tau, tau, indexing="ij")
-    A_, B_ = A_.ravel(), B_.ravel()
-    prior = np.exp(-0.5 * (A_**2 + B_**2) / (o.refine_prior_sigma * r) ** 2)
+    n = len(P)
     # all samples at once: val[i, g] = resp_i(a_g (1 - f_i) + b_g f_i), linear interpolation
-    ti = A_[None, :] * (1 - frac[:, None]) + B_[None, :] * frac[:, None]  # (n, G)
+    fc = frac[:, None]
+    ti = A_[None, :] * (1 - fc) + B_[None, :] * fc  # (n, G)
     pos = (ti - tau[0]) / step
-    i0 = np.clip(np.floor(pos).astype(np.intp), 0, na - 2)
-    w1 = np.clip(pos - i0, 0.0, 1.0)
-    rows = np.arange(len(P))[:, None]
-    val = resp[rows, i0] * (1 - w1) + resp[rows, i0 + 1] * w1
-    # summed per segment (the samples are ordered by segment)
-    useg, start, count = np.unique(seg, return_index=True, return_counts=True)
-    inv = np.repeat(np.arange(len(useg)), count)
+    i0 = np.floor(pos).astype(np.intp)
+    np.maximum(i0, 0, out=i0)
+    np.minimum(i0, na - 2, out=i0)
+    w1 = pos - i0
+    np.maximum(w1, 0.0, out=w1)
+    np.minimum(w1, 1.0, out=w1)
+    # resp[i, i0[i, g]] as one flat gather (2-D fancy indexing costs several times more)
+    flat = resp.ravel()
+    i0 += (np.arange(n) * na)[:, None]
+    val = flat.take(i0) * (1 - w1) + flat.take(i0 + 1) * w1
+    # summed per segment (the samples are ordered by segment, so the runs of equal
+    # segment indices are what np.unique would find)
+    start = np.flatnonzero(np.concatenate(([True], seg[1:] != seg[:-1])))
+    count = np.diff(np.append(start, n))
+    ns = len(start)
+    inv = np.repeat(np.arange(ns), count)
     tot = np.add.reduceat(val, start, axis=0)  # (S', G)
     gbest = np.argmax(tot * prior[None, :], axis=1)
-    good_seg = (tot[np.arange(len(useg)), gbest] > 0) & (count >= 3)
+    good_seg = (tot[np.arange(ns), gbest] > 0) & (count >= 3)
     if o.refine_exclusive:
+        useg = seg[start]
         good_seg &= ~_shared_lines(ends_uv[useg], nrm_s[useg], A_[gbest], B_[gbest], good_seg)
     g_i = gbest[inv]
-    hit = good_seg[inv] & (val[np.arange(len(P)), g_i] >= o.refine_min_gradient)
-    line_off = ti[np.arange(len(P)), g_i]
+    nn = np.arange(n)
+    gsel = nn * val.shape[1] + g_i
+    hit = good_seg[inv] & (val.take(gsel) >= o.refine_min_gradient)
+    line_off = ti.take(gsel)
     # sub-pixel: each sample's own gradient peak next to the chosen line (parabola through
     # the strongest of the three grid samples nearest to it and its two neighbours)
-    nn = np.arange(len(P))
-    j0 = np.clip(np.rint((line_off - tau[0]) / step).astype(np.intp), 1, na - 2)
-    cand = np.stack([j0 - 1, j0, j0 + 1], axis=1)
-    jm = np.clip(cand[nn, np.argmax(resp[nn[:, None], cand], axis=1)], 1, na - 2)
-    y0, y1, y2 = resp[nn, jm - 1], resp[nn, jm], resp[nn, jm + 1]
+    j0 = np.rint((line_off - tau[0]) / step).astype(np.intp)
+    np.maximum(j0, 1, out=j0)
+    np.minimum(j0, na - 2, out=j0)
+    rowb = nn * na
+    jb = rowb + j0
+    c3 = np.stack([flat.take(jb - 1), flat.take(jb), flat.take(jb + 1)], axis=1)
+    jm = j0 + (np.argmax(c3, axis=1) - 1)
+    np.maximum(jm, 1, out=jm)
+    np.minimum(jm, na - 2, out=jm)
+    jb = rowb + jm
+    y0, y1, y2 = flat.take(jb - 1), flat.take(jb), flat.take(jb + 1)
     den = y0 - 2.0 * y1 + y2
-    sub = np.where(den < -1e-9, 0.5 * (y0 - y2) / np.where(den < -1e-9, den, -1.0), 0.0)
-    peak = tau[jm] + np.clip(sub, -0.5, 0.5) * step
+    curved = den < -1e-9
+    sub = np.where(curved, 0.5 * (y0 - y2) / np.where(curved, den, -1.0), 0.0)
+    peak = tau[jm] + np.minimum(np.maximum(sub, -0.5), 0.5) * step
     fine = np.abs(peak - line_off) <= 1.5 * step
     offset = np.where(hit, np.where(fine, peak, line_off), np.nan)
-    seg_w = hit.astype(float)
     found = np.isfinite(offset)
-    if found.sum() < 6:
+    if np.count_nonzero(found) < 6:
         return None
     n_f = nrm[found]
     edge_uv = uv[found] + offset[found, None] * n_f  # the image edge point of each sample
-    wts = wv[found] * seg_w[found]
-    prob = _PointToLine(X[vis][found], edge_uv, n_f, wts, camera, o.refine_huber_px)
+    wv_f = wv[found]
+    wts = wv_f * hit[found]
+    prob = _PointToLine(Xv[found], edge_uv, n_f, wts, camera, o.refine_huber_px)
     x0 = _Pose(R, t)
     cost0 = prob.cost(x0)
     res, rob = x0.r, x0.w
@@ -428,7 +466,7 @@ def _edge_step(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: Edg
                               cost0=cost0)
     wt = wts * rob
     rms = float(np.sqrt(np.sum(wt * res**2) / max(wt.sum(), 1e-12)))
-    matched = float(wv[found].sum() / max(wv.sum(), 1e-12))
+    matched = float(wv_f.sum() / max(wv.sum(), 1e-12))
     return fit.x.R, fit.x.t, rms, matched
 
 
@@ -456,7 +494,7 @@ class _PointToLine:
 
     def cost(self, x: _Pose) -> float:
         P = self.X @ x.R.T + x.t
-        if np.any(P[:, 2] <= 1e-6):
+        if (P[:, 2] <= 1e-6).any():
             return float("inf")
         uv = project_pinhole(P, self.cam)
         x.r = np.einsum("ij,ij->i", self.n, uv - self.edge)
@@ -468,9 +506,18 @@ class _PointToLine:
         P, q, n = x.P, x.P - x.t, self.n
         z = P[:, 2]
         fx, fy = self.cam.fx, self.cam.fy
-        jp = np.column_stack([n[:, 0] * fx / z, n[:, 1] * fy / z,
-                              -(n[:, 0] * fx * P[:, 0] + n[:, 1] * fy * P[:, 1]) / z**2])
-        J = np.column_stack([np.cross(q, jp), jp])  # dP/domega = -[q]x  ->  q x jp
+        n0, n1 = n[:, 0], n[:, 1]
+        # J = [q x jp, jp] written into one array (the values np.cross and column_stack
+        # would give, without their overhead); dP/domega = -[q]x  ->  q x jp
+        J = np.empty((len(P), 6))
+        j0, j1, j2 = J[:, 3], J[:, 4], J[:, 5]
+        np.divide(n0 * fx, z, out=j0)
+        np.divide(n1 * fy, z, out=j1)
+        np.divide(-(n0 * fx * P[:, 0] + n1 * fy * P[:, 1]), z**2, out=j2)
+        q0, q1, q2 = q[:, 0], q[:, 1], q[:, 2]
+        np.subtract(q1 * j2, q2 * j1, out=J[:, 0])
+        np.subtract(q2 * j0, q0 * j2, out=J[:, 1])
+        np.subtract(q0 * j1, q1 * j0, out=J[:, 2])
         w = self.wts * x.w
         return J.T @ (J * w[:, None]), J.T @ (w * x.r)
 
