@@ -236,15 +236,21 @@ def seed_poses(kind: str, image_groups: list[Group], model_groups: list[Group],
 
 @dataclass
 class _KindIndex:
-    """One kind's image groups stacked once per frame for the partner search."""
+    """One kind's image groups stacked once per frame for the partner search (and the
+    per-frame constants of :func:`_group_distance`)."""
 
     groups: list[Group]
     points: Array  # (NG, K, P, 2) in every relabeling
     lines: Array  # (NG, K, P, 2) free-end line directions (NaN at corners)
     segsets: list[frozenset]
+    perms: NDArray[np.intp] | None = None  # (K, P) the kind's relabelings
+    free: NDArray[np.bool_] | None = None  # (NG, K, P) free ends
+    lnz: Array | None = None  # (NG, K, P, 2) line directions, 0 at corners
+    model_points: Array | None = None  # (NM, P, 3) the model groups' points, stacked
 
 
-def _index(image_groups: dict[str, list[Group]], kinds: tuple[str, ...]) -> dict[str, _KindIndex]:
+def _index(image_groups: dict[str, list[Group]], kinds: tuple[str, ...],
+           model_groups: dict[str, list[Group]] | None = None) -> dict[str, _KindIndex]:
     out = {}
     for kind in kinds:
         gs = image_groups.get(kind, [])
@@ -254,24 +260,37 @@ def _index(image_groups: dict[str, list[Group]], kinds: tuple[str, ...]) -> dict
         pts = np.stack([g.points for g in gs])[:, perms]
         lns = np.stack([g.lines if g.lines is not None else np.full(g.points.shape, np.nan)
                         for g in gs])[:, perms]
-        out[kind] = _KindIndex(gs, pts, lns, [frozenset(g.segments) for g in gs])
+        free = np.isfinite(lns[..., 0])
+        lnz = np.where(free[..., None], lns, 0.0)
+        mods = (model_groups or {}).get(kind, [])
+        mp = np.stack([m.points for m in mods]) if mods else None
+        out[kind] = _KindIndex(gs, pts, lns, [frozenset(g.segments) for g in gs], perms, free,
+                               lnz, mp)
     return out
 
 
-def _group_distance(img_pts: Array, img_lines: Array, proj: Array, wts: Array) -> Array:
+def _group_distance(img_pts: Array, img_lines: Array, proj: Array, wts: Array,
+                    free: NDArray[np.bool_] | None = None, lnz: Array | None = None) -> Array:
     """Weighted mean distance of image group points to projected model points; a free end
     (finite line direction) counts its distance from the line, plus a quarter of its
     offset along it (a free end may be short of its vertex).
 
-    ``img_pts, img_lines`` (NG, K, P, 2), ``proj`` (NM, P, 2) -> (NG, NM, K).
+    ``img_pts, img_lines`` (NG, K, P, 2), ``proj`` (NM, P, 2) -> (NG, NM, K). ``free``
+    (NG, K, P) and ``lnz`` (``img_lines`` with 0 at corners), if given, are what this
+    function derives from ``img_lines`` (precomputed once per frame by :func:`_index`).
     """
-    diff = proj[None, :, None] - img_pts[:, None]  # (NG, NM, K, P, 2)
-    ln = img_lines[:, None]
-    free = np.isfinite(ln[..., 0])
-    lnz = np.where(free[..., None], ln, 0.0)
-    across = np.abs(diff[..., 0] * lnz[..., 1] - diff[..., 1] * lnz[..., 0])
-    along = np.abs(np.sum(diff * lnz, axis=-1))
-    d = np.where(free, across + 0.25 * along, np.linalg.norm(diff, axis=-1))
+    # component-wise: the same values as the (..., 2) expressions (a sum of two terms,
+    # np.linalg.norm's sqrt of the sum of squares) at a fraction of their cost
+    dx = proj[None, :, None, :, 0] - img_pts[:, None, ..., 0]  # (NG, NM, K, P)
+    dy = proj[None, :, None, :, 1] - img_pts[:, None, ..., 1]
+    if free is None or lnz is None:
+        free = np.isfinite(img_lines[..., 0])
+        lnz = np.where(free[..., None], img_lines, 0.0)
+    free = free[:, None]
+    lx, ly = lnz[:, None, ..., 0], lnz[:, None, ..., 1]
+    across = np.abs(dx * ly - dy * lx)
+    along = np.abs(dx * lx + dy * ly)
+    d = np.where(free, across + 0.25 * along, np.sqrt(dx * dx + dy * dy))
     md = (d * wts).sum(axis=-1) / wts.sum()
     return np.where(np.isfinite(md), md, np.inf)
 
@@ -284,7 +303,9 @@ def find_partners(seed: Hypothesis, index: dict[str, _KindIndex],
     R, t = T[:3, :3], T[:3, 3]
     used = frozenset(seed.matches[0].image.segments)
     gate = options.partner_gate_px * scale
-    cands: list[tuple[float, Match]] = []
+    # candidates as (distance, kind, row, model group, relabeling) in the order they are
+    # found; the Match objects are made only for the few taken
+    cands: list[tuple[float, _KindIndex, list[Group], int, int, int]] = []
     for kind, ix in index.items():
         mods = model_groups.get(kind, [])
         if not mods:
@@ -292,28 +313,35 @@ def find_partners(seed: Hypothesis, index: dict[str, _KindIndex],
         keep = np.array([not (ss <= used) for ss in ix.segsets])
         if not keep.any():
             continue
-        perms = relabelings(kind)
-        Mp = np.stack([m.points for m in mods])  # (NM, P, 3)
+        perms = relabelings(kind) if ix.perms is None else ix.perms
+        Mp = np.stack([m.points for m in mods]) if ix.model_points is None else ix.model_points
         proj = project_pinhole(Mp @ R.T + t, camera)  # (NM, P, 2)
-        md = _group_distance(ix.points[keep], ix.lines[keep], proj,
-                             np.asarray(POINT_WEIGHTS[kind]))
+        if keep.all():
+            md = _group_distance(ix.points, ix.lines, proj, np.asarray(POINT_WEIGHTS[kind]),
+                                 ix.free, ix.lnz)
+        else:
+            md = _group_distance(ix.points[keep], ix.lines[keep], proj,
+                                 np.asarray(POINT_WEIGHTS[kind]),
+                                 None if ix.free is None else ix.free[keep],
+                                 None if ix.lnz is None else ix.lnz[keep])
         flat = md.reshape(len(md), -1)
         bj = np.argmin(flat, axis=1)
         gsel = np.nonzero(keep)[0]
-        for row, j in enumerate(bj):
-            dist = flat[row, j]
-            if dist <= gate:
-                mi_, ki_ = divmod(int(j), len(perms))
-                cands.append((float(dist), Match(ix.groups[gsel[row]], mods[mi_], perms[ki_])))
+        bd = flat[np.arange(len(bj)), bj]
+        nk = len(perms)
+        for row in np.nonzero(bd <= gate)[0].tolist():
+            j = int(bj[row])
+            cands.append((float(bd[row]), ix, mods, int(gsel[row]), j // nk, j % nk))
     cands.sort(key=lambda c: c[0])
     out: list[Match] = []
     taken: set[int] = set(used)
-    for _, m in cands:
-        new = set(m.image.segments) - taken
-        if not new:
+    for _, ix, mods, g, mi_, ki_ in cands:
+        segs = ix.segsets[g]
+        if not (segs - taken):
             continue
-        out.append(m)
-        taken |= set(m.image.segments)
+        perms = relabelings(ix.groups[g].kind) if ix.perms is None else ix.perms
+        out.append(Match(ix.groups[g], mods[mi_], perms[ki_]))
+        taken |= segs
         if len(out) >= options.max_partners:
             break
     return out
@@ -365,7 +393,7 @@ def combine(seeds: list[Hypothesis], image_groups: dict[str, list[Group]],
     """
     out: list[Hypothesis] = []
     solved = 0
-    index = _index(image_groups, options.partner_kinds)
+    index = _index(image_groups, options.partner_kinds, model_groups)
     for seed in seeds:
         if solved >= budget:
             break
