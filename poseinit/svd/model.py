@@ -417,8 +417,13 @@ class SvdModel:
             sv = num[:, None, :] / den
         enter = np.where(den < 0, sv, -np.inf).max(axis=2)
         leave = np.where(den > 0, sv, np.inf).min(axis=2)
-        # a face plane the segment runs parallel to: inside it or not at all
-        outside_par = ((np.abs(den) < 1e-15) & (num[:, None, :] < 0)).any(axis=2)
+        # a face plane the segment runs parallel to: inside it or not at all (rare: the
+        # full test only when some segment is parallel to some face)
+        par = np.abs(den) < 1e-15
+        if par.any():
+            outside_par = (par & (num[:, None, :] < 0)).any(axis=2)
+        else:
+            outside_par = np.zeros(den.shape[:2], dtype=bool)
         L = np.sqrt(np.add.reduce(dirs * dirs, axis=2))
         s_end = 1.0 - margin_m / np.maximum(L, 1e-12)
         enter = np.maximum(enter, 0.0)

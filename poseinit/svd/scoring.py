@@ -166,7 +166,8 @@ def score_poses(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: Ed
     uv = project_pinhole(P, camera)
     dist, ndir, inside = ev.lookup(uv)  # ndir (K, M, 2)
     nrm = segment_normals(model.segments, R, t, camera)[:, seg]  # (K, M, 2)
-    align = np.abs(np.sum(ndir * nrm, axis=-1))
+    # the sum over the two components written out (the values np.sum gives, cheaper)
+    align = np.abs(ndir[..., 0] * nrm[..., 0] + ndir[..., 1] * nrm[..., 1])
     s = ev.scale
     ok = inside & (dist <= o.support_px * s) & (align >= np.cos(np.radians(o.support_angle_deg)))
     wv = vis * w[None, :]
