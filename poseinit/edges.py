@@ -224,8 +224,15 @@ class NearestEdgeMap:
                   & (cv_ < H))
         ci = np.where(inside, cu, 0).astype(np.intp)
         ri = np.where(inside, cv_, 0).astype(np.intp)
-        dist = np.where(inside, self.distance[ri, ci], np.inf)
-        return dist, self.nearest_dir[ri, ci], inside
+        h, w = self.distance.shape
+        if W > w or H > h:  # a box larger than the maps: index them as they are (IndexError)
+            dist = np.where(inside, self.distance[ri, ci], np.inf)
+            return dist, self.nearest_dir[ri, ci], inside
+        # one flat index for both maps: the same elements as [ri, ci], gathered at a
+        # fraction of the cost of 2-D fancy indexing (this runs for every scored pose)
+        flat = ri * w + ci
+        dist = np.where(inside, self.distance.reshape(-1).take(flat), np.inf)
+        return dist, self.nearest_dir.reshape(-1, 2).take(flat, axis=0), inside
 
     def edge_density(self) -> float:
         """Fraction of the crop's pixels that are edges (a clutter measure, scale-free)."""
