@@ -387,10 +387,15 @@ def project_pinhole(P_cam: NDArray, camera: CameraModel) -> Array:
     the camera (z <= 1 um). ``camera``'s distortion is ignored (pinhole)."""
     P_cam = np.asarray(P_cam, dtype=float)
     z = P_cam[..., 2]
+    # written into the output (the values of fx x / z + cx, without np.stack's copy: this
+    # runs thousands of times per frame)
+    uv = np.empty(P_cam.shape[:-1] + (2,))
+    u, v = uv[..., 0], uv[..., 1]
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = camera.fx * P_cam[..., 0] / z + camera.cx
-        v = camera.fy * P_cam[..., 1] / z + camera.cy
-    uv = np.stack([u, v], axis=-1)
+        np.divide(camera.fx * P_cam[..., 0], z, out=u)
+        np.divide(camera.fy * P_cam[..., 1], z, out=v)
+    u += camera.cx
+    v += camera.cy
     uv[z <= 1e-6] = np.nan
     return uv
 
