@@ -205,7 +205,7 @@ def _shared_lines(ends: Array, nrm: Array, a: Array, b: Array, ok: NDArray[np.bo
     p0 = ends[:, 0] + a[:, None] * nrm
     p1 = ends[:, 1] + b[:, None] * nrm
     d = p1 - p0
-    L = np.linalg.norm(d, axis=1)
+    L = np.sqrt(np.add.reduce(d * d, axis=1))  # np.linalg.norm's values, less overhead
     d = d / np.maximum(L, 1e-9)[:, None]
     parallel = np.abs(d @ d.T) > np.cos(np.radians(3.0))
     # distance of j's chosen line's end points from i's chosen line
@@ -213,8 +213,10 @@ def _shared_lines(ends: Array, nrm: Array, a: Array, b: Array, ok: NDArray[np.bo
     w1 = p1[None, :, :] - p0[:, None, :]
     dist = np.maximum(np.abs(w0[..., 0] * d[:, None, 1] - w0[..., 1] * d[:, None, 0]),
                       np.abs(w1[..., 0] * d[:, None, 1] - w1[..., 1] * d[:, None, 0]))
-    s0 = np.einsum("ijk,ik->ij", w0, d)
-    s1 = np.einsum("ijk,ik->ij", w1, d)
+    # the dot products with d written out (the values einsum gives, at less cost)
+    dx, dy = d[:, None, 0], d[:, None, 1]
+    s0 = w0[..., 0] * dx + w0[..., 1] * dy
+    s1 = w1[..., 0] * dx + w1[..., 1] * dy
     overlap = (np.minimum(np.maximum(s0, s1), L[:, None]) - np.maximum(np.minimum(s0, s1), 0.0)
                > 0.3 * np.minimum(L[:, None], L[None, :]))
     same = parallel & overlap & (dist <= tol_px) & ok[:, None] & ok[None, :]
@@ -383,7 +385,8 @@ def _edge_step(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: Edg
     nrm_s[:, 0] = -d[:, 1]
     nrm_s[:, 1] = d[:, 0]
     nrm = nrm_s[seg]
-    frac = np.einsum("ij,ij->i", uv - ends_uv[seg, 0], d[seg]) / np.maximum(Ls[seg], 1e-9)
+    e0, ds = uv - ends_uv[seg, 0], d[seg]
+    frac = (e0[:, 0] * ds[:, 0] + e0[:, 1] * ds[:, 1]) / np.maximum(Ls[seg], 1e-9)
     frac = np.minimum(np.maximum(frac, 0.0), 1.0)
     ant_v = smp.antenna[vis]
     wv = visw[vis] * smp.weight[vis] * np.where(ant_v, o.refine_antenna_weight, 1.0)
@@ -418,7 +421,9 @@ def _edge_step(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: Edg
     # summed per segment (the samples are ordered by segment, so the runs of equal
     # segment indices are what np.unique would find)
     start = np.flatnonzero(np.concatenate(([True], seg[1:] != seg[:-1])))
-    count = np.diff(np.append(start, n))
+    count = np.empty_like(start)
+    count[:-1] = start[1:] - start[:-1]
+    count[-1] = n - start[-1]
     ns = len(start)
     inv = np.repeat(np.arange(ns), count)
     tot = np.add.reduceat(val, start, axis=0)  # (S', G)
@@ -497,8 +502,8 @@ class _PointToLine:
         P = self.X @ x.R.T + x.t
         if (P[:, 2] <= 1e-6).any():
             return float("inf")
-        uv = project_pinhole(P, self.cam)
-        x.r = np.einsum("ij,ij->i", self.n, uv - self.edge)
+        e = project_pinhole(P, self.cam) - self.edge
+        x.r = self.n[:, 0] * e[:, 0] + self.n[:, 1] * e[:, 1]
         rho, x.w = robust_loss(x.r**2, "huber", self.huber)
         x.P = P
         return float(np.sum(self.wts * rho))
