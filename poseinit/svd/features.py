@@ -156,7 +156,9 @@ def refit_segments(ends: Array, edges: NDArray[np.uint8], weight: NDArray[np.flo
         vv, uu = np.nonzero(edges[v0:v1, u0:u1])
         if len(uu) < 4:
             continue
-        P = np.column_stack([uu + u0, vv + v0]).astype(float)
+        P = np.empty((len(uu), 2))
+        P[:, 0] = uu + u0
+        P[:, 1] = vv + v0
         s = (P - e[0]) @ d
         near = (point_line_distance(P, e[0], d) <= band_px) & (s >= -pad) & (s <= L + pad)
         if near.sum() < 4:
@@ -185,8 +187,9 @@ def _pairwise_mergeable(ends: Array, cos_tol: float, distance_px: float, gap_px:
     cross0 = np.abs(w0[..., 0] * d[:, None, 1] - w0[..., 1] * d[:, None, 0])
     cross1 = np.abs(w1[..., 0] * d[:, None, 1] - w1[..., 1] * d[:, None, 0])
     dist = np.maximum(cross0, cross1)
-    s0 = np.einsum("ijk,ik->ij", w0, d)
-    s1 = np.einsum("ijk,ik->ij", w1, d)
+    # the dot products with d written out (the values einsum gives, at less cost)
+    s0 = w0[..., 0] * d[:, None, 0] + w0[..., 1] * d[:, None, 1]
+    s1 = w1[..., 0] * d[:, None, 0] + w1[..., 1] * d[:, None, 1]
     lo, hi = np.minimum(s0, s1), np.maximum(s0, s1)
     gap = np.maximum(lo - L[:, None], -hi)
     # the longer segment's line decides (a short one's direction is less certain)
@@ -232,12 +235,16 @@ def merge_segments(segs: Segments, angle_deg: float, distance_px: float, gap_px:
         L = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1)
         new_ends = np.empty((ncomp, 2, 2))
         new_stream = np.zeros(ncomp, np.uint8)
-        for c in range(ncomp):
-            idx = np.nonzero(label == c)[0]
-            if len(idx) == 1:
-                new_ends[c] = ends[idx[0]]
-                new_stream[c] = stream[idx[0]]
-                continue
+        # each component's members in ascending order (what np.nonzero(label == c) gives),
+        # from one stable sort instead of a scan of all labels per component
+        members = np.argsort(label, kind="stable")
+        size = np.bincount(label, minlength=ncomp)
+        first = np.concatenate(([0], np.cumsum(size)[:-1]))
+        single = size == 1
+        new_ends[single] = ends[members[first[single]]]
+        new_stream[single] = stream[members[first[single]]]
+        for c in np.nonzero(~single)[0].tolist():
+            idx = members[first[c]:first[c] + size[c]]
             P = ends[idx].reshape(-1, 2)
             cen, dn = fit_line(P, np.repeat(L[idx], 2))
             t = (P - cen) @ dn
