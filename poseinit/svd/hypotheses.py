@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -192,7 +193,7 @@ def seed_poses(kind: str, image_groups: list[Group], model_groups: list[Group],
         proj = project_pinhole(Pc, camera)
         diff = proj - uv[:, None]
         # corners: the point must match; free ends: the point must lie on the image line
-        d_pt = np.linalg.norm(diff, axis=-1)
+        d_pt = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])  # |diff|
         ln = lines[:, None]
         d_ln = np.abs(diff[..., 0] * ln[..., 1] - diff[..., 1] * ln[..., 0])
         # normalised by each gate: <= 1 passes
@@ -216,7 +217,7 @@ def seed_poses(kind: str, image_groups: list[Group], model_groups: list[Group],
     Rk, tk = R[idx, best[idx]], t[idx, best[idx]]
     # the matched model edges must face the camera
     f = model.facing(Rk, tk)  # (n, S)
-    gseg = np.array([list(model_groups[m].segments) for m in mi[idx]])  # (n, s)
+    gseg = np.array([list(m.segments) for m in model_groups])[mi[idx]]  # (n, s)
     face_ok = np.take_along_axis(f, gseg, axis=1).all(axis=1)
     idx, Rk, tk = idx[face_ok], Rk[face_ok], tk[face_ok]
     if len(idx) == 0:
@@ -361,8 +362,15 @@ def _slid_points(match: Match, R: Array, t: Array, camera: CameraModel) -> Array
     proj = project_pinhole(match.points_3d @ R.T + t, camera)
     d = ln[free]
     w = proj[free] - uv[free]
-    uv[free] = uv[free] + np.sum(w * d, axis=1)[:, None] * d
+    # the dot product written out (np.sum's value over two terms, less overhead)
+    uv[free] = uv[free] + (w[:, 0] * d[:, 0] + w[:, 1] * d[:, 1])[:, None] * d
     return uv
+
+
+@lru_cache(maxsize=8)
+def _lm_options(iterations: int, huber_px: float) -> LMOptions:
+    """The resection's LM options (frozen, checked once rather than per hypothesis)."""
+    return LMOptions(max_iterations=iterations, loss="huber", loss_scale_px=huber_px)
 
 
 def solve(matches: list[Match], T_init: Array, camera: CameraModel,
@@ -375,9 +383,8 @@ def solve(matches: list[Match], T_init: Array, camera: CameraModel,
     R0, t0 = T_init[:3, :3], T_init[:3, 3]
     X = np.concatenate([m.points_3d for m in matches])
     uv = np.concatenate([_slid_points(m, R0, t0, camera) for m in matches])
-    lm = LMOptions(max_iterations=int(options.lm_iterations), loss="huber",
-                   loss_scale_px=options.huber_px)
-    res = refine_pose(T_init, X, uv, camera, lm)
+    res = refine_pose(T_init, X, uv, camera,
+                      _lm_options(int(options.lm_iterations), float(options.huber_px)))
     if not res.success:
         return None
     return res.T_cam_model, float(res.rms_px)
