@@ -401,8 +401,12 @@ def project_pinhole(P_cam: NDArray, camera: CameraModel) -> Array:
 
 
 def _unit_normals(d: Array) -> Array:
-    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
-    return np.stack([-d[..., 1], d[..., 0]], axis=-1)
+    # np.linalg.norm's and np.stack's values, without their overhead (runs per scored pose)
+    d = d / np.maximum(np.sqrt(np.add.reduce(d * d, axis=-1, keepdims=True)), 1e-12)
+    out = np.empty_like(d)
+    np.negative(d[..., 1], out=out[..., 0])
+    out[..., 1] = d[..., 0]
+    return out
 
 
 def project_with_normals(R: NDArray, t: NDArray, X: NDArray, D: NDArray,
