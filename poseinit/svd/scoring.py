@@ -497,13 +497,20 @@ class _PointToLine:
                  camera: CameraModel, huber_px: float) -> None:
         self.X, self.edge, self.n, self.wts = X, edge_uv, n, weights
         self.cam, self.huber = camera, float(huber_px)
+        self._n0, self._n1 = n[:, 0], n[:, 1]
+        self._e0, self._e1 = edge_uv[:, 0], edge_uv[:, 1]
 
     def cost(self, x: _Pose) -> float:
         P = self.X @ x.R.T + x.t
-        if (P[:, 2] <= 1e-6).any():
+        z = P[:, 2]
+        if (z <= 1e-6).any():
             return float("inf")
-        e = project_pinhole(P, self.cam) - self.edge
-        x.r = self.n[:, 0] * e[:, 0] + self.n[:, 1] * e[:, 1]
+        # project_pinhole's pixels (every point is in front here), minus the edge point,
+        # along the normal
+        cam = self.cam
+        u = cam.fx * P[:, 0] / z + cam.cx
+        v = cam.fy * P[:, 1] / z + cam.cy
+        x.r = self._n0 * (u - self._e0) + self._n1 * (v - self._e1)
         rho, x.w = robust_loss(x.r**2, "huber", self.huber)
         x.P = P
         return float(np.sum(self.wts * rho))
