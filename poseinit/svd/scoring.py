@@ -405,19 +405,28 @@ def _edge_step(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: Edg
     na = len(tau)
     n = len(P)
     # all samples at once: val[i, g] = resp_i(a_g (1 - f_i) + b_g f_i), linear interpolation
+    # the (n, G) arrays are the bulk of a step: computed in place where the expression
+    # allows (the same operations on the same operands, fewer temporaries)
     fc = frac[:, None]
-    ti = A_[None, :] * (1 - fc) + B_[None, :] * fc  # (n, G)
-    pos = (ti - tau[0]) / step
+    ti = A_[None, :] * (1 - fc)  # (n, G)
+    ti += B_[None, :] * fc
+    pos = ti - tau[0]
+    pos /= step
     i0 = np.floor(pos).astype(np.intp)
     np.maximum(i0, 0, out=i0)
     np.minimum(i0, na - 2, out=i0)
     w1 = pos - i0
     np.maximum(w1, 0.0, out=w1)
     np.minimum(w1, 1.0, out=w1)
-    # resp[i, i0[i, g]] as one flat gather (2-D fancy indexing costs several times more)
+    # resp[i, i0[i, g]] and resp[i, i0[i, g] + 1] as flat gathers (2-D fancy indexing
+    # costs several times more)
     flat = resp.ravel()
     i0 += (np.arange(n) * na)[:, None]
-    val = flat.take(i0) * (1 - w1) + flat.take(i0 + 1) * w1
+    val = flat.take(i0)
+    val *= 1 - w1
+    hi = flat[1:].take(i0)
+    hi *= w1
+    val += hi
     # summed per segment (the samples are ordered by segment, so the runs of equal
     # segment indices are what np.unique would find)
     start = np.flatnonzero(np.concatenate(([True], seg[1:] != seg[:-1])))
