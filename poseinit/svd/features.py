@@ -181,15 +181,19 @@ def _pairwise_mergeable(ends: Array, cos_tol: float, distance_px: float, gap_px:
     L = np.linalg.norm(b - a, axis=1)
     d = (b - a) / np.maximum(L, 1e-12)[:, None]
     parallel = np.abs(d @ d.T) >= cos_tol
-    # distance of j's end points from i's line, and j's extent along i's line
-    w0 = ends[None, :, 0, :] - a[:, None, :]  # (N, N, 2)
-    w1 = ends[None, :, 1, :] - a[:, None, :]
-    cross0 = np.abs(w0[..., 0] * d[:, None, 1] - w0[..., 1] * d[:, None, 0])
-    cross1 = np.abs(w1[..., 0] * d[:, None, 1] - w1[..., 1] * d[:, None, 0])
+    # distance of j's end points from i's line, and j's extent along i's line; the
+    # (N, N) components of w = end_j - a_i directly (the same values as the (N, N, 2)
+    # differences, without their strided component views)
+    ax, ay = a[:, None, 0], a[:, None, 1]
+    dx, dy = d[:, None, 0], d[:, None, 1]
+    w0x, w0y = ends[None, :, 0, 0] - ax, ends[None, :, 0, 1] - ay
+    w1x, w1y = ends[None, :, 1, 0] - ax, ends[None, :, 1, 1] - ay
+    cross0 = np.abs(w0x * dy - w0y * dx)
+    cross1 = np.abs(w1x * dy - w1y * dx)
     dist = np.maximum(cross0, cross1)
     # the dot products with d written out (the values einsum gives, at less cost)
-    s0 = w0[..., 0] * d[:, None, 0] + w0[..., 1] * d[:, None, 1]
-    s1 = w1[..., 0] * d[:, None, 0] + w1[..., 1] * d[:, None, 1]
+    s0 = w0x * dx + w0y * dy
+    s1 = w1x * dx + w1y * dy
     lo, hi = np.minimum(s0, s1), np.maximum(s0, s1)
     gap = np.maximum(lo - L[:, None], -hi)
     # the longer segment's line decides (a short one's direction is less certain)
