@@ -420,9 +420,9 @@ class SilhouetteInitializer(InitializerBase):
             reason = (f"too few image edges in the ROI ({n_edges}) to verify the pose: the "
                       "target is too small, too dim or blurred")
         elif o.verify.enabled and best.searched_only:
-            reason = (f"no pose hypothesis comes near the image edges (the best one, after "
+            reason = (f"no pose hypothesis comes near the image edges: the best one, after "
                       f"the local search, is {best.search_score:.2f} px from them on "
-                      f"average, max {o.verify.max_search_px:.2f}): wrong region, clutter "
+                      f"average (max {o.verify.max_search_px:.2f}); wrong region, clutter "
                       "merged with the target, or no target")
         elif o.verify.enabled and (best.chamfer_px > o.gates.max_chamfer_px
                                    or best.support < o.gates.min_support):
