@@ -12,7 +12,7 @@ from silkit import TEST_GRID
 from poseinit.silhouette.hypotheses import exhaustive
 from poseinit.silhouette.initializer import SilhouetteInitializer, SilhouetteOptions
 from poseinit.silhouette.options import RangeOptions, RangeWindow, ResectionOptions
-from poseinit.silhouette.regions import silhouette_and_matches
+from poseinit.silhouette.regions import complete_matches, silhouette_and_matches
 from rigcore import geometry as g
 
 
@@ -158,6 +158,32 @@ def test_second_round_finds_the_view_where_the_target_is(init, scene):
         o = init.pinhole.project(h.T[:3, 3][None], distort=False)[0]
         assert np.linalg.norm(o - o_ref) < 10.0
     assert to_gray(img).shape == img.shape[:2]
+
+
+def test_deferred_matches_are_the_matches(init, scene):
+    """A further region's stages without the shape-context matching, completed later
+    (complete_matches), give exactly what the stages with it give."""
+    img, _ = scene(16.0, 147.0, 18.0, seed=147)
+    ctx = init.context
+    ctx.frame_memo = {}
+    try:
+        full = silhouette_and_matches(ctx, img, 1.63, {})
+        ctx.frame_memo = {}  # nothing shared with the full run
+        times: dict[str, float] = {}
+        lazy = silhouette_and_matches(ctx, img, 1.63, times, with_matches=False)
+        assert lazy.deferred and lazy.matches == [] and lazy.reason == ""
+        done = complete_matches(ctx, lazy, times)
+    finally:
+        ctx.frame_memo = None
+    assert not done.deferred and done.reason == full.reason == ""
+    assert complete_matches(ctx, done, times) is done
+    assert len(done.matches) == len(full.matches) > 0
+    for a, b in zip(done.matches, full.matches, strict=True):
+        assert (a.view, a.roll_rad, a.distance, a.scale) == (b.view, b.roll_rad, b.distance,
+                                                              b.scale)
+        assert np.array_equal(a.rows, b.rows) and np.array_equal(a.cols, b.cols)
+    assert done.quality == full.quality
+    assert times["match"] > 0
 
 
 def test_the_next_cluster_is_tried_when_the_first_gives_nothing(init, scene, camera):
