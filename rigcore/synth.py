@@ -654,6 +654,7 @@ class SceneRenderer:
                 img *= 0.3  # short exposure: only the retro-reflectors are bright
             img *= self._vignette * (self._gain * self._light.room)
             img = np.ascontiguousarray(img, dtype=np.float32)
+            img.setflags(write=False)  # cached and handed out: no caller may change it
             self._bg_cache[key] = img
             while len(self._bg_cache) > 3:
                 self._bg_cache.popitem(last=False)

@@ -151,17 +151,36 @@ class SilhouetteContext:
             self._shell = self.database.signature_spectra()[np.abs(rho - mid) < 1e-9]
         return self._shell
 
-    def roll_templates(self, range_m: float) -> tuple[NDArray, ...]:
+    def roll_templates(self, range_m: float, chamfer: Any = None) -> tuple[NDArray, ...]:
         """Every view of the range shell nearest ``range_m`` (m) at every roll of
         ``edge_ranking.exhaustive_roll_deg``: (views, rolls, contour samples about the
         projected model origin, their normals), the samples every sixth and rotated by the
-        roll, unscaled (pixels)."""
+        roll, unscaled (pixels); with a ``chamfer`` (a
+        :class:`~poseinit.silhouette.wireframe.DirectionalChamfer`) also the normals'
+        orientation bins (``chamfer.bins``, which depend on its bin count alone). Made once
+        per shell and kept, read-only; every exhaustive search needs them."""
+        entry = self._roll_entry(range_m)
+        if chamfer is None:
+            return entry["value"]
+        key = ("bins", int(chamfer.n_bins))
+        bins = entry.get(key)
+        if bins is None:
+            bins = chamfer.bins(entry["value"][3])
+            bins.setflags(write=False)
+            entry[key] = bins
+        return (*entry["value"], bins)
+
+    def _roll_entry(self, range_m: float) -> dict:
+        """The cache entry of the shell nearest ``range_m``: one dict read once, so that a
+        thread working at another shell, which replaces ``self._rolls``, never mixes its
+        templates or bins with this one's."""
         db = self.database
         step = float(self.options.edge_ranking.exhaustive_roll_deg)
         rho = db.params[:, 0]
         shell = np.unique(rho)[np.argmin(np.abs(np.unique(rho) - range_m))]
         key = (float(shell), step)
-        if self._rolls.get("key") != key:
+        entry = self._rolls
+        if entry.get("key") != key:
             V = np.nonzero(np.abs(rho - shell) < 1e-9)[0]
             rolls = np.radians(np.arange(0.0, 360.0, step))
             full, nrm = self.view_contours(V)
@@ -173,18 +192,11 @@ class SilhouetteContext:
                             s_ * q[:, None, :, 0] + c * q[:, None, :, 1]], -1)
             nn = np.stack([c * nr[:, None, :, 0] - s_ * nr[:, None, :, 1],
                            s_ * nr[:, None, :, 0] + c * nr[:, None, :, 1]], -1)
-            self._rolls = {"key": key, "value": (V, rolls, pts, nn)}
-        return self._rolls["value"]
-
-    def roll_template_bins(self, range_m: float, chamfer: Any) -> NDArray:
-        """``chamfer.bins`` of the normals of :meth:`roll_templates` (``range_m``), kept
-        with them: they depend on the bin count alone, and every exhaustive search needs
-        them."""
-        nn = self.roll_templates(range_m)[3]
-        key = ("bins", int(chamfer.n_bins))
-        if key not in self._rolls:
-            self._rolls[key] = chamfer.bins(nn)
-        return self._rolls[key]
+            for a in (V, rolls, pts, nn):
+                a.setflags(write=False)
+            entry = {"key": key, "value": (V, rolls, pts, nn)}
+            self._rolls = entry
+        return entry
 
     # ------------------------------------------------------------------ undistortion
     def undistort_maps(self) -> tuple[NDArray, NDArray]:

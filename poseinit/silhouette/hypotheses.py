@@ -269,11 +269,10 @@ def exhaustive(ctx: SilhouetteContext, T_ref: NDArray, dc: DirectionalChamfer,
     o = ctx.options.edge_ranking
     db = ctx.database
     rng = float(window.clamp(np.linalg.norm(T_ref[:3, 3])))
-    V, rolls, pts, nn = ctx.roll_templates(rng)
+    V, rolls, pts, nn, bins = ctx.roll_templates(rng, dc)
     o_ref = ctx.pinhole.project(T_ref[:3, 3][None], distort=False)[0]
     scale = (db.params[V, 0] / rng)[:, None, None, None]
     P = pts * scale + o_ref  # (V, R, K, 2)
-    bins = ctx.roll_template_bins(rng, dc)
     sh = np.arange(-6.0, 7.0, 6.0)
     grid = np.stack(np.meshgrid(sh, sh), axis=-1).reshape(-1, 2)
     sc = dc.score_shifted(P, None, grid, bins=bins).mean(axis=-1)  # (V, R, G)

@@ -201,11 +201,12 @@ class VerifyOptions:
         face with faint edges that the fit turned out of view.
     max_search_px : a verification whose best hypothesis, after the local search, still
         lies farther than this from the image edges (its mean capped directional chamfer
-        distance, px) stops there and fails: no alignment brings such a pose under the
-        gates. On the tuning labs (seeds 0-4) every verification that passed had a best
-        search score of at most 1.52 px (1.74 px before an exhaustive search rescued it),
-        the median failing one 2.5 px; the alignments of the failures were half of all
-        the CPU time.
+        distance, px) stops there: that verification fails without the alignments (the
+        exhaustive second round, when enabled, still runs after it). A measured choice,
+        not a bound: on the tuning labs (seeds 0-4) every verification that passed had a
+        best search score of at most 1.52 px (1.74 px before an exhaustive round rescued
+        it), the median failing one 2.5 px, and the alignments of the failures were half
+        of all the CPU time.
     """
 
     enabled: bool = True

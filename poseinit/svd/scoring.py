@@ -340,8 +340,9 @@ def refine_edges(R: Array, t: Array, model: SvdModel, camera: CameraModel, ev: E
 
 @lru_cache(maxsize=64)
 def _search_grid(r: float, prior_sigma: float) -> tuple[float, int, Array, Array, Array, Array]:
-    """The line search's grid at radius ``r`` (px), which depends on ``r`` only:
-    ``(step, m, tau, A, B, prior)`` (see :func:`_edge_step`), read-only."""
+    """The line search's grid at radius ``r`` (px) with the prior's relative width
+    ``prior_sigma`` (the only inputs it depends on): ``(step, m, tau, A, B, prior)`` (see
+    :func:`_edge_step`), read-only."""
     step = max(1.0, r / 6.0)
     m = max(2, int(np.ceil(r / step)))
     tau = np.arange(-m, m + 1) * step

@@ -186,6 +186,28 @@ def test_deferred_matches_are_the_matches(init, scene):
     assert times["match"] > 0
 
 
+def test_roll_templates_and_their_bins_belong_to_their_key(init, scene):
+    """The exhaustive round's templates and orientation bins are kept per (range shell,
+    roll step): asked for two keys in turn, each answer is that key's own (its rolls,
+    the bins of its own normals), and what is kept is read-only."""
+    img, _ = scene(16.0, 147.0, 18.0, seed=147)
+    ctx = init.context
+    dc = silhouette_and_matches(ctx, img, 1.63, {}).chamfer
+    o = init.options
+    try:
+        for step in (10.0, 15.0, 10.0, 15.0):
+            ctx.options = replace(o, edge_ranking=replace(o.edge_ranking,
+                                                          exhaustive_roll_deg=step))
+            V, rolls, pts, nn, bins = ctx.roll_templates(1.63, dc)
+            assert len(rolls) == round(360.0 / step) and pts.shape[1] == len(rolls)
+            assert np.array_equal(bins, dc.bins(nn)) and bins.shape == nn.shape[:-1]
+            assert ctx.roll_templates(1.63)[3] is nn
+            for a in (V, rolls, pts, nn, bins):
+                assert not a.flags.writeable
+    finally:
+        ctx.options = o
+
+
 def test_the_next_cluster_is_tried_when_the_first_gives_nothing(init, scene, camera):
     # the ROI step ranks an empty patch of the lab first: no silhouette there, and the
     # next cluster (the target) is tried
