@@ -124,6 +124,47 @@ def test_projection_with_normals_batched_and_single():
     assert np.isnan(project_pinhole(np.array([0.0, 0.0, -1.0]), CAM)).all()
 
 
+def test_fast_paths_give_the_plain_expressions_bit_for_bit() -> None:
+    """The rewritten hot paths (flat gathers in NearestEdgeMap.lookup, project_pinhole
+    written into its output, _unit_normals without np.linalg.norm) give exactly the values
+    of the plain numpy expressions they replace, NaN, points behind the camera, samples
+    outside the box and batched shapes included."""
+    from poseinit.edges import _unit_normals
+
+    rng = np.random.default_rng(3)
+    # lookup: a box inside maps of its own size, batched (K, M, 2) samples, some outside
+    edges = (rng.random((40, 60)) > 0.97).astype(np.uint8) * 255
+    gx = rng.normal(size=(40, 60)).astype(np.float32)
+    gy = rng.normal(size=(40, 60)).astype(np.float32)
+    m = NearestEdgeMap.build((100, 50, 60, 40), edges, gx, gy)
+    uv = rng.uniform([90.0, 40.0], [170.0, 100.0], size=(5, 30, 2))
+    uv[0, 0] = np.nan
+    d, n, inside = m.lookup(uv)
+    cu, cv = np.rint(uv[..., 0] - 100), np.rint(uv[..., 1] - 50)
+    ok = np.isfinite(cu) & np.isfinite(cv) & (cu >= 0) & (cu < 60) & (cv >= 0) & (cv < 40)
+    ci, ri = np.where(ok, cu, 0).astype(np.intp), np.where(ok, cv, 0).astype(np.intp)
+    assert np.array_equal(inside, ok) and 0 < ok.sum() < ok.size
+    assert np.array_equal(d, np.where(ok, m.distance[ri, ci], np.inf))
+    assert np.array_equal(n, m.nearest_dir[ri, ci])
+    # project_pinhole: fx x / z + cx per point, NaN at or behind the camera
+    P = rng.normal(size=(4, 25, 3))
+    P[..., 2] = np.abs(P[..., 2]) + 0.5
+    P[0, :3, 2] = [0.0, -1.0, 1e-7]
+    uvp = project_pinhole(P, CAM)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ref = np.stack([CAM.fx * P[..., 0] / P[..., 2] + CAM.cx,
+                        CAM.fy * P[..., 1] / P[..., 2] + CAM.cy], axis=-1)
+    ref[P[..., 2] <= 1e-6] = np.nan
+    assert np.array_equal(uvp, ref, equal_nan=True) and np.isnan(uvp[0, :3]).all()
+    assert project_pinhole(np.zeros((0, 3)), CAM).shape == (0, 2)
+    # _unit_normals: the unit vector turned by +90 deg, zero vectors stay zero
+    v = rng.normal(size=(3, 40, 2))
+    v[0, 0] = 0.0
+    u = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    assert np.array_equal(_unit_normals(v), np.stack([-u[..., 1], u[..., 0]], axis=-1))
+    assert not np.any(_unit_normals(v)[0, 0])
+
+
 def test_shifted_scores_equal_the_scores_of_shifted_samples() -> None:
     """score_shifted is an index-offset shortcut of score(uv + shift): the same values for
     samples inside the box, near its border and far outside, at every shift up to
