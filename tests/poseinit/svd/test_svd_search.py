@@ -163,3 +163,36 @@ def test_markers_tell_the_symmetric_poses_apart(frame, svd_model, camera, nomina
                         svd_model, cam, ev)
     assert np.isfinite(ms[0]) and ms[0] > 0.5
     assert ms[0] > np.nanmax(ms[1:]) + 0.1
+
+
+def test_group_distance_is_the_vector_expression_bit_for_bit():
+    """_group_distance, written component-wise and with the frame's precomputed free-end
+    masks, gives exactly the values of the (..., 2) vector expression it replaced: a free
+    end's distance across its line plus a quarter along it, a corner's Euclidean distance,
+    the weighted mean over the points, inf where it is not finite."""
+    from poseinit.svd.hypotheses import _group_distance
+
+    rng = np.random.default_rng(11)
+    NG, NM, K, P = 3, 4, 2, 4
+    img_pts = rng.normal(size=(NG, K, P, 2)) * 50
+    ang = rng.uniform(0, np.pi, size=(NG, K, P))
+    img_lines = np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+    img_lines[rng.random((NG, K, P)) < 0.5] = np.nan  # corners: no line direction
+    proj = rng.normal(size=(NM, P, 2)) * 50
+    proj[0, 0] = np.inf  # a point that does not project
+    wts = rng.uniform(0.5, 2.0, size=P)
+    free = np.isfinite(img_lines[..., 0])
+    lnz = np.where(free[..., None], img_lines, 0.0)
+    with np.errstate(invalid="ignore"):  # the point that does not project: inf - inf
+        diff = proj[None, :, None] - img_pts[:, None]  # (NG, NM, K, P, 2)
+        ln = lnz[:, None]
+        across = np.abs(diff[..., 0] * ln[..., 1] - diff[..., 1] * ln[..., 0])
+        along = np.abs(np.sum(diff * ln, axis=-1))
+        d = np.where(free[:, None], across + 0.25 * along, np.linalg.norm(diff, axis=-1))
+        md = (d * wts).sum(axis=-1) / wts.sum()
+        ref = np.where(np.isfinite(md), md, np.inf)
+        got = _group_distance(img_pts, img_lines, proj, wts)
+        got_pre = _group_distance(img_pts, img_lines, proj, wts, free=free, lnz=lnz)
+    assert got.shape == (NG, NM, K)
+    assert np.array_equal(got, ref) and np.array_equal(got_pre, ref)
+    assert np.isinf(ref[:, 0]).all() and np.isfinite(ref[:, 1:]).all()
