@@ -29,6 +29,8 @@ Oriented chamfer (distance of projected model points to image edges of the right
   distance to the nearest edge OF THE SAMPLE'S ORIENTATION (Liu et al.'s fast directional
   chamfer): a parallel edge behind a nearer crossing one is still found, at ``n_bins``
   times the build cost.
+* :func:`shift_grid` ``(half_px, step_px=1) -> (G, 2)``: the square grid of integer image
+  shifts that the many-shift scorings search (read-only, made once per size).
 * :func:`pair_edges` ``(y, ny, measured, gate, agreement)``: each predicted point paired
   with the nearest parallel edge point of a k-d tree (``measured.tree``) and the signed
   point-to-line distance along that edge's normal (Chen and Medioni's point-to-plane).
@@ -63,6 +65,7 @@ Chiodini et al., Sec. II-A and II-B (Sobel edges in both initializers).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,7 +77,7 @@ from rigcore.optics import CameraModel
 
 __all__ = ["EdgeSet", "NearestEdgeMap", "DirectionalChamfer", "sobel_gradients",
            "gradient_magnitude", "canny_edges", "thin_edges", "pair_edges", "project_pinhole",
-           "project_with_normals", "segment_normals", "segment_samples"]
+           "project_with_normals", "segment_normals", "segment_samples", "shift_grid"]
 
 Array = NDArray[np.float64]
 Box = tuple[int, int, int, int]
@@ -331,6 +334,20 @@ class DirectionalChamfer:
         base = (b * H2 + r) * W2 + c
         off = (shifts[..., 1] * W2 + shifts[..., 0]).astype(np.intp)
         return self._flat[base[..., None, :] + off[..., :, None]]
+
+
+@functools.lru_cache(maxsize=32)
+def shift_grid(half_px: int, step_px: int = 1) -> NDArray[np.float64]:
+    """The integer image shifts ``(du, dv)`` (G, 2), px, of a square grid: on each axis
+    ``-half_px, -half_px + step_px, ...`` up to at most ``half_px`` (symmetric when
+    ``step_px`` divides ``half_px``), ``du`` varying fastest (``np.meshgrid``'s order).
+    Read-only and made once per size: the scorings of
+    :meth:`DirectionalChamfer.score_shifted` ask for the same few grids thousands of times
+    per frame."""
+    s = np.arange(-int(half_px), int(half_px) + 1, int(step_px), dtype=float)
+    grid = np.stack(np.meshgrid(s, s), axis=-1).reshape(-1, 2)
+    grid.setflags(write=False)
+    return grid
 
 
 _NEIGHBOURS = 6

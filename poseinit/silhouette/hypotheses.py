@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from poseinit.edges import shift_grid
 from poseinit.silhouette.context import SilhouetteContext
 from poseinit.silhouette.database import ViewDatabase
 from poseinit.silhouette.matching import MatchOptions, ViewMatch, roll_hypotheses
@@ -221,8 +222,7 @@ def edge_ranked(ctx: SilhouetteContext, descs: list, dc: DirectionalChamfer,
         return placed_templates(ctx, V[sel], R[sel], centre[sel], scale[sel], dc, every)
 
     coarse = 10
-    sh = np.arange(-int(o.shift_px), int(o.shift_px) + 1, coarse, dtype=float)
-    grid = np.stack(np.meshgrid(sh, sh), axis=-1).reshape(-1, 2)
+    grid = shift_grid(int(o.shift_px), coarse)
     # pass 1: every template, coarse shifts, a sixth of its samples
     everyone = np.arange(len(V))
     keep = max(8 * int(o.n_hypotheses), 64)
@@ -236,8 +236,7 @@ def edge_ranked(ctx: SilhouetteContext, descs: list, dc: DirectionalChamfer,
     pts, _, bins = placed(sel, 3)
     sc = dc.score_shifted(pts, None, grid, bins=bins).mean(axis=-1)
     g0 = grid[np.argmin(sc, axis=1)]  # (K, 2)
-    f = np.arange(-coarse // 2, coarse // 2 + 1, coarse // 2, dtype=float)
-    fine = np.stack(np.meshgrid(f, f), axis=-1).reshape(-1, 2)
+    fine = shift_grid(coarse // 2, coarse // 2)
     offs = g0[:, None] + fine[None]  # (K, 9, 2)
     sc = dc.score_shifted(pts, None, offs, bins=bins).mean(axis=-1)
     gi = np.argmin(sc, axis=1)
@@ -273,8 +272,7 @@ def exhaustive(ctx: SilhouetteContext, T_ref: NDArray, dc: DirectionalChamfer,
     o_ref = ctx.pinhole.project(T_ref[:3, 3][None], distort=False)[0]
     scale = (db.params[V, 0] / rng)[:, None, None, None]
     P = pts * scale + o_ref  # (V, R, K, 2)
-    sh = np.arange(-6.0, 7.0, 6.0)
-    grid = np.stack(np.meshgrid(sh, sh), axis=-1).reshape(-1, 2)
+    grid = shift_grid(6, 6)
     sc = dc.score_shifted(P, None, grid, bins=bins).mean(axis=-1)  # (V, R, G)
     best = sc.min(axis=-1).reshape(-1)  # (V * R)
     gi = sc.reshape(len(best), -1).argmin(axis=1)

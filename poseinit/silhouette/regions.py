@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.edges import shift_grid
 from poseinit.roi import RoiResult, to_gray, weak_gradient_roi
 from poseinit.silhouette.context import Box, SilhouetteContext
 from poseinit.silhouette.database import describe_contour
@@ -128,8 +129,7 @@ def edge_evidence(ctx: SilhouetteContext, desc: Any, dc: DirectionalChamfer,
     scale = view_scales(ctx, V, float(desc.moments.area), window)
     centre = np.repeat(np.asarray(desc.moments.centroid, dtype=float)[None], len(V), 0)
     pts, _, bins = placed_templates(ctx, V, R, centre, scale, dc, 6)
-    sh = np.arange(-int(er.shift_px), int(er.shift_px) + 1, 10, dtype=float)
-    grid = np.stack(np.meshgrid(sh, sh), axis=-1).reshape(-1, 2)
+    grid = shift_grid(int(er.shift_px), 10)
     sc = dc.score_shifted(pts, None, grid, bins=bins).mean(axis=-1)
     return float(sc.min()), pairs
 

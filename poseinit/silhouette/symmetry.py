@@ -19,14 +19,13 @@ model asymmetric); the symmetry groups of a rectangular box (D2h, D4h; rotations
 
 from __future__ import annotations
 
-import functools
 import itertools
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from poseinit.edges import segment_samples
+from poseinit.edges import segment_samples, shift_grid
 from poseinit.silhouette.refine import MeasuredEdges, pair_edges
 from rigcore import geometry as g
 from rigcore.optics import CameraModel
@@ -155,13 +154,4 @@ def appendage_score(T: NDArray, samples: AppendageSamples, camera: CameraModel,
     xy, nn = appendage_tests(T, samples, camera, chamfer.box)
     if not len(xy):
         return float(chamfer.cap)
-    return float(chamfer.score_shifted(xy, nn, _shift_grid(int(shift_px))).mean(axis=1).min())
-
-
-@functools.lru_cache(maxsize=4)
-def _shift_grid(shift_px: int) -> NDArray:
-    """The integer image shifts (G, 2) in ``+-shift_px`` (px), read-only."""
-    s = np.arange(-shift_px, shift_px + 1, dtype=float)
-    grid = np.stack(np.meshgrid(s, s), axis=-1).reshape(-1, 2)
-    grid.setflags(write=False)
-    return grid
+    return float(chamfer.score_shifted(xy, nn, shift_grid(int(shift_px))).mean(axis=1).min())

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from poseinit.edges import DirectionalChamfer, project_with_normals, segment_samples
+from poseinit.edges import DirectionalChamfer, project_with_normals, segment_samples, shift_grid
 from poseinit.silhouette.refine import MeasuredEdges, pair_edges
 from rigcore import geometry as g
 from rigcore.config import check_limits, limits
@@ -282,11 +282,10 @@ def local_search(T: NDArray, wf: Wireframe, camera: CameraModel, chamfer: Direct
     Rs = _step_rotations(float(step_deg)) @ T[:3, :3]  # (27, 3, 3), identity at 13
     _, x, n = project_with_normals(Rs, T[:3, 3], X, D, camera)  # (27, P, 2)
     b = chamfer.bins(n)  # the orientation bins once for the three scorings below
-    s = np.arange(-shift_px, shift_px + 1, shift_step_px, dtype=float)
-    grid = np.stack(np.meshgrid(s, s, indexing="xy"), axis=-1).reshape(-1, 2)  # (G, 2)
+    grid = shift_grid(shift_px, shift_step_px)  # (G, 2)
     sc0 = chamfer.score_shifted(x[13], None, grid, bins=b[13]).mean(axis=1)
     g0 = grid[int(np.argmin(sc0))]
-    fine = np.stack(np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0]), -1).reshape(-1, 2)
+    fine = shift_grid(1)
     if range_steps:
         o = np.array([camera.fx * T[0, 3] / T[2, 3] + camera.cx,
                       camera.fy * T[1, 3] / T[2, 3] + camera.cy])
@@ -338,8 +337,7 @@ def explained_search(T: NDArray, wf: Wireframe, camera: CameraModel,
     facing = np.matmul(Pm[:, :, None, :], np.swapaxes(wf.normals, -1, -2)[None])[:, :, 0] < 0
     vis = ((facing & has).any(axis=2) | always) & (P[..., 2] > 0)  # (27, N)
     x = np.where(vis[..., None], x, -1e6)  # hidden samples: off the image, masked below
-    s = np.arange(-shift_px, shift_px + 1, shift_step_px, dtype=float)
-    grid = np.stack(np.meshgrid(s, s, indexing="xy"), axis=-1).reshape(-1, 2)  # (G, 2)
+    grid = shift_grid(shift_px, shift_step_px)  # (G, 2)
     dist = chamfer.score_shifted(x, n, grid)  # (27, G, N)
     expl = np.where(vis[:, None], float(neutral_px) - dist, 0.0).sum(axis=2)  # (27, G)
     r, k = np.unravel_index(int(np.argmax(expl)), expl.shape)

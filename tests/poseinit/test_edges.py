@@ -19,6 +19,7 @@ from poseinit.edges import (
     project_pinhole,
     project_with_normals,
     segment_normals,
+    shift_grid,
     sobel_gradients,
     thin_edges,
 )
@@ -196,3 +197,13 @@ def test_shifted_scores_equal_the_scores_of_shifted_samples() -> None:
     frac = np.array([[0.5, 0.0], [2.0 * S, 0.0]])
     assert np.array_equal(dc.score_shifted(uv, nn, frac),
                           dc.score(uv[:, None] + frac[None, :, None], nn[:, None]))
+
+
+def test_shift_grid_is_the_square_grid_du_fastest_and_read_only() -> None:
+    g3 = shift_grid(3, 3)
+    assert g3.tolist() == [[-3, -3], [0, -3], [3, -3], [-3, 0], [0, 0], [3, 0],
+                           [-3, 3], [0, 3], [3, 3]]
+    # from -half in whole steps: symmetric only when the step divides the half-width
+    assert shift_grid(12, 5).shape == (25, 2)
+    assert sorted(set(shift_grid(12, 5)[:, 0])) == [-12, -7, -2, 3, 8]
+    assert shift_grid(3, 3) is g3 and not g3.flags.writeable
