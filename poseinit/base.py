@@ -264,13 +264,6 @@ def _inside(u: float, v: float, box: Box) -> bool:
     return box[0] <= u < box[0] + box[2] and box[1] <= v < box[1] + box[3]
 
 
-def unsearched(candidates: Sequence[Box], searched: Sequence[Box]) -> list[int]:
-    """Indices (in order) of the ``candidates`` boxes ``(u0, v0, w, h)`` whose centres lie
-    outside every ``searched`` box: the clusters not seen yet."""
-    return [i for i, (u, v, w, h) in enumerate(candidates)
-            if not any(_inside(u + w / 2, v + h / 2, b) for b in searched)]
-
-
 def try_candidates(candidates: Sequence[Box], attempt: Callable[[int], Any],
                    score: Callable[[Any], float], *, max_candidates: int,
                    good_enough: float, searched_box: Callable[[Any], Box | None] | None = None
@@ -296,8 +289,10 @@ def try_candidates(candidates: Sequence[Box], attempt: Callable[[int], Any],
     attempts: list[Any] = []
     for i in range(min(int(max_candidates), len(candidates))):
         if i > 0 and searched_box is not None:
-            boxes = [b for b in (searched_box(a) for a in attempts) if b is not None]
-            if not unsearched([candidates[i]], boxes):
+            c = candidates[i]
+            cu, cv = c[0] + c[2] / 2, c[1] + c[3] / 2
+            boxes = [searched_box(a) for a in attempts]
+            if any(b is not None and _inside(cu, cv, b) for b in boxes):
                 continue
         attempts.append(attempt(i))
         if score(attempts[-1]) >= good_enough:

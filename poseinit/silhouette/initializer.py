@@ -64,9 +64,9 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import NDArray
 
-from poseinit.base import InitializerBase, check_image, parse_range_prior, unsearched
+from poseinit.base import InitializerBase, check_image, parse_range_prior
 from poseinit.result import PoseInitResult
-from poseinit.roi import RoiResult, roi_of_candidate, to_gray, weak_gradient_roi
+from poseinit.roi import RoiResult, roi_of_candidate, to_gray
 from poseinit.silhouette import debug as dbg
 from poseinit.silhouette.context import Box, SilhouetteContext
 from poseinit.silhouette.database import ViewDatabase, database_key
@@ -315,50 +315,9 @@ class SilhouetteInitializer(InitializerBase):
                         r.debug = {**dbg_imgs, **r.debug}
                     timings["total"] = time.perf_counter() - t_start
                     return r
-        if not first.success and roi.ok and o.regions.tone_offset > 0:
-            # brightly lit clutter may hold every strong gradient of the frame, the
-            # target's darker faces none
-            tone = self._tone_region(gray, roi, range_prior_m)
-            if tone is not None:
-                tried += 1
-                rt = {}
-                r = self._attempt(image, gray, tone, range_prior_m, rt, {}, False, failed,
-                                  fixed_range_m=fixed_range_m)
-                for k, v in rt.items():
-                    timings[k] = timings.get(k, 0.0) + v
-                if r.success:
-                    r.timings_s = timings
-                    r.quality["roi_rank"] = -1.0  # the tone-compressed ROI's
-                    r.quality["regions_tried"] = float(tried)
-                    timings["total"] = time.perf_counter() - t_start
-                    return r
         first.quality["regions_tried"] = float(tried)
         timings["total"] = time.perf_counter() - t_start
         return first
-
-    def _tone_region(self, gray: NDArray, roi: RoiResult,
-                     range_prior_m: float | None) -> RoiResult | None:
-        """The first cluster of the ROI step on the tone-compressed image
-        (:attr:`RegionOptions.tone_offset`) outside the clusters ``roi`` gave the search
-        (up to ``regions.max_candidates``) and away from the image border, as an ROI;
-        None if there is none."""
-        o = self.options
-        ctx = self.context
-        f = math.sqrt(self.pinhole.fx * self.pinhole.fy)
-        expected = (f * ctx.typical_extent_m / range_prior_m) if range_prior_m else None
-        opts = replace(o.extraction.roi, tone_offset=o.regions.tone_offset)
-        roi_t = weak_gradient_roi(gray, opts, expected_extent_px=expected, focal_px=f,
-                                  target_size_m=ctx.typical_extent_m)
-        if not roi_t.ok:
-            return None
-        # as the trial measured it: only the three best clusters of the tone-compressed
-        # ROI are looked at
-        for j in unsearched(roi_t.candidates[:3], roi.candidates[: int(o.regions.max_candidates)]):
-            roi_j = roi_of_candidate(roi_t, j, o.extraction.roi, self.camera.size,
-                                     focal_px=f, target_size_m=ctx.typical_extent_m)
-            if not roi_j.touches_border:
-                return roi_j
-        return None
 
     def _attempt(self, image: NDArray, gray: NDArray, roi: RoiResult,
                  range_prior_m: float | None, timings: dict, dbg_imgs: dict, debug: bool,

@@ -96,14 +96,6 @@ class RegionOptions:
         ``max_verified`` whose silhouettes have the target's edges around them best are
         verified in turn (``max_candidates`` 1: the best cluster only); the first
         cluster's reason is reported when none succeeds.
-    tone_offset : when those clusters give no pose either, the first cluster of the ROI
-        step run on the tone-compressed image (:attr:`poseinit.roi.RoiOptions.tone_offset`,
-        grey levels; 0: never) that lies outside them is searched too: brightly lit
-        clutter can hold every strong gradient of a frame, the target's darker faces
-        none. 40 grey levels, the SVD's (:attr:`poseinit.svd.SvdOptions.tone_offset`);
-        on the tuning labs (seeds 0-4, every 16th frame) 132 right / 21 wrong -> 141 / 23
-        (lab 9, 2.5 m in sunlit clutter, 5 -> 14 of 27; the other labs the same), CPU
-        +27 % (the failing frames search one region more).
     """
 
     max_silhouettes: int = field(default=4, metadata=limits(ge=1))
@@ -111,7 +103,6 @@ class RegionOptions:
     area_weight: float = 0.1
     max_candidates: int = field(default=6, metadata=limits(ge=1))
     max_verified: int = field(default=2, metadata=limits(ge=1))
-    tone_offset: float = field(default=40.0, metadata=limits(ge=0, unit="grey levels"))
 
     def __post_init__(self) -> None:
         check_limits(self)

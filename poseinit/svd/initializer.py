@@ -76,10 +76,10 @@ from poseinit.base import (
     DEFAULT_PRIOR_TOLERANCE,
     InitializerBase,
     RangeHint,
+    _inside,
     focal_px,
     pose_quality,
     try_candidates,
-    unsearched,
 )
 from poseinit.edges import project_pinhole
 from poseinit.result import PoseInitResult
@@ -583,10 +583,10 @@ class SvdInitializer(InitializerBase):
             return []
         searched = [a.pre.box for a in attempts if a.pre.box is not None]
         out: list[_Attempt] = []
-        for j in range(len(roi.candidates)):
+        for j, (u, v, w, h) in enumerate(roi.candidates):
             if len(out) >= int(o.tone_candidates):
                 break
-            if not unsearched([roi.candidates[j]], searched):
+            if any(_inside(u + w / 2, v + h / 2, b) for b in searched):
                 continue
             pre_j = crop_candidate(pre.gray, roi, j, self.camera, self.model.size_per_range,
                                    hint, popts)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 
 from rigcore import geometry as g
@@ -71,24 +70,3 @@ def lab_scene(lab: tuple, target: TargetModel, camera: CameraModel,
 def lab_id(lab: tuple) -> str:
     """The test id of a lab test case (see :func:`lab_scene`)."""
     return f"{lab[0]}m-{lab[1]}-{lab[2]}"
-
-
-def in_shadow_beside_lit_clutter(img: np.ndarray, camera: CameraModel,
-                                 T_cam_model: np.ndarray) -> np.ndarray:
-    """``img`` (the target on a dark wall) dimmed to 30 % in a shadow that fades smoothly
-    into a bright wall (170 grey levels) holding twelve brighter squares (230): every strong
-    gradient of the frame is the clutter's, the target's edges are strong only relative to
-    the brightness around them (the sunlit-clutter labs)."""
-    h, w = img.shape[:2]
-    uv = camera.project(g.transform_points(T_cam_model, np.zeros((1, 3)))).reshape(2)
-    shade = np.zeros((h, w), np.float32)
-    cv2.circle(shade, (int(uv[0]), int(uv[1])), 260, 1.0, -1)
-    shade = cv2.GaussianBlur(shade, (0, 0), 40)  # a shadow without an edge of its own
-    if img.ndim == 3:
-        shade = shade[..., None]
-    out = 0.3 * np.asarray(img, np.float32) * shade + 170.0 * (1.0 - shade)
-    for r in range(3):
-        for k in range(4):
-            u, v = 60 + 150 * k, 120 + 300 * r
-            out[v:v + 100, u:u + 100] = 230.0
-    return np.clip(out, 0, 255).astype(np.uint8)

@@ -229,8 +229,7 @@ def test_the_next_cluster_is_tried_when_the_first_gives_nothing(init, scene, cam
     assert g.position_error(res.T_cam_model[:3, 3], T[:3, 3]) < 0.03
     # with the best cluster only, the image fails with the first cluster's reason
     one = FirstWrong(init.model, camera, init.database,
-                     replace(init.options, regions=replace(init.options.regions, max_candidates=1,
-                                                           tone_offset=0.0)))
+                     replace(init.options, regions=replace(init.options.regions, max_candidates=1)))
     r1 = one.estimate(img, range_prior_m=1.63)
     assert not r1.success and r1.reason and r1.quality["regions_tried"] == 1.0
 
@@ -326,23 +325,3 @@ def test_a_search_far_from_the_edges_stops_before_the_alignments(init, nominal, 
     assert res.quality["search_score"] > gate
     with pytest.raises(ValueError, match="max_search_px"):
         replace(o.verify, max_search_px=0.0)
-
-
-@pytest.mark.parametrize("prior", [1.63, None])
-def test_a_dark_target_beside_brightly_lit_clutter_is_found_on_tone_compressed_gradients(
-        init, nominal, built, camera, database, prior):
-    from scenekit import EMPTY_LOOK, in_shadow_beside_lit_clutter, rig_pose, target_image
-
-    T = rig_pose(16.0, 147.0, 18.0)
-    img = in_shadow_beside_lit_clutter(
-        target_image(built, T, camera, seed=3, look=EMPTY_LOOK, color=False), camera, T)
-    plain = SilhouetteInitializer(nominal, camera, database, replace(
-        init.options, regions=replace(init.options.regions, tone_offset=0.0)))
-    r0 = plain.estimate(img, range_prior_m=prior)
-    assert not r0.success  # every cluster of strong grey-level gradients is clutter
-    res = init.estimate(img, range_prior_m=prior)
-    assert res.success, res.reason
-    assert res.quality["roi_rank"] == -1.0  # found in the tone-compressed ROI
-    assert res.quality["regions_tried"] == r0.quality["regions_tried"] + 1
-    assert g.position_error(res.T_cam_model[:3, 3], T[:3, 3]) < 0.03
-    assert math.degrees(g.rotation_error_rad(res.T_cam_model[:3, :3], T[:3, :3])) < 3.0
