@@ -84,11 +84,6 @@ class RoiOptions:
         density of at least ``level`` times the peak's also make a candidate (after the
         cluster) when their box is at most ``core_shrink`` of the cluster's: the target
         merged with less dense clutter, found without knowing its size.
-    tone_offset : 0 (the default): the gradients of the image itself. Above 0, the
-        gradients of the tone-compressed image ``c log(1 + I / c)`` with ``c`` this offset
-        (grey levels): an edge's strength then grows with its contrast relative to the
-        brightness around it (Weber contrast) above ``c`` and stays as it was below, so a
-        dark target in front of brightly lit clutter keeps its edges among the strongest.
     downsample : work on the image reduced by this factor (area averaging): the ROI is
         a coarse box, and a 1920 x 1080 frame costs four times less at half size. Boxes
         are returned in full-resolution pixels, ``gradient`` and ``mask`` at the working
@@ -113,7 +108,6 @@ class RoiOptions:
     max_windows: int = field(default=2, metadata=limits(ge=0))
     core_levels: tuple[float, ...] = ()
     core_shrink: float = field(default=0.75, metadata=limits(gt=0, le=1))
-    tone_offset: float = field(default=0.0, metadata=limits(ge=0, unit="grey levels"))
 
     def __post_init__(self) -> None:
         check_limits(self)
@@ -274,9 +268,6 @@ def weak_gradient_roi(
             valid = cv2.resize(valid.astype(np.float32), (W // d, H // d),
                                interpolation=cv2.INTER_AREA) > 0.999
     Hs, Ws = gray.shape
-    if opts.tone_offset > 0:
-        c_tone = np.float32(opts.tone_offset)
-        gray = c_tone * np.log1p(np.maximum(gray, np.float32(0.0)) / c_tone)
     mag = gradient_magnitude(gray, opts.smooth_sigma_px / d)
     if valid is not None and not valid.all():
         # the edge of the valid region is a step to the fill value, not a scene edge

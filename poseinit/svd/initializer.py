@@ -76,14 +76,12 @@ from poseinit.base import (
     DEFAULT_PRIOR_TOLERANCE,
     InitializerBase,
     RangeHint,
-    _inside,
-    focal_px,
     pose_quality,
     try_candidates,
 )
 from poseinit.edges import project_pinhole
 from poseinit.result import PoseInitResult
-from poseinit.roi import RoiResult, weak_gradient_roi
+from poseinit.roi import RoiResult
 from poseinit.svd.features import FeatureOptions, FeatureResult, detect_segments
 from poseinit.svd.grouping import GroupingOptions, GroupingResult, group_segments
 from poseinit.svd.hypotheses import (
@@ -93,13 +91,7 @@ from poseinit.svd.hypotheses import (
     seed_poses,
 )
 from poseinit.svd.model import SvdModel
-from poseinit.svd.preprocess import (
-    Preprocessed,
-    PreprocessOptions,
-    crop_candidate,
-    preprocess,
-    valid_mask,
-)
+from poseinit.svd.preprocess import Preprocessed, PreprocessOptions, crop_candidate, preprocess
 from poseinit.svd.scoring import (
     EdgeEvidence,
     ScoreOptions,
@@ -155,16 +147,6 @@ class SvdOptions:
         cluster's range estimate explains only a part of the cluster: it ranks below
         consistent fits, and the search is repeated in a crop of the pose's size around
         it, its range a hint (the target merged with clutter).
-    tone_offset, tone_candidates : when the ROI candidates give no pose that passes the
-        gates (``min_support``, ``max_chamfer_rel``), the ROI step runs again on the
-        tone-compressed image (:attr:`poseinit.roi.RoiOptions.tone_offset`, grey levels;
-        0: never) and its first ``tone_candidates`` candidates whose centres lie outside
-        every crop already searched are searched too: brightly lit clutter can hold every
-        strong gradient of a frame, the target's darker faces none. 40 grey levels and one
-        candidate, chosen on the tuning labs (seeds 0-4): every 32nd frame 127 right / 8
-        wrong -> 130 / 8 (lab 9, 2.5 m in sunlit clutter, 6 -> 9 of 14; 20 grey levels
-        gave one wrong pose more), every 16th frame 246 / 16 -> 249 / 16 (lab 9 15 -> 18
-        of 27, the other labs the same). Frames with a pose that passes cost nothing more.
     max_chamfer_rel : a pose whose model edges lie farther from the image edges than this
         fraction of its image size on average (``q_chamfer_rel``,
         :func:`poseinit.base.pose_quality`) fits clutter or a wrong view: its ROI
@@ -196,8 +178,6 @@ class SvdOptions:
     core_range_below: float = 2.5
     roi_consistency: float = field(default=1.8, metadata=limits(gt=1))
     max_chamfer_rel: float = field(default=0.013, metadata=limits(gt=0))
-    tone_offset: float = field(default=40.0, metadata=limits(ge=0, unit="grey levels"))
-    tone_candidates: int = field(default=1, metadata=limits(ge=0))
 
     def __post_init__(self) -> None:
         check_limits(self)
@@ -331,14 +311,6 @@ class SvdInitializer(InitializerBase):
             again = self._attempt_at_pose(pre0, best_a.best.T, timings)
             if again is not None:
                 attempts.append(again)
-                best_a = max(attempts, key=score)
-        if (best_a.best is None or best_a.best.support < o.min_support
-                or not self._close_to_edges(best_a)):
-            # nothing fits: brightly lit clutter may hold every strong gradient of the
-            # frame, the target's darker faces none
-            more = self._tone_attempts(pre0, hint, timings, attempts, score)
-            if more:
-                attempts += more
                 best_a = max(attempts, key=score)
         pre, feats, grouping, best = best_a.pre, best_a.feats, best_a.grouping, best_a.best
         quality: dict[str, float] = {
@@ -558,45 +530,6 @@ class SvdInitializer(InitializerBase):
         if hint is not None or a.best is None or not a.pre.range_roi_m:
             return True
         return float(a.best.T[2, 3]) <= self.options.roi_consistency * a.pre.range_roi_m
-
-    def _tone_attempts(self, pre: Preprocessed, hint: RangeHint | None,
-                       timings: dict[str, float], attempts: list[_Attempt],
-                       score) -> list[_Attempt]:
-        """Searches in the first ``tone_candidates`` ROI candidates of the
-        tone-compressed image (:attr:`SvdOptions.tone_offset`) whose centres lie outside
-        every crop already searched (``attempts``); stops at one scoring at least
-        ``candidate_support``. None without a tone offset."""
-        o = self.options
-        assert self.model is not None
-        if o.tone_offset <= 0 or o.tone_candidates <= 0:
-            return []
-        t0 = time.perf_counter()
-        popts = o.preprocess
-        f = focal_px(self.camera)
-        expected = (None if hint is None or not popts.rank_by_prior
-                    else f * self.model.size_per_range / hint.range_m)
-        roi = weak_gradient_roi(pre.gray, dataclasses.replace(popts.roi, tone_offset=o.tone_offset),
-                                focal_px=f, target_size_m=self.model.size_per_range,
-                                expected_extent_px=expected, valid=valid_mask(self.camera))
-        timings["preprocess"] = timings.get("preprocess", 0.0) + time.perf_counter() - t0
-        if not roi.ok:
-            return []
-        searched = [a.pre.box for a in attempts if a.pre.box is not None]
-        out: list[_Attempt] = []
-        for j, (u, v, w, h) in enumerate(roi.candidates):
-            if len(out) >= int(o.tone_candidates):
-                break
-            if any(_inside(u + w / 2, v + h / 2, b) for b in searched):
-                continue
-            pre_j = crop_candidate(pre.gray, roi, j, self.camera, self.model.size_per_range,
-                                   hint, popts)
-            if not pre_j.ok:
-                continue
-            out.append(self._attempt(pre_j, hint, timings))
-            searched.append(pre_j.box)
-            if score(out[-1]) >= o.candidate_support:
-                break
-        return out
 
     def _attempt_at_pose(self, pre: Preprocessed, T: Array,
                          timings: dict[str, float]) -> _Attempt | None:

@@ -161,38 +161,3 @@ def test_a_target_merged_with_clutter_also_gets_a_window_of_its_size(rng):
     assert window[0] < 475 < window[0] + window[2] and window[1] < 255 < window[1] + window[3]
     whole = weak_gradient_roi(img, RoiOptions(max_extent_factor=0.0), expected_extent_px=expected)
     assert len(whole.candidates) < len(r.candidates)
-
-
-def _dark_target_beside_lit_clutter(rng) -> tuple[np.ndarray, tuple[int, int]]:
-    """A dark square (50 on 20 grey levels: 30 levels, Weber contrast 1.5) in a shadow that
-    fades smoothly into a bright wall (170) holding fifteen brighter squares (230: 60
-    levels, Weber contrast 0.35): the target's edges are weaker than the clutter's in grey
-    levels, stronger relative to the brightness around them."""
-    H, W = 1080, 1920
-    tu, tv = 1400, 600
-    wall = np.full((H, W), 170.0, np.float32)
-    cv2.circle(wall, (tu, tv), 160, 20.0, -1)
-    img = cv2.GaussianBlur(wall, (0, 0), 40)  # a shadow without an edge of its own
-    img[tv - 50:tv + 50, tu - 50:tu + 50] = 50.0
-    for r in range(3):
-        for c in range(5):
-            u, v = 100 + 170 * c, 150 + 250 * r
-            img[v:v + 100, u:u + 100] = 230.0
-    img += rng.normal(0.0, 1.0, img.shape).astype(np.float32)
-    return img, (tu, tv)
-
-
-def test_tone_compression_ranks_a_dark_target_before_brightly_lit_clutter(rng):
-    img, (tu, tv) = _dark_target_beside_lit_clutter(rng)
-
-    def holds_target(box) -> bool:
-        return box[0] <= tu < box[0] + box[2] and box[1] <= tv < box[1] + box[3]
-
-    linear = weak_gradient_roi(img)
-    assert linear.ok and not any(holds_target(b) for b in linear.candidates)
-    toned = weak_gradient_roi(img, RoiOptions(tone_offset=40.0))
-    assert toned.ok and holds_target(toned.candidates[0])
-    # the box is the target's (100 px square), not the clutter's
-    assert 100 <= toned.candidates[0][2] <= 110 and 100 <= toned.candidates[0][3] <= 110
-    with pytest.raises(ValueError, match="tone_offset"):
-        RoiOptions(tone_offset=-1.0)

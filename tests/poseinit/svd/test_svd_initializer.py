@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 from scenekit import EMPTY_LOOK, TEST_LOOK, pose_errors, rig_pose, target_image
@@ -73,42 +72,6 @@ def test_target_at_another_range_than_the_prior_is_not_forced(initializer, built
     assert "range" in res.reason or "support" in res.reason
 
 
-def _in_shadow_beside_lit_clutter(img: np.ndarray, camera, T: np.ndarray) -> np.ndarray:
-    """The rendered target dimmed to 30 % in a shadow that fades smoothly into a bright
-    wall (170 grey levels) holding twelve brighter squares (230): every strong gradient of
-    the frame is the clutter's, the target's are strong only relative to their brightness
-    (the sunlit-clutter labs)."""
-    from rigcore import geometry as g
-    h, w = img.shape[:2]
-    uv = camera.project(g.transform_points(T, np.zeros((1, 3)))).reshape(2)
-    shade = np.zeros((h, w), np.float32)
-    cv2.circle(shade, (int(uv[0]), int(uv[1])), 260, 1.0, -1)
-    shade = cv2.GaussianBlur(shade, (0, 0), 40)[..., None]
-    out = 0.3 * np.asarray(img, np.float32) * shade + 170.0 * (1.0 - shade)
-    for r in range(3):
-        for k in range(4):
-            u, v = 60 + 150 * k, 120 + 300 * r
-            out[v:v + 100, u:u + 100] = 230.0
-    return np.clip(out, 0, 255).astype(np.uint8)
-
-
-@pytest.mark.parametrize("prior", [1.63, None])
-def test_a_dark_target_beside_brightly_lit_clutter_is_found_on_tone_compressed_gradients(
-        nominal, built, camera, prior):
-    T = rig_pose(10.0, 120.0, -20.0)
-    img = _in_shadow_beside_lit_clutter(target_image(built, T, camera, seed=3, look=EMPTY_LOOK),
-                                        camera, T)
-    plain = SvdInitializer(nominal, camera, SvdOptions(tone_offset=0.0)).estimate(img, prior)
-    assert not plain.success  # every ROI candidate of the grey levels is clutter
-    res = SvdInitializer(nominal, camera).estimate(img, prior)
-    assert res.success, res.reason
-    e_t, e_r = pose_errors(res.T_cam_model, T)
-    # the clean-image bounds, a little wider for a target at 30 % of its contrast
-    assert e_t < 0.03 and e_r < 5.0, (e_t, e_r)
-    # the regular candidates were all searched first, then the tone-compressed one
-    assert res.quality["roi_candidates_tried"] > plain.quality["roi_candidates_tried"]
-
-
 def test_bad_input_is_a_reason_per_frame_not_an_exception(initializer, camera, nominal):
     # a session run must lose nothing: every bad frame or prior gives a reason
     img = np.zeros((camera.height, camera.width), np.uint8)
@@ -135,8 +98,6 @@ def test_bad_input_is_a_reason_per_frame_not_an_exception(initializer, camera, n
         SvdOptions(max_roi_candidates=0)
     with pytest.raises(ValueError, match="prior_tolerance"):
         SvdOptions(prior_tolerance=1.5)
-    with pytest.raises(ValueError, match="tone_offset"):
-        SvdOptions(tone_offset=-5.0)
 
 
 def test_a_model_without_wireframe_says_so_per_frame(nominal, camera):
