@@ -86,6 +86,7 @@ if "_simsweep" not in sys.modules:
 SimSweep = sys.modules["_simsweep"].SimSweep
 
 from labrig.process import silhouette_initializer, svd_initializer  # noqa: E402
+from poseinit.result import reason_kind  # noqa: E402
 from rigcore.confidence import ConfidenceModel, fit_on_sessions, precision_recall  # noqa: E402
 from rigcore.config import SimulationConfig  # noqa: E402
 from rigcore.evaluate import SuccessRule, pose_errors  # noqa: E402
@@ -219,7 +220,7 @@ def run_cell(cell: Cell, methods: tuple[str, ...], step: int, quick: int,
             T = (np.asarray(res.T_cam_model, dtype=float).reshape(-1).tolist() if returned
                  else [math.nan] * 16)
             rows[m].append({"index": frame.index, "returned": returned, "e_t": e_t, "e_r": e_r,
-                            "cpu_s": cpu, "reason": str(res.reason or "").split(":")[0], "q": q,
+                            "cpu_s": cpu, "reason": reason_kind(res.reason), "q": q,
                             "T": T})
         del frame
     for m in methods:

@@ -40,7 +40,6 @@ import argparse  # noqa: E402
 import collections  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
-import re  # noqa: E402
 import resource  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -54,6 +53,7 @@ import numpy as np  # noqa: E402
 from drivers.camera.sim import SimCameraSettings, SimRenderer, sim_factory_calibration  # noqa: E402
 from drivers.world import ManualClock, SimWorld  # noqa: E402
 from labrig.dbcache import load_or_build  # noqa: E402
+from poseinit.result import reason_kind  # noqa: E402
 from poseinit.silhouette.database import (  # noqa: E402
     DatabaseOptions,
     ViewDatabase,
@@ -219,8 +219,7 @@ def main(argv: list[str] | None = None) -> int:
                 et.append(e_t)
                 er.append(e_r)
         else:
-            # group by the reason's kind, not its numbers
-            reasons[re.split(r" \(|: ", res.reason)[0]] += 1
+            reasons[reason_kind(res.reason)] += 1
         if args.compare_every > 0 and k % args.compare_every == 0:
             desc, matches, _ = init.match(image, args.range_prior_m)
             for m in matches:

@@ -49,6 +49,7 @@ sys.modules["_simsweep"] = _simsweep
 _spec.loader.exec_module(_simsweep)
 SimSweep, frame_count = _simsweep.SimSweep, _simsweep.frame_count
 
+from poseinit.result import reason_kind  # noqa: E402
 from poseinit.svd import SvdInitializer  # noqa: E402
 from rigcore.geometry import position_error, rotation_error_rad  # noqa: E402
 
@@ -125,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
                 reasons["pose found but wrong (E_T >= 30 cm or E_R >= 10 deg)"] += 1
         else:
             et = er = float("inf")
-            reasons[res.reason.split(":")[0]] += 1
+            reasons[reason_kind(res.reason)] += 1
         e_t.append(et)
         e_r.append(er)
         ok = et < SUCCESS_T_M and er < SUCCESS_R_DEG

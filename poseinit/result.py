@@ -9,6 +9,7 @@ columns and the confidence model can learn from them.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,3 +43,11 @@ class PoseInitResult:
     def failure(cls, method: str, reason: str, **quality: float) -> PoseInitResult:
         """A result with no pose and the reason."""
         return cls(method=method, success=False, reason=reason, quality=dict(quality))
+
+
+def reason_kind(reason: str) -> str:
+    """The kind of a failure reason, without the frame's own figures: its text before the
+    first ``": "`` or ``" ("`` (the reasons say what failed first, then the numbers), so
+    that a summary counts "the best pose lies far from the image edges for its size" once
+    whatever its ``q_chamfer_rel``."""
+    return re.split(r" \(|: ", str(reason or ""), maxsplit=1)[0].strip()

@@ -196,3 +196,16 @@ def test_support_excess_discounts_what_clutter_gives_by_chance():
     wb = quality(busy, off)
     assert wb["q_support_excess"] < qb["q_support_excess"] - 0.3
     assert wb["q_support_excess"] <= wb["q_support"]
+
+
+def test_a_reason_kind_drops_the_frame_figures():
+    from poseinit.result import reason_kind
+
+    a = ("the best pose lies far from the image edges for its size (q_chamfer_rel 0.0175 > "
+         "max_chamfer_rel 0.0130): it fits clutter or a wrong view")
+    b = a.replace("0.0175", "0.0179")
+    assert reason_kind(a) == reason_kind(b) == "the best pose lies far from the image edges for its size"
+    c = "no pose hypothesis comes near the image edges: the best one is 2.07 px from them"
+    assert reason_kind(c) == "no pose hypothesis comes near the image edges"
+    assert reason_kind("target cut by the image border") == "target cut by the image border"
+    assert reason_kind("") == "" and reason_kind(None) == ""
