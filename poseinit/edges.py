@@ -338,13 +338,16 @@ class DirectionalChamfer:
 
 @functools.lru_cache(maxsize=32)
 def shift_grid(half_px: int, step_px: int = 1) -> NDArray[np.float64]:
-    """The integer image shifts ``(du, dv)`` (G, 2), px, of a square grid: on each axis
-    ``-half_px, -half_px + step_px, ...`` up to at most ``half_px`` (symmetric when
-    ``step_px`` divides ``half_px``), ``du`` varying fastest (``np.meshgrid``'s order).
+    """The integer image shifts ``(du, dv)`` (G, 2), px, of a square grid: on each axis the
+    multiples of ``step_px`` within ``+-half_px`` (symmetric, and the unshifted 0 always in
+    it, also when ``step_px`` does not divide ``half_px``), ``du`` varying fastest
+    (``np.meshgrid``'s order).
     Read-only and made once per size: the scorings of
     :meth:`DirectionalChamfer.score_shifted` ask for the same few grids thousands of times
     per frame."""
-    s = np.arange(-int(half_px), int(half_px) + 1, int(step_px), dtype=float)
+    step = max(1, int(step_px))
+    k = int(half_px) // step
+    s = np.arange(-k, k + 1, dtype=float) * step
     grid = np.stack(np.meshgrid(s, s), axis=-1).reshape(-1, 2)
     grid.setflags(write=False)
     return grid

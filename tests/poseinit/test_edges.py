@@ -203,7 +203,11 @@ def test_shift_grid_is_the_square_grid_du_fastest_and_read_only() -> None:
     g3 = shift_grid(3, 3)
     assert g3.tolist() == [[-3, -3], [0, -3], [3, -3], [-3, 0], [0, 0], [3, 0],
                            [-3, 3], [0, 3], [3, 3]]
-    # from -half in whole steps: symmetric only when the step divides the half-width
+    # whole steps from 0 either way: symmetric, and 0 in it, also when the step does not
+    # divide the half-width (a grid from -half would miss the unshifted pose)
     assert shift_grid(12, 5).shape == (25, 2)
-    assert sorted(set(shift_grid(12, 5)[:, 0])) == [-12, -7, -2, 3, 8]
+    assert sorted(set(shift_grid(12, 5)[:, 0])) == [-10, -5, 0, 5, 10]
+    assert sorted(set(shift_grid(5, 2)[:, 1])) == [-4, -2, 0, 2, 4]
+    assert shift_grid(4, 2).tolist() == [[u, v] for v in (-4, -2, 0, 2, 4)
+                                         for u in (-4, -2, 0, 2, 4)]
     assert shift_grid(3, 3) is g3 and not g3.flags.writeable
