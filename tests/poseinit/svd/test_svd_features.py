@@ -42,6 +42,37 @@ def test_merge_joins_collinear_pieces_and_keeps_parallel_lines():
     assert np.sum(np.abs(out.midpoints[:, 1] - 6.75) < 0.5) == 1  # the parallel line stays
 
 
+def test_merge_does_not_depend_on_the_order_of_the_segments():
+    # components of several members interleaved with singles: each component's merged line
+    # comes from its own members (gathered by one stable sort of the component labels), the
+    # singles come back unchanged, whatever the order the streams listed them in
+    segs = Segments(np.array([
+        [[0, 10], [20, 10.2]], [[22, 10.2], [40, 10.4]], [[42, 10.4], [60, 10.6]],
+        [[500, 0], [500.5, 80]],                                      # a single, vertical
+        [[100, 100], [140, 140]], [[143, 143], [180, 180.5]],        # a diagonal in two
+        [[700, 300], [760, 302]],                                     # another single
+        [[0, 200], [30, 200]], [[29, 200.1], [80, 200.4]],          # overlapping pieces
+    ], float), np.array([1, 2, 1, 2, 1, 2, 1, 2, 2], np.uint8))
+
+    def canon(out: Segments) -> np.ndarray:
+        e = np.sort(out.ends, axis=1)  # each segment's end points in (u, v) order
+        rows = np.column_stack([e.reshape(-1, 4), out.stream])
+        return rows[np.lexsort(rows.T[::-1])]
+
+    ref = canon(merge_segments(segs, angle_deg=2.0, distance_px=2.0, gap_px=6.0))
+    assert len(ref) == 5  # three merged lines, two singles
+    for seed in range(5):
+        p = np.random.default_rng(seed).permutation(len(segs.ends))
+        got = canon(merge_segments(Segments(segs.ends[p], segs.stream[p]), angle_deg=2.0,
+                                   distance_px=2.0, gap_px=6.0))
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
+    # the singles are returned as they came, to the bit; a merged line carries the streams
+    # of its pieces
+    assert any((row[:4] == [500, 0, 500.5, 80]).all() for row in ref)
+    assert any((row[:4] == [700, 300, 760, 302]).all() for row in ref)
+    assert sorted(ref[:, 4].tolist()) == [1, 2, 2, 3, 3]  # the pieces of stream 2 alone stay 2
+
+
 def test_refit_moves_a_coarse_segment_onto_its_edge_pixels():
     edges = np.zeros((60, 200), np.uint8)
     u = np.arange(10, 190)
