@@ -233,7 +233,9 @@ class Samples:
     Attributes
     ----------
     points : (M, 3) metres.
-    segment : (M,) index of the segment each point lies on.
+    segment : (M,) index of the segment each point lies on, non-decreasing (each segment's
+        points in one run: the edge refinement sums the runs, see
+        :func:`poseinit.svd.scoring._edge_step`).
     weight : (M,) weight of each point in the scores and the refinement.
     antenna : (M,) bool, the point lies on an antenna (the only points whose occlusion by
         the body needs testing: the body is convex).
@@ -248,6 +250,10 @@ class Samples:
     antenna_points: Array = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        seg = np.asarray(self.segment)
+        if seg.ndim != 1 or len(seg) != len(self.points) or np.any(seg[1:] < seg[:-1]):
+            raise ValueError("Samples.segment must give one segment index per point, in "
+                             "non-decreasing order (each segment's points together)")
         ant = np.nonzero(self.antenna)[0]
         object.__setattr__(self, "antenna_index", ant)
         object.__setattr__(self, "antenna_points", self.points[ant])

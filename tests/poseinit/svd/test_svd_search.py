@@ -196,3 +196,15 @@ def test_group_distance_is_the_vector_expression_bit_for_bit():
     assert got.shape == (NG, NM, K)
     assert np.array_equal(got, ref) and np.array_equal(got_pre, ref)
     assert np.isinf(ref[:, 0]).all() and np.isfinite(ref[:, 1:]).all()
+
+
+def test_model_samples_keep_each_segment_together(svd_model):
+    # the edge refinement sums each segment's samples as one run
+    for smp in (svd_model.samples, svd_model.coarse_samples):
+        assert np.all(np.diff(smp.segment) >= 0)
+    from poseinit.svd.model import Samples
+
+    smp = svd_model.samples
+    order = np.r_[np.arange(1, len(smp.segment)), 0]  # the first point moved to the end
+    with pytest.raises(ValueError, match="non-decreasing"):
+        Samples(smp.points[order], smp.segment[order], smp.weight[order], smp.antenna[order])
