@@ -84,6 +84,9 @@ if "_simsweep" not in sys.modules:
     sys.modules["_simsweep"] = _simsweep
     _spec.loader.exec_module(_simsweep)
 SimSweep = sys.modules["_simsweep"].SimSweep
+if str(_HERE) not in sys.path:  # the machine-speed reference beside this script
+    sys.path.append(str(_HERE))
+import _speed as speed  # noqa: E402
 
 from labrig.process import silhouette_initializer, svd_initializer  # noqa: E402
 from poseinit.result import reason_kind  # noqa: E402
@@ -468,6 +471,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{sorted({c.seed for c in cells})} (held out: tuning uses seeds 0-4), "
               + (f"{quick} frames per cell" if quick else f"every {args.step}th frame of 429")
               + f"; methods {', '.join(methods)}", flush=True)
+    # the machine's speed before and after: the time targets are judged on raw CPU seconds,
+    # which move 10-15 % between sessions on unchanged code
+    ref0 = None if args.from_frames else speed.measure()
+    if ref0 is not None:
+        print(speed.describe(ref0, "before"), flush=True)
     print(f"confidence fitted on the tuning seeds {list(TUNING_SEEDS)} only "
           + (f"({quick} frames each)" if quick else f"(every {args.train_step}th frame)"), flush=True)
     if args.from_frames:
@@ -608,6 +616,14 @@ def main(argv: list[str] | None = None) -> int:
         verdicts.append((m, "95th percentile time per frame <= 0.8 s",
                          bool(np.percentile(cpu, 95) <= TARGETS["p95_s"]),
                          f"{np.percentile(cpu, 95):.3f} s"))
+    ref1 = None if args.from_frames else speed.measure()
+    if ref0 is not None and ref1 is not None:
+        print(speed.describe(ref1, "after"))
+        ref = 0.5 * (ref0.total_s + ref1.total_s)
+        for m in methods:
+            cpu = np.concatenate([f["cpu"] for f in figures[m]])
+            print(f"  {m:10s} time per frame in reference units (frame CPU-s / reference "
+                  f"CPU-s): median {np.median(cpu) / ref:.3f}, p95 {np.percentile(cpu, 95) / ref:.3f}")
     print()
     print("targets (pose-initializer issue), judged on the held-out cells:")
     for m, name, ok, detail in verdicts:
@@ -628,7 +644,10 @@ def main(argv: list[str] | None = None) -> int:
                  for m, fs in figures.items()}
         args.json.write_text(json.dumps({"cells": [dataclasses.asdict(c) for c in cells],
                                          "figures": clean,
-                                         "verdicts": [list(v) for v in verdicts]}, indent=1))
+                                         "verdicts": [list(v) for v in verdicts],
+                                         "speed_reference_s": [None if r is None else r.total_s
+                                                               for r in (ref0, ref1)]},
+                                        indent=1))
     return 0
 
 

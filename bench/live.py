@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import resource
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -36,6 +37,10 @@ from sessions import open_session, validate_session
 from sessions.calibration_file import write_calibration
 from sessions.results import read_results
 from sessions.truth import read_truth
+
+if str(Path(__file__).resolve().parent) not in sys.path:  # the machine-speed reference
+    sys.path.append(str(Path(__file__).resolve().parent))
+import _speed as speed  # noqa: E402
 
 
 def _sweep_figures(out: Path) -> dict[str, float]:
@@ -116,6 +121,8 @@ def main() -> None:
         f"{cfg.live.nice if args.live_nice is None else args.live_nice}",
         flush=True,
     )
+    ref0 = speed.measure()
+    print(speed.describe(ref0, "before"), flush=True)
     base, cpu_base, wall_base = _run(cfg, root / "without", expected, LiveOptions())
     fig_base = _sweep_figures(root / "without")
     print(f"without --live: {base.status}, {wall_base:.0f} s", flush=True)
@@ -234,6 +241,7 @@ def main() -> None:
     ]
     for name, v, t in live_rows:
         print(f"{name:<{w}}{v!s:>12}   {t}")
+    print(speed.describe(speed.measure(), "after"))
     for r in lv.runs.values():
         print(f"  {r}")
     for s in lv.methods.values():

@@ -71,6 +71,10 @@ from poseinit.silhouette.shape_context import (  # noqa: E402
 )
 from rigcore import geometry as g  # noqa: E402
 
+if str(Path(__file__).resolve().parent) not in sys.path:  # the machine-speed reference
+    sys.path.append(str(Path(__file__).resolve().parent))
+import _speed as speed  # noqa: E402
+
 EDGE_TURN_RAD = 1e-5
 PEER = Path(__file__).resolve().parent / "_sc_contrib_peer.py"
 REF = {"success": 35.0, "et_cm": 14.0, "er_deg": 5.7}
@@ -189,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     n_all = int(math.floor(args.sweep_deg / args.step_deg - 1e-9)) + 1
     n = n_all if args.frames is None else min(n_all, args.frames)
     period = args.step_deg / 1.5
+    ref0 = speed.measure()
+    print(speed.describe(ref0, "before"), flush=True)
     t_start = start_sweep(world)
     print(f"silhouette benchmark: {n} frames every {args.step_deg} deg "
           f"({n_all} in {args.sweep_deg:g} deg), database {len(db)} views, seed {args.seed}",
@@ -264,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{REF['er_deg']:8.1f} deg{'<= 2 deg':>12s}")
     print(f"{'median time per frame':28s}{np.median(wall):12.3f} s{'':>12s}{'<= 0.3 s':>12s}   "
           f"(CPU {np.median(cpu):.3f} s, one thread; p90 wall {np.percentile(wall, 90):.3f} s)")
+    ref = 0.5 * (ref0.total_s + speed.measure().total_s)
+    print(f"{'CPU per frame (ref. units)':28s}{np.median(cpu) / ref:12.3f}     median, p95 "
+          f"{np.percentile(cpu, 95) / ref:.3f} (CPU-s over the machine-speed reference, "
+          f"{ref:.3f} CPU-s on this run)")
     print(f"{'false positives':28s}{fp:14d}   (pose reported but wrong)")
     print(f"{'reported failures':28s}{int((~found).sum()):14d}")
     for r, c in reasons.most_common(6):

@@ -48,6 +48,9 @@ _simsweep = importlib.util.module_from_spec(_spec)
 sys.modules["_simsweep"] = _simsweep
 _spec.loader.exec_module(_simsweep)
 SimSweep, frame_count = _simsweep.SimSweep, _simsweep.frame_count
+if str(_HERE) not in sys.path:  # the machine-speed reference beside this script
+    sys.path.append(str(_HERE))
+import _speed as speed  # noqa: E402
 
 from poseinit.result import reason_kind  # noqa: E402
 from poseinit.svd import SvdInitializer  # noqa: E402
@@ -103,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{'tuning' if args.seed < 100 else 'held-out'}; {lab}), range prior "
           f"{'none' if prior is None else f'{prior:.2f} m'}", flush=True)
 
+    ref0 = speed.measure()
+    print(speed.describe(ref0, "before"), flush=True)
     # peak memory of one estimate (traced once, untimed: tracing slows numpy down)
     first = sweep.frame(indices[0])
     tracemalloc.start()
@@ -165,6 +170,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{'<= 0.5 s':>12s}  {mark(np.median(cpu_a) <= TARGET['time_s'])}")
     print(f"{'time per frame, 95th pct (CPU)':34s}{np.percentile(cpu_a, 95):12.3f} s{'-':>12s}"
           f"{'<= 0.5 s':>12s}  {mark(np.percentile(cpu_a, 95) <= TARGET['time_s'])}")
+    ref = 0.5 * (ref0.total_s + speed.measure().total_s)
+    print(f"{'time per frame, median / p95 (ref.)':34s}{np.median(cpu_a) / ref:8.3f} / "
+          f"{np.percentile(cpu_a, 95) / ref:.3f} reference units (CPU-s over the machine-speed "
+          f"reference, {ref:.3f} CPU-s on this run)")
     print(f"{'time per frame, median / p95 (wall)':34s}{np.median(wall_a):8.3f} / "
           f"{np.percentile(wall_a, 95):.3f} s")
     print(f"{'peak memory of one estimate':34s}{peak_trace / 2**20:11.1f} MB (tracemalloc)")

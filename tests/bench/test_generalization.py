@@ -56,7 +56,12 @@ def test_quick_run_prints_cells_worst_cell_and_targets(tmp_path, capsys):
         line = next(ln for ln in text.splitlines() if target in ln)
         assert line.split(target)[1].split()[0] in ("met", "MISSED")
     assert "peak memory of one estimate" in text
+    # the machine's speed beside the times: before and after, and the frame times in its units
+    assert "machine speed reference (before): " in text
+    assert "machine speed reference (after): " in text
+    assert "time per frame in reference units" in text
     data = json.loads(out.read_text())
+    assert len(data["speed_reference_s"]) == 2 and all(r > 0 for r in data["speed_reference_s"])
     figs = {f["cell"]: f for f in data["figures"]["svd"]}
     assert set(figs) == {1, 6}
     assert figs[1]["prior_m"] is None  # SVD takes no prior: "none" is none
