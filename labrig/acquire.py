@@ -53,7 +53,7 @@ from drivers.mocap import open_mocap
 from drivers.mocap.base import Mocap
 from drivers.opened import Opened
 from drivers.stage import open_stage
-from drivers.stage.base import Stage
+from drivers.stage.base import MotionAborted, Stage
 from drivers.world import SimClock, SimWorld
 from labrig.live import LiveOptions, LiveWorker
 from labrig.runlog import run_log
@@ -533,15 +533,17 @@ class Acquisition:
         log.info("pre-flight passed: %s", "; ".join(self._preflight_notes))
         log.info("session %s %s at frame %d (plan %s, config %s)", self.out,
                  "resumed" if self.resume else "created", first, self.plan, self.cfg.name)
-        total = frame_count(self.cfg.acquisition.sweep_deg, self.cfg.acquisition.step_deg) \
+        full = frame_count(self.cfg.acquisition.sweep_deg, self.cfg.acquisition.step_deg) \
             if self.plan == "sweep" else self.images
-        if self.max_frames is not None:
-            total = min(total, first + self.max_frames)
+        planned = self._planned_frames(full)
+        # --frames bounds this run; the session is complete only when its plan is recorded
+        total = planned if self.max_frames is None else min(planned, first + self.max_frames)
         self.progress.total = total
         self.progress.done = first
         status, reason = "complete", ""
         frames_before = first
         by_user = False
+        cut_by_frames = False  # --frames ended the run as asked: the live backlog is finished
         try:
             with rec.lock:
                 rec.mocap_stream = self.writer.stream("mocap")
@@ -562,13 +564,21 @@ class Acquisition:
                 status, reason, by_user = "interrupted", self.stop.reason, True
             elif self.progress.done < total:
                 status, reason = "interrupted", self.progress.message or "stopped early"
+            elif self.progress.done < planned:
+                cut_by_frames = True
+                status, reason = "interrupted", (
+                    f"stopped after the {self.max_frames} frames --frames asked for: "
+                    f"{planned - self.progress.done} of the session's {planned} remain; "
+                    "record them with --resume")
         except KeyboardInterrupt:
             status, reason, by_user = "interrupted", "interrupted by the user (Ctrl-C)", True
         except (LabrigError, OSError) as e:
             log.exception("the acquisition stopped on a fault")
             status, reason = "interrupted", f"{type(e).__name__}: {e}"
         finally:
-            self._safe_stop_stage()
+            stop_note = self._safe_stop_stage()
+            if stop_note:
+                reason = f"{reason}; {stop_note}" if reason else stop_note
             if self.rig is not None:
                 dropped = self._camera_dropped()
                 with contextlib.suppress(Exception):
@@ -583,13 +593,28 @@ class Acquisition:
                 self.writer.close(status, reason)
             log.info("session %s closed %s%s: %d frames of %d", self.out, status,
                      f" ({reason})" if reason else "", self.progress.done, total)
-            live = self._finish_live(status != "complete")
+            live = self._finish_live(status != "complete" and not cut_by_frames)
             logs.close()
         return AcquisitionSummary(
             self.out, status, reason, self.progress.done - frames_before, total - frames_before,
             self.progress.dropped, self._flagged, time.perf_counter() - t_wall,
             recorded_frames=self.progress.done, stopped_by_user=by_user, live=live,
         )
+
+    def _planned_frames(self, full: int) -> int:
+        """The frames the session plans: a new session records its plan (the plan's frames,
+        or fewer with ``--frames``) in ``metadata.planned_frames``; a resumed one reads it
+        back (the full plan for a session recorded before it was kept)."""
+        if not self.resume:
+            planned = full if self.max_frames is None else min(full, int(self.max_frames))
+            self.writer.update_meta(metadata={"planned_frames": planned})
+            return planned
+        recorded = (self.writer.meta.metadata or {}).get("planned_frames")
+        try:
+            planned = int(recorded)
+        except (TypeError, ValueError):
+            return full
+        return planned if 0 < planned <= full else full
 
     # ------------------------------------------------------------------ live pose
     def _start_live(self, methods: list[str]) -> None:
@@ -654,15 +679,28 @@ class Acquisition:
         except Exception:
             return -1
 
-    def _safe_stop_stage(self) -> None:
-        """Stop the stage first, whatever happened; a stage that does not answer is stopped hard."""
+    def _safe_stop_stage(self) -> str:
+        """Stop the stage first, whatever happened; a stage that does not answer is stopped
+        hard. Returns "" when it stopped, else what to tell the operator (it is logged and
+        goes into the session's reason: the stage may still be turning)."""
         if self.rig is None or self.rig.stage is None:
-            return
+            return ""
         try:
             self.rig.stage.stop(immediate=False)
-        except Exception:
-            with contextlib.suppress(Exception):
-                self.rig.stage.stop(immediate=True)
+            return ""
+        except Exception as e:
+            log.warning("the profiled stop of the stage failed (%s: %s); stopping it hard",
+                        type(e).__name__, e)
+            first = e
+        try:
+            self.rig.stage.stop(immediate=True)
+            return ""
+        except Exception as e:
+            note = (f"the stage could not be stopped ({type(first).__name__}: {first}; then "
+                    f"{type(e).__name__}: {e}): it may still be turning, stop it by hand or "
+                    "switch off its controller")
+            log.error(note)
+            return note
 
     def _record_identities(self, rig: Rig) -> None:
         devices: dict[str, Any] = {}
@@ -742,74 +780,135 @@ class Acquisition:
         log.info("homing the stage")
         self.progress.message = "homing the stage"
         self.on_progress(self.progress)
-        rig.stage.home()
+        # Ctrl-C ends the wait (MotionAborted) and the sweep's cleanup stops the stage
+        rig.stage.home(abort=self.stop.is_set)
 
     # ------------------------------------------------------------------ sweep
     def _sweep(self, rig: Rig, rec: _Recorder, first: int, total: int) -> None:
+        """Home if needed, move to the start, then turn at constant speed and take a frame
+        at every crossing (the stage's status stream drives it). Ctrl-C / SIGTERM end the
+        homing and the move to the start too (not only the sweep); whatever ends it, the
+        stage is stopped, and a stop that fails is logged."""
         a = self.cfg.acquisition
         stage = rig.stage
         stage.enable()
-        self._home_if_needed(rig)
-        with contextlib.suppress(Exception):
-            stage.check_trigger_step(a.step_deg)
-        det = CrossingDetector(a.start_deg, a.step_deg, total, first_index=first)
-        # run-up: reach full speed before the first trigger angle
-        runup_deg = a.speed_deg_s ** 2 / (2 * a.acceleration_deg_s2) + max(0.5 * a.speed_deg_s, 0.5)
-        start_pos = det.nominal(first) - runup_deg
-        self.progress.message = f"moving to the start angle {start_pos:.2f} deg"
-        self.on_progress(self.progress)
-        stage.set_velocity(max(a.speed_deg_s, min(10.0, stage.max_velocity_deg_s)))
-        stage.set_acceleration(a.acceleration_deg_s2)
-        stage.move_to(start_pos)
-        stage.wait_until_stopped(timeout_s=_motion_timeout_s(abs(start_pos) + 360.0, 5.0))
-        if a.settle_s > 0:
-            _sleep_host(rig, a.settle_s)
+        stream = None
+        try:
+            self._home_if_needed(rig)
+            if self.stop.is_set():
+                return
+            with contextlib.suppress(Exception):
+                stage.check_trigger_step(a.step_deg)
+            det = CrossingDetector(a.start_deg, a.step_deg, total, first_index=first)
+            # run-up: reach full speed before the first trigger angle
+            runup_deg = a.speed_deg_s ** 2 / (2 * a.acceleration_deg_s2) + max(0.5 * a.speed_deg_s, 0.5)
+            start_pos = det.nominal(first) - runup_deg
+            self.progress.message = f"moving to the start angle {start_pos:.2f} deg"
+            self.on_progress(self.progress)
+            stage.set_velocity(max(a.speed_deg_s, min(10.0, stage.max_velocity_deg_s)))
+            stage.set_acceleration(a.acceleration_deg_s2)
+            stage.move_to(start_pos, timeout_s=_motion_timeout_s(abs(start_pos) + 360.0, 5.0),
+                          abort=self.stop.is_set)
+            if a.settle_s > 0:
+                _sleep_host(rig, a.settle_s)
+            if self.stop.is_set():
+                return
+            stream = stage.status_stream()
+            self._turn(rig, rec, stream, det, first, total)
+        except MotionAborted:
+            return  # Ctrl-C while homing or moving to the start: run() records why
+        finally:
+            if stream is not None:
+                stream.close()
+            try:
+                stage.stop(immediate=False)
+            except Exception as e:  # run() stops it hard and says so when that fails too
+                log.warning("stopping the stage after the sweep failed: %s: %s",
+                            type(e).__name__, e)
+
+    def _turn(self, rig: Rig, rec: _Recorder, stream: Any, det: CrossingDetector, first: int,
+              total: int) -> None:
+        """The sweep proper: turn at constant speed, a frame at every crossing.
+
+        It watches the stage as well as the frames (a controller may stop the motion
+        without a fault bit: its front panel, another program, a stall its driver sees):
+        it ends with a :class:`DeviceError` when the stage reports no motion after the
+        run-up, when the position stops advancing for ``stage.timeout_s``, when the
+        driver reports a fault found off this thread, or when the sweep outlasts twice
+        its planned duration plus 30 s (host clock)."""
+        a = self.cfg.acquisition
+        stage = rig.stage
         pending: deque[Crossing] = deque()
         timeout_s = self.cfg.stage.timeout_s
-        stream = stage.status_stream()
         t_rate0, n_rate0 = time.perf_counter(), self.progress.done
+        stage.set_velocity(a.speed_deg_s)
+        stage.move_velocity(a.speed_deg_s)
         try:
-            stage.set_velocity(a.speed_deg_s)
-            stage.move_velocity(a.speed_deg_s)
-            try:
-                v_deg_s = float(stage.motion_params().velocity_deg_s) or a.speed_deg_s
-            except Exception:
-                v_deg_s = a.speed_deg_s
-            # run-up samples are not at constant speed: the track starts at full speed
-            track = AngleTrack(velocity_deg_s=v_deg_s)
-            accel_end_s = rig.clock.now() + a.speed_deg_s / a.acceleration_deg_s2
-            self.progress.message = "sweeping"
-            while not det.done or pending:
+            v_deg_s = float(stage.motion_params().velocity_deg_s) or a.speed_deg_s
+        except Exception:
+            v_deg_s = a.speed_deg_s
+        # run-up samples are not at constant speed: the track starts at full speed
+        track = AngleTrack(velocity_deg_s=v_deg_s)
+        t_go = rig.clock.now()
+        accel_end_s = t_go + a.speed_deg_s / a.acceleration_deg_s2
+        # the motion is judged from a little after the run-up (status stamps lag)
+        watch_from_s = accel_end_s + 0.5
+        sweep_s = (a.step_deg * (total - first) + 2.0 * a.speed_deg_s) / a.speed_deg_s
+        deadline_s = t_go + 2.0 * sweep_s + 30.0
+        # the position must advance by a quarter of what the speed gives in timeout_s
+        min_advance_deg = 0.25 * a.speed_deg_s * timeout_s
+        last_pos, last_pos_t = None, t_go
+        self.progress.message = "sweeping"
+        while not det.done or pending:
+            if self.stop.is_set():
+                return
+            s = stream.get(timeout_s=timeout_s)
+            if s is None:
+                raise DeviceTimeout(
+                    f"the stage sent no status for {timeout_s} s during the sweep: check its "
+                    "cable and power; the session keeps every frame recorded so far"
+                )
+            rec.stage_sample(s)
+            # a fault the driver found off this thread (lost connection, garbled
+            # message, a stall its watchdog saw) ends the sweep now, in its own words
+            stage.raise_pending()
+            if s.fault:
+                raise DeviceError(f"the stage reports a fault: {s.fault}")
+            if s.host_time_s >= watch_from_s:
+                if not s.moving:
+                    raise DeviceError(
+                        f"the stage stopped turning at {s.position_deg:.2f} deg during the "
+                        "sweep without reporting a fault (stopped from its front panel or "
+                        "by another program, or stalled): check it, then resume the "
+                        "session with --resume; every frame recorded so far is kept")
+                if last_pos is None or abs(s.position_deg - last_pos) >= min_advance_deg:
+                    last_pos, last_pos_t = s.position_deg, s.host_time_s
+                elif s.host_time_s - last_pos_t > timeout_s:
+                    raise DeviceError(
+                        f"the stage reports motion but its position stayed at "
+                        f"{s.position_deg:.3f} deg for {s.host_time_s - last_pos_t:.1f} s "
+                        "during the sweep (stalled, or its encoder is not counting): check "
+                        "it, then resume the session with --resume")
+            if s.host_time_s > deadline_s:
+                raise DeviceTimeout(
+                    f"the sweep has taken {s.host_time_s - t_go:.0f} s, twice its planned "
+                    f"{sweep_s:.0f} s and more: the stage turns too slowly or the frames do "
+                    "not come; every frame recorded so far is kept")
+            if s.host_time_s >= accel_end_s:
+                track.add(s.host_time_s, s.position_deg)
+            pending.extend(det.feed(s.host_time_s, s.position_deg))
+            while pending:
+                c = pending[0]
+                done = self._take_sweep_frame(rig, rec, c, track)
+                if not done:
+                    break  # the stage track does not yet reach the exposure time
+                pending.popleft()
+                self.progress.done = c.index + 1
+                dt = time.perf_counter() - t_rate0
+                self.progress.rate_hz = (self.progress.done - n_rate0) / dt if dt > 0 else 0.0
+                self.on_progress(self.progress)
                 if self.stop.is_set():
                     return
-                s = stream.get(timeout_s=timeout_s)
-                if s is None:
-                    raise DeviceTimeout(
-                        f"the stage sent no status for {timeout_s} s during the sweep: check its "
-                        "cable and power; the session keeps every frame recorded so far"
-                    )
-                rec.stage_sample(s)
-                if s.fault:
-                    raise DeviceError(f"the stage reports a fault: {s.fault}")
-                if s.host_time_s >= accel_end_s:
-                    track.add(s.host_time_s, s.position_deg)
-                pending.extend(det.feed(s.host_time_s, s.position_deg))
-                while pending:
-                    c = pending[0]
-                    done = self._take_sweep_frame(rig, rec, c, track)
-                    if not done:
-                        break  # the stage track does not yet reach the exposure time
-                    pending.popleft()
-                    self.progress.done = c.index + 1
-                    dt = time.perf_counter() - t_rate0
-                    self.progress.rate_hz = (self.progress.done - n_rate0) / dt if dt > 0 else 0.0
-                    self.on_progress(self.progress)
-                    if self.stop.is_set():
-                        return
-        finally:
-            stream.close()
-            with contextlib.suppress(Exception):
-                stage.stop(immediate=False)
 
     def _take_sweep_frame(self, rig: Rig, rec: _Recorder, c: Crossing, track: AngleTrack) -> bool:
         """Take (once) and record the frame of crossing ``c``; False while the angle is not known yet."""

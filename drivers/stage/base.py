@@ -75,6 +75,12 @@ class StageFaultError(DeviceError):
         super().__init__(message)
 
 
+class MotionAborted(Exception):  # noqa: N818 (a request, not an error of the device)
+    """A wait for the stage to come to rest was given up because the caller asked
+    (``abort`` of :meth:`Stage.wait_until_stopped`, e.g. Ctrl-C): the stage may still be
+    moving, and the caller stops it."""
+
+
 class TriggerStepWarning(UserWarning):
     """The frame step is not a whole number of encoder counts on this stage."""
 
@@ -381,9 +387,19 @@ class Stage(ABC):
             raise exc
 
     def _check_open(self) -> None:
+        self._check_not_closed()
+        self._raise_pending()
+
+    def _check_not_closed(self) -> None:
         if self._closed:
             raise DeviceStateError("the stage driver is closed; open a new one")
-        self._raise_pending()
+
+    def raise_pending(self) -> None:
+        """Raise the fault the driver found off the caller's thread (a lost connection, a
+        garbled message, a stall its watchdog saw), if any: a caller that only reads the
+        status stream (:meth:`status_stream`) calls this to learn of it at once, rather
+        than at its next command."""
+        self._check_open()
 
     # ------------------------------------------------------------------ identity and state
     def identify(self) -> StageIdentity:
@@ -476,10 +492,12 @@ class Stage(ABC):
         st = self.latest_status
         return st if st is not None else self._do_request_status()
 
-    def home(self, *, wait: bool = True, timeout_s: float | None = None) -> None:
+    def home(self, *, wait: bool = True, timeout_s: float | None = None,
+             abort: Callable[[], bool] | None = None) -> None:
         """Find the home switch; the position reads 0 afterwards.
 
-        ``timeout_s`` (host clock) defaults to a full turn at the homing speed plus margin.
+        ``timeout_s`` (host clock) defaults to a full turn at the homing speed plus margin;
+        ``abort`` as in :meth:`wait_until_stopped`.
         """
         self._check_open()
         if not self.allow_homing:
@@ -490,10 +508,12 @@ class Stage(ABC):
         barrier = self._do_request_status()
         if wait:
             self.wait_until_stopped(timeout_s or self._homing_timeout_s(), _barrier=barrier,
-                                    _homing=True)
+                                    _homing=True, abort=abort)
 
-    def move_to(self, angle_deg: float, *, wait: bool = True, timeout_s: float | None = None) -> None:
-        """Move to the absolute angle ``angle_deg`` (continuous, not wrapped)."""
+    def move_to(self, angle_deg: float, *, wait: bool = True, timeout_s: float | None = None,
+                abort: Callable[[], bool] | None = None) -> None:
+        """Move to the absolute angle ``angle_deg`` (continuous, not wrapped); ``abort`` as
+        in :meth:`wait_until_stopped`."""
         angle_deg = self._finite(angle_deg, "angle_deg")
         self._check_open()
         st = self._require_ready("move")
@@ -501,7 +521,7 @@ class Stage(ABC):
         barrier = self._do_request_status()
         if wait:
             self.wait_until_stopped(timeout_s or self._move_timeout_s(angle_deg - st.position_deg),
-                                    _barrier=barrier, _target_deg=angle_deg)
+                                    _barrier=barrier, _target_deg=angle_deg, abort=abort)
 
     def move_by(self, delta_deg: float, *, wait: bool = True, timeout_s: float | None = None) -> None:
         """Move by ``delta_deg`` from the present position."""
@@ -530,9 +550,14 @@ class Stage(ABC):
         self._do_request_status()
 
     def stop(self, immediate: bool = False, *, wait: bool = True, timeout_s: float | None = None) -> None:
-        """Stop: a profiled deceleration, or ``immediate`` (abrupt)."""
-        self._check_open()
+        """Stop: a profiled deceleration, or ``immediate`` (abrupt).
+
+        The stop is sent even when the driver holds a fault found off the caller's thread
+        (a garbled message, a stall): that fault is raised after it, so that a caller
+        stopping the stage because something went wrong does stop it."""
+        self._check_not_closed()
         self._do_stop(bool(immediate))
+        self._raise_pending()
         barrier = self._do_request_status()
         if wait:
             self.wait_until_stopped(timeout_s or self._stop_timeout_s(), _barrier=barrier)
@@ -574,10 +599,14 @@ class Stage(ABC):
 
     # ------------------------------------------------------------------ waiting
     def wait_until_stopped(self, timeout_s: float | None = None, *, _barrier: StageStatus | None = None,
-                           _target_deg: float | None = None, _homing: bool = False) -> StageStatus:
+                           _target_deg: float | None = None, _homing: bool = False,
+                           abort: Callable[[], bool] | None = None) -> StageStatus:
         """Block until the stage is at rest; returns the status that showed it.
 
         ``timeout_s`` is in host-clock seconds (default: a stop from full speed).
+        ``abort`` is polled while waiting (every status sample, at least every 20 ms):
+        when it returns True the wait ends with :class:`MotionAborted` and the stage is
+        left as it is (the caller stops it), so that Ctrl-C does not wait out a homing.
         Raises :class:`StageFaultError` when the controller reports a fault or the
         stage came to rest away from the target, :class:`~rigcore.errors.DeviceTimeout`
         when the motion outlasts ``timeout_s`` or the controller falls silent.
@@ -590,6 +619,9 @@ class Stage(ABC):
         last_fresh = time.monotonic()
         while True:
             self._raise_pending()
+            if abort is not None and abort():
+                raise MotionAborted("the wait for the stage to come to rest was given up on "
+                                    "request; the stage may still be moving")
             with self._cond:
                 st, seq = self._latest, self._status_seq
             if seq != last_seq:

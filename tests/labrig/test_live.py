@@ -148,7 +148,10 @@ def test_resume_resumes_the_live_results(tmp_path, methods):
     n_before = first.recorded_frames
     # the live methods come from the session (metadata.live), as with labrig acquire --resume
     second = Acquisition(rig_config(), out, resume=True, max_frames=2).run()
-    assert second.status == "complete" and second.live.status == "complete"
+    # --frames 2 bounds the run, not the session's plan of 40: the session stays resumable,
+    # and the live worker, stopped as planned, finishes what was recorded
+    assert second.status == "interrupted" and "--frames" in second.reason
+    assert second.live.status == "complete"
     n = len(open_session(out).frames)
     assert n == n_before + 2
     est = read_results(out, "markers")
