@@ -510,9 +510,14 @@ class Acquisition:
 
         Raises :class:`PreflightError` (a :class:`DeviceError`) when a device fails its
         pre-flight check, and :class:`ConfigError` for a configuration the devices
-        refuse: in both cases nothing was written.
+        refuse: in both cases nothing was written. A resume of a session that another
+        writer has open raises :class:`SessionError` before any device is opened.
         """
         t_wall = time.perf_counter()
+        if self.resume:
+            # refused before the pre-flight opens the devices, which the process that is
+            # recording the session may be using (SessionWriter.resume refuses it again)
+            SessionWriter.check_no_writer(self.out)
         live_methods = self.live_options.check() \
             if self.plan == "sweep" and self.live_options.enabled else []
         rec = _Recorder()

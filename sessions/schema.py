@@ -61,6 +61,12 @@ IMAGE_FORMATS = {"png": ".png", "tiff": ".tiff"}
 TMP_SUFFIX = ".tmp"
 """Suffix of a file being written; renamed to its final name once complete."""
 
+WRITER_LOCK_FILE = ".writer.lock"
+"""The session writer's lock file (top level of the folder): while a :class:`SessionWriter`
+is open it holds an exclusive ``flock`` on it, so that one process at a time writes a
+session. Its text (the holder's PID, host and start time) is for messages only; the file
+stays after the writer closes and is never part of the recorded data."""
+
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 """Allowed names of streams, truth tables and result methods (one safe path component)."""
 

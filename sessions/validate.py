@@ -48,6 +48,7 @@ from sessions.schema import (
     TMP_SUFFIX,
     TRUTH_COLUMNS,
     TRUTH_DIR,
+    WRITER_LOCK_FILE,
     Column,
     pose_column_names,
     split_flags,
@@ -58,7 +59,8 @@ QUAT_NORM_TOL = 5e-4
 """Allowed | |q| - 1 | of a stored quaternion: the mocap driver's own test for a tracked pose
 (``| |q|^2 - 1 | < 1e-3``); float32 NatNet quaternions are within about 1e-7."""
 
-_TOP_LEVEL = {META_FILE, FRAMES_FILE, IMAGES_DIR, STREAMS_DIR, TRUTH_DIR, RESULTS_DIR, LOGS_DIR}
+_TOP_LEVEL = {META_FILE, FRAMES_FILE, IMAGES_DIR, STREAMS_DIR, TRUTH_DIR, RESULTS_DIR, LOGS_DIR,
+              WRITER_LOCK_FILE}
 
 RULES: dict[str, str] = {
     "not_a_session": "no readable session.yaml mapping",

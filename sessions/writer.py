@@ -9,7 +9,11 @@ Guarantees (see ``docs/session-format.md``):
 * every image and every YAML file is written under a temporary name and renamed;
 * so a process killed at any moment leaves a session that :func:`open_session`
   opens: its status is still ``running`` on disk, which the reader reports as
-  ``interrupted``, and a half-written last row is reported and ignored.
+  ``interrupted``, and a half-written last row is reported and ignored;
+* one writer at a time: an open writer holds an exclusive lock on the session's
+  ``.writer.lock`` (:mod:`sessions._lock`), so a second :meth:`SessionWriter.resume`,
+  in this process or another, is refused while it is open; the system drops the lock
+  when the process dies, even by ``kill -9``, so a crashed session stays resumable.
 
 Typical use::
 
@@ -45,6 +49,7 @@ from sessions._files import (
     plain,
     utc_now_iso,
 )
+from sessions._lock import WriterLock, check_no_writer
 from sessions._table import TableAppender, create_table, read_header, read_table, repair_tail
 from sessions.images import write_image_file
 from sessions.meta import SessionMeta, load_meta
@@ -124,7 +129,11 @@ class SessionWriter(ClosesOnExit):
 
     def __init__(self, path: Path, meta: SessionMeta, *, durable: bool, png_compression: int,
                  frames_before: int = 0, images_before: set[int] | None = None, last_index: int = -1,
-                 rows_before: Mapping[tuple[str, str], int] | None = None) -> None:
+                 rows_before: Mapping[tuple[str, str], int] | None = None,
+                 writer_lock: WriterLock | None = None) -> None:
+        # the one-writer lock, taken by create/resume before anything was written; released
+        # by close(). A writer made directly (no lock given) takes it here.
+        self._writer_lock = writer_lock if writer_lock is not None else WriterLock.acquire(Path(path))
         self.path = Path(path)
         self.meta = meta
         self.durable = durable
@@ -137,7 +146,11 @@ class SessionWriter(ClosesOnExit):
         self._tables: dict[tuple[str, str], StreamWriter] = {}
         # rows already in each (folder, name) table when this writer opened the session
         self._rows_before: dict[tuple[str, str], int] = dict(rows_before or {})
-        self._frames = TableAppender(self.path / FRAMES_FILE, FRAME_COLUMNS, FRAMES_FILE, durable)
+        try:
+            self._frames = TableAppender(self.path / FRAMES_FILE, FRAME_COLUMNS, FRAMES_FILE, durable)
+        except BaseException:
+            self._writer_lock.release()
+            raise
 
     # ------------------------------------------------------------------ making one
     @classmethod
@@ -153,6 +166,9 @@ class SessionWriter(ClosesOnExit):
             ``rig`` may be a ``RigConfig``, ``camera`` a ``CameraModel``.
         durable : fsync every row, image and YAML file (survive power loss, slower).
         png_compression : zlib level 0-9 of PNG images (lossless at every level).
+
+        The new writer holds the session's one-writer lock (``.writer.lock``) from before
+        the folder appears at ``path`` until it is closed.
 
         Raises
         ------
@@ -173,8 +189,13 @@ class SessionWriter(ClosesOnExit):
         m.status = "running"
         m.created_utc = utc_now_iso()
         tmp = path.parent / f".{path.name}.creating-{os.getpid()}-{secrets.token_hex(4)}"
+        lock: WriterLock | None = None
         try:
             tmp.mkdir()
+            # locked inside the folder still under its temporary name: when the rename makes it
+            # a session at `path`, it is already locked (the open file follows the rename), so
+            # no resume can get in between
+            lock = WriterLock.acquire(tmp, path)
             (tmp / IMAGES_DIR).mkdir()
             (tmp / STREAMS_DIR).mkdir()
             atomic_write_bytes(tmp / META_FILE, m.to_yaml().encode(), durable)
@@ -182,11 +203,15 @@ class SessionWriter(ClosesOnExit):
             os.replace(tmp, path)  # an empty folder at path is replaced atomically
             if durable:
                 fsync_dir(path.parent)
-        except OSError as e:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise SessionError(f"cannot create session {path}: {e}") from None
+        except BaseException as e:
+            if lock is not None:
+                lock.release()
+            if isinstance(e, OSError):
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise SessionError(f"cannot create session {path}: {e}") from None
+            raise
         log.debug("created session %s (%s)", path, m.kind)
-        return cls(path, m, durable=durable, png_compression=png_compression)
+        return cls(path, m, durable=durable, png_compression=png_compression, writer_lock=lock)
 
     @classmethod
     def resume(cls, path: str | Path, *, durable: bool = False, png_compression: int = 3) -> SessionWriter:
@@ -195,23 +220,33 @@ class SessionWriter(ClosesOnExit):
         A half-written last row of each table is cut off and leftover temporary
         files are removed; every complete row and image is kept. New frames must
         have an index after :attr:`last_index`. The resume time is recorded in
-        ``resumed_utc``. Only one process may write a session at a time.
+        ``resumed_utc``.
+
+        Only one writer may write a session at a time: the session's lock
+        (``.writer.lock``) is taken first, before anything is repaired or removed, and
+        held until :meth:`close`. A session whose status is still ``running`` because its
+        recorder was killed can be resumed (the system released that process's lock); one
+        whose writer is still open, in this process or another, is refused.
 
         Raises
         ------
-        SessionError : not a session, an unknown schema version, or a complete session.
+        SessionError : not a session, an unknown schema version, a complete session, or a
+            session that another writer is recording (the message names its PID).
         """
         path = Path(path)
-        m, _ = load_meta(path)
-        if m.schema_version not in SUPPORTED_SCHEMA_VERSIONS:
-            raise SessionError(
-                f"cannot resume {path}: schema version {m.schema_version!r} is not one this "
-                f"labrig writes ({SUPPORTED_SCHEMA_VERSIONS})"
-            )
-        if m.status == "complete":
-            raise SessionError(
-                f"cannot resume {path}: the session is complete. Record a new session instead"
-            )
+        _check_resumable(path, load_meta(path)[0])  # before a lock file is made in a non-session
+        lock = WriterLock.acquire(path)
+        try:
+            return cls._resume_locked(path, lock, durable, png_compression)
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _resume_locked(cls, path: Path, lock: WriterLock, durable: bool,
+                       png_compression: int) -> SessionWriter:
+        m, _ = load_meta(path)  # again, under the lock: the last writer may have just closed it
+        _check_resumable(path, m)
         for d in (IMAGES_DIR, STREAMS_DIR, TRUTH_DIR):
             if (path / d).is_dir():
                 for f in (path / d).iterdir():
@@ -242,10 +277,24 @@ class SessionWriter(ClosesOnExit):
         m.resumed_utc = [*list(m.resumed_utc or []), utc_now_iso()]
         w = cls(path, m, durable=durable, png_compression=png_compression,
                 frames_before=len(t.df), images_before=images, last_index=last,
-                rows_before=rows_before)
-        w._write_meta()
+                rows_before=rows_before, writer_lock=lock)
+        try:
+            w._write_meta()
+        except BaseException:
+            w._release()
+            raise
         log.debug("resumed session %s after frame %d (%d frames kept)", path, last, len(t.df))
         return w
+
+    @staticmethod
+    def check_no_writer(path: str | Path) -> None:
+        """SessionError (naming the holder's PID) if a writer has the session open now.
+
+        For a command that wants to refuse early, before it opens devices for instance;
+        it writes nothing and keeps no lock, so only :meth:`resume` itself guarantees one
+        writer (a writer may still open the session between this check and the resume).
+        """
+        check_no_writer(Path(path))
 
     # ------------------------------------------------------------------ recording
     def write_image(self, index: int, image: NDArray) -> str:
@@ -337,7 +386,8 @@ class SessionWriter(ClosesOnExit):
             self._write_meta()
 
     def close(self, status: str = "complete", reason: str = "") -> None:
-        """Close every table and write the final status (``complete`` or ``interrupted``).
+        """Close every table, write the final status (``complete`` or ``interrupted``) and
+        release the session's one-writer lock (even when writing the status fails).
 
         Closing twice does nothing.
         """
@@ -347,13 +397,16 @@ class SessionWriter(ClosesOnExit):
             if self._closed:
                 return
             self._closed = True
-            self._frames.close()
-            for t in self._tables.values():
-                t.close()
-            self.meta.status = status
-            self.meta.reason = "" if status == "complete" else (reason or "interrupted")
-            self.meta.ended_utc = utc_now_iso()
-            self._write_meta()
+            try:
+                self._frames.close()
+                for t in self._tables.values():
+                    t.close()
+                self.meta.status = status
+                self.meta.reason = "" if status == "complete" else (reason or "interrupted")
+                self.meta.ended_utc = utc_now_iso()
+                self._write_meta()
+            finally:
+                self._writer_lock.release()
             log.debug("closed session %s: %s %s", self.path, status, self.meta.reason)
 
     @property
@@ -366,6 +419,16 @@ class SessionWriter(ClosesOnExit):
         return self._frames_before + self._frames.rows_written
 
     # ------------------------------------------------------------------ internals
+    def _release(self) -> None:
+        """Close the files and release the lock without writing a status (as a killed process
+        would leave the session: ``running`` on disk). For failures while opening, and tests."""
+        with self._lock:
+            self._closed = True
+            self._frames.close()
+            for t in self._tables.values():
+                t.close()
+            self._writer_lock.release()
+
     def _check_open(self) -> None:
         if self._closed:
             raise SessionError(f"session {self.path} is closed: nothing more can be written to it")
@@ -422,6 +485,18 @@ class SessionWriter(ClosesOnExit):
         with self._lock:
             self.meta.counts = self._counts()
             atomic_write_bytes(self.path / META_FILE, self.meta.to_yaml().encode(), self.durable)
+
+
+def _check_resumable(path: Path, m: SessionMeta) -> None:
+    if m.schema_version not in SUPPORTED_SCHEMA_VERSIONS:
+        raise SessionError(
+            f"cannot resume {path}: schema version {m.schema_version!r} is not one this "
+            f"labrig writes ({SUPPORTED_SCHEMA_VERSIONS})"
+        )
+    if m.status == "complete":
+        raise SessionError(
+            f"cannot resume {path}: the session is complete. Record a new session instead"
+        )
 
 
 def _check_index(index: Any) -> int:

@@ -10,7 +10,10 @@ file ``SN<serial>.conf``. The command exits 3 (device error) and points to
 from __future__ import annotations
 
 import dataclasses
+import os
 import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -20,7 +23,8 @@ from drivers.stage import sim as stage_sim
 from labrig.acquire import Acquisition, PreflightError, StopRequest
 from labrig.cli import main
 from rigcore import config as cfgmod
-from sessions import open_session, validate_session
+from rigcore.errors import SessionError
+from sessions import SessionWriter, open_session, validate_session
 
 
 def _free_udp_port() -> int:
@@ -137,3 +141,34 @@ def test_a_run_that_ends_without_frames_suggests_no_resume(tmp_path, capsys):
     assert "pre-flight passed" in text and "closed interrupted" in text
     assert "DeviceTimeout" in text
     assert validate_session(tmp_path / "s").ok
+
+
+def test_a_resume_of_a_session_being_recorded_is_refused_before_the_pre_flight(tmp_path,
+                                                                                monkeypatch):
+    """``labrig acquire --resume S`` from a second terminal while S is still recording (a run
+    that looks hung): refused, naming the recorder's PID, before any device is opened."""
+    cfg = rig_config(sweep_deg=4 * 0.84)
+    out = tmp_path / "s"
+    w = SessionWriter.create(out, {"kind": "sweep", "rig": cfgmod.to_dict(cfg),
+                                   "metadata": {"plan": "sweep", "simulated": True}})
+    try:
+        w.append_frame({"index": 0, "nominal_angle_deg": 0.0, "trigger_host_time_s": 1.0})
+        before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+        def no_preflight(self, rec=None):
+            raise AssertionError("the pre-flight ran")
+
+        monkeypatch.setattr(Acquisition, "preflight", no_preflight)
+        with pytest.raises(SessionError, match="only one writer"):
+            Acquisition(cfg, out, resume=True).run()
+        # the command, from another process: exit 1 and what to do
+        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+        r = subprocess.run([sys.executable, "-m", "labrig", "acquire", "--resume", str(out),
+                            "--quiet"], env=env, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 1, r.stdout + r.stderr
+        assert f"being recorded by another process (PID {os.getpid()}" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+        after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+        assert after == before  # no log, no repair, no resumed_utc
+    finally:
+        w.close("interrupted", "test")

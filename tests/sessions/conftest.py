@@ -25,9 +25,9 @@ def make_session(tmp_path: Path) -> Callable[..., Path]:
         if close:
             w.close(close, "test" if close == "interrupted" else "")
         else:
-            w._frames.close()  # leave it 'running' on disk, as a killed process would
-            for t in w._tables.values():
-                t.close()
+            # leave it 'running' on disk, its files closed and its lock released, as a killed
+            # process would
+            w._release()
         return path
 
     return make

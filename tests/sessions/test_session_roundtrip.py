@@ -304,7 +304,8 @@ def test_update_meta_merges_and_rewrites_atomically(tmp_path):
     with pytest.raises(ValueError):
         w.update_meta(status="complete")
     w.close()
-    assert not list((tmp_path / "s").glob(".*"))
+    # no temporary file is left; the one dot-file is the writer's lock file, which stays
+    assert [p.name for p in (tmp_path / "s").glob(".*")] == [".writer.lock"]
 
 
 def test_calibration_session_uses_the_same_table_with_empty_angles(tmp_path):
