@@ -141,6 +141,40 @@ def repair_tail(path: Path) -> int:
         return len(data) - keep
 
 
+def cut_rows_after(path: Path, last_index: int, durable: bool = False) -> int:
+    """Drop the rows of the CSV table ``path`` whose ``index`` column exceeds
+    ``last_index`` (rewritten atomically); rows whose index does not parse are kept (the
+    validator reports them). Returns the rows dropped (0, the file untouched, without an
+    ``index`` column or without such rows)."""
+    data = Path(path).read_bytes()
+    lines = data.split(b"\n")
+    if not lines or not lines[0].strip():
+        return 0
+    try:
+        header = _split_line(lines[0].decode("utf-8").rstrip("\r"))
+    except (UnicodeDecodeError, csv.Error):
+        return 0
+    if "index" not in header:
+        return 0
+    k = header.index("index")
+    keep, dropped = [lines[0]], 0
+    for line in lines[1:]:
+        if not line.strip():
+            continue
+        try:
+            idx = float(_split_line(line.decode("utf-8").rstrip("\r"))[k])
+        except (UnicodeDecodeError, csv.Error, IndexError, ValueError):
+            keep.append(line)
+            continue
+        if math.isfinite(idx) and idx > last_index:
+            dropped += 1
+        else:
+            keep.append(line)
+    if dropped:
+        atomic_write_bytes(Path(path), b"\n".join(keep) + b"\n", durable)
+    return dropped
+
+
 class TableAppender:
     """Append rows to an existing CSV table, one ``write`` + ``flush`` per row.
 

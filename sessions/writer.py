@@ -50,7 +50,14 @@ from sessions._files import (
     utc_now_iso,
 )
 from sessions._lock import WriterLock, check_no_writer
-from sessions._table import TableAppender, create_table, read_header, read_table, repair_tail
+from sessions._table import (
+    TableAppender,
+    create_table,
+    cut_rows_after,
+    read_header,
+    read_table,
+    repair_tail,
+)
 from sessions.images import write_image_file
 from sessions.meta import SessionMeta, load_meta
 from sessions.schema import (
@@ -247,6 +254,7 @@ class SessionWriter(ClosesOnExit):
                        png_compression: int) -> SessionWriter:
         m, _ = load_meta(path)  # again, under the lock: the last writer may have just closed it
         _check_resumable(path, m)
+        _check_frames_resumable(path)  # before anything is changed
         for d in (IMAGES_DIR, STREAMS_DIR, TRUTH_DIR):
             if (path / d).is_dir():
                 for f in (path / d).iterdir():
@@ -264,12 +272,23 @@ class SessionWriter(ClosesOnExit):
         last = int(t.df["index"].max()) if len(t.df) else -1
         images = {int(hit.group(1)) for f in (path / IMAGES_DIR).iterdir()
                   if (hit := IMAGE_FILE_RE.match(f.name))}
+        missing = sorted(int(i) for i in t.df["index"] if int(i) not in images)
+        if missing:
+            # resuming cannot bring them back, nor make it worse: said, not refused
+            log.warning("session %s: %d recorded frame(s) have no image file (first: frame %d); "
+                        "the session will not pass labrig check until they are restored",
+                        path, len(missing), missing[0])
         rows_before = {}
         for folder, declared in ((STREAMS_DIR, m.streams), (TRUTH_DIR, m.truth_tables)):
             for name in declared or {}:
                 p = path / folder / f"{name}.csv"
                 if p.is_file():
                     repair_tail(p)
+                    if folder == TRUTH_DIR:
+                        # a truth row written after a frames row that was then lost (the
+                        # frames row cut by the kill): the frame is recorded again, with its
+                        # own truth, so the old one goes
+                        cut_rows_after(p, last, durable)
                     rows_before[(folder, name)] = max(0, p.read_bytes().count(b"\n") - 1)
         m.status = "running"
         m.reason = ""
@@ -497,6 +516,47 @@ def _check_resumable(path: Path, m: SessionMeta) -> None:
         raise SessionError(
             f"cannot resume {path}: the session is complete. Record a new session instead"
         )
+
+
+def _check_frames_resumable(path: Path) -> None:
+    """Refuse to resume a session whose frame table resuming would record over or make
+    worse, before anything is changed: ``frames.csv`` missing while images are recorded,
+    rows that are not valid (other than a half-written last one, which a kill leaves and
+    resume cuts), indices out of order, or images of frames after the one a kill can leave
+    in flight (its image is written before its row). The remedy is ``labrig check``."""
+    images = sorted(int(hit.group(1)) for f in (path / IMAGES_DIR).iterdir()
+                    if (hit := IMAGE_FILE_RE.match(f.name))) if (path / IMAGES_DIR).is_dir() else []
+    fix = (f"run `labrig check {path}` to see what is damaged; restore it from a copy, or "
+           "record a new session")
+    frames_file = path / FRAMES_FILE
+    if not frames_file.exists():
+        if images:
+            raise SessionError(
+                f"cannot resume {path}: {FRAMES_FILE} is missing but {len(images)} images are "
+                f"recorded (frames {images[0]}-{images[-1]}): resuming would record over them; "
+                + fix)
+        return
+    t = read_table(frames_file, FRAMES_FILE, FRAME_COLUMNS)
+    # the last line cut by a kill is a warning; any other problem is damage
+    errors = [p for p in t.problems if p.severity == "error"]
+    if errors:
+        shown = "; ".join(f"line {p.line}: {p.message}" for p in errors[:3])
+        more = f" (and {len(errors) - 3} more)" if len(errors) > 3 else ""
+        raise SessionError(f"cannot resume {path}: {FRAMES_FILE} is damaged ({shown}{more}); "
+                           + fix)
+    idx = np.asarray(t.df["index"], dtype=float)
+    if len(idx) > 1 and not np.all(np.diff(idx) > 0):
+        k = int(np.flatnonzero(np.diff(idx) <= 0)[0])
+        raise SessionError(
+            f"cannot resume {path}: {FRAMES_FILE} has frame {int(idx[k + 1])} after frame "
+            f"{int(idx[k])} (indices must increase); " + fix)
+    last = int(idx[-1]) if len(idx) else -1
+    beyond = [i for i in images if i > last + 1]
+    if beyond:
+        raise SessionError(
+            f"cannot resume {path}: {len(beyond)} images are recorded after the last frame of "
+            f"{FRAMES_FILE} ({last}; first: frame {beyond[0]}): resuming would record over them; "
+            + fix)
 
 
 def _check_index(index: Any) -> int:
