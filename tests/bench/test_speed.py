@@ -3,22 +3,22 @@ timed in CPU seconds, that benchmarks print beside their frame times."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import sys
 from pathlib import Path
 
 import cv2
 
-SPEED = Path(__file__).resolve().parents[2] / "bench" / "_speed.py"
+BENCH = Path(__file__).resolve().parents[2] / "bench"
 
 
 def load_speed():
-    spec = importlib.util.spec_from_file_location("bench_speed", SPEED)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_speed"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    # the benchmarks find it beside them (bench/ on sys.path), as here
+    if str(BENCH) not in sys.path:
+        sys.path.append(str(BENCH))
+    import _speed
+
+    return _speed
 
 
 def test_reference_times_each_part_and_restores_the_thread_pool():
