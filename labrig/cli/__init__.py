@@ -92,8 +92,34 @@ def cli(verbose: int, log_file: Path | None) -> None:
     configure(verbose, log_file)
 
 
+def _unexpected(e: Exception) -> int:
+    """The last resort: one line for an exception no command turned into a LabrigError.
+
+    The traceback goes to the DEBUG log only (``-vv`` on the console, ``--log-file``), and to
+    the run's log in the session folder when the error ended a run; the line says where.
+    """
+    logging.getLogger("labrig.cli").debug("unexpected error", exc_info=True)
+    where: Path | None = None
+    try:
+        # imported here: labrig.runlog imports sessions (pandas), which `labrig --help` avoids
+        from labrig.runlog import failed_run_log
+
+        where = failed_run_log(e)
+    except Exception:  # noqa: BLE001 - the last resort must not fail itself
+        where = None
+    hint = (f"details in the log {where}" if where is not None else
+            "details in the log: rerun with 'labrig -vv ...' or 'labrig --log-file PATH ...'")
+    message = str(e).strip() or "(no message)"
+    click.echo(f"labrig: error: {type(e).__name__}: {message} ({hint})", err=True)
+    return EXIT_INVALID
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Console entry point: a LabrigError becomes a one-line message and its exit status."""
+    """Console entry point: a LabrigError becomes a one-line message and its exit status.
+
+    Any other exception (a bug, an unforeseen failure) becomes one line too, with exit
+    status 1, never a traceback (:func:`_unexpected`); Ctrl-C is status 130.
+    """
     try:
         # without standalone mode click returns (not raises) a sub-command's ctx.exit(n) code
         rv = cli.main(args=argv, prog_name="labrig", standalone_mode=False)
@@ -109,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger("labrig.cli").debug("error", exc_info=True)
         click.echo(f"labrig: error: {e}", err=True)
         return exit_status(e)
+    except Exception as e:  # the last resort: the user sees one line, the log the traceback
+        return _unexpected(e)
     finally:
         reset()
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0

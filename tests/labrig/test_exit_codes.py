@@ -117,3 +117,45 @@ def test_root_command_summaries_fit(capsys):
     lines = [ln for ln in listing.splitlines()[1:] if ln.strip()]
     assert {ln.split()[0] for ln in lines} == set(COMMANDS)
     assert not any("..." in ln for ln in lines), listing
+
+
+def test_an_unexpected_error_is_one_line_and_status_1(tmp_path, capsys, monkeypatch):
+    """The last resort of ``main``: a bug in a command prints no traceback; the traceback
+    is at DEBUG (``-vv``, ``--log-file``) and the line says how to see it."""
+    import labrig.report
+
+    def boom(*_args, **_kwargs):
+        raise RuntimeError("kaboom")
+
+    monkeypatch.setattr(labrig.report, "build_report", boom)
+    assert main(["report", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert err.strip() == ("labrig: error: RuntimeError: kaboom (details in the log: rerun with "
+                           "'labrig -vv ...' or 'labrig --log-file PATH ...')")
+    log_file = tmp_path / "debug.log"
+    assert main(["--log-file", str(log_file), "report", str(tmp_path)]) == 1
+    assert "Traceback" not in capsys.readouterr().err
+    text = log_file.read_text()
+    assert "Traceback" in text and "RuntimeError: kaboom" in text
+
+
+def test_an_unexpected_error_in_a_run_points_to_the_run_log(tmp_path, capsys):
+    """Inside a run's session log (labrig.runlog.run_log) the traceback goes to that file."""
+    from labrig.cli import _unexpected
+    from labrig.runlog import failed_run_log, run_log
+
+    session = tmp_path / "s"
+    session.mkdir()
+    with pytest.raises(ZeroDivisionError) as info, run_log(session, "calibrate") as path:
+        1 / 0  # noqa: B018
+    assert failed_run_log(info.value) == path
+    assert "Traceback" in path.read_text() and "ZeroDivisionError" in path.read_text()
+    assert _unexpected(info.value) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("labrig: error: ZeroDivisionError: division by zero (details in the log ")
+    assert str(path) in err and "Traceback" not in err
+    # a LabrigError is the command's own message: not marked, no traceback in the run log
+    with pytest.raises(LabrigError) as info, run_log(session, "calibrate") as path:
+        raise LabrigError("expected")
+    assert failed_run_log(info.value) is None and "Traceback" not in path.read_text()
