@@ -23,6 +23,13 @@ from numpy.typing import NDArray
 from rigcore.optics import CameraModel
 
 
+def aruco_dictionaries() -> list[str]:
+    """The names of the predefined ArUco dictionaries of this OpenCV (``DICT_5X5_100``...)."""
+    # OpenCV's own list: its builds differ (the AprilTag ones came later), so none is hard-coded
+    return sorted(n for n in dir(cv2.aruco)
+                  if n.startswith("DICT_") and isinstance(getattr(cv2.aruco, n), int))
+
+
 @dataclass(frozen=True)
 class BoardSpec:
     """A calibration board.
@@ -50,6 +57,9 @@ class BoardSpec:
             raise ValueError("board needs columns, rows >= 2 and square_m > 0")
         if self.kind == "charuco" and not (0 < self.marker_m < self.square_m):
             raise ValueError("a ChArUco marker must be smaller than its square")
+        if self.kind == "charuco" and self.dictionary not in aruco_dictionaries():
+            raise ValueError(f"unknown ArUco dictionary {self.dictionary!r}; OpenCV has: "
+                             + ", ".join(aruco_dictionaries()))
 
     def object_points(self) -> NDArray[np.float32]:
         """(K, 3) chessboard inner-corner positions on the board plane, metres."""

@@ -29,6 +29,7 @@ bit-identical to the one computed.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import logging
@@ -107,8 +108,14 @@ def write_calibration(path: str | Path, data: dict[str, Any]) -> Path:
     text = HEADER + yaml.safe_dump(out, sort_keys=False, default_flow_style=None, width=120)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(p)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(p)
+    except BaseException:
+        # a failed write (p a folder, a full disk, Ctrl-C) leaves no half-written file behind
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise
     return p
 
 

@@ -4,7 +4,8 @@
 calibrates the camera on its support; ``labrig calibrate --intrinsics IMAGES...``
 estimates a camera model from chessboard or ChArUco images. A calibration with
 problems exits with status 1 (``labrig: error: ...``, via :func:`labrig.cli.main`) and
-writes nothing unless ``--force``; a usage error exits 2.
+writes nothing unless ``--force``; a usage error exits 2. An existing output file (or
+the calibration's report folder) is never replaced without ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,26 @@ def _board(kind: str, size: str, square_mm: float, marker_mm: float, dictionary:
         raise click.BadParameter(str(e)) from None
 
 
+def _refuse_existing(target: Path, report_dir: Path | None, overwrite: bool) -> None:
+    """A usage error (exit 2) when the output file (or its report folder) would be replaced.
+
+    Checked before the calibration runs (it takes a while) and before anything is written:
+    labrig never writes over work without being asked to.
+    """
+    if target.is_dir():
+        raise click.BadParameter(f"{target} is a folder: give the calibration file to write "
+                                 "(e.g. --out calibration.yaml)", param_hint="--out")
+    if overwrite:
+        return
+    if target.exists():
+        raise click.UsageError(f"{target} exists: choose another --out file, or pass "
+                               "--overwrite to replace it")
+    if report_dir is not None and report_dir.exists() and (
+            not report_dir.is_dir() or any(report_dir.iterdir())):
+        raise click.UsageError(f"{report_dir} exists and is not empty: choose another --out "
+                               "file, pass --no-report, or --overwrite to replace it")
+
+
 def _options(intrinsics_sigma: str | None):
     """Calibration options from the command line (None: the session's rig configuration's)."""
     if intrinsics_sigma is None:
@@ -47,14 +68,16 @@ def _options(intrinsics_sigma: str | None):
 
 @click.command("calibrate", short_help="Calibrate the camera to its tracked support.")
 @click.argument("paths", nargs=-1, type=click.Path(path_type=Path), metavar="SESSION | --intrinsics IMAGES...")
-@click.option("--out", type=click.Path(path_type=Path), default=None,
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Calibration file to write (default SESSION/calibration.yaml; "
-                   "intrinsics.yaml with --intrinsics).")
+                   "intrinsics.yaml with --intrinsics); an existing one only with --overwrite.")
 @click.option("--prior", type=click.Path(path_type=Path, exists=True), default=None,
               help="A previous calibration file: the rough first pose for the association.")
 @click.option("--force", is_flag=True, help="Write the calibration even when problems were found.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an existing calibration file and its report folder.")
 @click.option("--no-report", is_flag=True, help="Do not draw the detections and residual plots.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of RANSAC and the Monte Carlo.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of RANSAC and the Monte Carlo.")
 @click.option("--intrinsics-sigma", default=None, metavar="zed-factory|exact|FX,FY,CX,CY,K1,K2",
               help="1-sigma errors of the session's camera model (px, px, px, px, -, -): the prior "
                    "of the corrections the calibration estimates, and part of its bounds; "
@@ -70,7 +93,7 @@ def _options(intrinsics_sigma: str | None):
 @click.option("--marker-mm", type=float, default=18.0, show_default=True, help="ChArUco marker side, mm.")
 @click.option("--dictionary", default="DICT_5X5_100", show_default=True, help="ChArUco ArUco dictionary.")
 def calibrate(paths: tuple[Path, ...], out: Path | None, prior: Path | None, force: bool,
-              no_report: bool, seed: int, intrinsics_sigma: str | None, intrinsics: bool, board: str,
+              overwrite: bool, no_report: bool, seed: int, intrinsics_sigma: str | None, intrinsics: bool, board: str,
               board_size: str, square_mm: float, marker_mm: float, dictionary: str) -> None:
     """Calibrate the camera's optical frame to its tracked support from the session SESSION.
 
@@ -84,6 +107,7 @@ def calibrate(paths: tuple[Path, ...], out: Path | None, prior: Path | None, for
             raise click.UsageError("--intrinsics needs image files or a folder")
         spec = _board(board, board_size, square_mm, marker_mm, dictionary)
         target = out or Path("intrinsics.yaml")
+        _refuse_existing(target, None, overwrite)
         r = run_intrinsics(list(paths), target, spec)
         c = r.camera
         click.echo(f"camera model from {len(r.used)} images: fx={c.fx:.2f} fy={c.fy:.2f} "
@@ -94,8 +118,12 @@ def calibrate(paths: tuple[Path, ...], out: Path | None, prior: Path | None, for
         return
     if len(paths) != 1:
         raise click.UsageError("give exactly one SESSION folder (or --intrinsics IMAGES...)")
-    run = run_calibration(paths[0], out, prior, force, not no_report, seed,
-                          _options(intrinsics_sigma))
+    options = _options(intrinsics_sigma)
+    # the same defaults as run_calibration: SESSION/calibration.yaml, its report beside it
+    target = out if out is not None else paths[0] / "calibration.yaml"
+    _refuse_existing(target, None if no_report else target.with_name(target.stem + "_report"),
+                     overwrite)
+    run = run_calibration(paths[0], out, prior, force, not no_report, seed, options)
     res = run.result
     T = res.T_support_cam
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)

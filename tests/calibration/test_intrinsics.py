@@ -109,3 +109,14 @@ def test_board_not_found_and_bad_input(chessboard_images):
     with pytest.raises(ValueError):
         BoardSpec("charuco", 5, 5, 0.02, 0.03)
     assert board.object_points()[1, 0] == pytest.approx(0.025)
+
+
+def test_an_unknown_aruco_dictionary_is_refused_with_the_valid_names():
+    from calibration.intrinsics import aruco_dictionaries
+
+    names = aruco_dictionaries()
+    assert "DICT_5X5_100" in names and all(n.startswith("DICT_") for n in names)
+    with pytest.raises(ValueError, match="unknown ArUco dictionary 'NOPE'.*DICT_5X5_100"):
+        BoardSpec("charuco", 7, 5, 0.03, 0.022, "NOPE")
+    # a chessboard has no markers: its dictionary is not looked at
+    BoardSpec("chessboard", 9, 6, 0.025, dictionary="NOPE")

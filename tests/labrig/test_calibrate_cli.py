@@ -309,3 +309,62 @@ def test_the_rig_states_the_mocaps_systematic_error(rig, tmp_path):
                         rig_config={"mocap": {"systematic_rotation_deg": "small"}})
     with pytest.raises(Exception, match="systematic"):
         load_inputs(bad)
+
+
+def test_out_is_a_file_and_nothing_is_overwritten_without_asking(tmp_path, rig, capsys):
+    """--out a folder is a usage error (no ``.tmp`` left); an existing file, or a second run
+    on the same session, is refused (exit 2, the file untouched) unless --overwrite."""
+    s = write_session(tmp_path / "cal", rig.images, rig.T_world_support, rig.markers_world)
+    folder = tmp_path / "outdir"
+    folder.mkdir()
+    code, out, err = run([s, "--out", folder, "--no-report"], capsys)
+    assert code == 2 and "outdir" in err and "Traceback" not in err
+    assert not (tmp_path / "outdir.tmp").exists() and not any(folder.iterdir())
+    mine = tmp_path / "precious.yaml"
+    mine.write_text("mine\n")
+    code, out, err = run([s, "--out", mine, "--no-report"], capsys)
+    assert code == 2 and "exists" in err and "--overwrite" in err
+    assert mine.read_text() == "mine\n"
+    assert run([s, "--no-report"], capsys)[0] == 0
+    first = (s / "calibration.yaml").read_text()
+    code, out, err = run([s, "--no-report", "--seed", "4"], capsys)
+    assert code == 2 and "calibration.yaml exists" in err and "--overwrite" in err
+    assert (s / "calibration.yaml").read_text() == first
+    code, out, err = run([s, "--no-report", "--seed", "4", "--overwrite"], capsys)
+    assert code == 0, err
+    assert load_calibration(s / "calibration.yaml").status == "ok"
+    # an earlier report folder counts too: it is not mixed with a new one's images
+    (tmp_path / "other_report").mkdir()
+    (tmp_path / "other_report" / "residuals.png").write_bytes(b"old")
+    code, out, err = run([s, "--out", tmp_path / "other.yaml"], capsys)
+    assert code == 2 and "other_report" in err and not (tmp_path / "other.yaml").exists()
+    # intrinsics: the same rule
+    code, out, err = run(["--intrinsics", tmp_path, "--out", mine], capsys)
+    assert code == 2 and "--overwrite" in err and mine.read_text() == "mine\n"
+
+
+def test_write_calibration_leaves_no_temporary_file(tmp_path, rig):
+    from sessions.calibration_file import write_calibration
+
+    folder = tmp_path / "calibration.yaml"
+    folder.mkdir()
+    data = {"T_support_cam": {"matrix": np.eye(4).tolist()},
+            "covariance": {"matrix": (np.eye(6) * 1e-8).tolist()}}
+    with pytest.raises(OSError):
+        write_calibration(folder, data)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["calibration.yaml"]
+
+
+def test_a_negative_seed_is_a_usage_error(tmp_path, rig, capsys):
+    s = write_session(tmp_path / "cal", rig.images[:3], rig.T_world_support[:3], rig.markers_world)
+    code, out, err = run([s, "--seed", "-5"], capsys)
+    assert code == 2 and "--seed" in err and "Traceback" not in err
+    assert not (s / "calibration.yaml").exists()
+
+
+def test_an_unknown_charuco_dictionary_is_a_usage_error(tmp_path, capsys):
+    (tmp_path / "imgs").mkdir()
+    code, out, err = run(["--intrinsics", tmp_path / "imgs", "--board", "charuco",
+                          "--dictionary", "NOPE"], capsys)
+    assert code == 2 and "unknown ArUco dictionary 'NOPE'" in err and "DICT_5X5_100" in err
+    assert "Traceback" not in err
