@@ -422,6 +422,13 @@ class MocapConfig:
         doc=("the mocap's systematic rotation error of a static body (1 sigma per axis); "
              "as systematic_position_mm")))
 
+    def __post_init__(self) -> None:
+        # one rigid body cannot be both: the ground truth is the pose of one relative to the other
+        if self.target_body == self.support_body:
+            raise ValueError(f"target_body and support_body are both {self.target_body!r}: the "
+                             "target and the camera support are two rigid bodies, each with its "
+                             "own name in Motive")
+
 
 @dataclass(frozen=True)
 class AcquisitionConfig:
@@ -461,7 +468,8 @@ class SimulationConfig:
 
     seed: int = field(default=0, metadata=limits(ge=0, doc=(
         "seeds the whole simulated lab; tune on 0-4, report on 100 and up")))
-    time_scale: float = field(default=1.0, metadata=limits(gt=0, le=10000, doc=(
+    # a floor, not just > 0: at 1e-9 a one-frame run would take years and look hung
+    time_scale: float = field(default=1.0, metadata=limits(ge=0.01, le=10000, doc=(
         "simulated seconds per real second")))
     target_distance_mm: float = field(default=1630.0, metadata=limits(gt=100, le=20000, unit="mm", doc=(
         "range: camera to the target's centre")))

@@ -22,11 +22,17 @@ def _default_out(plan: str) -> Path:
 
 
 def _with_time_scale(cfg: cfgmod.RigConfig, time_scale: float | None) -> cfgmod.RigConfig:
+    """``cfg`` with ``simulation.time_scale`` (simulated seconds per real second) set to the
+    option's value, checked against that key's own limits (a usage error, exit 2)."""
     if time_scale is None:
         return cfg
-    if not time_scale > 0:
-        raise click.BadParameter("must be > 0", param_hint="--time-scale")
-    return dataclasses.replace(cfg, simulation=dataclasses.replace(cfg.simulation, time_scale=time_scale))
+    # through the configuration's own check: one source of truth for the key's limits
+    data = {**cfgmod.to_dict(cfg.simulation), "time_scale": time_scale}
+    try:
+        simulation = cfgmod.from_dict(cfgmod.SimulationConfig, data, "simulation")
+    except ConfigError as e:
+        raise click.BadParameter(str(e), param_hint="--time-scale") from None
+    return dataclasses.replace(cfg, simulation=simulation)
 
 
 def load_resume_config(session: Path) -> cfgmod.RigConfig:

@@ -449,3 +449,17 @@ def test_signal_or_kill_leaves_readable_session(tmp_path: Path, sig: int) -> Non
     if sig == signal.SIGTERM:
         assert rc == 130  # interrupted by the operator, not a device error
         assert "SIGTERM" in s.meta.reason
+
+
+@pytest.mark.parametrize("value", ["inf", "nan", "1e9", "1e-9", "0", "-1"])
+def test_time_scale_is_held_to_the_configurations_limits(value, capsys):
+    """--time-scale sets simulation.time_scale: the same limits as in rig.yaml, exit 2."""
+    from rigcore.config import SimulationConfig, _range_text
+
+    rc = main(["acquire", "--frames", "1", "--time-scale", value, "--print-config"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--time-scale" in err and "simulation.time_scale" in err, err
+    md = next(f.metadata for f in dataclasses.fields(SimulationConfig) if f.name == "time_scale")
+    assert value in ("inf", "nan") or _range_text(md) in err
+    assert main(["acquire", "--frames", "1", "--time-scale", "20", "--print-config"]) == 0
+    assert "time_scale: 20.0" in capsys.readouterr().out

@@ -166,3 +166,16 @@ def test_dump_and_load_round_trip_of_a_non_default_rig(tmp_path):
     assert load(RigConfig, p) == rig
     assert load_rig(p) == rig
     assert from_dict(RigConfig, yaml.safe_load(text)) == rig
+
+
+def test_the_target_and_the_support_are_different_bodies(tmp_path):
+    """One rigid body cannot be both (the simulated lab refused it with a ValueError, exit 1):
+    a configuration error naming both keys."""
+    p = tmp_path / "rig.yaml"
+    p.write_text("mocap: {target_body: camera_support}\n")
+    with pytest.raises(ConfigError) as e:
+        load_rig(p)
+    msg = str(e.value)
+    assert msg.startswith(f"{p}: mocap: ") and "target_body" in msg and "support_body" in msg
+    assert "'camera_support'" in msg
+    assert load_rig(None).mocap.target_body != load_rig(None).mocap.support_body
