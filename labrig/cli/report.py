@@ -2,9 +2,46 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import click
+
+
+def _finite(_ctx: click.Context, param: click.Parameter, value: float) -> float:
+    """A click callback: refuse NaN and infinities (click.FloatRange lets NaN through)."""
+    if value is not None and not math.isfinite(value):
+        raise click.BadParameter(f"must be a finite number, got {value!r}", param=param)
+    return value
+
+
+def refuse_foreign_folder(out: Path, session: Path) -> None:
+    """A usage error (exit 2) unless ``out`` can take the report: absent, empty, or the
+    folder of an earlier report (which is replaced), never inside the session.
+
+    An earlier report folder holds the report's own ``report.html`` and ``summary.yaml``
+    and no ``session.yaml``: anything else may be someone's work.
+    """
+    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
+    from sessions.schema import META_FILE
+
+    o, s = out.resolve(), session.resolve()
+    if o == s or s in o.parents:
+        raise click.UsageError(f"{out} is inside the session {session}: the report goes beside "
+                               "it (leave --out out for SESSION-report), a session holds only "
+                               "what labrig records and processes")
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise click.BadParameter(f"{out} is a file: give a folder", param_hint="--out")
+    if not any(out.iterdir()):
+        return
+    earlier_report = ((out / "report.html").is_file() and (out / "summary.yaml").is_file()
+                      and not (out / META_FILE).exists())
+    if not earlier_report:
+        raise click.UsageError(f"{out} exists and is not empty, and is not an earlier report "
+                               "of 'labrig report': choose a new --out folder (an earlier "
+                               "report's folder is replaced)")
 
 
 @click.command("report", short_help="Write the evaluation report of a session.")
@@ -20,11 +57,11 @@ import click
               help="Other processed sessions to fit the confidence model on (repeatable); each "
                    "is evaluated with the calibration recorded in it.")
 @click.option("--max-position-error-cm", type=click.FloatRange(min=0, min_open=True), default=30.0,
-              show_default=True, help="Success bound on E_T.")
+              show_default=True, callback=_finite, help="Success bound on E_T.")
 @click.option("--max-rotation-error-deg", type=click.FloatRange(min=0, min_open=True),
-              default=10.0, show_default=True, help="Success bound on E_R.")
+              default=10.0, show_default=True, callback=_finite, help="Success bound on E_R.")
 @click.option("--target-precision", type=click.FloatRange(0, 1, min_open=True), default=0.95,
-              show_default=True,
+              show_default=True, callback=_finite,
               help="Confidence threshold: a pose is confident when its modelled probability of "
                    "success is at least this.")
 def report(session: Path, out: Path | None, calibration: Path | None, methods: tuple[str, ...],
@@ -37,8 +74,18 @@ def report(session: Path, out: Path | None, calibration: Path | None, methods: t
     one self-contained report.html and PNG files.
     """
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
-    from labrig.report import build_report
+    from labrig.report import build_report, default_report_dir
     from rigcore.evaluate import SuccessRule
+
+    for t in train:
+        # the confidence is judged out of sample: fitted on other sessions, reported on this one
+        if t.resolve() == session.resolve():
+            raise click.BadParameter(
+                f"{t} is the session being reported: a confidence model fitted on it would "
+                "give in-sample figures; give other processed sessions, or leave --train out "
+                "(the session is then split into alternate blocks of stage angle)",
+                param_hint="--train")
+    refuse_foreign_folder(out if out is not None else default_report_dir(session), session)
 
     rule = SuccessRule(max_position_error_cm / 100.0, max_rotation_error_deg)
     rep = build_report(session, out, calibration=calibration, methods=list(methods) or None,

@@ -146,3 +146,63 @@ def test_command_line(processed, tmp_path):
     assert (out / "report.html").exists()
     assert "E_T &lt; 5 cm" in (out / "report.html").read_text()
     assert main(["report", str(processed.path), "--out", str(tmp_path / "x")]) == 1  # no calibration
+
+
+def test_out_takes_only_a_new_folder_or_an_earlier_report(processed, tmp_path, capsys):
+    """--out refuses a folder of other work, a session, or a place inside the session
+    (exit 2, nothing written there); an earlier report's folder is replaced."""
+    from labrig.cli import main
+    from sessions.calibration_file import write_calibration
+
+    cal = write_calibration(tmp_path / "cal.yaml", {
+        "T_support_cam": {"matrix": processed.T_support_cam.tolist()},
+        "covariance": {"matrix": np.eye(6).tolist()}})
+    before = sorted(p.name for p in processed.path.iterdir())
+
+    def report(out):
+        rc = main(["report", str(processed.path), "--calibration", str(cal), "--out", str(out)])
+        return rc, capsys.readouterr().err
+
+    rc, err = report(processed.path)
+    assert rc == 2 and "inside the session" in err
+    rc, err = report(processed.path / "results" / "rep")
+    assert rc == 2 and "inside the session" in err
+    other = tmp_path / "other"
+    shutil.copytree(processed.path, other)  # a session elsewhere
+    rc, err = report(other)
+    assert rc == 2 and "not an earlier report" in err and not (other / "report.html").exists()
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "keep.txt").write_text("precious")
+    rc, err = report(busy)
+    assert rc == 2 and "not empty" in err and sorted(p.name for p in busy.iterdir()) == ["keep.txt"]
+    assert sorted(p.name for p in processed.path.iterdir()) == before
+    rep = tmp_path / "rep"
+    assert report(rep)[0] == 0
+    first = (rep / "summary.yaml").stat().st_mtime_ns
+    rc, err = report(rep)  # an earlier report: replaced
+    assert rc == 0, err
+    assert (rep / "summary.yaml").stat().st_mtime_ns >= first and (rep / "report.html").is_file()
+
+
+@pytest.mark.parametrize("option,value", [("--target-precision", "nan"),
+                                          ("--max-position-error-cm", "nan"),
+                                          ("--max-position-error-cm", "inf"),
+                                          ("--max-rotation-error-deg", "inf")])
+def test_non_finite_bounds_are_usage_errors(processed, tmp_path, capsys, option, value):
+    from labrig.cli import main
+
+    rc = main(["report", str(processed.path), "--out", str(tmp_path / "r"), option, value])
+    err = capsys.readouterr().err
+    assert rc == 2 and option in err and "finite" in err and not (tmp_path / "r").exists()
+
+
+def test_training_on_the_session_reported_is_refused(processed, tmp_path, capsys):
+    """The confidence is judged out of sample (README, the report's module docstring):
+    --train with the session itself would report in-sample figures."""
+    from labrig.cli import main
+
+    rc = main(["report", str(processed.path), "--out", str(tmp_path / "r"),
+               "--train", str(processed.path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--train" in err and "in-sample" in err and not (tmp_path / "r").exists()
