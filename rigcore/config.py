@@ -18,6 +18,7 @@ import dataclasses
 import functools
 import math
 import numbers
+import re
 import types
 import typing
 from collections.abc import Callable
@@ -187,7 +188,9 @@ def _convert(tp: Any, value: Any, path: str, md: dict[str, Any] | None = None) -
             raise ConfigError(f"expected a number, got {value!r}", path)
         value = float(value)
         if value != value or value in (float("inf"), float("-inf")):
-            raise ConfigError(f"must be finite, got {value!r}", path)
+            allowed = f" {_range_text(md)}" if md and _range_text(md) else ""
+            raise ConfigError(f"must be finite, got {value!r} (YAML's .nan and .inf are not "
+                              f"numbers to use here): give a number{allowed}", path)
         _check_range(value, path, md)
         return value
     if tp is str:
@@ -291,16 +294,79 @@ def read_text_file(path: str | Path, what: str, error: Callable[[str], Exception
         raise error(f"cannot read {what} {p}: {e}") from None
 
 
+# PyYAML's float rule (YAML 1.1's) wants a dot and a signed exponent: 1.63e3, 1e-9 and 1E5
+# would be strings. The usual fix: the same rule with the dot and the exponent's sign optional.
+_FLOAT_RE = re.compile(r"""^(?:
+     [-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+    |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+    |[-+]?[0-9][0-9_]*(?::[0-5]?[0-9])+\.[0-9_]*
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$""", re.X)
+
+
+class ConfigLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` for configuration files: exponents without a dot are floats
+    (``1.63e3``, ``1e-9``, ``1E5``); duplicate keys are refused by :func:`load_yaml`."""
+
+
+ConfigLoader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_RE, list("-+0123456789."))
+
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+def _refuse_duplicate_keys(node: yaml.Node, path: str, source: str, seen: set[int]) -> None:
+    """A ConfigError naming the key path and the lines of a key given twice in one mapping.
+
+    YAML says keys are unique, but PyYAML keeps the last silently: a setting typed twice
+    would be half-ignored. Keys merged in with ``<<`` may be overridden, as YAML intends.
+    """
+    if id(node) in seen:  # an alias: checked where its anchor is
+        return
+    seen.add(id(node))
+    if isinstance(node, yaml.MappingNode):
+        first: dict[Any, yaml.Node] = {}
+        for key_node, value_node in node.value:
+            if key_node.tag == _MERGE_TAG:
+                _refuse_duplicate_keys(value_node, path, source, seen)
+                continue
+            key = key_node.value if isinstance(key_node, yaml.ScalarNode) else id(key_node)
+            sub = f"{path}.{key}" if path else str(key)
+            if key in first:
+                was = first[key].start_mark
+                now = key_node.start_mark
+                raise ConfigError(
+                    f"duplicate key at line {now.line + 1}, column {now.column + 1} (first at "
+                    f"line {was.line + 1}, column {was.column + 1}): give each key once",
+                    sub, source)
+            first[key] = key_node
+            _refuse_duplicate_keys(value_node, sub, source, seen)
+    elif isinstance(node, yaml.SequenceNode):
+        for k, item in enumerate(node.value):
+            _refuse_duplicate_keys(item, f"{path}[{k}]", source, seen)
+
+
 def load_yaml(path: str | Path) -> Any:
-    """Read YAML with ``yaml.safe_load``; a syntax error is a ConfigError with line and column."""
+    """Read a configuration file's YAML (:class:`ConfigLoader`: safe, exponents are floats).
+
+    A syntax error is a ConfigError with line and column; a key given twice in one mapping
+    is a ConfigError with its key path and lines.
+    """
     p = Path(path)
     text = read_text_file(p, "configuration file")
+    loader = ConfigLoader(text)
     try:
-        return yaml.safe_load(text)
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _refuse_duplicate_keys(node, "", str(p), set())
+        return loader.construct_document(node)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         raise ConfigError(f"YAML syntax error{where}: {getattr(e, 'problem', e)}", source=str(p)) from None
+    finally:
+        loader.dispose()
 
 
 def load(cls: type[C], path: str | Path) -> C:

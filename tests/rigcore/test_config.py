@@ -179,3 +179,42 @@ def test_the_target_and_the_support_are_different_bodies(tmp_path):
     assert msg.startswith(f"{p}: mocap: ") and "target_body" in msg and "support_body" in msg
     assert "'camera_support'" in msg
     assert load_rig(None).mocap.target_body != load_rig(None).mocap.support_body
+
+
+def test_a_key_given_twice_is_refused_with_its_path_and_lines(tmp_path):
+    p = tmp_path / "rig.yaml"
+    p.write_text("acquisition: {speed_deg_s: 1, speed_deg_s: 2}\n")
+    with pytest.raises(ConfigError) as e:
+        load_rig(p)
+    assert str(e.value) == (f"{p}: acquisition.speed_deg_s: duplicate key at line 1, column 31 "
+                            "(first at line 1, column 15): give each key once")
+    p.write_text("name: a\nmocap:\n  rate_hz: 100\nname: b\n")
+    with pytest.raises(ConfigError, match=r": name: duplicate key at line 4, column 1 \(first at line 1"):
+        load_rig(p)
+    # the same key in different mappings, and keys merged with << then overridden, are fine
+    p.write_text("base: &b {timeout_s: 1.0, model: HDR50}\n")
+    assert config.load_yaml(p) == {"base": {"timeout_s": 1.0, "model": "HDR50"}}
+    p.write_text("x: &b {timeout_s: 1.0}\nstage: {<<: *b, timeout_s: 3.0}\ncamera: {timeout_s: 1}\n")
+    assert config.load_yaml(p)["stage"] == {"timeout_s": 3.0}
+
+
+@pytest.mark.parametrize("text,value", [("1.63e3", 1630.0), ("1e-9", 1e-9), ("1E5", 1e5),
+                                        ("-2e+2", -200.0), ("1630", 1630), ("1.5", 1.5)])
+def test_numbers_with_an_exponent_are_numbers(tmp_path, text, value):
+    p = tmp_path / "rig.yaml"
+    p.write_text(f"v: {text}\nw: '1e3'\nmodel: K10CR1\n")
+    data = config.load_yaml(p)
+    assert data["v"] == value and type(data["v"]) is type(value)
+    assert data["w"] == "1e3" and data["model"] == "K10CR1"  # quoted: a string
+    p.write_text(f"acquisition: {{range_prior_mm: {text.lstrip('-')}}}\n")
+    if float(text.lstrip("-")) > 0.5:
+        assert load_rig(p).acquisition.range_prior_mm == pytest.approx(float(text.lstrip("-")))
+
+
+def test_nan_where_a_number_is_needed_says_so(tmp_path):
+    p = tmp_path / "rig.yaml"
+    p.write_text("acquisition: {range_prior_mm: .nan}\n")
+    with pytest.raises(ConfigError) as e:
+        load_rig(p)
+    assert "acquisition.range_prior_mm: must be finite, got nan" in str(e.value)
+    assert "> 0 and <= 100000 mm" in str(e.value)
