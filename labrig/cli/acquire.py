@@ -98,6 +98,12 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
     from labrig.acquire import Acquisition, StopRequest
     from labrig.live import LiveOptions
 
+    if out is not None and print_config:
+        raise click.UsageError("--print-config prints the configuration and records nothing: "
+                               "--out has no meaning with it; leave one of them out")
+    if out is not None and resume is not None:
+        raise click.UsageError(f"--resume continues the session in {resume} itself: do not "
+                               "give --out (to record a new session, leave --resume out)")
     if resume is not None:
         if config_path is not None:
             raise click.UsageError("--resume uses the configuration recorded in the session; "

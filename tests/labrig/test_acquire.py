@@ -463,3 +463,15 @@ def test_time_scale_is_held_to_the_configurations_limits(value, capsys):
     assert value in ("inf", "nan") or _range_text(md) in err
     assert main(["acquire", "--frames", "1", "--time-scale", "20", "--print-config"]) == 0
     assert "time_scale: 20.0" in capsys.readouterr().out
+
+
+def test_out_with_print_config_or_resume_is_a_usage_error(tmp_path, capsys):
+    """--out was silently ignored beside --print-config and --resume: refused (exit 2)."""
+    rc = main(["acquire", "--print-config", "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--print-config" in err and "--out" in err and not (tmp_path / "x").exists()
+    old = tmp_path / "old"
+    old.mkdir()
+    rc = main(["acquire", "--resume", str(old), "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--resume" in err and "--out" in err and not (tmp_path / "x").exists()
