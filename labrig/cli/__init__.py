@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import logging
 import sys
+import warnings
 from pathlib import Path
 
 import click
@@ -114,6 +115,32 @@ def _unexpected(e: Exception) -> int:
     return EXIT_INVALID
 
 
+def _warnings_to_log(seen: set[str]):  # noqa: ANN202 - a warnings.showwarning
+    """A ``warnings.showwarning`` that logs each warning once, as one WARNING line.
+
+    Python prints a warning with its source line, once per place that warns: the stage's
+    TriggerStepWarning came twice (the driver, then the pre-flight). A user wants the
+    message once; it is logged under the warning's module's name, so a run log open at
+    the time holds it too.
+    """
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: object = None, line: str | None = None) -> None:
+        text = f"{category.__name__}: {message}"
+        if text in seen:
+            return
+        seen.add(text)
+        module = getattr(category, "__module__", "")
+        name = module if module.split(".")[0] in _PACKAGES else "py.warnings"
+        logging.getLogger(name).warning("%s", text)
+
+    return show
+
+
+# labrig's packages: their warnings are logged under their own module's name
+_PACKAGES = ("labrig", "drivers", "sessions", "calibration", "poseinit", "rigcore")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: a LabrigError becomes a one-line message and its exit status.
 
@@ -121,8 +148,11 @@ def main(argv: list[str] | None = None) -> int:
     status 1, never a traceback (:func:`_unexpected`); Ctrl-C is status 130.
     """
     try:
-        # without standalone mode click returns (not raises) a sub-command's ctx.exit(n) code
-        rv = cli.main(args=argv, prog_name="labrig", standalone_mode=False)
+        # the library's warnings (its classes stay, for library users) become log lines here
+        with warnings.catch_warnings():
+            warnings.showwarning = _warnings_to_log(set())
+            # without standalone mode click returns (not raises) a sub-command's ctx.exit(n) code
+            rv = cli.main(args=argv, prog_name="labrig", standalone_mode=False)
     except click.exceptions.Exit as e:
         return int(e.exit_code or 0)
     except click.ClickException as e:

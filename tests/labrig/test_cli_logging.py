@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 
+import pytest
 from test_acquire import rig_config
 
 from labrig.cli import main
@@ -48,3 +49,24 @@ def test_vv_and_log_file_show_the_run_and_the_session_keeps_its_log(tmp_path, ca
     assert "INFO" not in capsys.readouterr().err
     (log2,) = (out2 / "logs").glob("acquire-*.log")
     assert "INFO labrig.acquire: pre-flight passed" in log2.read_text()
+
+
+def test_a_library_warning_is_one_log_line_once(tmp_path, capsys):
+    """A stage step that is not a whole number of encoder counts warns (TriggerStepWarning)
+    from the driver and again from the pre-flight: the command shows one WARNING line."""
+    import warnings
+
+    from drivers.stage.base import TriggerStepWarning
+
+    (tmp_path / "rig.yaml").write_text(cfgmod.dump_yaml(rig_config(step_deg=10.0)))
+    rc = main(["acquire", "--config", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "s"),
+               "--quiet", "--frames", "1"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    lines = [ln for ln in err.splitlines() if "TriggerStepWarning" in ln]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("WARNING drivers.stage.base: TriggerStepWarning: trigger step 10.0 deg")
+    assert ".py:" not in err  # no source location, no source line
+    # library users still get the warning class; main restored Python's warning machinery
+    with pytest.warns(TriggerStepWarning):
+        warnings.warn("x", TriggerStepWarning, stacklevel=1)
