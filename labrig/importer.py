@@ -38,7 +38,9 @@ ground truth the initializers are evaluated against, and a prior made from them 
 the initializers the answer.
 
 Everything is checked before anything is written: a bad row is reported with its line, all
-at once; the data set itself is only read.
+at once; the data set itself is only read. An image that turns out, while importing, not to
+decode or to have another size than camera.yaml's stops the import and removes what it
+wrote: a failed import imports nothing.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,7 +58,7 @@ import numpy as np
 
 from rigcore import geometry as g
 from rigcore.config import AcquisitionConfig, RigConfig, load_yaml
-from rigcore.errors import ConfigError, DataError, LabrigError
+from rigcore.errors import ConfigError, DataError
 from rigcore.optics import CameraModel
 from rigcore.target import load_target
 from sessions import SessionWriter
@@ -96,9 +99,22 @@ class ImportSummary:
     range_prior_mm: float | None
 
 
+#: what camera.yaml holds, for the messages
+CAMERA_KEYS = ("fx, fy, cx, cy (pixels), width, height (pixels) and optionally k1, k2, p1, p2, k3 "
+               "(OpenCV distortion), at the top level or under camera:")
+
+
 def read_camera(path: Path) -> Any:
     """The camera model of ``camera.yaml`` (DataError naming the file and the problem)."""
-    data = load_yaml(path)
+    if not path.is_file():
+        # a data set's file, not labrig's configuration: a bad data set (exit 1)
+        raise DataError(f"the data set has no {CAMERA_FILE}; it must hold the camera model of "
+                        f"the images: {CAMERA_KEYS} (see 'labrig import --help')",
+                        source=str(path))
+    try:
+        data = load_yaml(path)
+    except ConfigError as e:  # unreadable, a YAML syntax error, a key given twice
+        raise DataError(f"{e}; it must hold the camera model: {CAMERA_KEYS}") from None
     if isinstance(data, dict) and isinstance(data.get("camera"), dict):
         data = data["camera"]
     if not isinstance(data, dict):
@@ -218,8 +234,9 @@ def import_dataset(src: str | Path, out: str | Path, *, target: str = "cubesat_2
     ------
     DataError : a bad data set (every problem listed; nothing written).
     SessionError : ``out`` exists and is not empty.
-    LabrigError : an image that cannot be decoded or has the wrong size; the session is
-        closed ``interrupted`` with the frames before it.
+    DataError : also an image that cannot be decoded or whose size is not camera.yaml's,
+        found while importing: the session folder this import made is removed again
+        (it held copies of the data set's images only), so that nothing was imported.
     """
     ds = read_dataset(src)
     model = load_target(target)
@@ -244,40 +261,75 @@ def import_dataset(src: str | Path, out: str | Path, *, target: str = "cubesat_2
         },
     }
     W, H = ds.camera.size
-    n_truth = 0
-    with SessionWriter.create(out, meta) as w:
-        src_stream = w.stream("source_images", {"index": "int", "line": "int", "file": "str"})
-        for k, row in enumerate(ds.rows):
-            img = cv2.imread(str(row.image), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                raise LabrigError(f"{row.image} (line {row.line} of {POSES_FILE}) cannot be decoded: "
-                                  f"the session {out} keeps the {k} frames before it")
-            if img.shape[:2] != (H, W):
-                raise LabrigError(
-                    f"{row.image} is {img.shape[1]}x{img.shape[0]} but {CAMERA_FILE} says "
-                    f"{W}x{H}: give the camera model of these images")
-            if img.dtype not in (np.uint8, np.uint16):
-                img = cv2.normalize(img, None, 0, 65535, cv2.NORM_MINMAX).astype(np.uint16)
-            rel = w.write_image(k, img)
-            has = row.T_cam_model is not None
-            n_truth += int(has)
-            fr: dict[str, Any] = {
-                # no clock behind the images: the frame number stands for the time
-                "index": k, "image": rel, "angle_deg": row.angle_deg,
-                "trigger_host_time_s": float(k), "exposure_host_time_s": float(k),
-                "nominal_angle_deg": row.angle_deg,
-                "target_valid": has, "support_valid": True,
-                "flags": [] if has else ["target_untracked"],
-            }
-            fr.update(_pose_row("support", np.eye(4)))
-            if has:
-                fr.update(_pose_row("target", row.T_cam_model @ T_model_target))
-            w.append_frame(fr)
-            src_stream.append({"index": k, "line": row.line,
-                               "file": row.image.relative_to(ds.root).as_posix()})
-            if progress is not None:
-                progress(k + 1, len(ds.rows))
-    return ImportSummary(Path(out), len(ds.rows), n_truth, prior)
+    out_path = Path(out)
+    made_folder = not out_path.exists()
+    created = False
+    try:
+        with SessionWriter.create(out, meta) as w:
+            created = True  # create() refuses a folder that is not empty: before, nothing to undo
+            _write_frames(w, ds, T_model_target, W, H, progress)
+    except Exception:
+        # like every other problem of a data set, one found in an image imports nothing: the
+        # folder holds only this import's copies (the data set is untouched), and a rerun
+        # after the fix must not find it "not empty". (Ctrl-C keeps the interrupted session.)
+        if created:
+            _remove_import(out_path, made_folder)
+        raise
+    n_truth = sum(row.T_cam_model is not None for row in ds.rows)
+    return ImportSummary(out_path, len(ds.rows), n_truth, prior)
+
+
+def _remove_import(out: Path, made_folder: bool) -> None:
+    """Remove what a failed import wrote in ``out``: the folder itself when it made it, else
+    (it was empty before) its content."""
+    if made_folder:
+        shutil.rmtree(out, ignore_errors=True)
+        return
+    for p in out.iterdir():
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+
+
+def _write_frames(w: Any, ds: Dataset, T_model_target: np.ndarray, W: int, H: int,
+                  progress: Any) -> None:
+    """Write the data set's images and rows into the session writer ``w``.
+
+    Raises DataError for an image that cannot be decoded or is not ``W`` x ``H`` pixels.
+    """
+    where = str(ds.root / POSES_FILE)
+    src_stream = w.stream("source_images", {"index": "int", "line": "int", "file": "str"})
+    for k, row in enumerate(ds.rows):
+        name = row.image.relative_to(ds.root).as_posix()
+        img = cv2.imread(str(row.image), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise DataError(f"line {row.line}: image {name} cannot be decoded (OpenCV reads "
+                            "PNG, JPEG, TIFF, BMP): nothing was imported", source=where)
+        if img.shape[:2] != (H, W):
+            raise DataError(
+                f"line {row.line}: image {name} is {img.shape[1]}x{img.shape[0]} but "
+                f"{CAMERA_FILE} says {W}x{H}: give the camera model of these images; "
+                "nothing was imported", source=where)
+        if img.dtype not in (np.uint8, np.uint16):
+            img = cv2.normalize(img, None, 0, 65535, cv2.NORM_MINMAX).astype(np.uint16)
+        rel = w.write_image(k, img)
+        has = row.T_cam_model is not None
+        fr: dict[str, Any] = {
+            # no clock behind the images: the frame number stands for the time
+            "index": k, "image": rel, "angle_deg": row.angle_deg,
+            "trigger_host_time_s": float(k), "exposure_host_time_s": float(k),
+            "nominal_angle_deg": row.angle_deg,
+            "target_valid": has, "support_valid": True,
+            "flags": [] if has else ["target_untracked"],
+        }
+        fr.update(_pose_row("support", np.eye(4)))
+        if has:
+            fr.update(_pose_row("target", row.T_cam_model @ T_model_target))
+        w.append_frame(fr)
+        src_stream.append({"index": k, "line": row.line, "file": name})
+        if progress is not None:
+            progress(k + 1, len(ds.rows))
 
 
 def _pose_row(prefix: str, T: np.ndarray) -> dict[str, float]:

@@ -14,7 +14,7 @@ from processkit import CAMERA, _shade, extra_methods
 from labrig import process as P
 from labrig.importer import import_dataset, read_dataset
 from rigcore import geometry as g
-from rigcore.errors import DataError, LabrigError, SessionError
+from rigcore.errors import DataError, SessionError
 from rigcore.render import render
 from rigcore.target import as_built, load_target
 from sessions import open_session, validate_session
@@ -125,15 +125,52 @@ def test_bad_data_sets_are_refused_listing_every_problem(tmp_path):
         read_dataset(tmp_path / "nowhere")
 
 
-def test_wrong_image_size_stops_with_the_frames_before_kept(tmp_path):
+@pytest.mark.parametrize("bad", ["size", "undecodable"])
+def test_a_bad_image_imports_nothing(tmp_path, bad):
+    """An image of another size than camera.yaml's, or one that does not decode, is found
+    while importing: the import stops (DataError, exit 1) and removes what it wrote, so a
+    rerun after the fix goes through (it left a 0-2 frame 'interrupted' session before)."""
+    from labrig.cli import main
+
     make_dataset(tmp_path / "ds", n=3, no_truth=(), jpeg=())
-    cv2.imwrite(str(tmp_path / "ds" / "images" / "view2.png"), np.zeros((10, 10), np.uint8))
-    with pytest.raises(LabrigError, match="10x10 but camera.yaml says 640x360"):
+    view2 = tmp_path / "ds" / "images" / "view2.png"
+    good = view2.read_bytes()
+    if bad == "size":
+        cv2.imwrite(str(view2), np.zeros((10, 10), np.uint8))
+        match = "line 4: image images/view2.png is 10x10 but camera.yaml says 640x360"
+    else:
+        view2.write_bytes(b"not a PNG")
+        match = "line 4: image images/view2.png cannot be decoded"
+    with pytest.raises(DataError, match=match):
         import_dataset(tmp_path / "ds", tmp_path / "sess")
-    s = open_session(tmp_path / "sess")
-    assert s.status == "interrupted" and len(s) == 2
+    assert not (tmp_path / "sess").exists()
+    empty = tmp_path / "empty"
+    empty.mkdir()  # an empty folder given: it stays, empty
+    assert main(["import", str(tmp_path / "ds"), "--out", str(empty)]) == 1
+    assert empty.is_dir() and not any(empty.iterdir())
+    busy = tmp_path / "busy"  # a folder that is not empty is refused, and kept as it was
+    busy.mkdir()
+    (busy / "keep.txt").write_text("precious")
     with pytest.raises(SessionError, match="not empty"):
-        import_dataset(tmp_path / "ds", tmp_path / "sess")
+        import_dataset(tmp_path / "ds", busy)
+    assert sorted(p.name for p in busy.iterdir()) == ["keep.txt"]
+    view2.write_bytes(good)
+    assert main(["import", str(tmp_path / "ds"), "--out", str(empty)]) == 0
+    assert len(open_session(empty)) == 3
+
+
+def test_a_data_set_without_camera_yaml_is_bad_data(tmp_path, capsys):
+    from labrig.cli import main
+
+    make_dataset(tmp_path / "ds", n=2, no_truth=(), jpeg=())
+    (tmp_path / "ds" / "camera.yaml").unlink()
+    assert main(["import", str(tmp_path / "ds"), "--out", str(tmp_path / "sess")]) == 1
+    err = capsys.readouterr().err
+    assert "has no camera.yaml" in err and "fx, fy, cx, cy" in err and "width, height" in err
+    assert not (tmp_path / "sess").exists()
+    (tmp_path / "ds" / "camera.yaml").write_text("fx: 1\nfx: 2\n")  # a key twice: bad data too
+    assert main(["import", str(tmp_path / "ds"), "--out", str(tmp_path / "sess")]) == 1
+    assert "duplicate key" in capsys.readouterr().err
 
 
 def test_command_line(tmp_path):
