@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import logging
 import sys
+import warnings
 from pathlib import Path
 
 import click
@@ -92,11 +93,66 @@ def cli(verbose: int, log_file: Path | None) -> None:
     configure(verbose, log_file)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Console entry point: a LabrigError becomes a one-line message and its exit status."""
+def _unexpected(e: Exception) -> int:
+    """The last resort: one line for an exception no command turned into a LabrigError.
+
+    The traceback goes to the DEBUG log only (``-vv`` on the console, ``--log-file``), and to
+    the run's log in the session folder when the error ended a run; the line says where.
+    """
+    logging.getLogger("labrig.cli").debug("unexpected error", exc_info=True)
+    where: Path | None = None
     try:
-        # without standalone mode click returns (not raises) a sub-command's ctx.exit(n) code
-        rv = cli.main(args=argv, prog_name="labrig", standalone_mode=False)
+        # imported here: labrig.runlog imports sessions (pandas), which `labrig --help` avoids
+        from labrig.runlog import failed_run_log
+
+        where = failed_run_log(e)
+    except Exception:  # noqa: BLE001 - the last resort must not fail itself
+        where = None
+    hint = (f"details in the log {where}" if where is not None else
+            "details in the log: rerun with 'labrig -vv ...' or 'labrig --log-file PATH ...'")
+    message = str(e).strip() or "(no message)"
+    click.echo(f"labrig: error: {type(e).__name__}: {message} ({hint})", err=True)
+    return EXIT_INVALID
+
+
+def _warnings_to_log(seen: set[str]):  # noqa: ANN202 - a warnings.showwarning
+    """A ``warnings.showwarning`` that logs each warning once, as one WARNING line.
+
+    Python prints a warning with its source line, once per place that warns: the stage's
+    TriggerStepWarning came twice (the driver, then the pre-flight). A user wants the
+    message once; it is logged under the warning's module's name, so a run log open at
+    the time holds it too.
+    """
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: object = None, line: str | None = None) -> None:
+        text = f"{category.__name__}: {message}"
+        if text in seen:
+            return
+        seen.add(text)
+        module = getattr(category, "__module__", "")
+        name = module if module.split(".")[0] in _PACKAGES else "py.warnings"
+        logging.getLogger(name).warning("%s", text)
+
+    return show
+
+
+# labrig's packages: their warnings are logged under their own module's name
+_PACKAGES = ("labrig", "drivers", "sessions", "calibration", "poseinit", "rigcore")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point: a LabrigError becomes a one-line message and its exit status.
+
+    Any other exception (a bug, an unforeseen failure) becomes one line too, with exit
+    status 1, never a traceback (:func:`_unexpected`); Ctrl-C is status 130.
+    """
+    try:
+        # the library's warnings (its classes stay, for library users) become log lines here
+        with warnings.catch_warnings():
+            warnings.showwarning = _warnings_to_log(set())
+            # without standalone mode click returns (not raises) a sub-command's ctx.exit(n) code
+            rv = cli.main(args=argv, prog_name="labrig", standalone_mode=False)
     except click.exceptions.Exit as e:
         return int(e.exit_code or 0)
     except click.ClickException as e:
@@ -109,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger("labrig.cli").debug("error", exc_info=True)
         click.echo(f"labrig: error: {e}", err=True)
         return exit_status(e)
+    except Exception as e:  # the last resort: the user sees one line, the log the traceback
+        return _unexpected(e)
     finally:
         reset()
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0

@@ -22,11 +22,17 @@ def _default_out(plan: str) -> Path:
 
 
 def _with_time_scale(cfg: cfgmod.RigConfig, time_scale: float | None) -> cfgmod.RigConfig:
+    """``cfg`` with ``simulation.time_scale`` (simulated seconds per real second) set to the
+    option's value, checked against that key's own limits (a usage error, exit 2)."""
     if time_scale is None:
         return cfg
-    if not time_scale > 0:
-        raise click.BadParameter("must be > 0", param_hint="--time-scale")
-    return dataclasses.replace(cfg, simulation=dataclasses.replace(cfg.simulation, time_scale=time_scale))
+    # through the configuration's own check: one source of truth for the key's limits
+    data = {**cfgmod.to_dict(cfg.simulation), "time_scale": time_scale}
+    try:
+        simulation = cfgmod.from_dict(cfgmod.SimulationConfig, data, "simulation")
+    except ConfigError as e:
+        raise click.BadParameter(str(e), param_hint="--time-scale") from None
+    return dataclasses.replace(cfg, simulation=simulation)
 
 
 def load_resume_config(session: Path) -> cfgmod.RigConfig:
@@ -92,6 +98,12 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
     from labrig.acquire import Acquisition, StopRequest
     from labrig.live import LiveOptions
 
+    if out is not None and print_config:
+        raise click.UsageError("--print-config prints the configuration and records nothing: "
+                               "--out has no meaning with it; leave one of them out")
+    if out is not None and resume is not None:
+        raise click.UsageError(f"--resume continues the session in {resume} itself: do not "
+                               "give --out (to record a new session, leave --resume out)")
     if resume is not None:
         if config_path is not None:
             raise click.UsageError("--resume uses the configuration recorded in the session; "
