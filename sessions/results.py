@@ -221,6 +221,25 @@ class Results:
         return poses_from_table(self.estimates, "", "success")
 
 
+def results_state(session_path: str | Path, method: str) -> tuple[str, str]:
+    """What ``results/<method>`` of the session is, before results are written there.
+
+    Returns ``(state, rel)``: ``state`` is ``absent`` (nothing there, or an empty folder),
+    ``results`` (labrig results: a ``run.yaml``), ``foreign`` (a folder holding files but no
+    ``run.yaml``) or ``file`` (``rel``, ``results`` or ``results/<method>``, is not a folder).
+    """
+    root = Path(session_path)
+    d, rel = _results_dir(root, method)
+    top = root / RESULTS_DIR
+    if top.exists() and not top.is_dir():
+        return "file", RESULTS_DIR
+    if d.exists() and not d.is_dir():
+        return "file", rel
+    if not d.exists() or not any(d.iterdir()):
+        return "absent", rel
+    return ("results" if (d / RUN_FILE).is_file() else "foreign"), rel
+
+
 def list_results(session_path: str | Path) -> list[str]:
     """Methods that have results in the session."""
     d = Path(session_path) / RESULTS_DIR

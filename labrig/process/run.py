@@ -35,7 +35,7 @@ from labrig.process.worker import _STATES, FrameTask, run_frame_tasks
 from labrig.runlog import run_log
 from rigcore.errors import LabrigError, SessionError
 from sessions import open_session
-from sessions.results import ResultsWriter, list_results, read_results_table
+from sessions.results import ResultsWriter, list_results, read_results_table, results_state
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +101,12 @@ class _MethodWriter:
         self.writer: Any = None
         self.pending: list[dict] = []
         self.done: set[int] = set()
+        state, rel = results_state(session_path, method)
+        if state == "foreign" and not force:
+            raise SessionError(
+                f"{session_path}/{rel} holds files but no run.yaml, so they are not labrig "
+                "results that can be resumed: move them away, or replace them with "
+                f"'labrig process {session_path} --force --method {method}' (force=True)")
         self.resume = method in list_results(session_path) and not force
         if self.resume:
             old, table = read_results_table(session_path, method)
@@ -338,6 +344,13 @@ def process_session(
     except KeyboardInterrupt as e:
         # a stop asked by the caller (the live backlog's SIGTERM or timeout) says which
         status, reason = "interrupted", str(e) or "interrupted by the user (Ctrl-C)"
+        raise
+    except LabrigError as e:
+        # an expected error (bad options, a damaged session...): the caller says it in one
+        # line (labrig: error: ...); the traceback goes to DEBUG only (the run log with -vv)
+        status, reason = "interrupted", f"{type(e).__name__}: {e}"
+        log.info("processing stopped: %s", e)
+        log.debug("processing stopped", exc_info=True)
         raise
     except BaseException as e:
         status, reason = "interrupted", f"{type(e).__name__}: {e}"
