@@ -121,10 +121,17 @@ class ResultsWriter(ClosesOnExit):
         run = _read_run(d, rel)
         cols = _declared_columns(run, rel)
         p = d / ESTIMATES_FILE
-        repair_tail(p)
+        if not p.is_file():
+            raise SessionError(f"cannot resume {rel}: it has no {ESTIMATES_FILE}")
+        # checked before the half-written last row is cut: a file that is refused is not changed
         if read_header(p) != [c.name for c in cols]:
-            raise SessionError(f"cannot resume {rel}/{ESTIMATES_FILE}: its header is not run.yaml's columns")
+            raise SessionError(f"cannot resume {rel}/{ESTIMATES_FILE}: its header is not run.yaml's "
+                               "columns (nothing was changed)")
         t = read_table(p, f"{rel}/{ESTIMATES_FILE}", cols)
+        bad = damage(t)
+        if bad:
+            raise SessionError(f"cannot resume {rel}/{ESTIMATES_FILE}: {bad} (nothing was changed)")
+        repair_tail(p)
         run.update(status="running", reason="", ended_utc="")
         run.setdefault("resumed_utc", []).append(utc_now_iso())
         _write_run(d, run)
@@ -166,6 +173,17 @@ class ResultsWriter(ClosesOnExit):
         self.run.update(status=status, reason="" if status == "complete" else reason or "interrupted",
                         ended_utc=utc_now_iso(), rows=len(self.done_indices))
         _write_run(self.dir, self.run)
+
+
+def damage(t: Table) -> str:
+    """What makes a results table unfit to append to (empty: nothing): any error the reader
+    met (a header that is not the declared columns, a malformed or mistyped row); a
+    half-written last row is no damage (it is cut before appending)."""
+    errors = [p for p in t.problems if p.severity == "error"]
+    if not errors:
+        return ""
+    more = f" (and {len(errors) - 1} more problem(s))" if len(errors) > 1 else ""
+    return f"{errors[0].where}: {errors[0].message}{more}"
 
 
 def _declared_columns(run: dict[str, Any], rel: str) -> tuple[Column, ...]:

@@ -35,7 +35,13 @@ from labrig.process.worker import _STATES, FrameTask, run_frame_tasks
 from labrig.runlog import run_log
 from rigcore.errors import LabrigError, SessionError
 from sessions import open_session
-from sessions.results import ResultsWriter, list_results, read_results_table, results_state
+from sessions.results import (
+    ResultsWriter,
+    damage,
+    list_results,
+    read_results_table,
+    results_state,
+)
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +123,14 @@ class _MethodWriter:
                     f"{json.dumps(params, sort_keys=True, default=str)}): rerun with the same "
                     "options (--options, --range-prior-mm, and --calibration when the "
                     "parameters name a camera) to resume them, or with --force to redo them")
+            bad = damage(table)
+            if bad:
+                # refused before anything is written or repaired
+                raise SessionError(
+                    f"the results of {method} in {session_path} are damaged ({bad}), so they "
+                    f"cannot be resumed; nothing was changed: see 'labrig check {session_path}', "
+                    f"then redo them with 'labrig process {session_path} --force --method "
+                    f"{method}' (force=True)")
             self.done = {int(i) for i in table.df["index"]}
 
     def add(self, row: dict) -> None:

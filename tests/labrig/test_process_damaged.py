@@ -76,3 +76,15 @@ def test_results_without_run_yaml_are_refused_with_the_cli_remedy(base, tmp_path
     assert (path / "results/markers/estimates.csv").read_bytes() == before
     assert _process(path, "--force") == 0  # the remedy works
     assert len(read_results(path, "markers").estimates) == N
+
+
+def test_binary_garbage_results_are_refused_and_left_as_they_are(base, tmp_path, capsys):
+    path = _copy(base[1], tmp_path)
+    est = path / "results/markers/estimates.csv"
+    garbage = bytes(range(128, 256)) * 15 + b"\x00\xff\n\x01\x02"  # no final newline
+    est.write_bytes(garbage)
+    assert _process(path) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert "damaged" in err and f"labrig process {path} --force --method markers" in err
+    assert est.read_bytes() == garbage  # not repaired, not truncated

@@ -83,6 +83,23 @@ def test_results_resume_knows_what_is_done(make_session):
     assert len(res.run["resumed_utc"]) == 1
 
 
+def test_results_resume_refuses_a_damaged_table_without_changing_it(make_session):
+    path = make_session(n=5)
+    rw = ResultsWriter.create(path, "svd")
+    for k in range(3):
+        rw.append({"index": k, "success": False, "reason": "x"})
+    rw.close("interrupted", "test")
+    est = path / "results" / "svd" / "estimates.csv"
+    good = est.read_bytes()
+    garbage = bytes(range(128, 256)) * 15 + b"\x00\xff\xfe\n\x01\x02"  # no final newline
+    lines = good.decode().splitlines(keepends=True)
+    for content in (garbage, "".join([*lines[:2], "oops,garbage\n", *lines[2:]]).encode() + b"3,tr"):
+        est.write_bytes(content)
+        with pytest.raises(SessionError, match="cannot resume results/svd/estimates.csv.*nothing was changed"):
+            ResultsWriter.resume(path, "svd")
+        assert est.read_bytes() == content
+
+
 def test_results_names_and_misuse(make_session, tmp_path):
     path = make_session(n=1)
     for bad in ("../frames", "a/b", "", ".hidden"):
