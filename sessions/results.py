@@ -95,7 +95,10 @@ class ResultsWriter(ClosesOnExit):
         root = Path(session_path)
         load_meta(root)  # a session folder, or SessionError
         d, rel = _results_dir(root, method)
-        if d.exists() and any(d.iterdir()):
+        state, where = results_state(root, method)
+        if state == "file":
+            raise SessionError(f"{root}/{where} is a file, not a folder: move it away")
+        if state != "absent":
             if not overwrite:
                 raise SessionError(
                     f"{root}/{rel} already holds results: pass overwrite=True to replace them, "

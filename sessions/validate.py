@@ -540,12 +540,22 @@ def _check_results(s: Session, c: _Collector) -> None:
     from sessions.results import RUN_FILE, read_results_table
 
     d = s.path / RESULTS_DIR
+    if d.exists() and not d.is_dir():
+        c.add("error", RESULTS_DIR, None, "is a file, not a folder: processing cannot write its "
+              "results there; move it away", "bad_results")
+        return
     if not d.is_dir():
         return
     known = set(int(i) for i in s.frames["index"])
     for p in sorted(d.iterdir()):
         rel = f"{RESULTS_DIR}/{p.name}"
-        if not p.is_dir() or p.is_symlink():
+        if p.is_symlink():
+            continue
+        if not p.is_dir():
+            # results/calibration.yaml and other files with a suffix are not method folders
+            if not p.suffix and not p.name.startswith(".") and NAME_RE.match(p.name):
+                c.add("error", rel, None, f"is a file, not a folder: processing cannot write the "
+                      f"results of {p.name} there; move it away", "bad_results")
             continue
         if not NAME_RE.match(p.name):
             c.add("error", rel, None, "result folder name is not a method name", "path_escape")

@@ -108,6 +108,10 @@ class _MethodWriter:
         self.pending: list[dict] = []
         self.done: set[int] = set()
         state, rel = results_state(session_path, method)
+        if state == "file":
+            raise SessionError(
+                f"{session_path}/{rel} is a file, not a folder, so the results of {method} "
+                "cannot be written there: move it away (labrig never deletes it)")
         if state == "foreign" and not force:
             raise SessionError(
                 f"{session_path}/{rel} holds files but no run.yaml, so they are not labrig "

@@ -88,3 +88,21 @@ def test_binary_garbage_results_are_refused_and_left_as_they_are(base, tmp_path,
     assert "Traceback" not in err
     assert "damaged" in err and f"labrig process {path} --force --method markers" in err
     assert est.read_bytes() == garbage  # not repaired, not truncated
+
+
+@pytest.mark.parametrize("where", ["results/markers", "results"])
+def test_a_results_path_that_is_a_file_is_a_clear_error_and_check_reports_it(
+        base, tmp_path, capsys, where):
+    path = _copy(base[0].path, tmp_path)
+    if where != "results":
+        (path / "results").mkdir(exist_ok=True)
+    (path / where).write_bytes(b"someone's notes\n")
+    for args in ((), ("--force",)):
+        assert _process(path, *args) == 1
+        err = capsys.readouterr().err
+        assert "Traceback" not in err
+        assert f"labrig: error: {path}/{where} is a file, not a folder" in err and "move it away" in err
+        assert (path / where).read_bytes() == b"someone's notes\n"
+    assert main(["check", str(path)]) == 1
+    out = capsys.readouterr().out
+    assert f"{where}: error: is a file, not a folder" in out and "[bad_results]" in out
