@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from calibration.intrinsics import calibrate_intrinsics
 from calibration.pipeline import CalibrationOptions, calibrate
 from calibration.solve import INTRINSICS, SolveOptions
+from labrig.problems import check_problems, frame_problems, losing
 from labrig.runlog import run_log
 from rigcore import geometry as g
 from rigcore.config import ZED_FACTORY_SIGMA, MocapConfig, parse_intrinsics_sigma
@@ -74,6 +75,8 @@ class CalibrationInputs:
     mocap_systematic: tuple[float, float] = field(default_factory=lambda: (
         MocapConfig().systematic_position_mm * 1e-3,
         math.radians(MocapConfig().systematic_rotation_deg)))
+    #: what is wrong with the session's frames (:func:`labrig.problems.frame_problems`)
+    session_problems: list[Any] = field(default_factory=list)
 
 
 def _support_pose_text(support_sigma: Array | None) -> str:
@@ -130,8 +133,12 @@ def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) 
                                    "4x4 matrix (rows of T_support_cam, metres); fix it or remove it")
     cols = pose_column_names("support")
     images, poses, idx = [], [], []
+    seen: set[int] = set()
     for row, img in s.iter_frames(images=True):
         i = int(row["index"])
+        if i in seen:  # a repeated index (frame_problems says it): its first row only
+            continue
+        seen.add(i)
         vals = np.array([row.get(c, np.nan) for c in cols], dtype=float)
         valid = _flag(row.get("support_valid"), True) and bool(np.all(np.isfinite(vals)))
         if img is None:
@@ -173,7 +180,7 @@ def load_inputs(session_path: str | Path, prior_path: str | Path | None = None) 
         raise CalibrationError(f"{session_path}: session.yaml rig.mocap.systematic_position_mm "
                                "and systematic_rotation_deg must be positive numbers")
     return CalibrationInputs(images, np.stack(poses), X, camera, idx, prior, notes, sigma,
-                             support_sigma, mocap_sys)
+                             support_sigma, mocap_sys, frame_problems(s))
 
 
 def _dwell_sigmas(s: Any, frame_indices: list[int], notes: list[str]) -> Array | None:
@@ -400,6 +407,12 @@ def run_calibration(
         transform could be computed at all.
     """
     inputs = load_inputs(session_path, prior_path)
+    # frames lost or repeated in frames.csv: refused before calibrating, unless force
+    check_problems(session_path, inputs.session_problems, accept=force, error=CalibrationError,
+                   remedy="pass --force to calibrate from the frames that can be read (the "
+                          "file is then marked 'forced')")
+    lost = [f"{p.where}: {p.message}" for p in losing(inputs.session_problems)]
+    inputs.notes.extend(f"session problem (forced): {t}" for t in lost)
     if options is None:  # the camera model's uncertainty the session's rig configuration states
         pos_sys, rot_sys = inputs.mocap_systematic
         options = CalibrationOptions(solve=SolveOptions(
@@ -422,8 +435,8 @@ def run_calibration(
                 f"calibration of {session_path} found problems, so no calibration file was "
                 f"written:\n  {listing}\n  (use --force to write it anyway, marked 'forced')")
         out_path = Path(out) if out is not None else Path(session_path) / "calibration.yaml"
-        write_calibration(out_path, result_data(res, inputs, session_path, bool(res.problems),
-                                                options))
+        write_calibration(out_path, result_data(res, inputs, session_path,
+                                                bool(res.problems) or bool(lost), options))
         log.info("wrote %s (residual RMS %.3f px)", out_path, res.residual_stats["rms_px"])
         for line in intrinsics_lines(res.intrinsics):
             log.info("camera model: %s", line)

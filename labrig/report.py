@@ -38,6 +38,7 @@ import numpy as np
 import yaml
 from matplotlib.figure import Figure
 
+from labrig.problems import ACCEPT_FLAG, check_problems, frame_problems, results_problems
 from labrig.process import evaluate_session, nominal_model, results_camera
 from rigcore import geometry as g
 from rigcore.confidence import (
@@ -481,6 +482,7 @@ def build_report(
     train_calibration: str | Path | np.ndarray | None = None,
     target_precision: float = 0.95,
     n_overlays: int = 2,
+    accept_problems: bool = False,
 ) -> Report:
     """Evaluate a processed session and write its report folder (see the module docstring).
 
@@ -496,17 +498,34 @@ def build_report(
     target_precision : the confidence threshold, a probability of success: a pose is
         confident when the model gives it at least this.
     n_overlays : good and failed frames shown per method.
+    accept_problems : report the frames that can be read even when the session's frames or
+        the results lose or repeat frames (malformed or cut rows...); their problems are
+        logged as warnings either way (:mod:`labrig.problems`).
 
     Raises
     ------
     CalibrationError : no calibration given or recorded.
-    SessionError : no results.
+    SessionError : no results, results without a frame, or frames lost or repeated (and not
+        ``accept_problems``).
     """
     rule = rule or SuccessRule()
     ev = evaluate_session(session_path, calibration, methods, rule)
     if not ev.methods:
         raise SessionError(f"session {session_path} has no results yet: run "
                            f"'labrig process {session_path}' first")
+    problems = frame_problems(ev.session)
+    for me in ev.methods.values():
+        problems += results_problems(me)
+    check_problems(session_path, problems, accept=accept_problems,
+                   remedy=f"pass {ACCEPT_FLAG} to report the frames that can be read")
+    for m, me in list(ev.methods.items()):
+        if not len(me.errors.index):
+            log.warning("the results of %s hold no frame: left out of the report (redo them with "
+                        "'labrig process %s --force --method %s')", m, session_path, m)
+            del ev.methods[m]
+    if not ev.methods:
+        raise SessionError(f"the results of {session_path} hold no frame to report: redo them "
+                           f"with 'labrig process {session_path} --force'")
     train = []
     for t in train_sessions:
         try:

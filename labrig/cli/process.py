@@ -28,14 +28,21 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
                           workers: int | None = None, force: bool = False, executor: str = "local",
                           scheduler: str | None = None, options: dict | None = None,
                           range_prior_mm: float | None = None, no_range_prior: bool = False,
-                          debug: bool = False,
+                          debug: bool = False, accept_problems: bool = False,
                           progress: bool = True, echo=click.echo) -> bool:
     """Process, print what was done and (when a calibration is at hand) the comparison table.
 
+    The session's problems are warnings first; those that lose or repeat frames refuse the
+    session (SessionError) unless ``accept_problems`` (:mod:`labrig.problems`).
     Returns True when every frame was processed without an error.
     """
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
+    from labrig.problems import ACCEPT_FLAG, check_problems, frame_problems
     from labrig.process import evaluate_session, process_session
+    from sessions import open_session
+
+    check_problems(session, frame_problems(open_session(session)), accept=accept_problems,
+                   remedy=f"pass {ACCEPT_FLAG} to process the frames that can be read")
 
     # the initializers run with the calibration's corrected camera model when it has one
     # (labrig.process.processing_camera)
@@ -91,19 +98,25 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
 @click.option("--no-range-prior", is_flag=True,
               help="Give the initializers no range prior (they estimate it from the images), "
                    "whatever the rig configuration says.")
+@click.option("--accept-problems", is_flag=True,
+              help="Process the frames that can be read even when frames.csv loses or repeats "
+                   "frames (malformed or cut rows, a repeated index; see labrig check), which "
+                   "refuses the session otherwise.")
 @click.option("--debug", is_flag=True, help="Store the initializers' debug images.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @click.pass_context
 def process(ctx: click.Context, session: Path, method: str, calibration: Path | None,
             workers: int | None, force: bool, executor: str, scheduler: str | None,
             options_path: Path | None, range_prior_mm: float | None, no_range_prior: bool,
-            debug: bool, quiet: bool) -> None:
+            accept_problems: bool, debug: bool, quiet: bool) -> None:
     """Run the pose initializers on every frame of SESSION and store per-frame results.
 
     Results go to SESSION/results/<method>/ (recorded data is never touched). A second run
     skips the frames already done (--force redoes them). With a calibration (--calibration,
     or one recorded in the session) the results are also evaluated against the mocap
-    ground truth. Exit status 1 when some frames could not be processed.
+    ground truth. What the session reader skipped is said as warnings; a session that loses or
+    repeats frames (labrig check) is refused unless --accept-problems. Exit status 1 when
+    some frames could not be processed.
     """
     if executor == "dask" and not scheduler:
         raise click.UsageError("--executor dask needs --scheduler ADDRESS")
@@ -112,5 +125,6 @@ def process(ctx: click.Context, session: Path, method: str, calibration: Path | 
     ok = process_and_summarize(session, method, calibration=calibration, workers=workers,
                                force=force, executor=executor, scheduler=scheduler,
                                options=_load_options(options_path), range_prior_mm=range_prior_mm,
-                               no_range_prior=no_range_prior, debug=debug, progress=not quiet)
+                               no_range_prior=no_range_prior, debug=debug,
+                               accept_problems=accept_problems, progress=not quiet)
     ctx.exit(0 if ok else 1)

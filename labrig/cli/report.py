@@ -27,9 +27,12 @@ import click
               show_default=True,
               help="Confidence threshold: a pose is confident when its modelled probability of "
                    "success is at least this.")
+@click.option("--accept-problems", is_flag=True,
+              help="Report the frames that can be read even when the session or its results "
+                   "lose or repeat frames (see labrig check), which refuses them otherwise.")
 def report(session: Path, out: Path | None, calibration: Path | None, methods: tuple[str, ...],
            train: tuple[Path, ...], max_position_error_cm: float, max_rotation_error_deg: float,
-           target_precision: float) -> None:
+           target_precision: float, accept_problems: bool) -> None:
     """Write the evaluation report of the processed session SESSION.
 
     The comparison table with the reference (Chiodini et al., Table I), errors against the
@@ -42,7 +45,8 @@ def report(session: Path, out: Path | None, calibration: Path | None, methods: t
 
     rule = SuccessRule(max_position_error_cm / 100.0, max_rotation_error_deg)
     rep = build_report(session, out, calibration=calibration, methods=list(methods) or None,
-                       rule=rule, train_sessions=list(train), target_precision=target_precision)
+                       rule=rule, train_sessions=list(train), target_precision=target_precision,
+                       accept_problems=accept_problems)
     click.echo(rep.table)
     for label, c in rep.confidence.items():
         click.echo(f"confidence of {label}: {c.result.describe()} ({c.how})")

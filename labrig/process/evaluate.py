@@ -8,7 +8,7 @@ calibration file (``labrig calibrate``) or a calibration recorded in the session
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,7 @@ class MethodEvaluation:
     time_s : (N,) processing time per frame.
     missing : frames of the session not (yet) in the results.
     run : ``run.yaml`` of the results.
+    problems : what the reader skipped in the results (malformed or cut rows).
     """
 
     method: str
@@ -51,6 +52,8 @@ class MethodEvaluation:
     time_s: np.ndarray
     missing: int
     run: dict[str, Any]
+    #: what the results' reader skipped (:attr:`sessions.results.Results.problems`)
+    problems: list[Any] = field(default_factory=list)
 
 
 @dataclass
@@ -166,7 +169,8 @@ def evaluate_session(
         quality = est[[c for c in est.columns if c not in fixed]].reset_index(drop=True)
         out[m] = MethodEvaluation(
             m, errs, summarize(errs, m), T_est, quality, [str(r) for r in est["reason"]],
-            est["time_s"].to_numpy(dtype=float), len(frames) - len(est), res.run)
+            est["time_s"].to_numpy(dtype=float), len(frames) - len(est), res.run,
+            list(res.problems))
     return SessionEvaluation(session, T_sc, source, T_true, valid, out, rule)
 
 

@@ -296,8 +296,12 @@ def process_session(
     root, names, prior = job.root, job.names, job.prior
     workers = max(1, int(workers or os.cpu_count() or 1))
     frames = job.session.frames
-    indices = [int(i) for i in frames["index"]]
-    has_image = {int(i): bool(img) for i, img in zip(frames["index"], frames["image"], strict=True)}
+    # a repeated index (a damaged frames.csv) is processed once, from its first row, the one
+    # Session.image reads
+    indices = list(dict.fromkeys(int(i) for i in frames["index"]))
+    has_image: dict[int, bool] = {}
+    for i, img in zip(frames["index"], frames["image"], strict=True):
+        has_image.setdefault(int(i), bool(img))
 
     # one task per frame with every method still to do on it: the image is read once
     by_frame: dict[int, list[FrameTask]] = {}
@@ -424,7 +428,7 @@ class Processing:
         self.opts = {m: dict((options or {}).get(m, {})) for m in self.names}
         self._opts_json = {m: json.dumps(self.opts[m], sort_keys=True) for m in self.names}
         self.debug = debug
-        n = len(self.session.frames)
+        n = int(self.session.frames["index"].nunique())
         self.runs = {m: MethodRun(m, frames=n) for m in self.names}
         self.writers: dict[str, _MethodWriter] = {}
         for m in self.names:

@@ -309,3 +309,19 @@ def test_the_rig_states_the_mocaps_systematic_error(rig, tmp_path):
                         rig_config={"mocap": {"systematic_rotation_deg": "small"}})
     with pytest.raises(Exception, match="systematic"):
         load_inputs(bad)
+
+
+@pytest.mark.parametrize("cut", [True, False])
+def test_a_calibration_set_that_lost_frames_is_refused(tmp_path, rig, capsys, cut):
+    s = write_session(tmp_path / "cal", rig.images, rig.T_world_support, rig.markers_world)
+    lines = (s / "frames.csv").read_bytes().split(b"\n")
+    tail = lines[4][:20] if cut else b""  # 3 of 6 rows, then half a row or nothing
+    (s / "frames.csv").write_bytes(b"\n".join(lines[:4]) + b"\n" + tail)
+    code, out, err = run([s, "--no-report"], capsys)
+    assert code == 1
+    assert "Traceback" not in err and "T_support_cam from" not in out
+    if cut:
+        assert "frames.csv:5: error: last line is incomplete" in err
+    assert "frames.csv: error: holds 3 readable frames but the session was closed with 6" in err
+    assert f"run 'labrig check {s}'" in err and "--force" in err
+    assert not (s / "calibration.yaml").exists()

@@ -6,13 +6,15 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 from processkit import extra_methods, make_sweep_session
 
 from labrig.cli import main
+from sessions.calibration_file import write_calibration
 from sessions.results import read_results
 
-N = 4
+N = 6
 
 
 @pytest.fixture(autouse=True)
@@ -30,6 +32,8 @@ def base(tmp_path_factory):
     shutil.copytree(sweep.path, done)
     with extra_methods():
         assert _process(done) == 0
+    write_calibration(root / "cal.yaml", {"T_support_cam": {"matrix": sweep.T_support_cam.tolist()},
+                                          "covariance": {"matrix": np.eye(6).tolist()}})
     return sweep, done
 
 
@@ -106,3 +110,89 @@ def test_a_results_path_that_is_a_file_is_a_clear_error_and_check_reports_it(
     assert main(["check", str(path)]) == 1
     out = capsys.readouterr().out
     assert f"{where}: error: is a file, not a folder" in out and "[bad_results]" in out
+
+
+def _edit_rows(path: Path, edit) -> None:
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join(edit(lines)))
+
+
+def _report(path: Path, cal: Path, tmp_path: Path, *args: str) -> int:
+    return main(["report", str(path), "--calibration", str(cal),
+                 "--out", str(tmp_path / "rep"), *args])
+
+
+@pytest.mark.parametrize("damage, shown", [
+    (lambda ls: [*ls[:2], "garbage,row\n", *ls[2:]], "frames.csv:3: error: 2 field(s)"),
+    (lambda ls: [ls[0], ls[1], ls[1], *ls[2:]], "frames.csv:3: error: index 0 repeats line 2"),
+    (lambda ls: [*ls[:-1], ls[-1][:25]], "frames.csv:7: error: last line is incomplete"),
+    (lambda ls: ls[:1], "frames.csv: error: holds 0 readable frames"),
+])
+def test_process_refuses_frames_that_are_lost_or_repeated_unless_accepted(
+        base, tmp_path, capsys, damage, shown):
+    path = _copy(base[0].path, tmp_path)
+    _edit_rows(path / "frames.csv", damage)
+    assert _process(path) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and shown in err
+    assert f"run 'labrig check {path}'" in err and "--accept-problems" in err
+    assert not (path / "results").exists()
+    assert _process(path, "--accept-problems") == 0
+    assert shown in capsys.readouterr().err
+    if (path / "results/markers").exists():
+        idx = read_results(path, "markers").estimates["index"].tolist()
+        assert len(idx) == len(set(idx))  # a repeated index is processed once
+
+
+def test_an_interrupted_sessions_half_written_last_row_is_a_warning_only(base, tmp_path, capsys):
+    path = make_sweep_session(tmp_path / "killed", n=3, step_deg=120.0, close=None).path
+    _edit_rows(path / "frames.csv", lambda ls: [*ls[:-1], ls[-1][:25]])
+    assert _process(path) == 0
+    err = capsys.readouterr().err
+    assert "frames.csv:4: warning: last line is incomplete" in err
+    assert len(read_results(path, "markers").estimates) == 2
+
+
+def test_many_problems_are_counted_after_ten(base, tmp_path, capsys):
+    path = _copy(base[0].path, tmp_path)
+    _edit_rows(path / "frames.csv", lambda ls: [ls[0], *["x,y\n"] * 14, *ls[1:]])
+    assert _process(path) == 1
+    err = capsys.readouterr().err
+    assert err.count("[malformed_row]") == 10
+    assert f"and 4 more: run 'labrig check {path}'" in err
+
+
+@pytest.mark.parametrize("damage, shown", [
+    (lambda b: b[:-30], "estimates.csv:7: error: last line is incomplete"),
+    (lambda b: b.replace(b"\n", b"\ngarbage,row\n", 2), "estimates.csv:2: error: 2 field(s)"),
+    (lambda b: bytes(range(128, 256)) * 15 + b"\n\x01", "estimates.csv:1: error: header line cannot"),
+])
+def test_report_refuses_results_that_lost_frames_unless_accepted(
+        base, tmp_path, capsys, damage, shown):
+    path = _copy(base[1], tmp_path)
+    est = path / "results/markers/estimates.csv"
+    est.write_bytes(damage(est.read_bytes()))
+    assert _report(path, base[1].parent / "cal.yaml", tmp_path) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and shown in err
+    assert f"labrig process {path} --force --method markers" in err
+    assert not (tmp_path / "rep").exists()
+    rc = _report(path, base[1].parent / "cal.yaml", tmp_path, "--accept-problems")
+    err = capsys.readouterr().err
+    assert shown in err and "Traceback" not in err
+    assert rc == (1 if b"index" not in est.read_bytes() else 0)
+
+
+@pytest.mark.parametrize("content", [b"", None])
+def test_report_of_results_without_a_frame_is_a_clear_error(base, tmp_path, capsys, content):
+    import warnings
+
+    path = _copy(base[1], tmp_path)
+    est = path / "results/markers/estimates.csv"
+    est.write_bytes(content if content is not None else est.read_bytes().split(b"\n")[0] + b"\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no matplotlib warning about an empty log axis
+        assert _report(path, base[1].parent / "cal.yaml", tmp_path, "--accept-problems") == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "UserWarning" not in err
+    assert "hold no frame" in err and f"labrig process {path} --force" in err
