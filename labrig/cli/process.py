@@ -34,7 +34,8 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
 
     The session's problems are warnings first; those that lose or repeat frames refuse the
     session (SessionError) unless ``accept_problems`` (:mod:`labrig.problems`).
-    Returns True when every frame was processed without an error.
+    Returns True when every frame was processed without an error (an image that could not be
+    read is one).
     """
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
     from labrig.problems import ACCEPT_FLAG, check_problems, frame_problems
@@ -72,7 +73,8 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
 
         echo(f"ground truth: mocap poses, T_support_cam {ev.calibration_source}")
         echo(comparison_table({m: e.summary for m, e in ev.methods.items()}))
-    return all(r.errors == 0 and r.status != "interrupted" for r in runs.values())
+    return all(r.errors == 0 and r.image_failures == 0 and r.status != "interrupted"
+               for r in runs.values())
 
 
 @click.command("process", short_help="Run the pose initializers on a session.")

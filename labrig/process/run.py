@@ -31,7 +31,7 @@ from labrig.process.methods import (
     processing_camera,
     resolve_methods,
 )
-from labrig.process.worker import _STATES, FrameTask, run_frame_tasks
+from labrig.process.worker import _STATES, FrameTask, is_image_failure, run_frame_tasks
 from labrig.runlog import run_log
 from rigcore.errors import LabrigError, SessionError
 from sessions import open_session
@@ -58,6 +58,8 @@ class MethodRun:
     processed : frames processed by this run (rows written).
     poses : of those, frames where the method returned a pose.
     errors : frames whose initializer raised (not written; a later run retries them).
+    image_failures : of the processed frames, those whose image could not be read (written
+        as failed, reason ``image: ...``; not done: a later run retries them).
     first_error : the first such error, for the message.
     status : ``complete``, ``interrupted`` or ``up to date`` (nothing to do).
     wall_time_s : wall time of this method's frames (overlapping with other methods').
@@ -70,6 +72,8 @@ class MethodRun:
     processed: int = 0
     poses: int = 0
     errors: int = 0
+    image_failures: int = 0
+    first_image_failure: str = ""
     first_error: str = ""
     dropped_quality: set[str] = field(default_factory=set)
     status: str = "up to date"
@@ -80,6 +84,10 @@ class MethodRun:
     def describe(self) -> str:
         s = (f"{self.method}: {self.processed} frames processed ({self.poses} with a pose), "
              f"{self.skipped} already done, {self.frames} in the session")
+        if self.image_failures:
+            s += (f"; {self.image_failures} of them with an image that could not be read (left "
+                  f"for a later run: restore the image and rerun), first: "
+                  f"{self.first_image_failure}")
         if self.errors:
             s += f"; {self.errors} raised errors (left for a later run), first: {self.first_error}"
         if self.status == "interrupted":
@@ -135,7 +143,9 @@ class _MethodWriter:
                     f"cannot be resumed; nothing was changed: see 'labrig check {session_path}', "
                     f"then redo them with 'labrig process {session_path} --force --method "
                     f"{method}' (force=True)")
-            self.done = {int(i) for i in table.df["index"]}
+            # a frame whose image could not be read is not done: retried once it is restored
+            self.done = {int(i) for i, why in zip(table.df["index"], table.df["reason"], strict=True)
+                         if not is_image_failure(why)}
 
     def add(self, row: dict) -> None:
         if self.writer is None:
@@ -457,6 +467,10 @@ class Processing:
         self.done[method].add(int(r["index"]))
         run.processed += 1
         run.poses += int(bool(r["success"]))
+        if is_image_failure(r.get("reason")):
+            run.image_failures += 1
+            run.first_image_failure = run.first_image_failure or \
+                f"frame {r['index']}: {r['reason']}"
         run.frame_time_s += float(r.get("time_s") or 0.0)
 
     def error(self, r: dict, method: str) -> None:

@@ -95,13 +95,23 @@ def _build_state(task: FrameTask) -> _WorkerState:
     return _WorkerState(session, init)
 
 
+#: the reason of a frame whose image could not be read starts with it: such a frame is not
+#: done (a later run retries it, once the image is restored)
+IMAGE_FAILURE = "image: "
+
+
+def is_image_failure(reason: Any) -> bool:
+    """Whether a result row's reason says its image could not be read."""
+    return isinstance(reason, str) and reason.startswith(IMAGE_FAILURE)
+
+
 def read_frame_image(session: Any, index: int) -> tuple[Any, dict[str, Any] | None]:
     """``(image, None)``, or ``(None, failed row)`` for a frame whose image cannot be read
     (a failed frame, reason ``image: ...``, as :func:`run_frame` records it)."""
     try:
         return session.image(index), None
     except SessionError as e:
-        return None, {"index": int(index), "success": False, "reason": f"image: {e}",
+        return None, {"index": int(index), "success": False, "reason": f"{IMAGE_FAILURE}{e}",
                       "quality": {}, "time_s": 0.0}
 
 

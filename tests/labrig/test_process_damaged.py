@@ -196,3 +196,34 @@ def test_report_of_results_without_a_frame_is_a_clear_error(base, tmp_path, caps
     err = capsys.readouterr().err
     assert "Traceback" not in err and "UserWarning" not in err
     assert "hold no frame" in err and f"labrig process {path} --force" in err
+
+
+@pytest.mark.parametrize("spoil", ["delete", "empty", "garbage", "truncate", "directory"])
+def test_an_unreadable_image_fails_the_run_and_is_retried_once_restored(
+        base, tmp_path, capsys, spoil):
+    path = _copy(base[0].path, tmp_path)
+    img = path / "images/frame_000002.png"
+    good = img.read_bytes()
+    img.unlink()
+    if spoil == "empty":
+        img.write_bytes(b"")
+    elif spoil == "garbage":
+        img.write_bytes(b"\x89PNG but not really" * 10)
+    elif spoil == "truncate":
+        img.write_bytes(good[: len(good) // 2])
+    elif spoil == "directory":
+        img.mkdir()
+    assert _process(path) == 1  # "Exit status 1 when some frames could not be processed"
+    out = capsys.readouterr().out
+    assert f"{N} frames processed" in out and "1 of them with an image that could not be read" in out
+    assert "frame 2: image:" in out
+    if img.is_dir():
+        img.rmdir()
+    img.write_bytes(good)
+    assert _process(path) == 0
+    out = capsys.readouterr().out
+    assert "1 frames processed" in out and f"{N - 1} already done" in out
+    est = read_results(path, "markers").estimates
+    last = est[est["index"] == 2].iloc[-1]
+    assert not str(last["reason"]).startswith("image:")
+    assert _process(path) == 0 and f"{N} already done" in capsys.readouterr().out
