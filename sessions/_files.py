@@ -149,3 +149,12 @@ class ClosesOnExit:
             self.close("complete")
         else:
             self.close("interrupted", f"{exc_type.__name__}: {exc}" if str(exc) else exc_type.__name__)
+
+
+def yaml_error_text(e: Exception) -> str:
+    """One line of a PyYAML error: `` at line N: what`` (PyYAML's own text spans several)."""
+    mark = getattr(e, "problem_mark", None)
+    where = f" at line {mark.line + 1}" if mark is not None else ""
+    lines = str(e).splitlines()
+    what = getattr(e, "problem", None) or (lines[0] if lines else type(e).__name__)
+    return f"{where}: {what}"

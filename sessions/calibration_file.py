@@ -44,7 +44,7 @@ from rigcore.config import read_text_file
 from rigcore.errors import CalibrationError
 from rigcore.geometry import check_rigid
 from rigcore.optics import CameraModel
-from sessions._files import plain
+from sessions._files import plain, yaml_error_text
 
 log = logging.getLogger(__name__)
 
@@ -145,7 +145,8 @@ def load_calibration(path: str | Path) -> CalibrationFile:
     try:
         d = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise CalibrationError(f"{p}: not valid YAML ({e})") from None
+        raise CalibrationError(f"{p}: not valid YAML{yaml_error_text(e)}: make it again with "
+                               "'labrig calibrate SESSION'") from None
     if not isinstance(d, dict) or d.get("format") != FORMAT:
         raise CalibrationError(f"{p}: not a labrig calibration file (format: {FORMAT} expected)")
     if d.get("version") != VERSION:

@@ -32,6 +32,7 @@ from sessions._files import (
     safe_path,
     software_version,
     utc_now_iso,
+    yaml_error_text,
 )
 from sessions._table import Table, TableAppender, create_table, read_header, read_table, repair_tail
 from sessions.images import write_image_file
@@ -214,7 +215,9 @@ def _read_run(d: Path, rel: str) -> dict[str, Any]:
         run = yaml.safe_load(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise SessionError(f"{rel} has no {RUN_FILE}: these are not labrig results") from None
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+    except yaml.YAMLError as e:
+        raise SessionError(f"{rel}/{RUN_FILE} is not valid YAML{yaml_error_text(e)}") from None
+    except (OSError, UnicodeDecodeError) as e:
         raise SessionError(f"cannot read {rel}/{RUN_FILE}: {e}") from None
     if not isinstance(run, dict):
         raise SessionError(f"{rel}/{RUN_FILE} must hold a mapping")

@@ -213,10 +213,14 @@ def _check_meta(d: dict[str, Any], lines: dict[str, int], c: _Collector) -> bool
     for k in ("labrig_version",):
         if not isinstance(d.get(k), str):
             bad(k, f"must be a string, got {d.get(k)!r}")
-    if d.get("kind") not in KINDS:
+    if "kind" not in d or d.get("kind") is None:
+        bad("kind", f"missing, allowed: {', '.join(KINDS)}")
+    elif d.get("kind") not in KINDS:
         bad("kind", f"got {d.get('kind')!r}, allowed: {', '.join(KINDS)}")
     status = d.get("status")
-    if status not in STATUSES:
+    if status is None:
+        bad("status", f"missing, allowed: {', '.join(STATUSES)}")
+    elif status not in STATUSES:
         bad("status", f"got {status!r}, allowed: {', '.join(STATUSES)}")
     elif status == "running":
         bad("status", "the session was never closed (still 'running'): read as interrupted; "
@@ -335,10 +339,13 @@ def _monotonic(df: pd.DataFrame, lines: np.ndarray, col: str, file: str, c: _Col
     badk = np.flatnonzero(d <= 0 if strict else d < 0)
     order = "strictly increasing" if strict else "non-decreasing"
     code = "index_order" if what == "index" else "time_order"
+    def text(x: float) -> str:  # plain numbers, never np.float64(...)
+        return str(int(x)) if what == "index" and float(x).is_integer() else repr(float(x))
+
     for k in badk:
         a, b = idx[k], idx[k + 1]
         c.add(severity, file, int(lines[b]),
-              f"{col} must be {order}: {v[b]!r} after {v[a]!r} (line {int(lines[a])})", code)
+              f"{col} must be {order}: {text(v[b])} after {text(v[a])} (line {int(lines[a])})", code)
 
 
 def _check_poses(df: pd.DataFrame, lines: np.ndarray, prefix: str, valid: np.ndarray, file: str,
@@ -566,7 +573,11 @@ def _check_results(s: Session, c: _Collector) -> None:
         try:
             run, t = read_results_table(s.path, p.name)
         except SessionError as e:
-            c.add("error", rel, None, str(e), "bad_results")
+            msg = str(e)
+            line = _line_of(msg) if "not valid YAML" in msg else None
+            c.add("error", f"{rel}/{RUN_FILE}" if line else rel, line,
+                  f"{msg}: redo these results with 'labrig process {s.path} --force --method "
+                  f"{p.name}'", "bad_results")
             continue
         _table_problems(t.problems, run.get("status") == "complete", c)
         df, L = t.df, t.lines
@@ -592,7 +603,10 @@ def _check_calibration(s: Session, c: _Collector) -> None:
     try:
         cal = session_calibration(s.path)
     except CalibrationError as e:
-        c.add("error", SESSION_CALIBRATION, None, str(e), "bad_calibration")
+        msg = str(e)
+        line = _line_of(msg) if "not valid YAML" in msg else None
+        c.add("error", SESSION_CALIBRATION, line, f"{msg}; then record it in the session again "
+              f"with 'labrig process {s.path} --calibration calibration.yaml'", "bad_calibration")
     else:
         if cal is not None and (why := calibration_source_changed(cal)):
             c.add("warning", SESSION_CALIBRATION, None, why, "calibration_changed")

@@ -70,3 +70,29 @@ def test_console_script_exit_status(tmp_path):
     (path / "images" / "frame_000000.png").unlink()
     r = subprocess.run([sys.executable, "-m", "labrig", "check", str(path)], capture_output=True, text=True)
     assert r.returncode == 1 and "missing_image" in r.stdout
+
+
+def test_messages_are_plain_one_line_and_say_the_remedy(tmp_path, capsys):
+    path = record(tmp_path / "msgs")
+    lines = (path / "frames.csv").read_text().splitlines(keepends=True)
+    (path / "frames.csv").write_text("".join([lines[0], lines[1], lines[1], *lines[2:]]))
+    meta = path / "session.yaml"
+    meta.write_text("".join(ln for ln in meta.read_text().splitlines(keepends=True)
+                            if not ln.startswith("kind:")))
+    (path / "results/svd").mkdir(parents=True)
+    (path / "results/svd/run.yaml").write_text("method: svd\nparams: {a: [1, 2\nstatus: complete\n")
+    (path / "results/svd/estimates.csv").write_text("index,success\n")
+    (path / "results/calibration.yaml").write_text("format: labrig-calibration\nT: [[1, 2]\n x: :\n")
+    assert main(["check", str(path)]) == 1
+    out = capsys.readouterr().out
+    assert "index must be strictly increasing: 0 after 0 (line 2)" in out
+    assert "np.float64" not in out
+    assert "session.yaml: error: kind: missing, allowed:" in out and "got None" not in out
+    [run_line] = [ln for ln in out.splitlines() if "results/svd/run.yaml" in ln]
+    assert run_line.startswith("results/svd/run.yaml:3: error:")
+    assert f"labrig process {path} --force --method svd" in run_line
+    [cal_line] = [ln for ln in out.splitlines() if ln.startswith("results/calibration.yaml")]
+    assert cal_line.startswith("results/calibration.yaml:3: error:") and "labrig calibrate" in cal_line
+    assert f"labrig process {path} --calibration" in cal_line
+    # one line each: PyYAML's multi-line report (with its "^" marker) is not dumped
+    assert "^" not in out and "in \"<unicode string>\"" not in out
