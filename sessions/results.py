@@ -32,6 +32,7 @@ from sessions._files import (
     safe_path,
     software_version,
     utc_now_iso,
+    yaml_error_text,
 )
 from sessions._table import Table, TableAppender, create_table, read_header, read_table, repair_tail
 from sessions.images import write_image_file
@@ -95,7 +96,10 @@ class ResultsWriter(ClosesOnExit):
         root = Path(session_path)
         load_meta(root)  # a session folder, or SessionError
         d, rel = _results_dir(root, method)
-        if d.exists() and any(d.iterdir()):
+        state, where = results_state(root, method)
+        if state == "file":
+            raise SessionError(f"{root}/{where} is a file, not a folder: move it away")
+        if state != "absent":
             if not overwrite:
                 raise SessionError(
                     f"{root}/{rel} already holds results: pass overwrite=True to replace them, "
@@ -121,10 +125,17 @@ class ResultsWriter(ClosesOnExit):
         run = _read_run(d, rel)
         cols = _declared_columns(run, rel)
         p = d / ESTIMATES_FILE
-        repair_tail(p)
+        if not p.is_file():
+            raise SessionError(f"cannot resume {rel}: it has no {ESTIMATES_FILE}")
+        # checked before the half-written last row is cut: a file that is refused is not changed
         if read_header(p) != [c.name for c in cols]:
-            raise SessionError(f"cannot resume {rel}/{ESTIMATES_FILE}: its header is not run.yaml's columns")
+            raise SessionError(f"cannot resume {rel}/{ESTIMATES_FILE}: its header is not run.yaml's "
+                               "columns (nothing was changed)")
         t = read_table(p, f"{rel}/{ESTIMATES_FILE}", cols)
+        bad = damage(t)
+        if bad:
+            raise SessionError(f"cannot resume {rel}/{ESTIMATES_FILE}: {bad} (nothing was changed)")
+        repair_tail(p)
         run.update(status="running", reason="", ended_utc="")
         run.setdefault("resumed_utc", []).append(utc_now_iso())
         _write_run(d, run)
@@ -168,6 +179,17 @@ class ResultsWriter(ClosesOnExit):
         _write_run(self.dir, self.run)
 
 
+def damage(t: Table) -> str:
+    """What makes a results table unfit to append to (empty: nothing): any error the reader
+    met (a header that is not the declared columns, a malformed or mistyped row); a
+    half-written last row is no damage (it is cut before appending)."""
+    errors = [p for p in t.problems if p.severity == "error"]
+    if not errors:
+        return ""
+    more = f" (and {len(errors) - 1} more problem(s))" if len(errors) > 1 else ""
+    return f"{errors[0].where}: {errors[0].message}{more}"
+
+
 def _declared_columns(run: dict[str, Any], rel: str) -> tuple[Column, ...]:
     """The fixed columns, then the quality columns ``run.yaml`` declares after them."""
     decl = run.get("columns")
@@ -193,7 +215,9 @@ def _read_run(d: Path, rel: str) -> dict[str, Any]:
         run = yaml.safe_load(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise SessionError(f"{rel} has no {RUN_FILE}: these are not labrig results") from None
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+    except yaml.YAMLError as e:
+        raise SessionError(f"{rel}/{RUN_FILE} is not valid YAML{yaml_error_text(e)}") from None
+    except (OSError, UnicodeDecodeError) as e:
         raise SessionError(f"cannot read {rel}/{RUN_FILE}: {e}") from None
     if not isinstance(run, dict):
         raise SessionError(f"{rel}/{RUN_FILE} must hold a mapping")
@@ -219,6 +243,25 @@ class Results:
     def poses(self) -> tuple[NDArray, NDArray]:
         """Estimated T_cam_model (N, 4, 4) and the mask of rows with a usable pose."""
         return poses_from_table(self.estimates, "", "success")
+
+
+def results_state(session_path: str | Path, method: str) -> tuple[str, str]:
+    """What ``results/<method>`` of the session is, before results are written there.
+
+    Returns ``(state, rel)``: ``state`` is ``absent`` (nothing there, or an empty folder),
+    ``results`` (labrig results: a ``run.yaml``), ``foreign`` (a folder holding files but no
+    ``run.yaml``) or ``file`` (``rel``, ``results`` or ``results/<method>``, is not a folder).
+    """
+    root = Path(session_path)
+    d, rel = _results_dir(root, method)
+    top = root / RESULTS_DIR
+    if top.exists() and not top.is_dir():
+        return "file", RESULTS_DIR
+    if d.exists() and not d.is_dir():
+        return "file", rel
+    if not d.exists() or not any(d.iterdir()):
+        return "absent", rel
+    return ("results" if (d / RUN_FILE).is_file() else "foreign"), rel
 
 
 def list_results(session_path: str | Path) -> list[str]:

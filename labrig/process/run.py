@@ -31,11 +31,17 @@ from labrig.process.methods import (
     processing_camera,
     resolve_methods,
 )
-from labrig.process.worker import _STATES, FrameTask, run_frame_tasks
+from labrig.process.worker import _STATES, FrameTask, is_image_failure, run_frame_tasks
 from labrig.runlog import run_log
 from rigcore.errors import LabrigError, SessionError
 from sessions import open_session
-from sessions.results import ResultsWriter, list_results, read_results_table
+from sessions.results import (
+    ResultsWriter,
+    damage,
+    list_results,
+    read_results_table,
+    results_state,
+)
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +58,8 @@ class MethodRun:
     processed : frames processed by this run (rows written).
     poses : of those, frames where the method returned a pose.
     errors : frames whose initializer raised (not written; a later run retries them).
+    image_failures : of the processed frames, those whose image could not be read (written
+        as failed, reason ``image: ...``; not done: a later run retries them).
     first_error : the first such error, for the message.
     status : ``complete``, ``interrupted`` or ``up to date`` (nothing to do).
     wall_time_s : wall time of this method's frames (overlapping with other methods').
@@ -64,6 +72,8 @@ class MethodRun:
     processed: int = 0
     poses: int = 0
     errors: int = 0
+    image_failures: int = 0
+    first_image_failure: str = ""
     first_error: str = ""
     dropped_quality: set[str] = field(default_factory=set)
     status: str = "up to date"
@@ -74,6 +84,10 @@ class MethodRun:
     def describe(self) -> str:
         s = (f"{self.method}: {self.processed} frames processed ({self.poses} with a pose), "
              f"{self.skipped} already done, {self.frames} in the session")
+        if self.image_failures:
+            s += (f"; {self.image_failures} of them with an image that could not be read (left "
+                  f"for a later run: restore the image and rerun), first: "
+                  f"{self.first_image_failure}")
         if self.errors:
             s += f"; {self.errors} raised errors (left for a later run), first: {self.first_error}"
         if self.status == "interrupted":
@@ -101,6 +115,16 @@ class _MethodWriter:
         self.writer: Any = None
         self.pending: list[dict] = []
         self.done: set[int] = set()
+        state, rel = results_state(session_path, method)
+        if state == "file":
+            raise SessionError(
+                f"{session_path}/{rel} is a file, not a folder, so the results of {method} "
+                "cannot be written there: move it away (labrig never deletes it)")
+        if state == "foreign" and not force:
+            raise SessionError(
+                f"{session_path}/{rel} holds files but no run.yaml, so they are not labrig "
+                "results that can be resumed: move them away, or replace them with "
+                f"'labrig process {session_path} --force --method {method}' (force=True)")
         self.resume = method in list_results(session_path) and not force
         if self.resume:
             old, table = read_results_table(session_path, method)
@@ -111,7 +135,17 @@ class _MethodWriter:
                     f"{json.dumps(params, sort_keys=True, default=str)}): rerun with the same "
                     "options (--options, --range-prior-mm, and --calibration when the "
                     "parameters name a camera) to resume them, or with --force to redo them")
-            self.done = {int(i) for i in table.df["index"]}
+            bad = damage(table)
+            if bad:
+                # refused before anything is written or repaired
+                raise SessionError(
+                    f"the results of {method} in {session_path} are damaged ({bad}), so they "
+                    f"cannot be resumed; nothing was changed: see 'labrig check {session_path}', "
+                    f"then redo them with 'labrig process {session_path} --force --method "
+                    f"{method}' (force=True)")
+            # a frame whose image could not be read is not done: retried once it is restored
+            self.done = {int(i) for i, why in zip(table.df["index"], table.df["reason"], strict=True)
+                         if not is_image_failure(why)}
 
     def add(self, row: dict) -> None:
         if self.writer is None:
@@ -272,8 +306,12 @@ def process_session(
     root, names, prior = job.root, job.names, job.prior
     workers = max(1, int(workers or os.cpu_count() or 1))
     frames = job.session.frames
-    indices = [int(i) for i in frames["index"]]
-    has_image = {int(i): bool(img) for i, img in zip(frames["index"], frames["image"], strict=True)}
+    # a repeated index (a damaged frames.csv) is processed once, from its first row, the one
+    # Session.image reads
+    indices = list(dict.fromkeys(int(i) for i in frames["index"]))
+    has_image: dict[int, bool] = {}
+    for i, img in zip(frames["index"], frames["image"], strict=True):
+        has_image.setdefault(int(i), bool(img))
 
     # one task per frame with every method still to do on it: the image is read once
     by_frame: dict[int, list[FrameTask]] = {}
@@ -339,6 +377,13 @@ def process_session(
         # a stop asked by the caller (the live backlog's SIGTERM or timeout) says which
         status, reason = "interrupted", str(e) or "interrupted by the user (Ctrl-C)"
         raise
+    except LabrigError as e:
+        # an expected error (bad options, a damaged session...): the caller says it in one
+        # line (labrig: error: ...); the traceback goes to DEBUG only (the run log with -vv)
+        status, reason = "interrupted", f"{type(e).__name__}: {e}"
+        log.info("processing stopped: %s", e)
+        log.debug("processing stopped", exc_info=True)
+        raise
     except BaseException as e:
         status, reason = "interrupted", f"{type(e).__name__}: {e}"
         log.exception("processing stopped")
@@ -393,7 +438,7 @@ class Processing:
         self.opts = {m: dict((options or {}).get(m, {})) for m in self.names}
         self._opts_json = {m: json.dumps(self.opts[m], sort_keys=True) for m in self.names}
         self.debug = debug
-        n = len(self.session.frames)
+        n = int(self.session.frames["index"].nunique())
         self.runs = {m: MethodRun(m, frames=n) for m in self.names}
         self.writers: dict[str, _MethodWriter] = {}
         for m in self.names:
@@ -422,6 +467,10 @@ class Processing:
         self.done[method].add(int(r["index"]))
         run.processed += 1
         run.poses += int(bool(r["success"]))
+        if is_image_failure(r.get("reason")):
+            run.image_failures += 1
+            run.first_image_failure = run.first_image_failure or \
+                f"frame {r['index']}: {r['reason']}"
         run.frame_time_s += float(r.get("time_s") or 0.0)
 
     def error(self, r: dict, method: str) -> None:
