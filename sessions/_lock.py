@@ -61,16 +61,19 @@ class WriterLock:
         return self._f is not None
 
     @classmethod
-    def acquire(cls, folder: Path, session: Path | None = None) -> WriterLock:
-        """Lock ``folder/.writer.lock`` (created if absent) or raise :class:`SessionError`.
+    def acquire(cls, folder: Path, session: Path | None = None, *,
+                name: str = WRITER_LOCK_FILE, results: str | None = None) -> WriterLock:
+        """Lock ``folder/name`` (``.writer.lock`` by default; created if absent) or raise
+        :class:`SessionError`.
 
         ``session`` is the folder named in messages (the final path while :meth:`create`
-        builds the session under a temporary name).
+        builds the session under a temporary name). ``results``: the lock is that of one
+        method's results (:class:`sessions.results.ResultsWriter`), named in messages.
         """
         session = Path(session if session is not None else folder)
         if fcntl is None:  # pragma: no cover - Windows
             return cls(None)
-        p = Path(folder) / WRITER_LOCK_FILE
+        p = Path(folder) / name
         try:
             fd = os.open(p, os.O_RDWR | os.O_CREAT | _NOFOLLOW, 0o666)
         except OSError as e:
@@ -82,7 +85,8 @@ class WriterLock:
         except BlockingIOError:
             holder = _read_holder(f)
             f.close()
-            raise SessionError(_busy_message(session, holder)) from None
+            raise SessionError(_busy_message(session, holder) if results is None
+                               else _busy_results_message(session, results, holder)) from None
         except OSError as e:
             f.close()
             if e.errno in _UNSUPPORTED:
@@ -112,8 +116,10 @@ class WriterLock:
             f.close()
 
 
-def check_no_writer(folder: str | Path) -> None:
-    """SessionError if a writer holds ``folder``'s lock now; does nothing otherwise.
+def check_no_writer(folder: str | Path, *, name: str = WRITER_LOCK_FILE,
+                    session: Path | None = None, results: str | None = None) -> None:
+    """SessionError if a writer holds ``folder/name`` (the session's lock by default) now;
+    does nothing otherwise. ``session`` and ``results`` as in :meth:`WriterLock.acquire`.
 
     For a command to refuse early (before it opens devices, say): it does not keep the
     lock, so only :meth:`WriterLock.acquire` (which :meth:`SessionWriter.resume` calls)
@@ -122,14 +128,17 @@ def check_no_writer(folder: str | Path) -> None:
     if fcntl is None:  # pragma: no cover - Windows
         return
     try:
-        fd = os.open(Path(folder) / WRITER_LOCK_FILE, os.O_RDWR | _NOFOLLOW)
+        fd = os.open(Path(folder) / name, os.O_RDWR | _NOFOLLOW)
     except OSError:
         return  # no lock file: no writer holds it (or resume will say what is wrong)
+    where = Path(session if session is not None else folder)
     with os.fdopen(fd, "r+b", buffering=0) as f:
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise SessionError(_busy_message(Path(folder), _read_holder(f))) from None
+            holder = _read_holder(f)
+            raise SessionError(_busy_message(where, holder) if results is None
+                               else _busy_results_message(where, results, holder)) from None
         except OSError:
             return
         with contextlib.suppress(OSError):
@@ -167,3 +176,16 @@ def _busy_message(session: Path, holder: dict[str, str]) -> str:
             f"session at a time. Wait for that recording to end, or {stop}, then resume it. "
             "The lock is released by the system as soon as that process ends, even when it "
             "is killed, so there is no stale lock to remove")
+
+
+def _busy_results_message(session: Path, method: str, holder: dict[str, str]) -> str:
+    pid, host = holder.get("pid", ""), holder.get("host", "")
+    here = not host or host == socket.gethostname()
+    if pid and here and pid == str(os.getpid()):
+        return (f"the {method} results of session {session} are already open for writing in "
+                f"this process (PID {pid}): close the other ResultsWriter first")
+    who = "another process" + (f" (PID {pid}{'' if here else f' on host {host}'})" if pid else "")
+    return (f"the {method} results of session {session} are being written by {who}: a "
+            "`labrig process` or the live worker of `labrig acquire --live`; only one at a "
+            "time may write them. Wait for it to end (or stop it), then process again: it "
+            "resumes where that one stopped")

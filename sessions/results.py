@@ -34,6 +34,7 @@ from sessions._files import (
     utc_now_iso,
     yaml_error_text,
 )
+from sessions._lock import WriterLock, check_no_writer
 from sessions._table import Table, TableAppender, create_table, read_header, read_table, repair_tail
 from sessions.images import write_image_file
 from sessions.meta import load_meta
@@ -66,7 +67,8 @@ class ResultsWriter(ClosesOnExit):
     """Writes ``results/<method>/`` of one session. Make one with :meth:`create` or :meth:`resume`."""
 
     def __init__(self, session_path: Path, method: str, run: dict[str, Any], columns: tuple[Column, ...],
-                 done: set[int]) -> None:
+                 done: set[int], lock: WriterLock | None = None) -> None:
+        self._lock = lock
         self.session_path = Path(session_path)
         self.method = method
         self.dir, self.rel = _results_dir(self.session_path, method)
@@ -96,6 +98,19 @@ class ResultsWriter(ClosesOnExit):
         root = Path(session_path)
         load_meta(root)  # a session folder, or SessionError
         d, rel = _results_dir(root, method)
+        # one writer per method's results, taken before earlier results are replaced
+        lock = _lock_results(root, method)
+        try:
+            return cls._create_locked(root, method, d, rel, lock, quality_columns, params,
+                                      overwrite)
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _create_locked(cls, root: Path, method: str, d: Path, rel: str, lock: WriterLock,
+                       quality_columns: Sequence[str] | Mapping[str, str] | Sequence[Column] | None,
+                       params: Mapping[str, Any] | None, overwrite: bool) -> ResultsWriter:
         state, where = results_state(root, method)
         if state == "file":
             raise SessionError(f"{root}/{where} is a file, not a folder: move it away")
@@ -115,13 +130,29 @@ class ResultsWriter(ClosesOnExit):
         }
         _write_run(d, run)
         create_table(d / ESTIMATES_FILE, cols)
-        return cls(root, method, run, cols, set())
+        return cls(root, method, run, cols, set(), lock)
 
     @classmethod
     def resume(cls, session_path: str | Path, method: str) -> ResultsWriter:
-        """Continue interrupted results; :attr:`done_indices` lists the frames already processed."""
+        """Continue interrupted results; :attr:`done_indices` lists the frames already processed.
+
+        Like :meth:`create`, it holds the lock of the method's results
+        (``results/.<method>.writer.lock``) until :meth:`close`: a second writer of them,
+        in this process or another, is refused."""
         root = Path(session_path)
         d, rel = _results_dir(root, method)
+        if not d.is_dir():
+            raise SessionError(f"cannot resume {rel}: there are no such results")
+        lock = _lock_results(root, method)
+        try:
+            return cls._resume_locked(root, method, d, rel, lock)
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _resume_locked(cls, root: Path, method: str, d: Path, rel: str,
+                       lock: WriterLock) -> ResultsWriter:
         run = _read_run(d, rel)
         cols = _declared_columns(run, rel)
         p = d / ESTIMATES_FILE
@@ -140,7 +171,7 @@ class ResultsWriter(ClosesOnExit):
         run.setdefault("resumed_utc", []).append(utc_now_iso())
         _write_run(d, run)
         (d / DEBUG_DIR).mkdir(exist_ok=True)
-        return cls(root, method, run, cols, {int(i) for i in t.df["index"]})
+        return cls(root, method, run, cols, {int(i) for i in t.df["index"]}, lock)
 
     def append(self, row: Mapping[str, Any]) -> None:
         """Append one frame's result and flush it.
@@ -173,10 +204,41 @@ class ResultsWriter(ClosesOnExit):
         if self._closed:
             return
         self._closed = True
-        self._app.close()
-        self.run.update(status=status, reason="" if status == "complete" else reason or "interrupted",
-                        ended_utc=utc_now_iso(), rows=len(self.done_indices))
-        _write_run(self.dir, self.run)
+        try:
+            self._app.close()
+            self.run.update(status=status, reason="" if status == "complete" else reason or "interrupted",
+                            ended_utc=utc_now_iso(), rows=len(self.done_indices))
+            _write_run(self.dir, self.run)
+        finally:
+            if self._lock is not None:
+                self._lock.release()
+
+
+def results_lock_name(method: str) -> str:
+    """The lock file of one method's results, in ``results/`` beside their folder (so that
+    replacing the folder keeps it)."""
+    return f".{method}.writer.lock"
+
+
+def check_no_results_writer(session_path: str | Path, method: str) -> None:
+    """SessionError (naming its PID) if a writer has ``method``'s results of the session
+    open now: for ``labrig process`` to refuse before it computes anything. It keeps no
+    lock; :meth:`ResultsWriter.create` and :meth:`~ResultsWriter.resume` are what
+    guarantee one writer."""
+    root = Path(session_path)
+    check_name(method, "method")
+    check_no_writer(root / RESULTS_DIR, name=results_lock_name(method), session=root,
+                    results=method)
+
+
+def _lock_results(root: Path, method: str) -> WriterLock:
+    """The lock of ``method``'s results of the session ``root`` (``results/`` is made if
+    absent), or SessionError naming the process that holds it."""
+    res = root / RESULTS_DIR
+    if res.exists() and not res.is_dir():
+        raise SessionError(f"{root}/{RESULTS_DIR} is a file, not a folder: move it away")
+    res.mkdir(exist_ok=True)
+    return WriterLock.acquire(res, root, name=results_lock_name(method), results=method)
 
 
 def damage(t: Table) -> str:

@@ -37,6 +37,7 @@ from rigcore.errors import LabrigError, SessionError
 from sessions import open_session
 from sessions.results import (
     ResultsWriter,
+    check_no_results_writer,
     damage,
     list_results,
     read_results_table,
@@ -115,6 +116,9 @@ class _MethodWriter:
         self.writer: Any = None
         self.pending: list[dict] = []
         self.done: set[int] = set()
+        # another labrig process, or the live worker, writing them now: refused before
+        # anything is computed (the writer's own lock is the guarantee)
+        check_no_results_writer(session_path, method)
         state, rel = results_state(session_path, method)
         if state == "file":
             raise SessionError(
