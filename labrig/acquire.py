@@ -359,6 +359,9 @@ class AcquisitionSummary:
     stopped_by_user: bool = False
     #: what the live worker did (``--live``; :class:`labrig.live.LiveSummary`), else None
     live: Any = None
+    #: the run recorded the frames ``--frames`` asked for and the session's plan has more:
+    #: interrupted as asked (resumable), not by a fault
+    stopped_as_asked: bool = False
 
 
 class PreflightError(DeviceError):
@@ -604,6 +607,7 @@ class Acquisition:
             self.out, status, reason, self.progress.done - frames_before, total - frames_before,
             self.progress.dropped, self._flagged, time.perf_counter() - t_wall,
             recorded_frames=self.progress.done, stopped_by_user=by_user, live=live,
+            stopped_as_asked=cut_by_frames,
         )
 
     def _planned_frames(self, full: int) -> int:

@@ -180,6 +180,10 @@ def acquire(ctx: click.Context, config_path: Path | None, print_config: bool, ou
                f"wall time {summary.wall_time_s:.1f} s")
     if summary.live is not None:
         _echo_live(summary, live_opts)
+    if summary.stopped_as_asked:
+        # --frames recorded what it was asked for; the session's plan has more
+        click.echo(f"continue with: labrig acquire --resume {summary.path}")
+        return
     if summary.status != "complete":
         click.echo(f"the run's log: {summary.path / 'logs'}/")
         if summary.recorded_frames > 0 and summary.frames < summary.expected:

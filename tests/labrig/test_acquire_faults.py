@@ -105,9 +105,29 @@ def test_frames_bounds_the_run_not_the_session_it_resumes(tmp_path: Path) -> Non
     second = Acquisition(rec, out, resume=True, max_frames=1).run()
     assert second.status == "interrupted", second.reason
     assert second.recorded_frames == 2 and "--frames" in second.reason and "--resume" in second.reason
+    assert second.stopped_as_asked and not second.stopped_by_user
     # and it can be resumed: the rest of the plan, no more
     third = Acquisition(rec, out, resume=True).run()
     assert third.status == "complete", third.reason
     s = open_session(out)
     assert list(s.frames["index"]) == [0, 1, 2, 3]
     assert validate_session(out).ok
+
+
+def test_the_cli_exits_0_when_frames_stopped_a_resumed_run_as_asked(tmp_path: Path, capsys) -> None:
+    # a planned stop is neither a device fault (3) nor an operator's interruption (130)
+    from labrig.cli import main
+
+    out = tmp_path / "s"
+    stop = StopRequest()
+
+    def stop_at_1(p) -> None:
+        if p.done == 1:
+            stop.set("stopped by SIGINT")
+
+    Acquisition(rig_config(), out, stop=stop, max_frames=3, on_progress=stop_at_1).run()
+    capsys.readouterr()
+    assert main(["acquire", "--resume", str(out), "--frames", "1", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "status: interrupted" in text and f"continue with: labrig acquire --resume {out}" in text
+    assert len(open_session(out).frames) == 2
