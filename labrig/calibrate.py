@@ -457,6 +457,11 @@ def write_report(res: Any, inputs: CalibrationInputs, folder: str | Path) -> Pat
     """
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
+    # an earlier report's pictures go (only the files this function writes): a frame it
+    # drew and this calibration has not would stay beside the new ones
+    for old in [*out.glob("frame_[0-9]*.png"), out / "residuals.png"]:
+        if old.is_file():
+            old.unlink()
     T_sc = res.T_support_cam
     joint = res.joint
     used_images = [rep.index for rep in res.images if rep.used]

@@ -28,6 +28,7 @@ import html
 import io
 import logging
 import math
+import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -471,6 +472,17 @@ def default_report_dir(session_path: str | Path) -> Path:
     return p.parent / f"{p.name}-report"
 
 
+def is_report_folder(path: str | Path) -> bool:
+    """Whether ``path`` is the folder of an earlier report (:func:`build_report` replaces
+    one): it holds the report's own ``report.html`` and ``summary.yaml`` and is no session
+    (no ``session.yaml``): anything else may be someone's work."""
+    from sessions.schema import META_FILE
+
+    p = Path(path)
+    return (p / "report.html").is_file() and (p / "summary.yaml").is_file() \
+        and not (p / META_FILE).exists()
+
+
 def build_report(
     session_path: str | Path,
     out_dir: str | Path | None = None,
@@ -538,6 +550,10 @@ def build_report(
     out = Path(out_dir) if out_dir is not None else default_report_dir(session_path)
     log.info("report of %s (%s; T_support_cam %s, %d training session(s)) -> %s", session_path,
              ", ".join(ev.methods), ev.calibration_source, len(train), out)
+    if out.is_dir() and is_report_folder(out):
+        # an earlier report is replaced, not written over: the plots of a method it had and
+        # this one has not would stay beside the new ones
+        shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     model = nominal_model(ev.session)
     # the camera model each method's results were made with (run.yaml: params.camera)

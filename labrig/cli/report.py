@@ -19,12 +19,9 @@ def refuse_foreign_folder(out: Path, session: Path) -> None:
     """A usage error (exit 2) unless ``out`` can take the report: absent, empty, or the
     folder of an earlier report (which is replaced), never inside the session.
 
-    An earlier report folder holds the report's own ``report.html`` and ``summary.yaml``
-    and no ``session.yaml``: anything else may be someone's work.
+    An earlier report folder is what :func:`labrig.report.is_report_folder` says (imported
+    when run: `labrig --help` imports every command module, see labrig/cli/__init__.py).
     """
-    # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
-    from sessions.schema import META_FILE
-
     o, s = out.resolve(), session.resolve()
     if o == s or s in o.parents:
         raise click.UsageError(f"{out} is inside the session {session}: the report goes beside "
@@ -36,9 +33,9 @@ def refuse_foreign_folder(out: Path, session: Path) -> None:
         raise click.BadParameter(f"{out} is a file: give a folder", param_hint="--out")
     if not any(out.iterdir()):
         return
-    earlier_report = ((out / "report.html").is_file() and (out / "summary.yaml").is_file()
-                      and not (out / META_FILE).exists())
-    if not earlier_report:
+    from labrig.report import is_report_folder
+
+    if not is_report_folder(out):
         raise click.UsageError(f"{out} exists and is not empty, and is not an earlier report "
                                "of 'labrig report': choose a new --out folder (an earlier "
                                "report's folder is replaced)")

@@ -333,6 +333,13 @@ def test_out_is_a_file_and_nothing_is_overwritten_without_asking(tmp_path, rig, 
     code, out, err = run([s, "--no-report", "--seed", "4", "--overwrite"], capsys)
     assert code == 0, err
     assert load_calibration(s / "calibration.yaml").status == "ok"
+    # with --overwrite an earlier report's pictures are replaced, not mixed with the new ones
+    rep = s / "calibration_report"
+    rep.mkdir(exist_ok=True)
+    (rep / "frame_999999.png").write_bytes(b"stale")
+    code, out, err = run([s, "--seed", "4", "--overwrite"], capsys)
+    assert code == 0, err
+    assert not (rep / "frame_999999.png").exists() and (rep / "residuals.png").is_file()
     # an earlier report folder counts too: it is not mixed with a new one's images
     (tmp_path / "other_report").mkdir()
     (tmp_path / "other_report" / "residuals.png").write_bytes(b"old")

@@ -59,8 +59,11 @@ def test_a_library_warning_is_one_log_line_once(tmp_path, capsys):
     from drivers.stage.base import TriggerStepWarning
 
     (tmp_path / "rig.yaml").write_text(cfgmod.dump_yaml(rig_config(step_deg=10.0)))
+    shown, filters = warnings.showwarning, list(warnings.filters)
     rc = main(["acquire", "--config", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "s"),
                "--quiet", "--frames", "1"])
+    # main gave Python's warning machinery back as it found it
+    assert warnings.showwarning is shown and warnings.filters == filters
     err = capsys.readouterr().err
     assert rc == 0, err
     lines = [ln for ln in err.splitlines() if "TriggerStepWarning" in ln]

@@ -180,9 +180,14 @@ def test_out_takes_only_a_new_folder_or_an_earlier_report(processed, tmp_path, c
     rep = tmp_path / "rep"
     assert report(rep)[0] == 0
     first = (rep / "summary.yaml").stat().st_mtime_ns
+    # a plot left by the earlier report (a method this one has not) and an edited summary
+    (rep / "overlays_gone.png").write_bytes(b"stale")
+    (rep / "summary.yaml").write_text((rep / "summary.yaml").read_text() + "# edited\n")
     rc, err = report(rep)  # an earlier report: replaced
     assert rc == 0, err
     assert (rep / "summary.yaml").stat().st_mtime_ns >= first and (rep / "report.html").is_file()
+    assert not (rep / "overlays_gone.png").exists()
+    assert "# edited" not in (rep / "summary.yaml").read_text()
 
 
 @pytest.mark.parametrize("option,value", [("--target-precision", "nan"),

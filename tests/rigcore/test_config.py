@@ -211,6 +211,13 @@ def test_numbers_with_an_exponent_are_numbers(tmp_path, text, value):
         assert load_rig(p).acquisition.range_prior_mm == pytest.approx(float(text.lstrip("-")))
 
 
+def test_text_that_only_looks_like_a_number_stays_text(tmp_path):
+    # the float rule must not take these: '._' once crashed float() inside the loader
+    p = tmp_path / "rig.yaml"
+    p.write_text("a: ._\nb: .5\nc: 1_000.5\nd: e5\n")
+    assert config.load_yaml(p) == {"a": "._", "b": 0.5, "c": 1000.5, "d": "e5"}
+
+
 def test_nan_where_a_number_is_needed_says_so(tmp_path):
     p = tmp_path / "rig.yaml"
     p.write_text("acquisition: {range_prior_mm: .nan}\n")
