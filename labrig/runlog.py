@@ -17,11 +17,12 @@ import logging
 from collections.abc import Iterator
 from pathlib import Path
 
+from labrig.cli._logging import PACKAGES as CLI_PACKAGES
 from rigcore.errors import LabrigError
 from sessions.logs import formatter, session_log
 
-#: every package whose module loggers (``logging.getLogger(__name__)``) go to the run log
-PACKAGES = ("labrig", "drivers", "sessions", "calibration", "poseinit", "rigcore")
+#: every package whose module loggers go to the run log (one list with the CLI's)
+PACKAGES = CLI_PACKAGES
 
 # attribute set on an unexpected exception: the run log that holds its traceback
 _RUN_LOG_ATTR = "labrig_run_log"

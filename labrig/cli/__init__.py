@@ -15,7 +15,7 @@ from pathlib import Path
 import click
 
 from labrig import __version__
-from labrig.cli._logging import configure, reset
+from labrig.cli._logging import PACKAGES, configure, reset
 from rigcore.errors import ConfigError, DeviceError, LabrigError
 
 # name -> "module:attribute" of a click command; imported only when used or listed.
@@ -131,14 +131,12 @@ def _warnings_to_log(seen: set[str]):  # noqa: ANN202 - a warnings.showwarning
             return
         seen.add(text)
         module = getattr(category, "__module__", "")
-        name = module if module.split(".")[0] in _PACKAGES else "py.warnings"
+        name = module if module.split(".")[0] in PACKAGES else "py.warnings"
         logging.getLogger(name).warning("%s", text)
 
     return show
 
 
-# labrig's packages: their warnings are logged under their own module's name
-_PACKAGES = ("labrig", "drivers", "sessions", "calibration", "poseinit", "rigcore")
 
 
 def main(argv: list[str] | None = None) -> int:

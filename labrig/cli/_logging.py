@@ -13,6 +13,10 @@ import logging
 import sys
 from pathlib import Path
 
+#: the project's packages: their module loggers (``logging.getLogger(__name__)``) go to the
+#: run log, and their warnings are logged under their own module's name
+PACKAGES = ("labrig", "drivers", "sessions", "calibration", "poseinit", "rigcore")
+
 CONSOLE_FORMAT = "%(levelname)s %(name)s: %(message)s"
 _MARK = "_labrig_cli_handler"
 
