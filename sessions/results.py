@@ -81,7 +81,8 @@ class ResultsWriter(ClosesOnExit):
     @classmethod
     def create(cls, session_path: str | Path, method: str, *,
                quality_columns: Sequence[str] | Mapping[str, str] | Sequence[Column] | None = None,
-               params: Mapping[str, Any] | None = None, overwrite: bool = False) -> ResultsWriter:
+               params: Mapping[str, Any] | None = None, overwrite: bool = False,
+               lock: WriterLock | None = None) -> ResultsWriter:
         """Start the results of ``method`` (a name such as ``svd`` or ``silhouette-v2``).
 
         Parameters
@@ -90,6 +91,10 @@ class ResultsWriter(ClosesOnExit):
             or a mapping name -> kind), written after the fixed columns.
         params : the method's parameters, stored in ``run.yaml``.
         overwrite : replace earlier results of the same method (only that folder).
+        lock : the results' lock, already taken with :func:`lock_results` (a caller that
+            decides what to do from the results on disk takes it first, so that nobody
+            writes them between its reading and its writing); taken here otherwise. The
+            writer releases it on :meth:`close`, and on a failure here.
 
         Raises
         ------
@@ -99,7 +104,7 @@ class ResultsWriter(ClosesOnExit):
         load_meta(root)  # a session folder, or SessionError
         d, rel = _results_dir(root, method)
         # one writer per method's results, taken before earlier results are replaced
-        lock = _lock_results(root, method)
+        lock = lock if lock is not None else lock_results(root, method)
         try:
             return cls._create_locked(root, method, d, rel, lock, quality_columns, params,
                                       overwrite)
@@ -133,17 +138,20 @@ class ResultsWriter(ClosesOnExit):
         return cls(root, method, run, cols, set(), lock)
 
     @classmethod
-    def resume(cls, session_path: str | Path, method: str) -> ResultsWriter:
+    def resume(cls, session_path: str | Path, method: str,
+               lock: WriterLock | None = None) -> ResultsWriter:
         """Continue interrupted results; :attr:`done_indices` lists the frames already processed.
 
         Like :meth:`create`, it holds the lock of the method's results
         (``results/.<method>.writer.lock``) until :meth:`close`: a second writer of them,
-        in this process or another, is refused."""
+        in this process or another, is refused. ``lock`` as in :meth:`create`."""
         root = Path(session_path)
         d, rel = _results_dir(root, method)
         if not d.is_dir():
+            if lock is not None:
+                lock.release()
             raise SessionError(f"cannot resume {rel}: there are no such results")
-        lock = _lock_results(root, method)
+        lock = lock if lock is not None else lock_results(root, method)
         try:
             return cls._resume_locked(root, method, d, rel, lock)
         except BaseException:
@@ -231,9 +239,12 @@ def check_no_results_writer(session_path: str | Path, method: str) -> None:
                     results=method)
 
 
-def _lock_results(root: Path, method: str) -> WriterLock:
-    """The lock of ``method``'s results of the session ``root`` (``results/`` is made if
-    absent), or SessionError naming the process that holds it."""
+def lock_results(session_path: str | Path, method: str) -> WriterLock:
+    """Take the lock of ``method``'s results of the session (``results/`` is made if
+    absent), or SessionError naming the process that holds it; release it with its
+    ``release()``, or hand it to :meth:`ResultsWriter.create` / :meth:`~ResultsWriter.resume`."""
+    root = Path(session_path)
+    check_name(method, "method")
     res = root / RESULTS_DIR
     if res.exists() and not res.is_dir():
         raise SessionError(f"{root}/{RESULTS_DIR} is a file, not a folder: move it away")

@@ -213,8 +213,11 @@ class SessionWriter(ClosesOnExit):
         except BaseException as e:
             if lock is not None:
                 lock.release()
-            if isinstance(e, OSError):
+            # the folder under its temporary name goes, whatever stopped the creation (the
+            # rename is the last step: a session appears whole or not at all)
+            if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
+            if isinstance(e, OSError):
                 raise SessionError(f"cannot create session {path}: {e}") from None
             raise
         log.debug("created session %s (%s)", path, m.kind)
@@ -272,7 +275,10 @@ class SessionWriter(ClosesOnExit):
         last = int(t.df["index"].max()) if len(t.df) else -1
         images = {int(hit.group(1)) for f in (path / IMAGES_DIR).iterdir()
                   if (hit := IMAGE_FILE_RE.match(f.name))}
-        missing = sorted(int(i) for i in t.df["index"] if int(i) not in images)
+        # a row may hold no image (a frame the camera did not deliver): only named ones count
+        named = t.df["image"].fillna("").astype(str) if "image" in t.df else []
+        missing = sorted(int(i) for i, rel in zip(t.df["index"], named, strict=True)
+                         if rel and not (path / rel).is_file())
         if missing:
             # resuming cannot bring them back, nor make it worse: said, not refused
             log.warning("session %s: %d recorded frame(s) have no image file (first: frame %d); "
@@ -285,9 +291,10 @@ class SessionWriter(ClosesOnExit):
                 if p.is_file():
                     repair_tail(p)
                     if folder == TRUTH_DIR:
-                        # a truth row written after a frames row that was then lost (the
-                        # frames row cut by the kill): the frame is recorded again, with its
-                        # own truth, so the old one goes
+                        # truth rows of frames frames.csv does not hold: a kill cannot leave
+                        # them (the truth row is written after the frames row), a power loss
+                        # without durable=True or a hand-cut frames.csv can; the frame is
+                        # recorded again with its own truth, so the old one goes
                         cut_rows_after(p, last, durable)
                     rows_before[(folder, name)] = max(0, p.read_bytes().count(b"\n") - 1)
         m.status = "running"
@@ -443,10 +450,12 @@ class SessionWriter(ClosesOnExit):
         would leave the session: ``running`` on disk). For failures while opening, and tests."""
         with self._lock:
             self._closed = True
-            self._frames.close()
-            for t in self._tables.values():
-                t.close()
-            self._writer_lock.release()
+            try:
+                self._frames.close()
+                for t in self._tables.values():
+                    t.close()
+            finally:
+                self._writer_lock.release()
 
     def _check_open(self) -> None:
         if self._closed:

@@ -151,7 +151,11 @@ def evaluate_session(
     names = list(methods) if methods is not None else \
         [m for m in DEFAULT_METHODS if m in have] + [m for m in have if m not in DEFAULT_METHODS]
     frames = session.frames
-    pos = {int(i): k for k, i in enumerate(frames["index"])}
+    pos: dict[int, int] = {}
+    for k, i in enumerate(frames["index"]):
+        # a repeated index (read with --accept-problems): its first row, as processing and
+        # the session's images take it
+        pos.setdefault(int(i), k)
     angles = frames["angle_deg"].to_numpy(dtype=float)
     fixed = {c.name for c in RESULT_COLUMNS}
     out: dict[str, MethodEvaluation] = {}

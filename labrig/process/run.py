@@ -37,9 +37,9 @@ from rigcore.errors import LabrigError, SessionError
 from sessions import open_session
 from sessions.results import (
     ResultsWriter,
-    check_no_results_writer,
     damage,
     list_results,
+    lock_results,
     read_results_table,
     results_state,
 )
@@ -116,9 +116,22 @@ class _MethodWriter:
         self.writer: Any = None
         self.pending: list[dict] = []
         self.done: set[int] = set()
-        # another labrig process, or the live worker, writing them now: refused before
-        # anything is computed (the writer's own lock is the guarantee)
-        check_no_results_writer(session_path, method)
+        self._failed = False
+        # the results' lock, held from here (before their state on disk is read and the done
+        # frames decided) until the writer closes: another labrig process, or the live
+        # worker, writing them now is refused before anything is computed, and nobody can
+        # write them between this reading and this writing
+        self.lock = lock_results(session_path, method)
+        try:
+            self._check_existing(session_path, method, params, force)
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def _check_existing(self, session_path: Path, method: str, params: dict,
+                        force: bool) -> None:
+        """Whether to resume, and the frames done; SessionError for results that cannot be
+        resumed or replaced."""
         state, rel = results_state(session_path, method)
         if state == "file":
             raise SessionError(
@@ -161,13 +174,19 @@ class _MethodWriter:
         self._write(row)
 
     def _open(self) -> None:
-        if self.resume:
-            self.writer = ResultsWriter.resume(self.session_path, self.method)
-        else:
-            names = sorted({k for r in self.pending for k in r.get("quality", {})})
-            self.writer = ResultsWriter.create(
-                self.session_path, self.method, quality_columns={n: "float" for n in names},
-                params=self.params, overwrite=self.force)
+        # the writer takes over the lock (and releases it on close, or on its own failure)
+        lock, self.lock = self.lock, None
+        try:
+            if self.resume:
+                self.writer = ResultsWriter.resume(self.session_path, self.method, lock=lock)
+            else:
+                names = sorted({k for r in self.pending for k in r.get("quality", {})})
+                self.writer = ResultsWriter.create(
+                    self.session_path, self.method, quality_columns={n: "float" for n in names},
+                    params=self.params, overwrite=self.force, lock=lock)
+        except BaseException:
+            self._failed = True
+            raise
         rows, self.pending = self.pending, []
         for r in rows:
             self._write(r)
@@ -193,10 +212,15 @@ class _MethodWriter:
         return self.writer is not None or bool(self.pending)
 
     def close(self, status: str, reason: str = "") -> None:
-        if self.writer is None and self.pending:
-            self._open()
-        if self.writer is not None:
-            self.writer.close(status, reason)
+        try:
+            if self.writer is None and self.pending and not self._failed:
+                self._open()
+            if self.writer is not None:
+                self.writer.close(status, reason)
+        finally:
+            if self.lock is not None:  # never handed to a writer
+                self.lock.release()
+                self.lock = None
 
 
 def _debug_name(name: str) -> str:
@@ -445,11 +469,17 @@ class Processing:
         n = int(self.session.frames["index"].nunique())
         self.runs = {m: MethodRun(m, frames=n) for m in self.names}
         self.writers: dict[str, _MethodWriter] = {}
-        for m in self.names:
-            params = {"factory": METHODS[m], "options": self.opts[m], "range_prior_m": self.prior}
-            if not own:  # the session's own intrinsics are implied (results made before stay valid)
-                params["camera"] = self.camera.to_dict()
-            self.writers[m] = _MethodWriter(self.root, m, params, force, self.runs[m])
+        try:
+            for m in self.names:
+                params = {"factory": METHODS[m], "options": self.opts[m],
+                          "range_prior_m": self.prior}
+                if not own:  # the session's own intrinsics are implied (earlier results stay valid)
+                    params["camera"] = self.camera.to_dict()
+                self.writers[m] = _MethodWriter(self.root, m, params, force, self.runs[m])
+        except BaseException:
+            for w in self.writers.values():  # the locks of the methods before the refused one
+                w.close("interrupted", "not processed")
+            raise
         #: per method, the frames in its results (earlier runs' and this run's)
         self.done: dict[str, set[int]] = {m: set(w.done) for m, w in self.writers.items()}
         self._t0 = {m: time.perf_counter() for m in self.names}
@@ -484,19 +514,30 @@ class Processing:
         run.first_error = run.first_error or f"frame {r['index']}: {r['error']}"
 
     def close(self, status: str, reason: str = "") -> None:
-        """Close every method's results ``status`` (``interrupted`` too if frames raised)."""
+        """Close every method's results ``status`` (``interrupted`` too if frames raised);
+        a method whose results fail to close does not keep the others open (the first such
+        error is raised once all are closed)."""
+        first_error: Exception | None = None
         for m in self.names:
             run = self.runs[m]
             st = status if status != "complete" else ("interrupted" if run.errors else "complete")
             rs = reason or (f"{run.errors} frames raised errors, first: {run.first_error}"
                             if run.errors else "")
-            if self.writers[m].opened:
-                self.writers[m].close(st, rs)
+            opened = self.writers[m].opened
+            try:
+                self.writers[m].close(st, rs)  # unopened: only its lock is released
+            except Exception as e:  # the other methods are closed all the same
+                log.error("closing the results of %s failed: %s: %s", m, type(e).__name__, e)
+                first_error = first_error or e
+                st, rs = "interrupted", f"{type(e).__name__}: {e}"
+            if opened:
                 run.status, run.reason = st, rs
             elif run.errors:
                 run.status, run.reason = "interrupted", rs
             run.wall_time_s = time.perf_counter() - self._t0[m]
             log.info("%s (%s, %.1f s)", run.describe(), run.status, run.wall_time_s)
+        if first_error is not None:
+            raise first_error
 
 
 def no_image_row(index: int) -> dict:

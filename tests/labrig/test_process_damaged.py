@@ -139,7 +139,9 @@ def test_process_refuses_frames_that_are_lost_or_repeated_unless_accepted(
     assert not (path / "results").exists()
     assert _process(path, "--accept-problems") == 0
     assert shown in capsys.readouterr().err
-    if (path / "results/markers").exists():
+    if "holds 0 readable frames" in shown:
+        assert not (path / "results/markers").exists()  # nothing to process
+    else:
         idx = read_results(path, "markers").estimates["index"].tolist()
         assert len(idx) == len(set(idx))  # a repeated index is processed once
 
@@ -227,3 +229,20 @@ def test_an_unreadable_image_fails_the_run_and_is_retried_once_restored(
     last = est[est["index"] == 2].iloc[-1]
     assert not str(last["reason"]).startswith("image:")
     assert _process(path) == 0 and f"{N} already done" in capsys.readouterr().out
+
+
+def test_two_processings_of_one_method_cannot_both_write(base, tmp_path):
+    # the results' lock is taken when the processing reads the results on disk, not when it
+    # first writes: a second one could otherwise decide from the same state and write the
+    # same frames again
+    from labrig.process.run import Processing
+    from rigcore.errors import SessionError
+
+    sweep, _ = base
+    path = tmp_path / "s"
+    shutil.copytree(sweep.path, path)
+    first = Processing(path, ["markers"])
+    with pytest.raises(SessionError, match="already open for writing in this process"):
+        Processing(path, ["markers"])
+    first.close("interrupted", "test")
+    Processing(path, ["markers"]).close("interrupted", "test")  # free again

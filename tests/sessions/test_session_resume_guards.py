@@ -64,7 +64,9 @@ def test_images_after_the_frame_in_flight_are_refused(make_session):
         SessionWriter.resume(path)
 
 
-def test_a_kill_mid_row_cuts_the_row_and_its_truth_and_the_frame_is_recorded_again(make_session):
+def test_a_lost_last_row_takes_its_truth_row_with_it_and_the_frame_is_recorded_again(make_session):
+    # a frames row lost after its truth row was written: a power loss without durable=True,
+    # or a hand-cut frames.csv (a kill cannot: the truth row is written after the frames row)
     path = _with_truth(make_session(n=4, close=None), 4)
     data = (path / FRAMES_FILE).read_bytes()
     (path / FRAMES_FILE).write_bytes(data[: len(data) - 25])  # frame 3's row half-written

@@ -279,8 +279,9 @@ def test_without_fcntl_the_writer_works_unlocked(make_session, monkeypatch):
     path = make_session(n=2, close="interrupted")
     a = SessionWriter.resume(path)
     SessionWriter.check_no_writer(path)
-    a.close("interrupted", "a")
+    # no lock at all: a second writer is not refused (the rule is not enforced there)
     b = SessionWriter.resume(path)
+    a._release()
     b.close()
     assert open_session(path).status == "complete"
 
