@@ -16,8 +16,9 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 from rigcore.errors import LabrigError, SessionError
-from sessions import Problem
+from sessions import Problem, Session
 from sessions.schema import FRAMES_FILE, RESULTS_DIR
+from sessions.validate import closed_table_problems, frame_table_problems
 
 log = logging.getLogger(__name__)
 
@@ -28,37 +29,10 @@ MAX_SHOWN = 10
 ACCEPT_FLAG = "--accept-problems"
 
 
-def _upgrade_truncation(problems: Iterable[Problem], closed_complete: bool) -> list[Problem]:
-    """A half-written last row is a warning after an interruption, an error (a lost row) in
-    a file closed as complete (as :func:`sessions.validate_session` says)."""
-    out = []
-    for p in problems:
-        if p.code == "truncated_row" and closed_complete:
-            p = Problem("error", p.file, p.line, p.message.replace(": ignored", "") +
-                        " in a session closed as complete: that row is lost", p.code)
-        out.append(p)
-    return out
-
-
-def frame_problems(session: Any) -> list[Problem]:
-    """What is wrong with the frames of an open session (:class:`sessions.Session`): the
-    reader's problems of ``frames.csv``, repeated indices, and no frames at all."""
-    out = _upgrade_truncation(session.problems, session.meta.status_on_disk == "complete")
-    first: dict[int, int] = {}
-    for i, line in zip(session.frames["index"], session.frame_lines, strict=True):
-        i, line = int(i), int(line)
-        if i in first:
-            out.append(Problem("error", FRAMES_FILE, line, f"index {i} repeats line "
-                               f"{first[i]}: this row is not used", "index_order"))
-        else:
-            first[i] = line
-    counts = session.meta.counts if isinstance(session.meta.counts, dict) else {}
-    recorded = counts.get("frames")
-    if session.meta.status_on_disk == "complete" and isinstance(recorded, int) and \
-            recorded > len(session.frames):
-        out.append(Problem("error", FRAMES_FILE, None, f"holds {len(session.frames)} readable "
-                           f"frames but the session was closed with {recorded} (session.yaml: "
-                           "counts.frames): rows are lost", "count_mismatch"))
+def frame_problems(session: Session) -> list[Problem]:
+    """What is wrong with the frames of an open session: what ``labrig check`` says of its
+    ``frames.csv`` (:func:`sessions.validate.frame_table_problems`), and no frames at all."""
+    out = frame_table_problems(session)
     if not len(session.frames) and not any(p.severity == "error" for p in out):
         out.append(Problem("error", FRAMES_FILE, None, "holds no frames", "empty_table"))
     return sorted(out, key=lambda p: (p.file, p.line or 0))
@@ -66,7 +40,7 @@ def frame_problems(session: Any) -> list[Problem]:
 
 def results_problems(results: Any) -> list[Problem]:
     """What the reader skipped in one method's results (:class:`sessions.results.Results`)."""
-    out = _upgrade_truncation(results.problems, results.run.get("status") == "complete")
+    out = closed_table_problems(results.problems, results.run.get("status") == "complete")
     return sorted(out, key=lambda p: (p.file, p.line or 0))
 
 

@@ -169,7 +169,7 @@ def validate_session(path: str | Path, decode_images: bool = True) -> Validation
         return rep
     rep.status = s.status
     closed_complete = s.meta.status_on_disk == "complete"
-    _table_problems(s.problems, closed_complete, c)
+    c.extend(frame_table_problems(s))
     _check_frames(s, c)
     n_images = _check_images(s, c, decode_images, closed_complete)
     rows = _check_tables(s, STREAMS_DIR, s.meta.streams, STREAM_COLUMNS, c, closed_complete)
@@ -305,7 +305,8 @@ def _check_counts(s: Session, lines: dict[str, int], n_images: int, rows: dict[s
             c.add("error", META_FILE, lines.get("counts"),
                   f"counts: {what} is {recorded!r} but the session holds {actual}", "count_mismatch")
 
-    cmp("frames", counts.get("frames"), len(s.frames))
+    if _counted_frames_lost(s) is None:  # fewer rows than counted: frame_table_problems says it
+        cmp("frames", counts.get("frames"), len(s.frames))
     cmp("images", counts.get("images"), n_images)
     for key, actual in (("streams", rows), ("truth_tables", truth_rows)):
         rec = counts.get(key) or {}
@@ -317,13 +318,63 @@ def _check_counts(s: Session, lines: dict[str, int], n_images: int, rows: dict[s
 # =========================================================================== tables
 
 
-def _table_problems(problems: Iterable[Problem], closed_complete: bool, c: _Collector) -> None:
+def closed_table_problems(problems: Iterable[Problem], closed_complete: bool) -> list[Problem]:
+    """The reader's ``problems`` of one table, its half-written last row (``truncated_row``)
+    an error, a lost row, when the table was closed as complete (``closed_complete``), and a
+    warning, the normal trace of a kill, otherwise."""
+    out = []
     for p in problems:
         if p.code == "truncated_row" and closed_complete:
-            c.add("error", p.file, p.line, p.message.replace(": ignored", "") +
-                  " in a session closed as complete", p.code)
+            p = Problem("error", p.file, p.line, p.message.replace(": ignored", "") +
+                        " in a session closed as complete: that row is lost", p.code)
+        out.append(p)
+    return out
+
+
+def _repeated_rows(s: Session) -> list[tuple[int, int, int]]:
+    """``(row, index, line of its first row)`` of each frame row whose index an earlier
+    row of ``frames.csv`` already has."""
+    first: dict[int, int] = {}
+    out = []
+    for k, (i, line) in enumerate(zip(s.frames["index"], s.frame_lines, strict=True)):
+        i, line = int(i), int(line)
+        if i in first:
+            out.append((k, i, first[i]))
         else:
-            c.add(p.severity, p.file, p.line, p.message, p.code)
+            first[i] = line
+    return out
+
+
+def _counted_frames_lost(s: Session) -> int | None:
+    """The frame count ``session.yaml`` records (``counts.frames``) when a session closed
+    as complete holds fewer readable frame rows than that; None otherwise."""
+    counts = s.meta.counts if isinstance(s.meta.counts, dict) else {}
+    recorded = counts.get("frames")
+    if s.meta.status_on_disk == "complete" and isinstance(recorded, int) and \
+            not isinstance(recorded, bool) and recorded > len(s.frames):
+        return recorded
+    return None
+
+
+def frame_table_problems(s: Session) -> list[Problem]:
+    """What loses or repeats frames in an open session's ``frames.csv``, sorted by file and
+    line: the rows the reader skipped (malformed, mistyped, cut; a missing or empty file), a
+    half-written last row (an error in a session closed as complete,
+    :func:`closed_table_problems`), an index that repeats an earlier row's (that row is not
+    used), and fewer readable rows than a complete session counted (``counts.frames``).
+
+    One list for ``labrig check`` (:func:`validate_session`) and the commands that refuse
+    a session that lost frames (``labrig process``, ``report``, ``calibrate``)."""
+    out = closed_table_problems(s.problems, s.meta.status_on_disk == "complete")
+    for k, i, first in _repeated_rows(s):
+        out.append(Problem("error", FRAMES_FILE, int(s.frame_lines[k]), f"index {i} repeats "
+                           f"line {first}: this row is not used", "index_order"))
+    recorded = _counted_frames_lost(s)
+    if recorded is not None:
+        out.append(Problem("error", FRAMES_FILE, None, f"holds {len(s.frames)} readable frames "
+                           f"but the session was closed with {recorded} (session.yaml: "
+                           "counts.frames): rows are lost", "count_mismatch"))
+    return sorted(out, key=lambda p: (p.file, p.line or 0))
 
 
 def _monotonic(df: pd.DataFrame, lines: np.ndarray, col: str, file: str, c: _Collector,
@@ -373,7 +424,9 @@ def _check_frames(s: Session, c: _Collector) -> None:
     f, L, F = s.frames, s.frame_lines, FRAMES_FILE
     if not len(f):
         return
-    _monotonic(f, L, "index", F, c, strict=True, what="index")
+    first_rows = np.ones(len(f), dtype=bool)  # a repeated index: frame_table_problems says it
+    first_rows[[k for k, _, _ in _repeated_rows(s)]] = False
+    _monotonic(f, L, "index", F, c, strict=True, what="index", where=first_rows)
     _monotonic(f, L, "trigger_host_time_s", F, c)
     has_image = f["image"].to_numpy(dtype=object) != ""
     _monotonic(f, L, "exposure_host_time_s", F, c, where=has_image)
@@ -504,7 +557,7 @@ def _check_tables(s: Session, folder: str, declared: dict[str, Any] | None,
         except SessionError as e:
             c.add("error", rel, None, str(e), "path_escape")
             continue
-        _table_problems(t.problems, closed_complete, c)
+        c.extend(closed_table_problems(t.problems, closed_complete))
         rows[name] = len(t.df)
         _check_table_content(name, folder, t, c)
     return rows
@@ -581,7 +634,7 @@ def _check_results(s: Session, c: _Collector) -> None:
                   f"{msg}: redo these results with 'labrig process {s.path} --force --method "
                   f"{p.name}'", "bad_results")
             continue
-        _table_problems(t.problems, run.get("status") == "complete", c)
+        c.extend(closed_table_problems(t.problems, run.get("status") == "complete"))
         df, L = t.df, t.lines
         if not len(df):
             continue

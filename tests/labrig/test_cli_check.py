@@ -85,7 +85,7 @@ def test_messages_are_plain_one_line_and_say_the_remedy(tmp_path, capsys):
     (path / "results/calibration.yaml").write_text("format: labrig-calibration\nT: [[1, 2]\n x: :\n")
     assert main(["check", str(path)]) == 1
     out = capsys.readouterr().out
-    assert "index must be strictly increasing: 0 after 0 (line 2)" in out
+    assert "frames.csv:3: error: index 0 repeats line 2: this row is not used [index_order]" in out
     assert "np.float64" not in out
     assert "session.yaml: error: kind: missing, allowed:" in out and "got None" not in out
     [run_line] = [ln for ln in out.splitlines() if "results/svd/run.yaml" in ln]

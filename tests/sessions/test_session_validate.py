@@ -15,6 +15,7 @@ from sessionkit import image_for
 from rigcore.errors import SessionError, SessionValidationError
 from sessions import SessionWriter, open_session, validate_session
 from sessions.results import ResultsWriter
+from sessions.validate import frame_table_problems
 
 
 def set_cell(path: Path, line: int, column: str, value: str) -> None:
@@ -143,6 +144,31 @@ def test_index_must_increase(make_session):
     set_cell(path / "frames.csv", 4, "index", "1")
     r = validate_session(path)
     assert where(r, "index_order") == [("frames.csv", 4, "error")]
+    [p] = [p for p in r.problems if p.code == "index_order"]
+    assert p.message == "index 1 repeats line 3: this row is not used"
+
+
+def test_an_index_that_goes_back_and_one_that_repeats_are_each_said_once(make_session):
+    path = make_session()
+    set_cell(path / "frames.csv", 3, "index", "3")  # 0, 3, 2, 3, 4
+    r = validate_session(path)
+    assert sorted((p.line, p.message) for p in r.problems if p.code == "index_order") == [
+        (4, "index must be strictly increasing: 2 after 3 (line 3)"),
+        (5, "index 3 repeats line 3: this row is not used")]
+
+
+def test_check_says_every_frame_table_problem_the_commands_refuse(make_session):
+    # one list of what loses or repeats frames serves labrig check and labrig process
+    path = make_session()
+    f = path / "frames.csv"
+    set_line(f, 3, "1,2,3")
+    set_cell(f, 5, "index", "2")
+    f.write_bytes(f.read_bytes()[:-30])
+    found = frame_table_problems(open_session(path))
+    assert {p.code for p in found} == {"malformed_row", "index_order", "truncated_row",
+                                       "count_mismatch"}
+    assert all(p.severity == "error" for p in found)
+    assert set(found) <= set(validate_session(path).problems)
 
 
 def test_unknown_schema_version_stops_with_one_clear_error(make_session):
@@ -237,9 +263,17 @@ def test_counts_must_match_a_complete_session(make_session):
     d = yaml.safe_load((path / "session.yaml").read_text())
     edit_meta(path, counts={**d["counts"], "frames": 7, "streams": {"stage": 1, "mocap": 10}})
     r = validate_session(path)
-    msgs = [p.message for p in r.problems if p.code == "count_mismatch"]
-    assert len(msgs) == 2 and any("frames is 7" in m for m in msgs)
-    assert all(p.file == "session.yaml" and p.line for p in r.problems if p.code == "count_mismatch")
+    found = {(p.file, p.line): p.message for p in r.problems if p.code == "count_mismatch"}
+    # fewer frame rows than counted: rows of frames.csv are lost (as labrig process says it)
+    assert found.pop(("frames.csv", None)) == ("holds 5 readable frames but the session was "
+                                              "closed with 7 (session.yaml: counts.frames): "
+                                              "rows are lost")
+    [(file, line)] = found
+    assert file == "session.yaml" and line and "streams.stage is 1" in found[file, line]
+    edit_meta(path, counts={**d["counts"], "frames": 4})  # more rows than counted
+    assert [(p.file, p.message) for p in validate_session(path).problems
+            if p.code == "count_mismatch"] == [("session.yaml", "counts: frames is 4 but the "
+                                                                "session holds 5")]
 
 
 def test_bad_meta_fields_name_their_line(make_session):
