@@ -48,7 +48,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -62,6 +61,7 @@ from rigcore.errors import ConfigError, DataError
 from rigcore.optics import CameraModel
 from rigcore.target import load_target
 from sessions import SessionWriter
+from sessions.writer import remove_new_session
 
 CAMERA_FILE = "camera.yaml"
 POSES_FILE = "poses.csv"
@@ -273,23 +273,10 @@ def import_dataset(src: str | Path, out: str | Path, *, target: str = "cubesat_2
         # folder holds only this import's copies (the data set is untouched), and a rerun
         # after the fix must not find it "not empty". (Ctrl-C keeps the interrupted session.)
         if created:
-            _remove_import(out_path, made_folder)
+            remove_new_session(out_path, keep_folder=not made_folder)
         raise
     n_truth = sum(row.T_cam_model is not None for row in ds.rows)
     return ImportSummary(out_path, len(ds.rows), n_truth, prior)
-
-
-def _remove_import(out: Path, made_folder: bool) -> None:
-    """Remove what a failed import wrote in ``out``: the folder itself when it made it, else
-    (it was empty before) its content."""
-    if made_folder:
-        shutil.rmtree(out, ignore_errors=True)
-        return
-    for p in out.iterdir():
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
 
 
 def _write_frames(w: Any, ds: Dataset, T_model_target: np.ndarray, W: int, H: int,

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from labrig.cli._logging import PACKAGES as CLI_PACKAGES
 from rigcore.errors import LabrigError
-from sessions.logs import formatter, session_log
+from sessions.logs import append_record, session_log
 
 #: every package whose module loggers go to the run log (one list with the CLI's)
 PACKAGES = CLI_PACKAGES
@@ -45,15 +45,12 @@ def run_log(session: str | Path, run: str) -> Iterator[Path]:
 def _record_unexpected(path: Path, e: Exception) -> None:
     """Append ``e`` with its traceback to the run log ``path`` and mark ``e`` with it.
 
-    Written to the file directly, not through a logger: the traceback is for the log,
-    while the console shows one line (:func:`labrig.cli.main`).
+    Appended to the file alone (:func:`sessions.logs.append_record`), not through a logger:
+    the traceback is for the log, while the console shows one line (:func:`labrig.cli.main`).
     """
     record = logging.LogRecord("labrig", logging.ERROR, __file__, 0, "unexpected error: %s: %s",
                                (type(e).__name__, e), (type(e), e, e.__traceback__))
-    try:
-        with path.open("a", encoding="utf-8") as f:
-            f.write(formatter().format(record) + "\n")
-    except OSError:  # a log that cannot be written stops nothing (and hides no error)
+    if not append_record(path, record):  # a log that cannot be written stops nothing
         return
     with contextlib.suppress(AttributeError, TypeError):  # an exception type without __dict__
         setattr(e, _RUN_LOG_ATTR, path)

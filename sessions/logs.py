@@ -81,3 +81,23 @@ def session_log(session: str | Path, run: str, *, loggers: Sequence[str] = ("",)
         for lg, old in lowered:
             lg.setLevel(old)
         handler.close()
+
+
+def append_record(path: str | Path, record: logging.LogRecord) -> bool:
+    """Append one ``record`` to the run log ``path`` (a ``session/logs/*.log`` file,
+    :func:`session_log`), formatted as the log's own records are (:func:`formatter`), with its
+    traceback when it carries one; for a record no logger may see (a traceback meant for the
+    file only while the console says one line).
+
+    Returns False when the file cannot be written (a log stops nothing); ValueError for a
+    path that is not a run log in a ``logs/`` folder.
+    """
+    path = Path(path)
+    if path.parent.name != LOGS_DIR or path.suffix != ".log":
+        raise ValueError(f"{path} is not a run log (<session>/{LOGS_DIR}/<run>.log)")
+    try:
+        with path.open("a", encoding="utf-8") as f:
+            f.write(formatter().format(record) + "\n")
+    except OSError:
+        return False
+    return True

@@ -515,6 +515,33 @@ class SessionWriter(ClosesOnExit):
             atomic_write_bytes(self.path / META_FILE, self.meta.to_yaml().encode(), self.durable)
 
 
+def remove_new_session(path: str | Path, *, keep_folder: bool = False) -> bool:
+    """Remove a session a run has just made (:meth:`SessionWriter.create`) and closed but must
+    not leave behind (an import that failed half-way): the folder, or only what is in it when
+    ``keep_folder`` (the folder was there, empty, before ``create``). Best effort: what cannot
+    be removed stays.
+
+    Returns False, removing nothing, when ``path`` is no session folder (no ``session.yaml``:
+    it may be someone's work) or a writer has it open; True otherwise.
+    """
+    path = Path(path)
+    if path.is_symlink() or not (path / META_FILE).is_file():
+        return False
+    try:
+        check_no_writer(path)
+    except SessionError:
+        return False
+    if not keep_folder:
+        shutil.rmtree(path, ignore_errors=True)
+        return True
+    for p in path.iterdir():
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    return True
+
+
 def _check_resumable(path: Path, m: SessionMeta) -> None:
     if m.schema_version not in SUPPORTED_SCHEMA_VERSIONS:
         raise SessionError(

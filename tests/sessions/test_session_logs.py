@@ -39,3 +39,26 @@ def test_anything_else_in_logs_is_a_warning(make_session):
     rep = validate_session(path)
     assert rep.ok
     assert [p.code for p in rep.problems if p.file == "logs/notes.txt"] == ["unexpected_file"]
+
+
+def test_a_record_appended_to_a_run_log_keeps_its_traceback(make_session, tmp_path):
+    import pytest
+
+    from sessions.logs import append_record
+
+    path = make_session()
+    with session_log(path, "calibrate", loggers=["labrig"]) as log_path:
+        logging.getLogger("labrig.test_run").info("milestone")
+    try:
+        raise KeyError("lost")
+    except KeyError as e:
+        record = logging.LogRecord("labrig", logging.ERROR, __file__, 0, "unexpected: %s",
+                                   (e,), (type(e), e, e.__traceback__))
+    assert append_record(log_path, record)
+    lines = log_path.read_text(encoding="utf-8").splitlines()
+    assert "milestone" in lines[0] and lines[1].endswith("ERROR labrig: unexpected: 'lost'")
+    assert lines[2] == "Traceback (most recent call last):" and lines[-1] == "KeyError: 'lost'"
+    assert validate_session(path).ok
+    with pytest.raises(ValueError, match="not a run log"):
+        append_record(path / "frames.csv", record)
+    assert not append_record(tmp_path / "nowhere" / "logs" / "x.log", record)  # cannot be written
