@@ -40,7 +40,7 @@ from labrig.problems import check_problems, frame_problems, losing
 from labrig.runlog import run_log
 from rigcore import geometry as g
 from rigcore.config import ZED_FACTORY_SIGMA, MocapConfig, parse_intrinsics_sigma
-from rigcore.errors import CalibrationError, LabrigError
+from rigcore.errors import CalibrationError, ConfigError, LabrigError
 from rigcore.optics import CameraModel
 from sessions import open_session
 from sessions.calibration_file import load_calibration, write_calibration
@@ -377,6 +377,31 @@ class CalibrationRun:
     report_dir: Path | None
 
 
+def refuse_existing(target: str | Path, report_dir: str | Path | None, overwrite: bool) -> None:
+    """Refuse (ConfigError, exit status 2) to write the calibration file ``target`` (or fill
+    its report folder ``report_dir``; None: no report) when that would replace work: a
+    ``target`` that is a folder, and, unless ``overwrite``, an existing ``target`` or a report
+    folder that exists and is not empty.
+
+    Checked before a calibration runs (it takes a while) and before anything is written:
+    labrig never writes over work without being asked to.
+    """
+    target = Path(target)
+    if target.is_dir():
+        raise ConfigError(f"{target} is a folder: give the calibration file to write "
+                          "(e.g. --out calibration.yaml)")
+    if overwrite:
+        return
+    if target.exists():
+        raise ConfigError(f"{target} exists: choose another --out file, or pass "
+                          "--overwrite to replace it")
+    report_dir = None if report_dir is None else Path(report_dir)
+    if report_dir is not None and report_dir.exists() and (
+            not report_dir.is_dir() or any(report_dir.iterdir())):
+        raise ConfigError(f"{report_dir} exists and is not empty: choose another --out "
+                          "file, pass --no-report, or --overwrite to replace it")
+
+
 def run_calibration(
     session_path: str | Path,
     out: str | Path | None = None,
@@ -385,6 +410,8 @@ def run_calibration(
     report: bool = True,
     seed: int = 0,
     options: Any = None,
+    *,
+    overwrite: bool = False,
 ) -> CalibrationRun:
     """Calibrate a session and write ``calibration.yaml`` (+ a report folder beside it).
 
@@ -400,12 +427,18 @@ def run_calibration(
     options : :class:`calibration.pipeline.CalibrationOptions`; None: the defaults, with the
         camera model's uncertainty of the session's rig configuration
         (``camera.intrinsics_sigma``, a ZED factory calibration's unless stated).
+    overwrite : replace an existing calibration file and its report folder.
 
     Raises
     ------
+    ConfigError : ``out`` is a folder, or it (or its report folder, not empty) exists and
+        not ``overwrite`` (:func:`refuse_existing`); checked first, nothing is written.
     CalibrationError : problems found and not ``force`` (nothing is written), or no
         transform could be computed at all.
     """
+    out_path = Path(out) if out is not None else Path(session_path) / "calibration.yaml"
+    report_dir = out_path.with_name(out_path.stem + "_report") if report else None
+    refuse_existing(out_path, report_dir, overwrite)
     inputs = load_inputs(session_path, prior_path)
     # frames lost or repeated in frames.csv: refused before calibrating, unless force
     check_problems(session_path, inputs.session_problems, accept=force, error=CalibrationError,
@@ -434,15 +467,12 @@ def run_calibration(
             raise CalibrationError(
                 f"calibration of {session_path} found problems, so no calibration file was "
                 f"written:\n  {listing}\n  (use --force to write it anyway, marked 'forced')")
-        out_path = Path(out) if out is not None else Path(session_path) / "calibration.yaml"
         write_calibration(out_path, result_data(res, inputs, session_path,
                                                 bool(res.problems) or bool(lost), options))
         log.info("wrote %s (residual RMS %.3f px)", out_path, res.residual_stats["rms_px"])
         for line in intrinsics_lines(res.intrinsics):
             log.info("camera model: %s", line)
-        report_dir = None
-        if report:
-            report_dir = out_path.with_name(out_path.stem + "_report")
+        if report_dir is not None:
             write_report(res, inputs, report_dir)
         return CalibrationRun(res, inputs, out_path, report_dir)
 
@@ -528,13 +558,17 @@ def _residual_plots(res: Any, inputs: CalibrationInputs, path: Path) -> None:
     plt.close(fig)
 
 
-def run_intrinsics(paths: list[str | Path], out: str | Path, board: Any) -> Any:
-    """Estimate a camera model from board images and write it as YAML (``CameraModel.to_dict``).
+def run_intrinsics(paths: list[str | Path], out: str | Path, board: Any, *,
+                   overwrite: bool = False) -> Any:
+    """Estimate a camera model from board images and write it as YAML (``CameraModel.to_dict``)
+    to ``out`` (an existing file only when ``overwrite``).
 
     Raises
     ------
+    ConfigError : ``out`` is a folder, or exists and not ``overwrite`` (checked first).
     CalibrationError : no images, or the board was found in too few.
     """
+    refuse_existing(out, None, overwrite)
     files: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():

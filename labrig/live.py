@@ -587,8 +587,9 @@ def _pooled_backlog(spec: _Spec, before: Mapping[str, set[int]], judge: _Judge, 
 
     status, reason, runs, interrupt = "complete", "", {}, None
     try:
+        # the frames recorded so far, as they can be read (the live worker refuses none)
         runs = process_session(spec.session, list(spec.methods), workers=spec.backlog_workers,
-                               options=spec.options, progress=progress)
+                               options=spec.options, progress=progress, accept_problems=True)
     except _Stopped as e:
         status, reason = "interrupted", str(e)
     except KeyboardInterrupt as e:

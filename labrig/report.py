@@ -54,7 +54,7 @@ from rigcore.confidence import (
     precision_recall,
     precision_recall_curve,
 )
-from rigcore.errors import CalibrationError, SessionError
+from rigcore.errors import CalibrationError, ConfigError, SessionError
 from rigcore.evaluate import (
     REFERENCE_CITATION,
     SuccessRule,
@@ -483,6 +483,37 @@ def is_report_folder(path: str | Path) -> bool:
         and not (p / META_FILE).exists()
 
 
+def refuse_report_folder(out: str | Path, session_path: str | Path) -> None:
+    """Refuse (ConfigError, exit status 2) a report folder ``out`` that cannot take the report
+    of ``session_path``: inside the session, a file, or a folder that is not empty and not an
+    earlier report (:func:`is_report_folder`, which is replaced). Absent or empty: accepted."""
+    out, session = Path(out), Path(session_path)
+    o, s = out.resolve(), session.resolve()
+    if o == s or s in o.parents:
+        raise ConfigError(f"{out} is inside the session {session}: the report goes beside "
+                          "it (leave --out out for SESSION-report), a session holds only "
+                          "what labrig records and processes")
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise ConfigError(f"{out} is a file: give a folder (--out)")
+    if any(out.iterdir()) and not is_report_folder(out):
+        raise ConfigError(f"{out} exists and is not empty, and is not an earlier report "
+                          "of 'labrig report': choose a new --out folder (an earlier "
+                          "report's folder is replaced)")
+
+
+def refuse_in_sample(session_path: str | Path, train_sessions: Sequence[str | Path]) -> None:
+    """Refuse (ConfigError, exit status 2) training sessions that hold the session reported:
+    the confidence is judged out of sample, fitted on other sessions."""
+    for t in train_sessions:
+        if Path(t).resolve() == Path(session_path).resolve():
+            raise ConfigError(
+                f"--train {t} is the session being reported: a confidence model fitted on it "
+                "would give in-sample figures; give other processed sessions, or leave --train "
+                "out (the session is then split into alternate blocks of stage angle)")
+
+
 def build_report(
     session_path: str | Path,
     out_dir: str | Path | None = None,
@@ -516,10 +547,17 @@ def build_report(
 
     Raises
     ------
+    ConfigError : a training session that is the session reported
+        (:func:`refuse_in_sample`), or a report folder inside the session, or one that is
+        not empty and no earlier report (:func:`refuse_report_folder`); checked first,
+        nothing is written.
     CalibrationError : no calibration given or recorded.
     SessionError : no results, results without a frame, or frames lost or repeated (and not
         ``accept_problems``).
     """
+    refuse_in_sample(session_path, train_sessions)
+    out = Path(out_dir) if out_dir is not None else default_report_dir(session_path)
+    refuse_report_folder(out, session_path)
     rule = rule or SuccessRule()
     ev = evaluate_session(session_path, calibration, methods, rule)
     if not ev.methods:
@@ -547,7 +585,6 @@ def build_report(
                 raise
             train.append(evaluate_session(t, calibration, None, rule))
     conf = session_confidence(ev, train, target_precision)
-    out = Path(out_dir) if out_dir is not None else default_report_dir(session_path)
     log.info("report of %s (%s; T_support_cam %s, %d training session(s)) -> %s", session_path,
              ", ".join(ev.methods), ev.calibration_source, len(train), out)
     if out.is_dir() and is_report_folder(out):

@@ -30,26 +30,6 @@ def _board(kind: str, size: str, square_mm: float, marker_mm: float, dictionary:
         raise click.BadParameter(str(e)) from None
 
 
-def _refuse_existing(target: Path, report_dir: Path | None, overwrite: bool) -> None:
-    """A usage error (exit 2) when the output file (or its report folder) would be replaced.
-
-    Checked before the calibration runs (it takes a while) and before anything is written:
-    labrig never writes over work without being asked to.
-    """
-    if target.is_dir():
-        raise click.BadParameter(f"{target} is a folder: give the calibration file to write "
-                                 "(e.g. --out calibration.yaml)", param_hint="--out")
-    if overwrite:
-        return
-    if target.exists():
-        raise click.UsageError(f"{target} exists: choose another --out file, or pass "
-                               "--overwrite to replace it")
-    if report_dir is not None and report_dir.exists() and (
-            not report_dir.is_dir() or any(report_dir.iterdir())):
-        raise click.UsageError(f"{report_dir} exists and is not empty: choose another --out "
-                               "file, pass --no-report, or --overwrite to replace it")
-
-
 def _options(intrinsics_sigma: str | None):
     """Calibration options from the command line (None: the session's rig configuration's)."""
     if intrinsics_sigma is None:
@@ -107,8 +87,7 @@ def calibrate(paths: tuple[Path, ...], out: Path | None, prior: Path | None, for
             raise click.UsageError("--intrinsics needs image files or a folder")
         spec = _board(board, board_size, square_mm, marker_mm, dictionary)
         target = out or Path("intrinsics.yaml")
-        _refuse_existing(target, None, overwrite)
-        r = run_intrinsics(list(paths), target, spec)
+        r = run_intrinsics(list(paths), target, spec, overwrite=overwrite)
         c = r.camera
         click.echo(f"camera model from {len(r.used)} images: fx={c.fx:.2f} fy={c.fy:.2f} "
                    f"cx={c.cx:.2f} cy={c.cy:.2f} k1={c.k1:.4f} k2={c.k2:.4f} (RMS {r.rms_px:.3f} px)")
@@ -119,11 +98,10 @@ def calibrate(paths: tuple[Path, ...], out: Path | None, prior: Path | None, for
     if len(paths) != 1:
         raise click.UsageError("give exactly one SESSION folder (or --intrinsics IMAGES...)")
     options = _options(intrinsics_sigma)
-    # the same defaults as run_calibration: SESSION/calibration.yaml, its report beside it
-    target = out if out is not None else paths[0] / "calibration.yaml"
-    _refuse_existing(target, None if no_report else target.with_name(target.stem + "_report"),
-                     overwrite)
-    run = run_calibration(paths[0], out, prior, force, not no_report, seed, options)
+    # an existing file or report folder is refused (exit 2) before calibrating, unless
+    # --overwrite (labrig.calibrate.refuse_existing)
+    run = run_calibration(paths[0], out, prior, force, not no_report, seed, options,
+                          overwrite=overwrite)
     res = run.result
     T = res.T_support_cam
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)

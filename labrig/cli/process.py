@@ -38,19 +38,15 @@ def process_and_summarize(session: Path, method: str, *, calibration: Path | Non
     read is one).
     """
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
-    from labrig.problems import ACCEPT_FLAG, check_problems, frame_problems
     from labrig.process import evaluate_session, process_session
-    from sessions import open_session
-
-    check_problems(session, frame_problems(open_session(session)), accept=accept_problems,
-                   remedy=f"pass {ACCEPT_FLAG} to process the frames that can be read")
 
     # the initializers run with the calibration's corrected camera model when it has one
-    # (labrig.process.processing_camera)
+    # (labrig.process.processing_camera); a session that loses or repeats frames is refused
+    # before anything is written, unless accept_problems
     runs = process_session(session, method, workers=workers, force=force, executor=executor,
                            scheduler=scheduler, options=options, range_prior_mm=range_prior_mm,
                            no_range_prior=no_range_prior, debug=debug, progress=progress,
-                           calibration=calibration)
+                           calibration=calibration, accept_problems=accept_problems)
     for r in runs.values():
         echo(r.describe())
         if r.dropped_quality:

@@ -15,32 +15,6 @@ def _finite(_ctx: click.Context, param: click.Parameter, value: float) -> float:
     return value
 
 
-def refuse_foreign_folder(out: Path, session: Path) -> None:
-    """A usage error (exit 2) unless ``out`` can take the report: absent, empty, or the
-    folder of an earlier report (which is replaced), never inside the session.
-
-    An earlier report folder is what :func:`labrig.report.is_report_folder` says (imported
-    when run: `labrig --help` imports every command module, see labrig/cli/__init__.py).
-    """
-    o, s = out.resolve(), session.resolve()
-    if o == s or s in o.parents:
-        raise click.UsageError(f"{out} is inside the session {session}: the report goes beside "
-                               "it (leave --out out for SESSION-report), a session holds only "
-                               "what labrig records and processes")
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise click.BadParameter(f"{out} is a file: give a folder", param_hint="--out")
-    if not any(out.iterdir()):
-        return
-    from labrig.report import is_report_folder
-
-    if not is_report_folder(out):
-        raise click.UsageError(f"{out} exists and is not empty, and is not an earlier report "
-                               "of 'labrig report': choose a new --out folder (an earlier "
-                               "report's folder is replaced)")
-
-
 @click.command("report", short_help="Write the evaluation report of a session.")
 @click.argument("session", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -74,19 +48,12 @@ def report(session: Path, out: Path | None, calibration: Path | None, methods: t
     one self-contained report.html and PNG files.
     """
     # imported when run: `labrig --help` imports every command module (see labrig/cli/__init__.py)
-    from labrig.report import build_report, default_report_dir
+    from labrig.report import build_report
     from rigcore.evaluate import SuccessRule
 
-    for t in train:
-        # the confidence is judged out of sample: fitted on other sessions, reported on this one
-        if t.resolve() == session.resolve():
-            raise click.BadParameter(
-                f"{t} is the session being reported: a confidence model fitted on it would "
-                "give in-sample figures; give other processed sessions, or leave --train out "
-                "(the session is then split into alternate blocks of stage angle)",
-                param_hint="--train")
-    refuse_foreign_folder(out if out is not None else default_report_dir(session), session)
-
+    # a --train session that is SESSION, or an --out folder that cannot take the report, is
+    # refused (exit 2) before anything is evaluated (labrig.report.refuse_in_sample and
+    # refuse_report_folder)
     rule = SuccessRule(max_position_error_cm / 100.0, max_rotation_error_deg)
     rep = build_report(session, out, calibration=calibration, methods=list(methods) or None,
                        rule=rule, train_sessions=list(train), target_precision=target_precision,

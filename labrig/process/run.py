@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from labrig.problems import ACCEPT_FLAG, check_problems, frame_problems
 from labrig.process.executors import _make_pool
 from labrig.process.methods import (
     METHODS,
@@ -294,6 +295,7 @@ def process_session(
     progress: bool | Callable[[str, int, int], None] = True,
     max_in_flight: int | None = None,
     calibration: str | Path | np.ndarray | None = None,
+    accept_problems: bool = False,
 ) -> dict[str, MethodRun]:
     """Run ``methods`` on every frame of the session and write their results.
 
@@ -317,6 +319,9 @@ def process_session(
     calibration : a calibration file (``labrig calibrate``) whose corrected camera model the
         initializers run with (:func:`labrig.process.methods.processing_camera`); None: the
         one recorded in the session, if it has corrections, else the session's intrinsics.
+    accept_problems : process the frames that can be read even when ``frames.csv`` loses or
+        repeats frames (malformed or cut rows, a repeated index: :mod:`labrig.problems`); the
+        session's problems are logged as warnings either way.
 
     Returns
     -------
@@ -324,10 +329,14 @@ def process_session(
 
     Raises
     ------
-    SessionError : not a session, no camera intrinsics, or results made with other
+    SessionError : not a session, no camera intrinsics, frames lost or repeated (and not
+        ``accept_problems``; checked before anything is written), or results made with other
         parameters (and not ``force``).
     LabrigError : unknown method, unloadable initializer, unreachable Dask scheduler.
     """
+    check_problems(session_path, frame_problems(open_session(session_path)),
+                   accept=accept_problems,
+                   remedy=f"pass {ACCEPT_FLAG} to process the frames that can be read")
     job = Processing(session_path, methods, force=force, options=options,
                      range_prior_mm=range_prior_mm, no_range_prior=no_range_prior, debug=debug,
                      calibration=calibration)

@@ -350,6 +350,30 @@ def test_out_is_a_file_and_nothing_is_overwritten_without_asking(tmp_path, rig, 
     assert code == 2 and "--overwrite" in err and mine.read_text() == "mine\n"
 
 
+def test_run_calibration_itself_writes_over_nothing_without_overwrite(tmp_path, rig):
+    """The Python API refuses what the CLI refuses (exit 2 there), before calibrating."""
+    from labrig.calibrate import run_calibration, run_intrinsics
+    from rigcore.errors import ConfigError
+
+    s = write_session(tmp_path / "cal", rig.images, rig.T_world_support, rig.markers_world)
+    mine = tmp_path / "precious.yaml"
+    mine.write_text("mine\n")
+    with pytest.raises(ConfigError, match="precious.yaml exists: .*--overwrite"):
+        run_calibration(s, mine, report=False)
+    with pytest.raises(ConfigError, match="precious.yaml exists"):
+        run_intrinsics([tmp_path], mine, None)
+    assert mine.read_text() == "mine\n"
+    (tmp_path / "other_report").mkdir()
+    (tmp_path / "other_report" / "residuals.png").write_bytes(b"old")
+    with pytest.raises(ConfigError, match="other_report exists and is not empty"):
+        run_calibration(s, tmp_path / "other.yaml")
+    assert not (tmp_path / "other.yaml").exists()
+    with pytest.raises(ConfigError, match="is a folder"):
+        run_calibration(s, tmp_path / "other_report", report=False, overwrite=True)
+    run = run_calibration(s, mine, report=False, overwrite=True)
+    assert run.out_path == mine and load_calibration(mine).status == "ok"
+
+
 def test_write_calibration_leaves_no_temporary_file(tmp_path, rig):
     from sessions.calibration_file import write_calibration
 

@@ -177,8 +177,10 @@ def test_misuse_is_a_clear_error(sweep, tmp_path):
         P.process_session(_copy(sweep, tmp_path), "markers", executor="threads", progress=False)
     w = SessionWriter.create(tmp_path / "nocam", {"kind": "sweep", "target": "cubesat_2u"})
     w.close()
-    with pytest.raises(SessionError, match="no camera intrinsics"):
+    with pytest.raises(SessionError, match="holds no frames"):  # refused first, as by the CLI
         P.process_session(tmp_path / "nocam", "markers", executor="serial")
+    with pytest.raises(SessionError, match="no camera intrinsics"):
+        P.process_session(tmp_path / "nocam", "markers", executor="serial", accept_problems=True)
     with pytest.raises(LabrigError, match="cannot build the markers initializer"):
         P.process_session(_copy(sweep, tmp_path / "y"), "markers", executor="serial",
                           options={"markers": {"no_such_option": 1}}, progress=False)

@@ -246,3 +246,20 @@ def test_two_processings_of_one_method_cannot_both_write(base, tmp_path):
         Processing(path, ["markers"])
     first.close("interrupted", "test")
     Processing(path, ["markers"]).close("interrupted", "test")  # free again
+
+
+def test_process_session_itself_refuses_lost_frames_unless_accepted(base, tmp_path):
+    """The Python API refuses the damaged session the CLI refuses, before writing anything."""
+    from labrig.process import process_session
+    from rigcore.errors import SessionError
+
+    path = _copy(base[0].path, tmp_path)
+    _edit_rows(path / "frames.csv", lambda ls: [ls[0], ls[1], ls[1], *ls[2:]])
+    opts = {"markers": {"min_markers": 3}}
+    with pytest.raises(SessionError, match="frames are lost or repeated .*index 0 repeats "
+                                           "line 2.*--accept-problems"):
+        process_session(path, "markers", executor="serial", options=opts, progress=False)
+    assert not (path / "results").exists()
+    runs = process_session(path, "markers", executor="serial", options=opts, progress=False,
+                           accept_problems=True)
+    assert runs["markers"].processed == N

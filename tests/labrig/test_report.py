@@ -211,3 +211,25 @@ def test_training_on_the_session_reported_is_refused(processed, tmp_path, capsys
                "--train", str(processed.path)])
     err = capsys.readouterr().err
     assert rc == 2 and "--train" in err and "in-sample" in err and not (tmp_path / "r").exists()
+
+
+def test_build_report_itself_refuses_in_sample_training_and_a_folder_in_the_session(
+        processed, tmp_path):
+    """The Python API refuses what the CLI refuses (exit 2 there): a --train session that is
+    the session reported, a report folder inside the session or holding other work."""
+    from rigcore.errors import ConfigError
+
+    before = sorted(p.name for p in processed.path.iterdir())
+    with pytest.raises(ConfigError, match="in-sample"):
+        build_report(processed.path, tmp_path / "r", calibration=processed.T_support_cam,
+                     train_sessions=[processed.path])
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(ConfigError, match="inside the session"):
+        build_report(processed.path, processed.path / "rep", calibration=processed.T_support_cam)
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="not an earlier report"):
+        build_report(processed.path, busy, calibration=processed.T_support_cam)
+    assert sorted(p.name for p in busy.iterdir()) == ["notes.txt"]
+    assert sorted(p.name for p in processed.path.iterdir()) == before
