@@ -85,8 +85,7 @@ class WriterLock:
         except BlockingIOError:
             holder = _read_holder(f)
             f.close()
-            raise SessionError(_busy_message(session, holder) if results is None
-                               else _busy_results_message(session, results, holder)) from None
+            raise SessionError(_busy_message(session, holder, results)) from None
         except OSError as e:
             f.close()
             if e.errno in _UNSUPPORTED:
@@ -137,8 +136,7 @@ def check_no_writer(folder: str | Path, *, name: str = WRITER_LOCK_FILE,
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = _read_holder(f)
-            raise SessionError(_busy_message(where, holder) if results is None
-                               else _busy_results_message(where, results, holder)) from None
+            raise SessionError(_busy_message(where, holder, results)) from None
         except OSError:
             return
         with contextlib.suppress(OSError):
@@ -160,32 +158,33 @@ def _read_holder(f: BinaryIO) -> dict[str, str]:
     return out
 
 
-def _busy_message(session: Path, holder: dict[str, str]) -> str:
-    pid, host = holder.get("pid", ""), holder.get("host", "")
+def _busy_message(session: Path, holder: dict[str, str], results: str | None = None) -> str:
+    """Why a lock is refused: another writer holds it, the session's own (a SessionWriter
+    recording it) or, with ``results`` (a method's name), that of the method's results (a
+    ResultsWriter, of ``labrig process`` or the live worker). Names the holder as its lock
+    file says (``holder``: PID, host, since when) and what to do."""
+    pid, host, since = holder.get("pid", ""), holder.get("host", ""), holder.get("since_utc", "")
     here = not host or host == socket.gethostname()
+    if results is None:
+        what, writer, them = f"session {session} is", "SessionWriter", "a session"
+        doing = "being recorded"
+        rule = "only one process may write a session at a time"
+        after = "Wait for that recording to end, or {stop}, then resume it"
+    else:
+        what, writer, them = (f"the {results} results of session {session} are",
+                              "ResultsWriter", "them")
+        doing = "being written"
+        rule = ("a `labrig process` or the live worker of `labrig acquire --live`; only one at "
+                "a time may write them")
+        after = "Wait for it to end, or {stop}, then process again: it resumes where that one stopped"
     if pid and here and pid == str(os.getpid()):
-        return (f"session {session} is already open for writing in this process (PID {pid}): "
-                "only one writer at a time may write a session; close the other SessionWriter "
-                "first")
+        return (f"{what} already open for writing in this process (PID {pid}): only one writer "
+                f"at a time may write {them}; close the other {writer} first")
     who = "another process"
     if pid:
         who += f" (PID {pid}{'' if here else f' on host {host}'}"
-        who += f", since {holder['since_utc']})" if holder.get("since_utc") else ")"
+        who += f", since {since})" if since else ")"
     stop = f"stop it (Ctrl-C in its terminal, or kill {pid})" if pid else "stop it"
-    return (f"session {session} is being recorded by {who}: only one process may write a "
-            f"session at a time. Wait for that recording to end, or {stop}, then resume it. "
-            "The lock is released by the system as soon as that process ends, even when it "
-            "is killed, so there is no stale lock to remove")
-
-
-def _busy_results_message(session: Path, method: str, holder: dict[str, str]) -> str:
-    pid, host = holder.get("pid", ""), holder.get("host", "")
-    here = not host or host == socket.gethostname()
-    if pid and here and pid == str(os.getpid()):
-        return (f"the {method} results of session {session} are already open for writing in "
-                f"this process (PID {pid}): close the other ResultsWriter first")
-    who = "another process" + (f" (PID {pid}{'' if here else f' on host {host}'})" if pid else "")
-    return (f"the {method} results of session {session} are being written by {who}: a "
-            "`labrig process` or the live worker of `labrig acquire --live`; only one at a "
-            "time may write them. Wait for it to end (or stop it), then process again: it "
-            "resumes where that one stopped")
+    return (f"{what} {doing} by {who}: {rule}. {after.format(stop=stop)}. The lock is "
+            "released by the system as soon as that process ends, even when it is killed, so "
+            "there is no stale lock to remove")

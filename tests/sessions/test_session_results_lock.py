@@ -66,7 +66,7 @@ def test_another_process_cannot_write_them_until_the_holder_ends(make_session):
         assert proc.stdout.readline().strip() == "ready"
         with pytest.raises(SessionError) as e:
             ResultsWriter.resume(path, "svd")
-        assert f"being written by another process (PID {proc.pid})" in str(e.value)
+        assert f"being written by another process (PID {proc.pid}, since " in str(e.value)
         assert "labrig process" in str(e.value)
         # the early check that labrig process makes before computing anything
         with pytest.raises(SessionError, match=f"PID {proc.pid}"):
@@ -80,3 +80,26 @@ def test_another_process_cannot_write_them_until_the_holder_ends(make_session):
     rw = ResultsWriter.resume(path, "svd")
     assert rw.done_indices == {0}
     rw.close()
+
+
+def test_one_busy_message_serves_the_session_lock_and_the_results_lock(tmp_path):
+    """The two locks are refused in one way: the holder named (PID, host, since when), how to
+    stop it and that no stale lock is left; only what is held and who writes it differ."""
+    from sessions._lock import _busy_message
+
+    holder = {"pid": "4242", "host": "rig-pc-2", "since_utc": "2026-01-02T03:04:05Z"}
+    session = _busy_message(tmp_path, holder)
+    results = _busy_message(tmp_path, holder, "svd")
+    for msg in (session, results):
+        assert "by another process (PID 4242 on host rig-pc-2, since 2026-01-02T03:04:05Z)" in msg
+        assert "or stop it (Ctrl-C in its terminal, or kill 4242)" in msg
+        assert msg.endswith("so there is no stale lock to remove")
+    assert session.startswith(f"session {tmp_path} is being recorded by")
+    assert "Wait for that recording to end, or stop it" in session and "then resume it." in session
+    assert results.startswith(f"the svd results of session {tmp_path} are being written by")
+    assert "then process again: it resumes where that one stopped" in results
+    mine = {"pid": str(os.getpid())}
+    assert _busy_message(tmp_path, mine).endswith(
+        "only one writer at a time may write a session; close the other SessionWriter first")
+    assert _busy_message(tmp_path, mine, "svd").endswith(
+        "only one writer at a time may write them; close the other ResultsWriter first")
