@@ -238,6 +238,11 @@ def main() -> None:
             " ".join(str(s.helper_frames) for s in lv.methods.values()),
             f"({live_opts.idle_helpers} helper(s) at SCHED_IDLE)",
         ),
+        (
+            "  their pixels from the frame ring / all",
+            f"{lv.ring_frames}/{lv.image_frames}",
+            "(the rest decoded from the PNG)",
+        ),
     ]
     for name, v, t in live_rows:
         print(f"{name:<{w}}{v!s:>12}   {t}")

@@ -974,7 +974,8 @@ class Acquisition:
             self._flagged += 1
         rec.frame(index, frame.image, row, _truth_row(rig.world, frame))
         if self.live is not None:
-            self.live.offer(index)  # never blocks: a full queue leaves it for the backlog
+            # never blocks: a full queue leaves it for the backlog
+            self.live.offer(index, frame.image)
             self.progress.live = self.live.status_text()
         if np.isfinite(row["angle_deg"]):
             self.progress.angle_deg = row["angle_deg"]

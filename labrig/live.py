@@ -1,11 +1,15 @@
 """Live pose during acquisition (``labrig acquire --live``): a worker process beside the sweep.
 
-The acquisition thread hands the worker frame INDICES, never images: after it has written
-a frame's image and row it does a non-blocking put on a bounded queue
-(:meth:`LiveWorker.offer`); when the queue is full the frame is left for the backlog and
-counted, so triggering never waits on the live work. The worker (:func:`live_main`, a
-spawned process at a lower CPU priority, one thread) reads each frame from the session
-with the :mod:`sessions` reader and runs the initializers through exactly the code
+The acquisition thread hands the worker frame INDICES: after it has written a frame's
+image and row it does a non-blocking put on a bounded queue (:meth:`LiveWorker.offer`);
+when the queue is full the frame is left for the backlog and counted, so triggering never
+waits on the live work. The pixels it has just written go into a ring of shared-memory
+slots (:mod:`labrig.frame_ring`, a put that never waits either), so that the worker need
+not decode the frame's PNG again (about 40 ms of a core per 1080p frame). The worker
+(:func:`live_main`, a spawned process at a lower CPU priority, one thread) reads each
+frame from the session with the :mod:`sessions` reader (its pixels from the ring while it
+holds them: the same pixels, the PNG is lossless) and runs the initializers through
+exactly the code
 ``labrig process`` uses (:class:`labrig.process.Processing`,
 :func:`labrig.process.run_frame`): the same ``results/<method>/`` format, the same
 parameters (with a calibration, its corrected camera model, recorded in the session as
@@ -29,7 +33,10 @@ During the sweep the worker hands frames to its idle helpers (``live.idle_helper
 :class:`_IdleHelpers`): processes at ``SCHED_IDLE`` that use only CPU no other process
 wants, so they cannot delay triggering. A helper returns a frame's rows and the worker
 writes them (one writer of ``results/``); helpers are killed, never waited for, at the
-sweep's end and on a stop, and their unfinished frames stay in the backlog.
+sweep's end and on a stop, and their unfinished frames stay in the backlog. A helper holds
+up to :attr:`_IdleHelpers.DEPTH` frames (the next one queued in its pool), because the
+worker collects a helper's rows only between its own frames: a helper with one frame sat
+idle for up to a frame's time.
 
 After each frame the worker (for the pool's frames, the acquisition process) judges it
 (:class:`_Judge`), apart from the algorithm and after it has returned: with a calibration
@@ -50,6 +57,7 @@ does the same.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import multiprocessing
@@ -164,6 +172,7 @@ class _Spec:
     parent_pid: int
     backlog_workers: int = 1
     idle_helpers: int = 0
+    ring: Any = None  # labrig.frame_ring.RingHandle: the latest frames' pixels (None: files)
 
 
 # =========================================================================== the worker process
@@ -262,21 +271,32 @@ class _IdleHelpers:
     of ``results/``. A helper that dies is a warning; its frames are done by the worker.
     """
 
-    def __init__(self, n: int, factories: Mapping[str, str]) -> None:
+    #: frames a helper holds at once: the one it works on and the next, queued in the pool
+    #: so that it starts it at once (the worker collects results only between its own
+    #: frames, up to a frame's time later: a helper with one frame sat idle that long)
+    DEPTH = 2
+
+    def __init__(self, n: int, factories: Mapping[str, str], ring: Any = None) -> None:
         import concurrent.futures as cf
 
         self.n = max(0, int(n))
         self.inflight: dict[Any, tuple[int, list[str]]] = {}  # future -> (frame, methods)
+        self.images = [0, 0]  # frames done, of which with the ring's pixels
         self.pool = None
         if self.n:
             self.pool = cf.ProcessPoolExecutor(
                 max_workers=self.n, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_helper_init, initargs=(dict(factories), os.getpid()))
+                initializer=_helper_init, initargs=(dict(factories), os.getpid(), ring))
 
     @property
     def free(self) -> bool:
-        """A helper can take a frame now."""
+        """A helper has no frame: it can start one now."""
         return self.pool is not None and len(self.inflight) < self.n
+
+    @property
+    def can_queue(self) -> bool:
+        """A helper can take a frame to start after its current one (:attr:`DEPTH`)."""
+        return self.pool is not None and len(self.inflight) < self.n * self.DEPTH
 
     @property
     def frames(self) -> set[int]:
@@ -286,10 +306,8 @@ class _IdleHelpers:
     def submit(self, index: int, methods: list[str], tasks: list[Any]) -> bool:
         """Hand a frame to a free helper; False (the helpers closed) when the pool cannot
         take it: the caller does the frame itself."""
-        from labrig.process import run_frame_tasks
-
         try:
-            self.inflight[self.pool.submit(run_frame_tasks, tasks)] = (index, methods)
+            self.inflight[self.pool.submit(_helper_frame, tasks)] = (index, methods)
         except Exception as e:  # noqa: BLE001 - a broken pool: the worker goes on alone
             self._failed(e)
             return False
@@ -310,7 +328,10 @@ class _IdleHelpers:
         out = []
         for f, index, methods in done:
             try:
-                out.append((index, methods, f.result()))
+                rows, from_ring = f.result()
+                self.images[0] += 1
+                self.images[1] += int(from_ring)
+                out.append((index, methods, rows))
             except Exception as e:  # noqa: BLE001 - a helper died: the worker goes on alone
                 out.append((index, methods, None))
                 self._failed(e)  # the frames still in flight stay in the backlog
@@ -334,10 +355,47 @@ class _IdleHelpers:
         self.inflight.clear()
 
 
-def _helper_init(factories: Mapping[str, str], parent_pid: int) -> None:
-    """A helper process's start: idle priority, one thread, the parent's methods, and an
-    exit of its own when the live worker is gone (kill -9 leaves no one to stop it)."""
+_HELPER_RING: Any = None  # a helper process's view of the frame ring (labrig.frame_ring)
+
+
+def _open_ring(handle: Any) -> Any:
+    """The frame ring of ``handle`` (None: no ring, or it cannot be opened: the frames'
+    files are read instead)."""
+    if handle is None:
+        return None
+    from labrig.frame_ring import FrameRing
+
+    try:
+        return FrameRing.attach(handle)
+    except (OSError, ValueError) as e:
+        log.warning("the live frames' shared memory cannot be opened (%s): their images "
+                    "are read from the session", e)
+        return None
+
+
+def _frame_image(ring: Any, index: int) -> Any:
+    """Frame ``index``'s pixels from the ring, or None (read the session's file)."""
+    return None if ring is None else ring.get(index)
+
+
+def _helper_frame(tasks: list[Any]) -> tuple[list[dict], bool]:
+    """A helper's frame: :func:`labrig.process.run_frame_tasks` on the ring's pixels when
+    it still holds them (the session's file otherwise); the rows, and whether the pixels
+    came from the ring."""
+    from labrig.process import run_frame_tasks
+
+    image = _frame_image(_HELPER_RING, tasks[0].index) if tasks else None
+    return run_frame_tasks(tasks, image=image), image is not None
+
+
+def _helper_init(factories: Mapping[str, str], parent_pid: int, ring: Any = None) -> None:
+    """A helper process's start: idle priority, one thread, the parent's methods, the
+    frame ring, and an exit of its own when the live worker is gone (kill -9 leaves no
+    one to stop it)."""
     import threading
+
+    global _HELPER_RING
+    _HELPER_RING = _open_ring(ring)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the acquisition's
     try:
@@ -406,7 +464,8 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
     tried: dict[str, set[int]] = {m: set() for m in job.names}  # frames whose method raised
     seen = -1  # the newest frame index received
 
-    helpers = _IdleHelpers(spec.idle_helpers, spec.factories)
+    ring = _open_ring(spec.ring)
+    helpers = _IdleHelpers(spec.idle_helpers, spec.factories, spec.ring)
 
     def plan(index: int) -> tuple[Any, list[str], dict | None]:
         """The session that has the frame, the methods still to do on it, and the failed
@@ -435,13 +494,33 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
                 msg.update(judge(m, r, session))
             outbox.put(msg)
 
+    images = [0, 0]  # frames run here (with an image), of which with the ring's pixels
+
     def run_here(index: int, todo: list[str], failed: dict | None, session: Any) -> None:
-        rows = ([failed_rows(failed) for _ in todo] if failed is not None
-                else run_frame_tasks([job.task(m, index) for m in todo], session=session))
+        if failed is not None:
+            rows = [failed_rows(failed) for _ in todo]
+        else:
+            image = _frame_image(ring, index)
+            images[0] += 1
+            images[1] += int(image is not None)
+            rows = run_frame_tasks([job.task(m, index) for m in todo], session=session,
+                                   image=image)
         record(index, todo, rows, session, helper=False)
 
-    def do_frame(index: int) -> None:
-        """Frame ``index``: to a free helper, else here (the image read once for all)."""
+    def to_helper(index: int) -> bool:
+        """Hand frame ``index`` to the helpers (False: it has nothing to do, or no image, or
+        the helpers cannot take it; the caller decides)."""
+        session, todo, failed = plan(index)
+        return bool(todo) and failed is None and helpers.submit(
+            index, todo, [job.task(m, index) for m in todo])
+
+    def do_frame(index: int, ahead: list[int] | None = None) -> None:
+        """Frame ``index``: to an idle helper, else here (the image read once for all).
+
+        Before a frame done here, the frames in ``ahead`` (queued after it) are offered
+        to the helpers up to :attr:`_IdleHelpers.DEPTH`, so that a helper that finishes
+        while this frame runs starts its next at once; a frame a helper takes leaves
+        ``ahead``."""
         if index in helpers.frames:
             return
         session, todo, failed = plan(index)
@@ -450,6 +529,11 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
         if failed is None and helpers.free and helpers.submit(
                 index, todo, [job.task(m, index) for m in todo]):
             return
+        while ahead and helpers.can_queue:
+            nxt = ahead[0]
+            if nxt in helpers.frames or not to_helper(nxt):
+                break
+            ahead.pop(0)
         run_here(index, todo, failed, session)
 
     def collect() -> None:
@@ -484,6 +568,7 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
     try:
         ended = False
         idle_backlog: list[int] = []
+        queued: list[int] = []  # taken from the inbox ahead of their turn (helpers' next)
         while not ended:
             collect()
             if stop.is_set() or parent_gone():
@@ -493,22 +578,39 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
             if swept is not None and swept.is_set():
                 ended = True
                 break
-            try:
-                index = inbox.get(timeout=0.2)
-            except queue.Empty:
-                # idle: a skipped frame (older than the newest received: no race with a put)
-                if not idle_backlog and seen >= 0:
-                    idle_backlog = backlog(seen - 1)
-                while idle_backlog and helpers.free:  # the helpers' share first
-                    do_frame(idle_backlog.pop(0))
-                if idle_backlog:
-                    do_frame(idle_backlog.pop(0))
-                continue
+            if queued:
+                index = queued.pop(0)
+            else:
+                try:
+                    index = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    # idle: a skipped frame (older than the newest received: no race with
+                    # a put)
+                    if not idle_backlog and seen >= 0:
+                        idle_backlog = backlog(seen - 1)
+                    while idle_backlog and helpers.free:  # the helpers' share first
+                        do_frame(idle_backlog.pop(0))
+                    if idle_backlog:
+                        index = idle_backlog.pop(0)
+                        do_frame(index, idle_backlog)
+                    continue
             if index == _END:
                 ended = True
                 break
             seen = max(seen, int(index))
-            do_frame(int(index))
+            if helpers.pool is not None and not helpers.free:
+                # the frames already queued behind this one: a helper's next (see do_frame)
+                with contextlib.suppress(queue.Empty):
+                    while len(queued) < helpers.n * helpers.DEPTH:
+                        nxt = inbox.get_nowait()
+                        if nxt == _END:
+                            queued.append(nxt)
+                            break
+                        queued.append(int(nxt))
+                        seen = max(seen, int(nxt))
+            ahead = [i for i in queued if i != _END]
+            do_frame(int(index), ahead)
+            queued = [i for i in queued if i == _END or i in ahead]  # the helpers took the rest
             idle_backlog = []  # recomputed at the next idle moment
         if ended:
             # the helpers' frames done are written; those in progress join the backlog (a
@@ -534,6 +636,9 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
         raise
     finally:
         helpers.close()
+        images = [images[0] + helpers.images[0], images[1] + helpers.images[1]]
+        if ring is not None:
+            ring.close()
         with contextlib.suppress(Exception):  # the session grew while we worked
             n = len(frames.refresh().frames)
             for run in job.runs.values():
@@ -548,6 +653,7 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
                         "helper_peak_rss_mb": (resource.getrusage(resource.RUSAGE_CHILDREN)
                                                .ru_maxrss / 1024.0 if spec.idle_helpers
                                                else float("nan")),
+                        "image_frames": images[0], "ring_frames": images[1],
                         "runs": {m: r.describe() for m, r in job.runs.items()},
                         "method_runs": dict(job.runs)})
         logs.close()
@@ -701,6 +807,9 @@ class LiveSummary:
     peak_rss_mb : the worker's peak resident memory (MB).
     helper_peak_rss_mb : the largest peak resident memory of its idle helpers (MB; NaN
         without helpers).
+    image_frames : frames the worker and its helpers ran, and of those
+        ``ring_frames`` whose pixels came from the frame ring (:mod:`labrig.frame_ring`),
+        not from the session's file.
     runs : per method, the worker's :meth:`labrig.process.MethodRun.describe`.
     """
 
@@ -713,6 +822,8 @@ class LiveSummary:
     reason: str = ""
     peak_rss_mb: float = float("nan")
     helper_peak_rss_mb: float = float("nan")
+    image_frames: int = 0
+    ring_frames: int = 0
     runs: dict[str, str] = field(default_factory=dict)
 
 
@@ -753,10 +864,18 @@ class LiveWorker:
         self._pool_pending = False  # the worker handed the backlog to us (labrig process's pool)
         self._worker_runs: dict[str, Any] = {}  # its MethodRun per method, when it hands over
         self._t0 = time.perf_counter()
+        self.ring = _make_ring(session, options, ctx)
+        self._spec = spec = dataclasses.replace(
+            spec, ring=None if self.ring is None else self.ring.handle)
         self.proc = ctx.Process(target=live_main, args=(spec, self._inbox, self._outbox, self._stop,
                                                          self._swept),
                                 name="labrig-live")  # not daemonic: joined at exit, never killed mid-write
-        self.proc.start()
+        try:
+            self.proc.start()
+        except BaseException:
+            if self.ring is not None:
+                self.ring.close()
+            raise
         log.info("live worker started (pid %d): %s, queue of %d frames", self.proc.pid,
                  ", ".join(self.methods), options.queue_frames)
 
@@ -825,6 +944,8 @@ class LiveWorker:
                 self.summary.reason = msg["reason"]
             self.summary.peak_rss_mb = float(msg["peak_rss_mb"])
             self.summary.helper_peak_rss_mb = float(msg.get("helper_peak_rss_mb", math.nan))
+            self.summary.image_frames = int(msg.get("image_frames", 0))
+            self.summary.ring_frames = int(msg.get("ring_frames", 0))
             self.summary.runs = dict(msg["runs"])
 
     def _note_done(self, method: str, index: int) -> None:
@@ -838,14 +959,18 @@ class LiveWorker:
                 self._backlog_done += 1
 
     # ------------------------------------------------------------------ the acquisition side
-    def offer(self, index: int) -> None:
+    def offer(self, index: int, image: Any = None) -> None:
         """Frame ``index`` is written: queue it for the worker, or leave it for the backlog.
 
-        Never blocks (a put_nowait on the bounded queue).
+        ``image``: the pixels just written, shared with the worker through the frame ring
+        (:mod:`labrig.frame_ring`) so that it need not decode the file. Never blocks (a
+        put_nowait on the bounded queue; the ring's put does not wait either).
         """
         self.poll()
         self._recorded.add(int(index))
         if self.alive:
+            if image is not None and self.ring is not None:
+                self.ring.put(index, image)
             try:
                 self._inbox.put_nowait(int(index))
             except queue.Full:
@@ -937,6 +1062,8 @@ class LiveWorker:
                 self.proc.terminate()
                 self.proc.join(timeout=5)
             self._inbox.cancel_join_thread()  # indices left in a dead worker's queue
+            if self.ring is not None:  # the worker and its helpers are gone
+                self.ring.close()
         self.summary.finish_s = time.perf_counter() - t0
         log.info("live worker %s%s: %d frames with results of every method, %d skipped by a "
                  "full queue, %.1f s after the sweep", self.summary.status,
@@ -989,6 +1116,24 @@ class LiveWorker:
                     r.first_error = r.first_error or runs[m].first_error
                     r.status, r.reason = runs[m].status, runs[m].reason
                 self.summary.runs[m] = r.describe()
+
+
+def _make_ring(session: str | Path, options: LiveOptions, ctx: Any) -> Any:
+    """The frame ring of a live run (:mod:`labrig.frame_ring`): a slot per frame the
+    worker's queue holds, the helpers' frames and a few more, each the size of the
+    camera's 8-bit colour image (the session records the camera by now). None (the
+    worker reads the files) when it cannot be made."""
+    from labrig.frame_ring import FrameRing
+    from sessions import open_session
+
+    try:
+        W, H = open_session(session).camera_model().size
+        slots = int(options.queue_frames) + _IdleHelpers.DEPTH * int(options.idle_helpers) + 4
+        return FrameRing.create(slots, int(W) * int(H) * 3, ctx)
+    except Exception as e:  # noqa: BLE001 - an optimisation: the files serve as well
+        log.warning("no shared memory for the live frames (%s): the live worker reads "
+                    "their images from the session", e)
+        return None
 
 
 def live_table(session: str | Path, calibration: str | Path, methods: Sequence[str]) -> str:

@@ -115,19 +115,24 @@ def read_frame_image(session: Any, index: int) -> tuple[Any, dict[str, Any] | No
                       "quality": {}, "time_s": 0.0}
 
 
-def run_frame_tasks(tasks: Sequence[FrameTask], session: Any = None) -> list[dict[str, Any]]:
+def run_frame_tasks(tasks: Sequence[FrameTask], session: Any = None,
+                    image: Any = None) -> list[dict[str, Any]]:
     """Several methods on ONE frame (runs in a worker): the image is read once.
 
     ``tasks`` are the same frame of the same session (ValueError otherwise); returns one
     row per task, in order, each as :func:`run_frame` returns it. ``session``: an open
     :class:`sessions.Session` that has the frame, to read its image from (the caller's,
-    e.g. the live worker's); None: this worker's own.
+    e.g. the live worker's); None: this worker's own. ``image``: the frame's pixels, as
+    the session's file holds them, when the caller has them already (the live worker's
+    frame ring, :mod:`labrig.frame_ring`): nothing is read.
     """
     if not tasks:
         return []
     first = tasks[0]
     if any(t.session != first.session or t.index != first.index for t in tasks):
         raise ValueError("run_frame_tasks takes the tasks of one frame of one session")
+    if image is not None:
+        return [run_frame(t, image) for t in tasks]
     if session is None:
         session = _state_for(first).session
     image, failed = read_frame_image(session, first.index)

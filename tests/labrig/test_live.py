@@ -61,11 +61,27 @@ def _rows(path: Path, method: str):
 def test_live_results_are_labrig_process_results(tmp_path, methods):
     out = tmp_path / "s"
     lines: list[str] = []
-    _, summary = _acquire(out, 5, LiveOptions(methods=("markers",)),
-                          on_progress=lambda p: lines.append(p.live))
+    acq: Acquisition | None = None
+
+    def progress(p) -> None:
+        lines.append(p.live)
+        # the sweep waits (up to 120 s) at frame 3 for the worker's first frame: on a loaded
+        # machine the worker at +10 could otherwise leave every frame to the backlog pool
+        deadline = time.monotonic() + 120.0
+        while (p.done == 3 and acq.live is not None and acq.live.alive
+               and acq.live.done_frames < 1 and time.monotonic() < deadline):
+            time.sleep(0.05)
+            acq.live.poll()
+
+    acq = Acquisition(rig_config(), out, max_frames=5, live=LiveOptions(methods=("markers",)),
+                      on_progress=progress)
+    summary = acq.run()
     assert summary.status == "complete" and summary.frames == 5
     assert summary.live.status == "complete", summary.live.reason
     assert summary.live.methods["markers"].processed == 5
+    # the worker took the pixels from the frame ring (shared memory), not the PNG, and
+    # the results below are labrig process's, which reads the PNG
+    assert 1 <= summary.live.ring_frames <= summary.live.image_frames <= 5
     assert any(line.startswith("live: markers pose") for line in lines)
     assert validate_session(out).ok
     # the same results labrig process makes of the same session, in the same format
@@ -321,6 +337,34 @@ def test_a_dead_helper_hands_its_frame_back(tmp_path, methods, caplog):
         assert got == [(0, ["slow"], None)]
         assert not helpers.free and helpers.pool is None
         assert any("live helper failed" in r.getMessage() for r in caplog.records)
+    finally:
+        helpers.close()
+        job.close("interrupted")
+
+
+def test_a_helper_holds_its_next_frame(tmp_path, methods):
+    from labrig.live import _IdleHelpers
+
+    out = tmp_path / "s"
+    _acquire(out, 3, None)
+    job = P.Processing(out, ["markers"])
+    helpers = _IdleHelpers(1, {"markers": P.METHODS["markers"]})
+    try:
+        assert helpers.free and helpers.can_queue
+        assert helpers.submit(0, ["markers"], [job.task("markers", 0)])
+        # busy, but it takes the next frame to start after this one
+        assert not helpers.free and helpers.can_queue
+        assert helpers.submit(1, ["markers"], [job.task("markers", 1)])
+        assert not helpers.can_queue and helpers.frames == {0, 1}
+        got: list = []
+        deadline = time.monotonic() + 120.0
+        while len(got) < 2 and time.monotonic() < deadline:
+            got += helpers.collect()
+            time.sleep(0.05)
+        assert sorted(i for i, _, _ in got) == [0, 1]
+        assert all(rows is not None and rows[0]["index"] == i for i, _, rows in got)
+        assert helpers.images == [2, 0]  # no frame ring here: both read from the session
+        assert helpers.free
     finally:
         helpers.close()
         job.close("interrupted")
