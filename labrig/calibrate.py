@@ -45,7 +45,7 @@ from rigcore.optics import CameraModel
 from sessions import open_session
 from sessions.calibration_file import load_calibration, write_calibration
 from sessions.images import read_image_file, write_image_file
-from sessions.schema import pose_column_names
+from sessions.schema import CALIBRATION_FILE, pose_column_names
 
 log = logging.getLogger(__name__)
 
@@ -418,8 +418,9 @@ def run_calibration(
     Parameters
     ----------
     session_path : the calibration session folder.
-    out : the calibration file (default ``SESSION/calibration.yaml``); the report goes
-        to ``<out without .yaml>_report/``.
+    out : the calibration file (default ``SESSION/calibration.yaml``,
+        :data:`sessions.schema.CALIBRATION_FILE`: ``labrig check`` knows it and its report
+        folder); the report goes to ``<out without .yaml>_report/``.
     prior_path : a previous calibration file to start the association from.
     force : write the result even when problems were found (status ``forced``).
     report : draw the detections and residual plots.
@@ -436,7 +437,7 @@ def run_calibration(
     CalibrationError : problems found and not ``force`` (nothing is written), or no
         transform could be computed at all.
     """
-    out_path = Path(out) if out is not None else Path(session_path) / "calibration.yaml"
+    out_path = Path(out) if out is not None else Path(session_path) / CALIBRATION_FILE
     report_dir = out_path.with_name(out_path.stem + "_report") if report else None
     refuse_existing(out_path, report_dir, overwrite)
     inputs = load_inputs(session_path, prior_path)

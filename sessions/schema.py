@@ -53,6 +53,10 @@ TRUTH_DIR = "truth"
 RESULTS_DIR = "results"
 #: run logs (``sessions.logs``): ``logs/<run>-<UTC time>.log``, plain text
 LOGS_DIR = "logs"
+#: where ``labrig calibrate SESSION`` writes by default, beside the recorded data: the
+#: calibration file and its report folder (``<file stem>_report``); not data of the session
+CALIBRATION_FILE = "calibration.yaml"
+CALIBRATION_REPORT_DIR = "calibration_report"
 
 KINDS = ("sweep", "calibration", "imported")
 STATUSES = ("running", "complete", "interrupted")

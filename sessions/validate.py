@@ -30,6 +30,8 @@ from sessions.meta import USER_KEYS, WRITER_KEYS, load_meta_raw
 from sessions.problems import Problem, ValidationReport
 from sessions.reader import Session, open_session, read_declared_table
 from sessions.schema import (
+    CALIBRATION_FILE,
+    CALIBRATION_REPORT_DIR,
     COLUMN_KINDS,
     FLAG_RE,
     FRAMES_FILE,
@@ -60,7 +62,7 @@ QUAT_NORM_TOL = 5e-4
 (``| |q|^2 - 1 | < 1e-3``); float32 NatNet quaternions are within about 1e-7."""
 
 _TOP_LEVEL = {META_FILE, FRAMES_FILE, IMAGES_DIR, STREAMS_DIR, TRUTH_DIR, RESULTS_DIR, LOGS_DIR,
-              WRITER_LOCK_FILE}
+              WRITER_LOCK_FILE, CALIBRATION_FILE, CALIBRATION_REPORT_DIR}
 
 RULES: dict[str, str] = {
     "not_a_session": "no readable session.yaml mapping",

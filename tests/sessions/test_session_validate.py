@@ -358,6 +358,19 @@ def test_problems_of_one_rule_are_capped(make_session):
     assert len(mal) == 51 and "and 30 more" in mal[-1].message
 
 
+def test_labrig_calibrates_default_output_is_part_of_the_folder(make_session):
+    # `labrig calibrate SESSION` writes SESSION/calibration.yaml and its report folder:
+    # check must not call the tool's own output a stray file (a name beside it still is)
+    path = make_session()
+    (path / "calibration.yaml").write_text("format: labrig-calibration\n")
+    (path / "calibration_report").mkdir()
+    (path / "calibration_report" / "residuals.png").write_bytes(b"")
+    (path / "calibration.yml").write_text("")
+    r = validate_session(path)
+    assert r.ok
+    assert where(r, "unexpected_file") == [("calibration.yml", None, "warning")]
+
+
 def test_non_session_files_inside_are_warnings(make_session):
     path = make_session()
     (path / "README.txt").write_text("operator notes")
