@@ -17,7 +17,10 @@ parameters (with a calibration, its corrected camera model, recorded in the sess
 resumability, so that ``labrig process`` afterwards finds nothing to do. The worker writes
 nothing else: never the recorded data.
 
-While the queue is empty the worker takes frames it skipped (the backlog); after the
+Of the frames it has received the worker runs the newest first, so that the progress line
+says where the sweep is now rather than a queue's length behind (and the frame's pixels are
+still in the ring); the older ones wait. While the queue is empty the worker takes those
+and the frames it skipped (the backlog); after the
 sweep every frame of the session still without results (the backlog, and on ``--resume``
 whatever an earlier run left) is finished before ``acquire`` returns
 (:meth:`LiveWorker.finish`, with a progress bar): by the worker itself when one frame is
@@ -568,7 +571,11 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
     try:
         ended = False
         idle_backlog: list[int] = []
-        queued: list[int] = []  # taken from the inbox ahead of their turn (helpers' next)
+        # frames received and not yet run or handed to a helper, oldest first: the newest
+        # runs first, so that the progress line shows where the sweep is now (not a queue's
+        # length behind) and its pixels are still in the frame ring; the older ones wait for
+        # an idle moment or the backlog
+        pending: list[int] = []
         while not ended:
             collect()
             if stop.is_set() or parent_gone():
@@ -578,11 +585,13 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
             if swept is not None and swept.is_set():
                 ended = True
                 break
-            if queued:
-                index = queued.pop(0)
-            else:
+            got: list[int] = []
+            with contextlib.suppress(queue.Empty):  # all the queue holds, never waiting
+                while True:
+                    got.append(int(inbox.get_nowait()))
+            if not got and not pending:
                 try:
-                    index = inbox.get(timeout=0.2)
+                    got.append(int(inbox.get(timeout=0.2)))
                 except queue.Empty:
                     # idle: a skipped frame (older than the newest received: no race with
                     # a put)
@@ -594,24 +603,21 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
                         index = idle_backlog.pop(0)
                         do_frame(index, idle_backlog)
                     continue
-            if index == _END:
+            if _END in got:
                 ended = True
                 break
-            seen = max(seen, int(index))
-            if helpers.pool is not None and not helpers.free:
-                # the frames already queued behind this one: a helper's next (see do_frame)
-                with contextlib.suppress(queue.Empty):
-                    while len(queued) < helpers.n * helpers.DEPTH:
-                        nxt = inbox.get_nowait()
-                        if nxt == _END:
-                            queued.append(nxt)
-                            break
-                        queued.append(int(nxt))
-                        seen = max(seen, int(nxt))
-            ahead = [i for i in queued if i != _END]
-            do_frame(int(index), ahead)
-            queued = [i for i in queued if i == _END or i in ahead]  # the helpers took the rest
-            idle_backlog = []  # recomputed at the next idle moment
+            if got:
+                pending += got
+                seen = max(seen, *got)
+                idle_backlog = []  # recomputed at the next idle moment
+            index = pending.pop()
+            # the next newest are a helper's next (see do_frame); those it takes leave
+            ahead = pending[::-1][: helpers.n * helpers.DEPTH]
+            offered = set(ahead)
+            do_frame(index, ahead)
+            taken = offered - set(ahead)
+            if taken:
+                pending = [i for i in pending if i not in taken]
         if ended:
             # the helpers' frames done are written; those in progress join the backlog (a
             # helper may get no CPU now: waiting for it could take forever)

@@ -357,7 +357,9 @@ def test_a_helper_holds_its_next_frame(tmp_path, methods):
         assert helpers.submit(1, ["markers"], [job.task("markers", 1)])
         assert not helpers.can_queue and helpers.frames == {0, 1}
         got: list = []
-        deadline = time.monotonic() + 120.0
+        # the helper runs at SCHED_IDLE: on a machine whose cores other work fills it gets
+        # no CPU at all, hence the long bound (a hang guard, not a time check)
+        deadline = time.monotonic() + 300.0
         while len(got) < 2 and time.monotonic() < deadline:
             got += helpers.collect()
             time.sleep(0.05)
