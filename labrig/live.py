@@ -1126,16 +1126,19 @@ class LiveWorker:
 
 
 def _make_ring(session: str | Path, options: LiveOptions, ctx: Any) -> Any:
-    """The frame ring of a live run (:mod:`labrig.frame_ring`): a slot per frame the
-    worker's queue holds, the helpers' frames and a few more, each the size of the
-    camera's 8-bit colour image (the session records the camera by now). None (the
-    worker reads the files) when it cannot be made."""
+    """The frame ring of a live run (:mod:`labrig.frame_ring`): slots for the frames the
+    worker and its helpers run during the sweep, which are the newest (see
+    :func:`live_main`): the worker's, the helpers' (:attr:`_IdleHelpers.DEPTH` each) and
+    as many again, each the size of the camera's 8-bit colour image (the session records
+    the camera by now): 8 slots, 50 MB, for one helper and a 1080p ZED eye. The older
+    frames, which wait for an idle moment or the backlog, are read from their files.
+    None (the worker reads every file) when it cannot be made."""
     from labrig.frame_ring import FrameRing
     from sessions import open_session
 
     try:
         W, H = open_session(session).camera_model().size
-        slots = int(options.queue_frames) + _IdleHelpers.DEPTH * int(options.idle_helpers) + 4
+        slots = 2 * (1 + _IdleHelpers.DEPTH * max(0, int(options.idle_helpers))) + 2
         return FrameRing.create(slots, int(W) * int(H) * 3, ctx)
     except Exception as e:  # noqa: BLE001 - an optimisation: the files serve as well
         log.warning("no shared memory for the live frames (%s): the live worker reads "
