@@ -17,10 +17,7 @@ parameters (with a calibration, its corrected camera model, recorded in the sess
 resumability, so that ``labrig process`` afterwards finds nothing to do. The worker writes
 nothing else: never the recorded data.
 
-Of the frames it has received the worker runs the newest first, so that the progress line
-says where the sweep is now rather than a queue's length behind (and the frame's pixels are
-still in the ring); the older ones wait. While the queue is empty the worker takes those
-and the frames it skipped (the backlog); after the
+While the queue is empty the worker takes frames it skipped (the backlog); after the
 sweep every frame of the session still without results (the backlog, and on ``--resume``
 whatever an earlier run left) is finished before ``acquire`` returns
 (:meth:`LiveWorker.finish`, with a progress bar): by the worker itself when one frame is
@@ -571,11 +568,7 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
     try:
         ended = False
         idle_backlog: list[int] = []
-        # frames received and not yet run or handed to a helper, oldest first: the newest
-        # runs first, so that the progress line shows where the sweep is now (not a queue's
-        # length behind) and its pixels are still in the frame ring; the older ones wait for
-        # an idle moment or the backlog
-        pending: list[int] = []
+        queued: list[int] = []  # taken from the inbox ahead of their turn (helpers' next)
         while not ended:
             collect()
             if stop.is_set() or parent_gone():
@@ -585,13 +578,11 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
             if swept is not None and swept.is_set():
                 ended = True
                 break
-            got: list[int] = []
-            with contextlib.suppress(queue.Empty):  # all the queue holds, never waiting
-                while True:
-                    got.append(int(inbox.get_nowait()))
-            if not got and not pending:
+            if queued:
+                index = queued.pop(0)
+            else:
                 try:
-                    got.append(int(inbox.get(timeout=0.2)))
+                    index = inbox.get(timeout=0.2)
                 except queue.Empty:
                     # idle: a skipped frame (older than the newest received: no race with
                     # a put)
@@ -603,21 +594,24 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
                         index = idle_backlog.pop(0)
                         do_frame(index, idle_backlog)
                     continue
-            if _END in got:
+            if index == _END:
                 ended = True
                 break
-            if got:
-                pending += got
-                seen = max(seen, *got)
-                idle_backlog = []  # recomputed at the next idle moment
-            index = pending.pop()
-            # the next newest are a helper's next (see do_frame); those it takes leave
-            ahead = pending[::-1][: helpers.n * helpers.DEPTH]
-            offered = set(ahead)
-            do_frame(index, ahead)
-            taken = offered - set(ahead)
-            if taken:
-                pending = [i for i in pending if i not in taken]
+            seen = max(seen, int(index))
+            if helpers.pool is not None and not helpers.free:
+                # the frames already queued behind this one: a helper's next (see do_frame)
+                with contextlib.suppress(queue.Empty):
+                    while len(queued) < helpers.n * helpers.DEPTH:
+                        nxt = inbox.get_nowait()
+                        if nxt == _END:
+                            queued.append(nxt)
+                            break
+                        queued.append(int(nxt))
+                        seen = max(seen, int(nxt))
+            ahead = [i for i in queued if i != _END]
+            do_frame(int(index), ahead)
+            queued = [i for i in queued if i == _END or i in ahead]  # the helpers took the rest
+            idle_backlog = []  # recomputed at the next idle moment
         if ended:
             # the helpers' frames done are written; those in progress join the backlog (a
             # helper may get no CPU now: waiting for it could take forever)
@@ -1126,13 +1120,16 @@ class LiveWorker:
 
 
 def _make_ring(session: str | Path, options: LiveOptions, ctx: Any) -> Any:
-    """The frame ring of a live run (:mod:`labrig.frame_ring`): slots for the frames the
-    worker and its helpers run during the sweep, which are the newest (see
-    :func:`live_main`): the worker's, the helpers' (:attr:`_IdleHelpers.DEPTH` each) and
-    as many again, each the size of the camera's 8-bit colour image (the session records
-    the camera by now): 8 slots, 50 MB, for one helper and a 1080p ZED eye. The older
-    frames, which wait for an idle moment or the backlog, are read from their files.
-    None (the worker reads every file) when it cannot be made."""
+    """The frame ring of a live run (:mod:`labrig.frame_ring`): slots for the newest
+    frames, those a worker that keeps up with the sweep runs: the worker's, the helpers'
+    (:attr:`_IdleHelpers.DEPTH` each) and as many again, each the size of the camera's
+    8-bit colour image (the session records the camera by now): 8 slots, 50 MB, for one
+    helper and a 1080p ZED eye. A worker that falls behind takes the oldest frame of its
+    queue, up to ``queue_frames`` frames recorded ago and more, whose pixels are gone
+    from the ring: those are read from their files (a ring for them would need the
+    queue's length in slots, 236 MB for 38: ``bench/live.py`` measured 79 of 282 frames
+    from it, about 3 s of CPU saved in a sweep). None (the worker reads every file) when
+    it cannot be made."""
     from labrig.frame_ring import FrameRing
     from sessions import open_session
 
