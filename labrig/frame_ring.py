@@ -60,6 +60,7 @@ class FrameRing:
         self._data = np.ndarray((n, handle.slot_bytes), np.uint8, buffer=shm.buf,
                                 offset=n * _HDR * 8)
         self.closed = False
+        self.stuck = False  # a reader found the lock held too long: the ring is given up
 
     @classmethod
     def create(cls, slots: int, slot_bytes: int, context: Any = None) -> FrameRing:
@@ -98,11 +99,20 @@ class FrameRing:
             self.handle.lock.release()
         return True
 
+    #: the longest a reader waits for the lock (s): a copy takes milliseconds, so a lock
+    #: held longer was left by a process killed while it held it (a helper is killed at
+    #: the sweep's end): the ring is then given up, and the files read instead
+    LOCK_TIMEOUT_S = 1.0
+
     def get(self, index: int) -> NDArray | None:
-        """A copy of frame ``index``'s image, or None when its slot holds another frame."""
-        if self.closed:
+        """A copy of frame ``index``'s image, or None when its slot holds another frame
+        (or the ring is given up: see :attr:`LOCK_TIMEOUT_S`)."""
+        if self.closed or self.stuck:
             return None
-        with self.handle.lock:
+        if not self.handle.lock.acquire(timeout=self.LOCK_TIMEOUT_S):
+            self.stuck = True
+            return None
+        try:
             k = int(index) % self.handle.slots
             if int(self._hdr[k, 0]) != int(index):
                 return None
@@ -111,6 +121,8 @@ class FrameRing:
             shape = (rows, cols, chans)[:ndim]
             n = int(np.prod(shape)) * dtype.itemsize
             return self._data[k, :n].copy().view(dtype).reshape(shape)
+        finally:
+            self.handle.lock.release()
 
     def close(self) -> None:
         """Detach (and, in the process that made it, free the memory)."""

@@ -93,3 +93,26 @@ def test_another_process_reads_the_pixels_and_the_owner_frees_them():
     assert ring.get(5) is None and not ring.put(6, img)
     with pytest.raises(FileNotFoundError):
         FrameRing.attach(handle)
+
+
+def _hold_the_lock_and_die(handle) -> None:
+    import os
+
+    handle.lock.acquire()
+    os._exit(0)  # killed while holding it: the lock is never released
+
+
+def test_a_lock_left_by_a_killed_process_gives_the_ring_up_not_a_hang():
+    ctx = multiprocessing.get_context("spawn")
+    ring = FrameRing.create(2, 64 * 48 * 3, ctx)
+    try:
+        assert ring.put(1, _image(1))
+        p = ctx.Process(target=_hold_the_lock_and_die, args=(ring.handle,))
+        p.start()
+        p.join(timeout=60)
+        assert p.exitcode == 0
+        assert ring.get(1) is None and ring.stuck  # waited LOCK_TIMEOUT_S, then gave up
+        assert ring.get(1) is None  # and does not wait again
+        assert not ring.put(2, _image(2))  # the writer never waits
+    finally:
+        ring.close()
