@@ -1,4 +1,4 @@
-"""The latest frames' pixels, shared by the acquisition with the live worker and its helpers.
+"""The latest frames' pixels, shared by the acquisition with the live worker.
 
 The acquisition writes each frame's image to the session (a lossless PNG) and then offers
 the frame to the live worker (:mod:`labrig.live`), which used to read the PNG back: about
@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from sessions.images import check_image
 
 __all__ = ["FrameRing", "RingHandle"]
 
@@ -79,11 +81,17 @@ class FrameRing:
         return cls(shared_memory.SharedMemory(name=handle.name), handle, owner=False)
 
     def put(self, index: int, image: NDArray) -> bool:
-        """Copy frame ``index``'s image into its slot; False (nothing stored) when it does
-        not fit, is of another type, or a reader holds the ring right now (never waits)."""
-        a = np.asarray(image)
-        if self.closed or a.dtype not in _DTYPES or a.ndim not in (2, 3) \
-                or a.nbytes > self.handle.slot_bytes:
+        """Copy frame ``index``'s image into its slot, as the session's file gives it back
+        (:func:`sessions.images.check_image`: (H, W, 1) becomes (H, W)), so that a reader
+        runs on what ``labrig process`` would; False (nothing stored) when it does not
+        fit, is no lossless image, or a reader holds the ring right now (never waits)."""
+        if self.closed:
+            return False
+        try:
+            a = check_image(image)
+        except ValueError:
+            return False
+        if a.nbytes > self.handle.slot_bytes:
             return False
         if not self.handle.lock.acquire(block=False):
             return False
@@ -100,8 +108,9 @@ class FrameRing:
         return True
 
     #: the longest a reader waits for the lock (s): a copy takes milliseconds, so a lock
-    #: held longer was left by a process killed while it held it (a helper is killed at
-    #: the sweep's end): the ring is then given up, and the files read instead
+    #: held longer was left by a process killed while it held it: the ring is then given
+    #: up, and the files read instead (a reader at the idle CPU priority, which other work
+    #: can starve while it holds the lock, should not use the ring at all)
     LOCK_TIMEOUT_S = 1.0
 
     def get(self, index: int) -> NDArray | None:

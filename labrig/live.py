@@ -5,7 +5,8 @@ image and row it does a non-blocking put on a bounded queue (:meth:`LiveWorker.o
 when the queue is full the frame is left for the backlog and counted, so triggering never
 waits on the live work. The pixels it has just written go into a ring of shared-memory
 slots (:mod:`labrig.frame_ring`, a put that never waits either), so that the worker need
-not decode the frame's PNG again (about 40 ms of a core per 1080p frame). The worker
+not decode the frame's PNG again (about 40 ms of a core per 1080p frame; its idle helpers
+read the files: at ``SCHED_IDLE`` one could be starved while holding the ring's lock). The worker
 (:func:`live_main`, a spawned process at a lower CPU priority, one thread) reads each
 frame from the session with the :mod:`sessions` reader (its pixels from the ring while it
 holds them: the same pixels, the PNG is lossless) and runs the initializers through
@@ -276,17 +277,20 @@ class _IdleHelpers:
     #: frames, up to a frame's time later: a helper with one frame sat idle that long)
     DEPTH = 2
 
-    def __init__(self, n: int, factories: Mapping[str, str], ring: Any = None) -> None:
+    def __init__(self, n: int, factories: Mapping[str, str]) -> None:
         import concurrent.futures as cf
 
         self.n = max(0, int(n))
         self.inflight: dict[Any, tuple[int, list[str]]] = {}  # future -> (frame, methods)
-        self.images = [0, 0]  # frames done, of which with the ring's pixels
+        # frames done, of which with the frame ring's pixels: none, a helper reads the
+        # session's files (at SCHED_IDLE it can be starved for seconds while it holds the
+        # ring's lock, and the worker's reads would wait for it)
+        self.images = [0, 0]
         self.pool = None
         if self.n:
             self.pool = cf.ProcessPoolExecutor(
                 max_workers=self.n, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_helper_init, initargs=(dict(factories), os.getpid(), ring))
+                initializer=_helper_init, initargs=(dict(factories), os.getpid()))
 
     @property
     def free(self) -> bool:
@@ -306,8 +310,10 @@ class _IdleHelpers:
     def submit(self, index: int, methods: list[str], tasks: list[Any]) -> bool:
         """Hand a frame to a free helper; False (the helpers closed) when the pool cannot
         take it: the caller does the frame itself."""
+        from labrig.process import run_frame_tasks
+
         try:
-            self.inflight[self.pool.submit(_helper_frame, tasks)] = (index, methods)
+            self.inflight[self.pool.submit(run_frame_tasks, tasks)] = (index, methods)
         except Exception as e:  # noqa: BLE001 - a broken pool: the worker goes on alone
             self._failed(e)
             return False
@@ -328,9 +334,8 @@ class _IdleHelpers:
         out = []
         for f, index, methods in done:
             try:
-                rows, from_ring = f.result()
+                rows = f.result()
                 self.images[0] += 1
-                self.images[1] += int(from_ring)
                 out.append((index, methods, rows))
             except Exception as e:  # noqa: BLE001 - a helper died: the worker goes on alone
                 out.append((index, methods, None))
@@ -355,9 +360,6 @@ class _IdleHelpers:
         self.inflight.clear()
 
 
-_HELPER_RING: Any = None  # a helper process's view of the frame ring (labrig.frame_ring)
-
-
 def _open_ring(handle: Any) -> Any:
     """The frame ring of ``handle`` (None: no ring, or it cannot be opened: the frames'
     files are read instead)."""
@@ -378,24 +380,10 @@ def _frame_image(ring: Any, index: int) -> Any:
     return None if ring is None else ring.get(index)
 
 
-def _helper_frame(tasks: list[Any]) -> tuple[list[dict], bool]:
-    """A helper's frame: :func:`labrig.process.run_frame_tasks` on the ring's pixels when
-    it still holds them (the session's file otherwise); the rows, and whether the pixels
-    came from the ring."""
-    from labrig.process import run_frame_tasks
-
-    image = _frame_image(_HELPER_RING, tasks[0].index) if tasks else None
-    return run_frame_tasks(tasks, image=image), image is not None
-
-
-def _helper_init(factories: Mapping[str, str], parent_pid: int, ring: Any = None) -> None:
-    """A helper process's start: idle priority, one thread, the parent's methods, the
-    frame ring, and an exit of its own when the live worker is gone (kill -9 leaves no
-    one to stop it)."""
+def _helper_init(factories: Mapping[str, str], parent_pid: int) -> None:
+    """A helper process's start: idle priority, one thread, the parent's methods, and an
+    exit of its own when the live worker is gone (kill -9 leaves no one to stop it)."""
     import threading
-
-    global _HELPER_RING
-    _HELPER_RING = _open_ring(ring)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the acquisition's
     try:
@@ -465,7 +453,7 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
     seen = -1  # the newest frame index received
 
     ring = _open_ring(spec.ring)
-    helpers = _IdleHelpers(spec.idle_helpers, spec.factories, spec.ring)
+    helpers = _IdleHelpers(spec.idle_helpers, spec.factories)
 
     def plan(index: int) -> tuple[Any, list[str], dict | None]:
         """The session that has the frame, the methods still to do on it, and the failed
@@ -810,7 +798,7 @@ class LiveSummary:
         without helpers).
     image_frames : frames the worker and its helpers ran, and of those
         ``ring_frames`` whose pixels came from the frame ring (:mod:`labrig.frame_ring`),
-        not from the session's file.
+        not from the session's file (only the worker's can: helpers read the files).
     runs : per method, the worker's :meth:`labrig.process.MethodRun.describe`.
     """
 
@@ -1063,7 +1051,7 @@ class LiveWorker:
                 self.proc.terminate()
                 self.proc.join(timeout=5)
             self._inbox.cancel_join_thread()  # indices left in a dead worker's queue
-            if self.ring is not None:  # the worker and its helpers are gone
+            if self.ring is not None:  # the worker is gone
                 self.ring.close()
         self.summary.finish_s = time.perf_counter() - t0
         log.info("live worker %s%s: %d frames with results of every method, %d skipped by a "
@@ -1120,27 +1108,27 @@ class LiveWorker:
 
 
 def _make_ring(session: str | Path, options: LiveOptions, ctx: Any) -> Any:
-    """The frame ring of a live run (:mod:`labrig.frame_ring`): slots for the newest
-    frames, those a worker that keeps up with the sweep runs: the worker's, the helpers'
-    (:attr:`_IdleHelpers.DEPTH` each) and as many again, each the size of the camera's
-    8-bit colour image (the session records the camera by now): 8 slots, 50 MB, for one
-    helper and a 1080p ZED eye. A worker that falls behind takes the oldest frame of its
-    queue, up to ``queue_frames`` frames recorded ago and more, whose pixels are gone
-    from the ring: those are read from their files (a ring for them would need the
-    queue's length in slots, 236 MB for 38: ``bench/live.py`` measured 79 of 282 frames
-    from it, about 3 s of CPU saved in a sweep). None (the worker reads every file) when
-    it cannot be made."""
+    """The frame ring of a live run (:mod:`labrig.frame_ring`): 8 slots, each the size of
+    the camera's 8-bit colour image (the session records the camera by now; 50 MB for a
+    1080p ZED eye), for the newest frames, those a worker that keeps up with the sweep
+    runs. A worker that falls behind takes the oldest frame of its queue, up to
+    ``queue_frames`` frames recorded ago and more, whose pixels are gone from the ring:
+    those are read from their files (a ring for them would need the queue's length in
+    slots, 236 MB for 38: ``bench/live.py`` measured 79 of 282 frames from it, about 3 s of
+    CPU saved in a sweep). None (the worker reads every file) when it cannot be made."""
     from labrig.frame_ring import FrameRing
     from sessions import open_session
 
     try:
         W, H = open_session(session).camera_model().size
-        slots = 2 * (1 + _IdleHelpers.DEPTH * max(0, int(options.idle_helpers))) + 2
-        return FrameRing.create(slots, int(W) * int(H) * 3, ctx)
+        return FrameRing.create(RING_SLOTS, int(W) * int(H) * 3, ctx)
     except Exception as e:  # noqa: BLE001 - an optimisation: the files serve as well
         log.warning("no shared memory for the live frames (%s): the live worker reads "
                     "their images from the session", e)
         return None
+
+
+RING_SLOTS = 8  # the frame ring's slots (see _make_ring)
 
 
 def live_table(session: str | Path, calibration: str | Path, methods: Sequence[str]) -> str:

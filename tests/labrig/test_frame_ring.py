@@ -40,6 +40,15 @@ def test_a_frame_comes_back_exactly_as_put(ring):
     np.testing.assert_array_equal(ring.get(7), colour)
 
 
+def test_a_one_channel_image_comes_back_as_the_session_file_gives_it(ring):
+    # a PNG of an (H, W, 1) frame reads back as (H, W): the ring's reader sees the same
+    grey = _image(3, (48, 64, 1))
+    assert ring.put(3, grey)
+    got = ring.get(3)
+    assert got.shape == (48, 64)
+    np.testing.assert_array_equal(got, grey[:, :, 0])
+
+
 def test_a_slot_taken_by_a_later_frame_no_longer_answers_for_the_earlier(ring):
     assert ring.put(1, _image(1))
     assert ring.get(2) is None  # never put (its slot is empty)
