@@ -239,8 +239,12 @@ class SilhouetteInitializer(InitializerBase):
                                       else [range_prior_m, None]) if range_prior_m else [None])
         result = None
         for k, fixed in enumerate(modes):
+            # after a success, the second search confirms it in its region (RangeOptions)
+            region = (int(result.quality.get("roi_rank", 0.0))
+                      if result is not None and result.success and o.ranges.confirm_in_region
+                      else None)
             r = self._regions(image, gray, roi, range_prior_m, fixed, timings, dbg_imgs,
-                              debug and k == 0, failed, t_start)
+                              debug and k == 0, failed, t_start, only_region=region)
             rng_fit = r.quality.get("range_fit_m", float("nan"))
             if r.success and prior_window is not None and not prior_window.contains(rng_fit):
                 r = failed(f"the best pose is at {rng_fit:.2f} m, outside the range prior's "
@@ -261,10 +265,16 @@ class SilhouetteInitializer(InitializerBase):
 
     def _regions(self, image: NDArray, gray: NDArray, roi: RoiResult,
                  range_prior_m: float | None, fixed_range_m: float | None, timings: dict,
-                 dbg_imgs: dict, debug: bool, failed, t_start: float) -> PoseInitResult:
-        """Stages 1 to 5 on the best ROI cluster, then on the next ones when it fails."""
+                 dbg_imgs: dict, debug: bool, failed, t_start: float,
+                 only_region: int | None = None) -> PoseInitResult:
+        """Stages 1 to 5 on the best ROI cluster, then on the next ones when it fails;
+        ``only_region`` (an ROI candidate's rank): on that region alone, without the
+        exhaustive round (the confirmation of a first search's success)."""
         o = self.options
         ctx = self.context
+        if only_region is not None:
+            return self._confirm(image, gray, roi, range_prior_m, fixed_range_m, only_region,
+                                 timings, failed, t_start)
         first = self._attempt(image, gray, roi, range_prior_m, timings, dbg_imgs, debug,
                               failed, fixed_range_m=fixed_range_m)
         # a fit that fails may have looked at clutter: the next clusters of strong
@@ -319,11 +329,32 @@ class SilhouetteInitializer(InitializerBase):
         timings["total"] = time.perf_counter() - t_start
         return first
 
+    def _confirm(self, image: NDArray, gray: NDArray, roi: RoiResult,
+                 range_prior_m: float | None, fixed_range_m: float | None, region: int,
+                 timings: dict, failed, t_start: float) -> PoseInitResult:
+        """The search of ``_regions`` on the ROI candidate of rank ``region`` alone (0: the
+        ROI itself), without the exhaustive round."""
+        o = self.options
+        roi_i = roi
+        if region > 0:
+            f = math.sqrt(self.pinhole.fx * self.pinhole.fy)
+            roi_i = roi_of_candidate(roi, region, o.extraction.roi, self.camera.size,
+                                     focal_px=f, target_size_m=self.context.typical_extent_m)
+        r = self._attempt(image, gray, roi_i, range_prior_m, timings, {}, False, failed,
+                          fixed_range_m=fixed_range_m)
+        if r.success and region > 0:
+            r.quality["roi_rank"] = float(region)
+        r.quality["regions_tried"] = 1.0
+        timings["total"] = time.perf_counter() - t_start
+        return r
+
     def _attempt(self, image: NDArray, gray: NDArray, roi: RoiResult,
                  range_prior_m: float | None, timings: dict, dbg_imgs: dict, debug: bool,
                  failed, stages: RegionStages | None = None,
-                 fixed_range_m: float | None = None) -> PoseInitResult:
-        """Stages 1 to 5 on one region of interest (``stages``: 1 and 2 already done)."""
+                 fixed_range_m: float | None = None, with_exhaustive: bool = True
+                 ) -> PoseInitResult:
+        """Stages 1 to 5 on one region of interest (``stages``: 1 and 2 already done;
+        ``with_exhaustive`` False: no exhaustive round when the verification fails)."""
         o = self.options
         ctx = self.context
         db = self.database
@@ -369,7 +400,7 @@ class SilhouetteInitializer(InitializerBase):
             hyps += edge_ranked(ctx, st.descriptions[: max(1, int(o.edge_ranking.n_silhouettes))], dc,
                                       window, st.match_options or o.matching, st.pairs)
             best = verify(ctx, hyps, meas, dc, window)
-            if o.edge_ranking.n_exhaustive > 0 and not passes(ctx, best):
+            if with_exhaustive and o.edge_ranking.n_exhaustive > 0 and not passes(ctx, best):
                 # every view at every roll, placed where the best pose put the target
                 alt = exhaustive(ctx, best.T, dc, window)
                 if alt:

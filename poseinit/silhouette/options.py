@@ -59,6 +59,11 @@ class RangeOptions:
         off (six labs) both 38.9 % (10 wrong of 162), fixed_first 35.8 % (15),
         window_first 39.5 % (9). Neither shortcut is as good on both, so the default runs
         both.
+    confirm_in_region : with ``"both"``, when the first search succeeds the second looks
+        again only at the region where the first found the target, without the exhaustive
+        round: it can replace that pose only with a success closer to the image edges, and
+        the further regions and the exhaustive round, the costly part of a search that
+        fails, would rarely give one (see the README's figures).
     """
 
     tolerance: float = field(default=0.25, metadata=limits(gt=0, lt=1))
@@ -68,6 +73,7 @@ class RangeOptions:
     step: float = 0.05
     search_span: float = 0.2
     prior_modes: str = "both"
+    confirm_in_region: bool = True
 
     def __post_init__(self) -> None:
         check_limits(self)

@@ -234,6 +234,45 @@ def test_the_next_cluster_is_tried_when_the_first_gives_nothing(init, scene, cam
     assert not r1.success and r1.reason and r1.quality["regions_tried"] == 1.0
 
 
+@pytest.mark.parametrize("confirm", [True, False])
+def test_the_window_search_confirms_a_success_in_its_region(init, scene, camera, confirm):
+    """With a prior, the first search (the prior as the range) succeeds on the second ROI
+    cluster; the second search (the prior's window) then looks at that cluster alone
+    (``RangeOptions.confirm_in_region``), not at the empty first one again; without the
+    option it starts from the first cluster, and the pose is as right either way."""
+    from poseinit.roi import RoiResult, to_gray
+
+    img, T = scene(8.0, 300.0, -20.0, seed=4)
+    true_roi = init._roi(to_gray(img), 1.63)
+    assert true_roi.ok
+    seen: list[tuple[float | None, tuple]] = []
+
+    class FirstWrong(SilhouetteInitializer):
+        def _roi(self, gray, range_prior_m):
+            return RoiResult(ok=True, box=(60, 60, 300, 300), tight_box=(100, 100, 220, 220),
+                             candidates=[(100, 100, 220, 220), true_roi.tight_box],
+                             extent_px=220.0, scale=true_roi.scale)
+
+        def _attempt(self, image, gray, roi, range_prior_m, *a, fixed_range_m=None, **kw):
+            seen.append((fixed_range_m, tuple(roi.box)))
+            return super()._attempt(image, gray, roi, range_prior_m, *a,
+                                    fixed_range_m=fixed_range_m, **kw)
+
+    opts = replace(init.options, ranges=replace(init.options.ranges, confirm_in_region=confirm))
+    res = FirstWrong(init.model, camera, init.database, opts).estimate(img, range_prior_m=1.63)
+    assert res.success, res.reason
+    assert res.quality["roi_rank"] == 1.0
+    assert g.position_error(res.T_cam_model[:3, 3], T[:3, 3]) < 0.03 + 0.05 * 1.63
+    fixed = [box for rng, box in seen if rng is not None]
+    window = [box for rng, box in seen if rng is None]
+    # the first search: the empty cluster, then the target's
+    assert len(fixed) == 2 and fixed[0] == (60, 60, 300, 300) and fixed[1] != fixed[0]
+    if confirm:
+        assert window == [fixed[1]]
+    else:
+        assert window[0] == fixed[0] and len(window) == 2
+
+
 @pytest.mark.parametrize("modes", ["fixed_first", "window_first"])
 def test_a_prior_mode_stops_at_its_first_success(nominal, camera, database, scene, modes):
     """With a shortcut mode the first search that succeeds is the answer (the other one does
