@@ -22,6 +22,7 @@ and the calibration file (:mod:`sessions.calibration_file`):
 from __future__ import annotations
 
 import contextlib
+import io
 import logging
 import math
 from dataclasses import dataclass, field
@@ -44,7 +45,8 @@ from rigcore.errors import CalibrationError, ConfigError, LabrigError
 from rigcore.optics import CameraModel
 from sessions import open_session
 from sessions.calibration_file import load_calibration, write_calibration
-from sessions.images import read_image_file, write_image_file
+from sessions.images import read_image_file
+from sessions.reports import ReportFolder
 from sessions.schema import CALIBRATION_FILE, pose_column_names
 
 log = logging.getLogger(__name__)
@@ -486,13 +488,9 @@ def write_report(res: Any, inputs: CalibrationInputs, folder: str | Path) -> Pat
     unmatched detections; small blue crosses are the markers' predictions at the
     final calibration.
     """
-    out = Path(folder)
-    out.mkdir(parents=True, exist_ok=True)
     # an earlier report's pictures go (only the files this function writes): a frame it
     # drew and this calibration has not would stay beside the new ones
-    for old in [*out.glob("frame_[0-9]*.png"), out / "residuals.png"]:
-        if old.is_file():
-            old.unlink()
+    out = ReportFolder(folder, stale=("frame_[0-9]*.png", "residuals.png"))
     T_sc = res.T_support_cam
     joint = res.joint
     used_images = [rep.index for rep in res.images if rep.used]
@@ -520,13 +518,14 @@ def write_report(res: Any, inputs: CalibrationInputs, folder: str | Path) -> Pat
         status = "used" if rep.used else f"rejected: {rep.reason}"
         cv2.putText(vis, f"frame {inputs.frame_indices[rep.index]}: {status}"[:150], (10, 25),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
-        write_image_file(out / f"frame_{inputs.frame_indices[rep.index]:06d}.png", vis, "png", 3, False)
+        out.write_image(f"frame_{inputs.frame_indices[rep.index]:06d}.png", vis)
     if joint is not None:
-        _residual_plots(res, inputs, out / "residuals.png")
-    return out
+        out.write_bytes("residuals.png", _residual_plots(res, inputs))
+    return out.path
 
 
-def _residual_plots(res: Any, inputs: CalibrationInputs, path: Path) -> None:
+def _residual_plots(res: Any, inputs: CalibrationInputs) -> bytes:
+    """The residual plots as PNG bytes (:class:`sessions.reports.ReportFolder` writes them)."""
     # imported here: choosing the Agg backend is process-wide, so only when plots are written
     import matplotlib
 
@@ -555,8 +554,10 @@ def _residual_plots(res: Any, inputs: CalibrationInputs, path: Path) -> None:
     ax[2].set_ylabel("RMS, px")
     ax[2].set_title("per-image RMS residual")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
+    return buf.getvalue()
 
 
 def run_intrinsics(paths: list[str | Path], out: str | Path, board: Any, *,
