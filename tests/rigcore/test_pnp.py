@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -106,6 +106,7 @@ def _triangle_ok(X: np.ndarray, size: float) -> bool:
 
 @settings(max_examples=150, deadline=None)
 @given(st.integers(0, 2**32 - 1))
+@example(2993057)  # a rotation orthonormal only to 1.3e-8 before p3p's Newton-Schulz step
 def test_p3p_true_pose_among_candidates(seed: int) -> None:
     y, X, R, t, size = _p3p_problem(np.random.default_rng(seed))
     if not _triangle_ok(X, size):
