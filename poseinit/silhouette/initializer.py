@@ -99,6 +99,11 @@ __all__ = ["SilhouetteOptions", "SilhouetteInitializer", "similarity_pose"]
 METHOD = "silhouette"
 
 
+#: the key under which an attempt's result holds its shared quality keys, to be computed
+#: (:func:`~poseinit.silhouette.verify.shared_quality`) for the result returned only
+_DEFERRED = "_deferred_quality"
+
+
 class SilhouetteInitializer(InitializerBase):
     """Pose initialization by silhouette matching (see the module docstring).
 
@@ -195,7 +200,12 @@ class SilhouetteInitializer(InitializerBase):
     def _estimate(self, image: NDArray, hint, debug: bool = False) -> PoseInitResult:
         self.context.frame_memo = {}
         try:
-            return self._estimate_frame(image, hint, debug)
+            r = self._estimate_frame(image, hint, debug)
+            # the shared quality keys of the result returned, not of the searches it beat
+            deferred = r.quality.pop(_DEFERRED, None)
+            if deferred is not None:
+                r.quality.update(deferred())
+            return r
         finally:
             self.context.frame_memo = None  # one frame's images: not kept between frames
 
@@ -433,7 +443,9 @@ class SilhouetteInitializer(InitializerBase):
             "range_fit_m": float(np.linalg.norm(T[:3, 3])),
             "range_window_lo_m": window.lo_m, "range_window_hi_m": window.hi_m,
         })
-        quality.update(shared_quality(ctx, T, best, hyps, crop, box, sil, roi))
+        # computed once the frame's answer is chosen (see _estimate): with a prior two
+        # searches run and one result is thrown away
+        quality[_DEFERRED] = lambda: shared_quality(ctx, T, best, hyps, crop, box, sil, roi)
         if debug:
             self._debug_matches(dbg_imgs, crop, box, sil, desc, best, rc, T)
         reason = ("the best pose puts the model out of the image or behind the camera"

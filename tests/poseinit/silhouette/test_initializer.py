@@ -319,6 +319,31 @@ def test_the_two_searches_of_a_prior_extract_the_silhouette_once(init, scene, mo
     assert init.context.frame_memo is None
 
 
+def test_the_shared_quality_is_computed_for_the_answer_only(init, scene, monkeypatch):
+    """With a prior both searches give a result and one is thrown away: the shared quality
+    keys (the costly edge map and pose_quality) are computed once, for the result returned,
+    and their values are those of computing them for each search."""
+    import poseinit.silhouette.initializer as mod
+
+    img, _ = scene(16.0, 147.0, 18.0, seed=147)
+    calls = []
+    real = mod.shared_quality
+
+    def counting(*a, **kw):
+        calls.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(mod, "shared_quality", counting)
+    res = init.estimate(img, range_prior_m=1.63)
+    assert res.success, res.reason
+    assert len(calls) == 1
+    assert mod._DEFERRED not in res.quality
+    assert {"q_support", "q_chamfer_rel", "q_margin"} <= set(res.quality)
+    # a frame that fails before any pose (no ROI in a black frame) has nothing deferred
+    dark = init.estimate(np.zeros_like(img), range_prior_m=1.63)
+    assert not dark.success and mod._DEFERRED not in dark.quality
+
+
 def test_threads_sharing_an_initializer_keep_their_frames_apart(init, scene):
     """One initializer estimating two frames at once in two threads (a threaded Dask worker
     holds one per method): each thread's frame memo is its own, so each frame gets the pose
