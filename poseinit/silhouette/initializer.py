@@ -278,8 +278,8 @@ class SilhouetteInitializer(InitializerBase):
                  dbg_imgs: dict, debug: bool, failed, t_start: float,
                  only_region: int | None = None) -> PoseInitResult:
         """Stages 1 to 5 on the best ROI cluster, then on the next ones when it fails;
-        ``only_region`` (an ROI candidate's rank): on that region alone, without the
-        exhaustive round (the confirmation of a first search's success)."""
+        ``only_region`` (an ROI candidate's rank): on that region alone (the confirmation
+        of a first search's success, :meth:`_confirm`)."""
         o = self.options
         ctx = self.context
         if only_region is not None:
@@ -343,7 +343,10 @@ class SilhouetteInitializer(InitializerBase):
                  range_prior_m: float | None, fixed_range_m: float | None, region: int,
                  timings: dict, failed, t_start: float) -> PoseInitResult:
         """The search of ``_regions`` on the ROI candidate of rank ``region`` alone (0: the
-        ROI itself), without the exhaustive round."""
+        ROI itself), its exhaustive round included: with a prior that is off, the first
+        search's success can be a wrong pose at the prior's range, and the exhaustive round
+        of the window search is what finds the right one (the tuning labs' figures in the
+        README)."""
         o = self.options
         roi_i = roi
         if region > 0:
@@ -361,10 +364,8 @@ class SilhouetteInitializer(InitializerBase):
     def _attempt(self, image: NDArray, gray: NDArray, roi: RoiResult,
                  range_prior_m: float | None, timings: dict, dbg_imgs: dict, debug: bool,
                  failed, stages: RegionStages | None = None,
-                 fixed_range_m: float | None = None, with_exhaustive: bool = True
-                 ) -> PoseInitResult:
-        """Stages 1 to 5 on one region of interest (``stages``: 1 and 2 already done;
-        ``with_exhaustive`` False: no exhaustive round when the verification fails)."""
+                 fixed_range_m: float | None = None) -> PoseInitResult:
+        """Stages 1 to 5 on one region of interest (``stages``: 1 and 2 already done)."""
         o = self.options
         ctx = self.context
         db = self.database
@@ -410,7 +411,7 @@ class SilhouetteInitializer(InitializerBase):
             hyps += edge_ranked(ctx, st.descriptions[: max(1, int(o.edge_ranking.n_silhouettes))], dc,
                                       window, st.match_options or o.matching, st.pairs)
             best = verify(ctx, hyps, meas, dc, window)
-            if with_exhaustive and o.edge_ranking.n_exhaustive > 0 and not passes(ctx, best):
+            if o.edge_ranking.n_exhaustive > 0 and not passes(ctx, best):
                 # every view at every roll, placed where the best pose put the target
                 alt = exhaustive(ctx, best.T, dc, window)
                 if alt:

@@ -60,10 +60,13 @@ class RangeOptions:
         window_first 39.5 % (9). Neither shortcut is as good on both, so the default runs
         both.
     confirm_in_region : with ``"both"``, when the first search succeeds the second looks
-        again only at the region where the first found the target, without the exhaustive
-        round: it can replace that pose only with a success closer to the image edges, and
-        the further regions and the exhaustive round, the costly part of a search that
-        fails, would rarely give one (see the README's figures).
+        again only at the ROI cluster where the first found the target (its exhaustive
+        round included), not at every cluster from the best one on: it can only replace
+        that pose with a success closer to the image edges, and trying the other clusters
+        was the costly part of a second search that fails. Measured on the tuning labs
+        (seeds 0-4, every 16th frame, 270 frames): the same 147 right and 6 wrong poses, each
+        the same pose; dropping the exhaustive round too lost 3 right poses to wrong ones
+        (labs 5 and 9, priors 20 % long).
     """
 
     tolerance: float = field(default=0.25, metadata=limits(gt=0, lt=1))
