@@ -292,7 +292,6 @@ class SilhouetteInitializer(InitializerBase):
         # of clutter of about its size)
         tried = 1
         if not first.success and roi.ok and int(o.regions.max_candidates) > 1:
-            f = math.sqrt(self.pinhole.fx * self.pinhole.fy)
             # each stage's time summed over the regions tried
             rt: dict[str, float] = {}
 
@@ -303,8 +302,7 @@ class SilhouetteInitializer(InitializerBase):
 
             staged = []
             for i in range(1, min(len(roi.candidates), int(o.regions.max_candidates))):
-                roi_i = roi_of_candidate(roi, i, o.extraction.roi, self.camera.size,
-                                         focal_px=f, target_size_m=ctx.typical_extent_m)
+                roi_i = self._candidate_roi(roi, i)
                 if roi_i.touches_border:
                     continue
                 st = silhouette_and_matches(self.context, image, range_prior_m, rt, roi=roi_i,
@@ -339,6 +337,12 @@ class SilhouetteInitializer(InitializerBase):
         timings["total"] = time.perf_counter() - t_start
         return first
 
+    def _candidate_roi(self, roi: RoiResult, i: int) -> RoiResult:
+        """The region of interest of the ROI step's candidate cluster of rank ``i``."""
+        return roi_of_candidate(roi, i, self.options.extraction.roi, self.camera.size,
+                                focal_px=math.sqrt(self.pinhole.fx * self.pinhole.fy),
+                                target_size_m=self.context.typical_extent_m)
+
     def _confirm(self, image: NDArray, gray: NDArray, roi: RoiResult,
                  range_prior_m: float | None, fixed_range_m: float | None, region: int,
                  timings: dict, failed, t_start: float) -> PoseInitResult:
@@ -347,12 +351,7 @@ class SilhouetteInitializer(InitializerBase):
         search's success can be a wrong pose at the prior's range, and the exhaustive round
         of the window search is what finds the right one (the tuning labs' figures in the
         README)."""
-        o = self.options
-        roi_i = roi
-        if region > 0:
-            f = math.sqrt(self.pinhole.fx * self.pinhole.fy)
-            roi_i = roi_of_candidate(roi, region, o.extraction.roi, self.camera.size,
-                                     focal_px=f, target_size_m=self.context.typical_extent_m)
+        roi_i = self._candidate_roi(roi, region) if region > 0 else roi
         r = self._attempt(image, gray, roi_i, range_prior_m, timings, {}, False, failed,
                           fixed_range_m=fixed_range_m)
         if r.success and region > 0:
