@@ -28,6 +28,9 @@ class ReportFolder:
 
     def __init__(self, folder: str | Path, stale: Iterable[str] = ()) -> None:
         self.path = Path(folder)
+        if self.path.exists() and not self.path.is_dir():
+            raise FileExistsError(f"the report folder {self.path} is a file: move it away or "
+                                  "choose another report folder")
         self.path.mkdir(parents=True, exist_ok=True)
         patterns = tuple(stale)
         # an earlier report's picture of a frame this report does not draw would otherwise

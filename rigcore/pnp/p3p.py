@@ -191,7 +191,8 @@ def _lambda_twist(y: Array, X: Array) -> tuple[Array, Array, BoolArray]:
     orth = np.abs(RtR - np.eye(3)).max(axis=(-2, -1)) < 1e-6
     # one Newton-Schulz step towards the nearest rotation, R (3 I - R^T R) / 2: a poorly
     # conditioned triangle leaves R orthonormal only to about 1e-8, the step squares that
-    # (Higham, Functions of Matrices, 2008, Sec. 8.3)
+    # (the Newton-Schulz iteration for the polar factor: Higham, Functions of Matrices,
+    # SIAM 2008, ch. 8)
     R = R @ (1.5 * np.eye(3) - 0.5 * RtR)
     t = p1 - np.einsum("mkij,mj->mki", R, X[:, 0])
     valid &= ok_tri[:, None] & orth & np.isfinite(t).all(-1) & (lam > 0).all(-1)

@@ -34,3 +34,11 @@ def test_a_report_folder_is_made_and_names_are_file_names(tmp_path):
         with pytest.raises(ValueError, match="file name"):
             rep.write_bytes(bad, b"x")
     assert not (tmp_path / "a" / "x.png").exists()
+
+
+def test_a_report_folder_that_is_a_file_is_refused_and_kept(tmp_path):
+    f = tmp_path / "calibration_report"
+    f.write_bytes(b"not a folder")
+    with pytest.raises(FileExistsError, match="is a file"):
+        ReportFolder(f)
+    assert f.read_bytes() == b"not a folder"
