@@ -333,7 +333,9 @@ class DirectionalChamfer:
         r = np.clip(np.floor(uv[..., 1] - (v0 - 0.5 - pad)), S, H2 - 1 - S).astype(np.intp)
         base = (b * H2 + r) * W2 + c
         off = (shifts[..., 1] * W2 + shifts[..., 0]).astype(np.intp)
-        return self._flat[base[..., None, :] + off[..., :, None]]
+        # ndarray.take: the values of self._flat[index], a gather at less cost (this runs
+        # thousands of times per frame over (G, K) indices)
+        return self._flat.take(base[..., None, :] + off[..., :, None])
 
 
 @functools.lru_cache(maxsize=32)
