@@ -264,6 +264,8 @@ class SilhouetteInitializer(InitializerBase):
             r.quality["range_mode"] = float(k)
             if o.ranges.prior_modes != "both" and r.success:
                 return r
+            if k == 0 and r.success and fixed is not None and self._settled(r):
+                return r  # the fit at the prior lies on the edges: nothing to confirm
             # both modes run: a prior that is off still lets the fit at its range pass the
             # gates at times (the panels' grid lines parallel the outline); the fit that
             # lies closer to the image edges wins
@@ -272,6 +274,18 @@ class SilhouetteInitializer(InitializerBase):
             if result is None or (r.success and not result.success):
                 result = r
         return result
+
+    def _settled(self, r: PoseInitResult) -> bool:
+        """Whether a fixed-range success lies on the image edges so closely that the window
+        search is not run (``RangeOptions.settled_chamfer_rel``). Its shared quality keys
+        are computed here (they are the answer's if it is returned)."""
+        lim = float(self.options.ranges.settled_chamfer_rel)
+        if lim <= 0:
+            return False
+        deferred = r.quality.pop(_DEFERRED, None)
+        if deferred is not None:
+            r.quality.update(deferred())
+        return bool(r.quality.get("q_chamfer_rel", math.inf) < lim)
 
     def _regions(self, image: NDArray, gray: NDArray, roi: RoiResult,
                  range_prior_m: float | None, fixed_range_m: float | None, timings: dict,

@@ -67,6 +67,16 @@ class RangeOptions:
         (seeds 0-4, every 16th frame, 270 frames): the same 147 right and 6 wrong poses, each
         the same pose; dropping the exhaustive round too lost 3 right poses to wrong ones
         (labs 5 and 9, priors 20 % long).
+    settled_chamfer_rel : with ``"both"``, a first search's success whose wireframe lies
+        on the image edges within this fraction of the target's image size on average
+        (its ``q_chamfer_rel``, :func:`poseinit.base.pose_quality`) is the answer: the
+        window search does not run. A prior that is off leaves a wrong pose at its range
+        (the model too small or too large for the target's outline, fitted to the panels'
+        lines), which lies farther from the edges than that. Chosen on the tuning labs
+        (seeds 0-4, every 8th frame, the labs' own priors and their true ranges times 1.0
+        and 1.2): of 63 wrong first-search poses none lay below 0.0027 with a prior 20 %
+        off, and the 6 below 0.0025 (exact priors) stayed wrong with the window search too;
+        40 of the 141 right ones lay below 0.0025 (15 of 44 on seed 0). 0 turns it off.
     """
 
     tolerance: float = field(default=0.25, metadata=limits(gt=0, lt=1))
@@ -77,6 +87,7 @@ class RangeOptions:
     search_span: float = 0.2
     prior_modes: str = "both"
     confirm_in_region: bool = True
+    settled_chamfer_rel: float = field(default=0.0025, metadata=limits(ge=0, lt=1))
 
     def __post_init__(self) -> None:
         check_limits(self)

@@ -258,7 +258,9 @@ def test_the_window_search_confirms_a_success_in_its_region(init, scene, camera,
             return super()._attempt(image, gray, roi, range_prior_m, *a,
                                     fixed_range_m=fixed_range_m, **kw)
 
-    opts = replace(init.options, ranges=replace(init.options.ranges, confirm_in_region=confirm))
+    # the first fit is never taken as settled here: the window search always runs
+    opts = replace(init.options, ranges=replace(init.options.ranges, confirm_in_region=confirm,
+                                                settled_chamfer_rel=0.0))
     res = FirstWrong(init.model, camera, init.database, opts).estimate(img, range_prior_m=1.63)
     assert res.success, res.reason
     assert res.quality["roi_rank"] == 1.0
@@ -271,6 +273,41 @@ def test_the_window_search_confirms_a_success_in_its_region(init, scene, camera,
         assert window == [fixed[1]]
     else:
         assert window[0] == fixed[0] and len(window) == 2
+
+
+@pytest.mark.parametrize("settled", [0.0, 0.0025, 0.5])
+def test_a_settled_fit_at_the_prior_is_not_searched_again(init, scene, settled):
+    """With a prior, a first search's success whose wireframe lies on the edges within
+    ``RangeOptions.settled_chamfer_rel`` of its image size is the answer: the window search
+    (the attempts without a fixed range) does not run; above it, or with the option off
+    (0), it runs. The answer carries its shared quality keys either way."""
+    img, T = scene(16.0, 147.0, 18.0, seed=147)
+    ranges: list[float | None] = []
+
+    class Recording(SilhouetteInitializer):
+        def _attempt(self, *a, fixed_range_m=None, **kw):
+            ranges.append(fixed_range_m)
+            return super()._attempt(*a, fixed_range_m=fixed_range_m, **kw)
+
+    opts = replace(init.options, ranges=replace(init.options.ranges,
+                                                settled_chamfer_rel=settled))
+    res = Recording(init.model, init.camera, init.database, opts).estimate(
+        img, range_prior_m=1.63)
+    assert res.success, res.reason
+    assert ranges[0] == pytest.approx(1.63)
+    first_settled = ranges.count(None) == 0
+    rel = res.quality["q_chamfer_rel"]
+    assert 0.0 < rel < 0.05
+    if settled == 0.0:
+        assert not first_settled
+    elif settled == 0.5:  # above any q_chamfer_rel (capped at 0.05)
+        assert first_settled and res.quality["range_mode"] == 0.0
+    else:  # the default: settled exactly when the first search's pose is that close
+        assert first_settled == (res.quality["range_mode"] == 0.0 and rel < settled)
+    assert g.position_error(res.T_cam_model[:3, 3], T[:3, 3]) < 0.05
+    assert not any(str(k).startswith("_") for k in res.quality)
+    with pytest.raises(ValueError, match="settled_chamfer_rel"):
+        RangeOptions(settled_chamfer_rel=-0.1)
 
 
 @pytest.mark.parametrize("modes", ["fixed_first", "window_first"])
