@@ -70,13 +70,16 @@ class RangeOptions:
     settled_chamfer_rel : with ``"both"``, a first search's success whose wireframe lies
         on the image edges within this fraction of the target's image size on average
         (its ``q_chamfer_rel``, :func:`poseinit.base.pose_quality`) is the answer: the
-        window search does not run. A prior that is off leaves a wrong pose at its range
-        (the model too small or too large for the target's outline, fitted to the panels'
-        lines), which lies farther from the edges than that. Chosen on the tuning labs
-        (seeds 0-4, every 8th frame, the labs' own priors and their true ranges times 1.0
-        and 1.2): of 63 wrong first-search poses none lay below 0.0027 with a prior 20 %
-        off, and the 6 below 0.0025 (exact priors) stayed wrong with the window search too;
-        40 of the 141 right ones lay below 0.0025 (15 of 44 on seed 0). 0 turns it off.
+        window search does not run. A prior that is too long leaves, at times, a wrong
+        pose at its range (the model too small for the target's outline, fitted to the
+        panels' lines), and that lies farther from the edges. Chosen on the tuning labs
+        (seeds 0-4, every 8th frame; labs 5 and 9 with their priors, 20 % long; labs 1,
+        3, 5, 7 and 10 with the exact range, labs 1, 4, 6 and 7 with it 20 % long as
+        the prior): none of the 71 wrong first-search poses with a long prior lay below
+        0.0027; 5 of the 13 wrong ones with an exact prior lay below 0.0025, and the
+        window search left them wrong too; 40 of the 143 right ones lay below 0.0025 (15
+        of 44 on seed 0). A prior 20 % short gave no first-search success on labs 3, 7
+        and 8 (every 16th frame). 0 turns it off.
     """
 
     tolerance: float = field(default=0.25, metadata=limits(gt=0, lt=1))
