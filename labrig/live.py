@@ -404,6 +404,24 @@ def _helper_init(factories: Mapping[str, str], parent_pid: int) -> None:
     threading.Thread(target=watch, name="live-helper-watch", daemon=True).start()
 
 
+def newest_first(index: int, queued: Sequence[int], keep: int) -> tuple[int, list[int]]:
+    """The frame the worker runs next and the ones it keeps queued behind it.
+
+    ``index`` is the frame just taken, ``queued`` the ones received after it (they may hold
+    :data:`_END`, the sweep's end). The newest of them is run; the ``keep`` next newest
+    stay queued, newest first (an idle helper's next, :class:`_IdleHelpers`), with
+    ``_END`` after them if it came; the older ones are left to the backlog (done when the
+    queue is empty, or after the sweep). A worker that keeps up sees one frame at a time:
+    nothing changes for it. One that has fallen behind works on the frames being recorded
+    now, so the progress line tells the operator about the current view, and their pixels
+    are still in the frame ring (an older frame's are gone, and its PNG is decoded)."""
+    frames = sorted({int(index), *(int(i) for i in queued if i != _END)}, reverse=True)
+    rest = frames[1:1 + max(0, int(keep))]
+    if _END in queued:
+        rest.append(_END)
+    return frames[0], rest
+
+
 def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None) -> None:
     """The worker process: frame indices in, ``results/<method>/`` written, messages out.
 
@@ -586,16 +604,19 @@ def live_main(spec: _Spec, inbox: Any, outbox: Any, stop: Any, swept: Any = None
                 ended = True
                 break
             seen = max(seen, int(index))
-            if helpers.pool is not None and not helpers.free:
-                # the frames already queued behind this one: a helper's next (see do_frame)
-                with contextlib.suppress(queue.Empty):
-                    while len(queued) < helpers.n * helpers.DEPTH:
-                        nxt = inbox.get_nowait()
-                        if nxt == _END:
-                            queued.append(nxt)
-                            break
-                        queued.append(int(nxt))
-                        seen = max(seen, int(nxt))
+            # behind the sweep, the newest frame first (see newest_first); the frames
+            # queued behind it are a helper's next (see do_frame)
+            fresh: list[int] = []
+            with contextlib.suppress(queue.Empty):
+                while True:
+                    nxt = inbox.get_nowait()
+                    fresh.append(int(nxt))
+                    if nxt == _END:
+                        break
+            index, queued = newest_first(int(index), queued + fresh,
+                                         helpers.n * helpers.DEPTH if helpers.pool is not None
+                                         else 0)
+            seen = max([seen] + [i for i in queued if i != _END] + [index])
             ahead = [i for i in queued if i != _END]
             do_frame(int(index), ahead)
             queued = [i for i in queued if i == _END or i in ahead]  # the helpers took the rest

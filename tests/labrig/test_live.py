@@ -370,3 +370,16 @@ def test_a_helper_holds_its_next_frame(tmp_path, methods):
     finally:
         helpers.close()
         job.close("interrupted")
+
+
+def test_a_worker_behind_the_sweep_runs_the_newest_frame_first():
+    """The worker runs the newest frame received, keeps the next newest for its helpers
+    (newest first, the sweep's end after them) and leaves the older ones to the backlog;
+    one frame at a time (a worker that keeps up) is run as it comes."""
+    from labrig.live import _END, newest_first
+
+    assert newest_first(7, [], 2) == (7, [])
+    assert newest_first(3, [4, 5, 6, 7, 8], 2) == (8, [7, 6])
+    assert newest_first(3, [4, 5, _END], 1) == (5, [4, _END])
+    assert newest_first(3, [4, 5, _END], 0) == (5, [_END])
+    assert newest_first(5, [5, 4], 4) == (5, [4])  # each frame once
