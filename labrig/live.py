@@ -18,6 +18,9 @@ parameters (with a calibration, its corrected camera model, recorded in the sess
 resumability, so that ``labrig process`` afterwards finds nothing to do. The worker writes
 nothing else: never the recorded data.
 
+A worker that has fallen behind runs the newest frame it has been handed and leaves the
+older ones to the backlog (:func:`newest_first`): its results and the progress line are
+about the view being recorded, and that frame's pixels are still in the ring.
 While the queue is empty the worker takes frames it skipped (the backlog); after the
 sweep every frame of the session still without results (the backlog, and on ``--resume``
 whatever an earlier run left) is finished before ``acquire`` returns
@@ -1131,12 +1134,9 @@ class LiveWorker:
 def _make_ring(session: str | Path, options: LiveOptions, ctx: Any) -> Any:
     """The frame ring of a live run (:mod:`labrig.frame_ring`): 8 slots, each the size of
     the camera's 8-bit colour image (the session records the camera by now; 50 MB for a
-    1080p ZED eye), for the newest frames, those a worker that keeps up with the sweep
-    runs. A worker that falls behind takes the oldest frame of its queue, up to
-    ``queue_frames`` frames recorded ago and more, whose pixels are gone from the ring:
-    those are read from their files (a ring for them would need the queue's length in
-    slots, 236 MB for 38: ``bench/live.py`` measured 79 of 282 frames from it, about 3 s of
-    CPU saved in a sweep). None (the worker reads every file) when it cannot be made."""
+    1080p ZED eye), for the newest frames: those the worker runs, also when it has fallen
+    behind (:func:`newest_first`; the older frames it leaves to the backlog are read from
+    their files). None (the worker reads every file) when it cannot be made."""
     from labrig.frame_ring import FrameRing
     from sessions import open_session
 
