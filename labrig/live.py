@@ -988,13 +988,23 @@ class LiveWorker:
                 self._inbox.put_nowait(int(index))
             except queue.Full:
                 self.summary.skipped += 1
-                if not self._warned_behind:
-                    self._warned_behind = True
-                    log.warning("the live worker falls behind (queue of %d frames full at "
-                                "frame %d): frames are left for the backlog, done when it is "
-                                "idle and after the sweep", self._queue_frames, index)
+                self._warn_behind(f"queue of {self._queue_frames} frames full at frame {index}")
+            # the worker drains its queue and runs the newest frame (newest_first): a
+            # worker that has fallen behind shows as a backlog longer than the queue
+            if self.backlog > self._queue_frames:
+                self._warn_behind(f"{self.backlog} recorded frames without results of every "
+                                  f"method at frame {index}, more than the queue's "
+                                  f"{self._queue_frames}")
         self.summary.history.append((time.perf_counter() - self._t0, len(self._recorded),
                                      self.done_frames, self.summary.skipped))
+
+    def _warn_behind(self, why: str) -> None:
+        """Say once that the worker has fallen behind the sweep (``why``: how it shows)."""
+        if not self._warned_behind:
+            self._warned_behind = True
+            log.warning("the live worker falls behind (%s): it runs the newest frames and "
+                        "leaves the older ones for the backlog, done when it is idle and "
+                        "after the sweep", why)
 
     @property
     def done_frames(self) -> int:

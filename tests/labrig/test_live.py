@@ -114,6 +114,21 @@ def test_full_queue_leaves_a_backlog_finished_after_the_sweep(tmp_path, methods)
     assert [h[1] for h in live.history] == list(range(1, 7))  # one sample per frame
 
 
+def test_a_worker_behind_the_sweep_is_a_warning(tmp_path, methods, caplog):
+    # 0.5 s per frame against 0.19 s between frames: about 3 frames arrive while one runs,
+    # so a queue of 6 that the worker drains (newest_first) never fills, but the backlog
+    # outgrows it; the warning says so once
+    out = tmp_path / "s"
+    with caplog.at_level(logging.WARNING, logger="labrig.live"):
+        _, summary = _acquire(out, 14, LiveOptions(methods=("slow",), queue_frames=6,
+                                                   backlog_workers=1))
+    assert summary.status == "complete" and summary.live.status == "complete"
+    assert summary.live.skipped == 0
+    behind = [r.getMessage() for r in caplog.records if "falls behind" in r.getMessage()]
+    assert len(behind) == 1 and "more than the queue's 6" in behind[0], behind
+    assert sorted(read_results(out, "slow").estimates["index"]) == list(range(14))
+
+
 def test_a_killed_worker_is_a_warning_and_the_session_stays_valid(tmp_path, methods, caplog):
     out = tmp_path / "s"
     acq: Acquisition | None = None
