@@ -104,6 +104,14 @@ METHOD = "silhouette"
 _DEFERRED = "_deferred_quality"
 
 
+def _with_shared_quality(r: PoseInitResult) -> PoseInitResult:
+    """``r`` with its deferred shared quality keys computed (once: the closure is removed)."""
+    deferred = r.quality.pop(_DEFERRED, None)
+    if deferred is not None:
+        r.quality.update(deferred())
+    return r
+
+
 class SilhouetteInitializer(InitializerBase):
     """Pose initialization by silhouette matching (see the module docstring).
 
@@ -200,12 +208,8 @@ class SilhouetteInitializer(InitializerBase):
     def _estimate(self, image: NDArray, hint, debug: bool = False) -> PoseInitResult:
         self.context.frame_memo = {}
         try:
-            r = self._estimate_frame(image, hint, debug)
             # the shared quality keys of the result returned, not of the searches it beat
-            deferred = r.quality.pop(_DEFERRED, None)
-            if deferred is not None:
-                r.quality.update(deferred())
-            return r
+            return _with_shared_quality(self._estimate_frame(image, hint, debug))
         finally:
             self.context.frame_memo = None  # one frame's images: not kept between frames
 
@@ -282,10 +286,7 @@ class SilhouetteInitializer(InitializerBase):
         lim = float(self.options.ranges.settled_chamfer_rel)
         if lim <= 0:
             return False
-        deferred = r.quality.pop(_DEFERRED, None)
-        if deferred is not None:
-            r.quality.update(deferred())
-        return bool(r.quality.get("q_chamfer_rel", math.inf) < lim)
+        return bool(_with_shared_quality(r).quality.get("q_chamfer_rel", math.inf) < lim)
 
     def _regions(self, image: NDArray, gray: NDArray, roi: RoiResult,
                  range_prior_m: float | None, fixed_range_m: float | None, timings: dict,
