@@ -73,13 +73,15 @@ class RangeOptions:
         window search does not run. A prior that is too long leaves, at times, a wrong
         pose at its range (the model too small for the target's outline, fitted to the
         panels' lines), and that lies farther from the edges. Chosen on the tuning labs
-        (seeds 0-4, every 8th frame; labs 5 and 9 with their priors, 20 % long; labs 1,
-        3, 5, 7 and 10 with the exact range, labs 1, 4, 6 and 7 with it 20 % long as
-        the prior): none of the 71 wrong first-search poses with a long prior lay below
-        0.0027; 5 of the 13 wrong ones with an exact prior lay below 0.0025, and the
-        window search left them wrong too; 40 of the 143 right ones lay below 0.0025 (15
-        of 44 on seed 0). A prior 20 % short gave no first-search success on labs 3, 7
-        and 8 (every 16th frame). 0 turns it off.
+        only (seeds 0-4). Every 16th frame of all ten labs, each with the exact range, with
+        it 20 % long and 20 % short as the prior (810 frames, the window search always run
+        to compare): every wrong first-search pose lay at 0.0039 or above (all with a long
+        prior; the window search made 37 of the 46 right), and at 0.0035 the window search
+        is skipped on 132 of the 243 first-search successes with the outcome of every frame
+        unchanged (at 0.0025: 53); with the exact prior the window search changed no
+        frame's outcome but one (right to wrong). An earlier set (every 8th frame, 9 lab and
+        prior pairs) agrees: the poses the window search rescued lay at 0.0039-0.0078. A
+        prior 20 % short gave no wrong first-search pose. 0 turns it off.
     """
 
     tolerance: float = field(default=0.25, metadata=limits(gt=0, lt=1))
@@ -90,7 +92,7 @@ class RangeOptions:
     search_span: float = 0.2
     prior_modes: str = "both"
     confirm_in_region: bool = True
-    settled_chamfer_rel: float = field(default=0.0025, metadata=limits(ge=0, lt=1))
+    settled_chamfer_rel: float = field(default=0.0035, metadata=limits(ge=0, lt=1))
 
     def __post_init__(self) -> None:
         check_limits(self)
