@@ -6,6 +6,8 @@ Arrays are indexed ``[row, col]``; colour arrays are in OpenCV's channel order
 
 from __future__ import annotations
 
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -15,6 +17,11 @@ from numpy.typing import NDArray
 from rigcore.errors import SessionError
 from sessions._files import atomic_write_bytes
 from sessions.schema import IMAGE_FORMATS
+
+try:  # ISA-L's deflate: the fast PNG encoder (encode_image); OpenCV's zlib without it
+    from isal import isal_zlib as _isal_zlib
+except ImportError:  # pragma: no cover - a platform without an isal wheel
+    _isal_zlib = None
 
 
 def check_image(image: NDArray) -> NDArray:
@@ -31,23 +38,82 @@ def check_image(image: NDArray) -> NDArray:
     return a
 
 
+#: PNG colour type by channel count (grey, RGB, RGBA: PNG stores RGB order)
+_PNG_COLOUR_TYPE = {1: 0, 3: 2, 4: 6}
+#: OpenCV's conversion of a BGR(A) array to PNG's RGB(A) order
+_TO_RGB = {3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGBA}
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_chunk(tag: bytes, data: bytes | memoryview) -> bytes:
+    """One PNG chunk: length, type, data, CRC-32 of type and data (PNG spec, Sec. 5.3)."""
+    return (struct.pack(">I", len(data)) + tag + bytes(data)
+            + struct.pack(">I", zlib.crc32(data, zlib.crc32(tag))))
+
+
+def png_sub_filtered(a: NDArray) -> NDArray[np.uint8]:
+    """The PNG scanlines of a checked image: each row's filter byte 1 (SUB) and its bytes,
+    each minus the byte one pixel to its left (modulo 256; PNG spec, Sec. 9.2-9.3).
+
+    ``a`` is uint8 or uint16, (H, W) or (H, W, 3|4) in OpenCV's channel order; the rows are
+    in PNG's order (RGB(A), 16-bit samples big-endian). Returns (H, 1 + W * bytes per pixel).
+    """
+    channels = 1 if a.ndim == 2 else a.shape[2]
+    if channels in _TO_RGB:
+        a = cv2.cvtColor(a, _TO_RGB[channels])
+    if a.dtype == np.uint16:
+        a = a.astype(">u2")
+    H = a.shape[0]
+    rows = np.ascontiguousarray(a).view(np.uint8).reshape(H, -1)
+    bpp = channels * a.dtype.itemsize
+    out = np.empty((H, rows.shape[1] + 1), np.uint8)
+    out[:, 0] = 1
+    out[:, 1:bpp + 1] = rows[:, :bpp]
+    np.subtract(rows[:, bpp:], rows[:, :-bpp], out=out[:, bpp + 1:])
+    return out
+
+
+def _encode_png_fast(a: NDArray, level: int) -> bytes:
+    """A PNG of a checked image: SUB-filtered rows deflated by ISA-L (:mod:`isal.isal_zlib`,
+    levels 0-3) in one IDAT chunk. Several times faster than libpng + zlib on camera images
+    (``bench/session_io.py``); any PNG decoder reads it (a standard zlib stream)."""
+    channels = 1 if a.ndim == 2 else a.shape[2]
+    H, W = a.shape[:2]
+    ihdr = struct.pack(">IIBBBBB", W, H, 8 * a.dtype.itemsize, _PNG_COLOUR_TYPE[channels], 0, 0, 0)
+    idat = _isal_zlib.compress(png_sub_filtered(a), level)
+    return (_PNG_SIGNATURE + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", idat)
+            + _png_chunk(b"IEND", b""))
+
+
 def encode_image(image: NDArray, image_format: str = "png", png_compression: int = 3) -> bytes:
-    """The file bytes of ``image`` in ``image_format`` (lossless)."""
+    """The file bytes of ``image`` in ``image_format`` (lossless).
+
+    PNG levels (``png_compression``): 0 stores the rows (no filter, no compression); 1-3
+    (the default 3) is the fast encoder: one fixed row filter (SUB) and ISA-L's deflate
+    (:func:`_encode_png_fast`); 4-9 is libpng with the same filter and zlib's RLE strategy
+    (about 8 % smaller files on camera images for about three times the time,
+    ``bench/session_io.py``), as are 1-3 without the ``isal`` package.
+    """
     a = check_image(image)
     ext = IMAGE_FORMATS[image_format]
+    level = int(png_compression)
     params: list[int] = []
     if image_format == "png":
+        if 1 <= level <= 3 and _isal_zlib is not None:
+            # the acquisition encodes every frame on the CPU that the live pose estimation
+            # also needs: ISA-L at level 1 (its levels 2-3 gave no smaller camera images)
+            return _encode_png_fast(a, 1)
         # RLE + PNG row filters: on camera images (sensor noise defeats LZ77 matching) about
         # 2x faster than zlib's default strategy for a smaller file (bench/session_io.py).
         # One fixed row filter (SUB) instead of libpng's adaptive choice, which tries all
         # five filters on every row: on a 1080p frame of the simulated rig the encode takes
         # about half the time (158 -> 85 ms) for a 5 % larger file (2.97 -> 3.13 MB); the
         # pixels are the same (lossless either way). Stored images (level 0) get no filter.
-        params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression),
+        params = [cv2.IMWRITE_PNG_COMPRESSION, level,
                   cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
         png_filter = getattr(cv2, "IMWRITE_PNG_FILTER", None)  # OpenCV >= 4.11
         if png_filter is not None:
-            params += [png_filter, cv2.IMWRITE_PNG_FILTER_SUB if png_compression > 0
+            params += [png_filter, cv2.IMWRITE_PNG_FILTER_SUB if level > 0
                        else cv2.IMWRITE_PNG_FILTER_NONE]
     ok, buf = cv2.imencode(ext, np.ascontiguousarray(a), params)
     if not ok:  # pragma: no cover - OpenCV encodes every checked array

@@ -179,6 +179,55 @@ def test_png_levels_keep_pixels_and_use_one_row_filter(level, dtype, channels):
         assert _png_row_filters(data) == ({1} if level > 0 else {0})  # 1: SUB, 0: none
 
 
+@pytest.mark.parametrize("dtype, channels", [(np.uint8, 3), (np.uint8, 1), (np.uint8, 4),
+                                             (np.uint16, 1), (np.uint16, 3), (np.uint16, 4)])
+def test_fast_png_is_read_by_other_decoders_and_matches_opencvs(dtype, channels, monkeypatch):
+    # the fast encoder writes the PNG container itself around ISA-L's deflate: its files must
+    # be standard PNGs (Pillow reads them, with its own zlib and its own chunk parser) holding
+    # the pixels OpenCV's libpng encoder stores, in PNG's RGB order and big-endian samples
+    import io
+
+    import cv2
+    from PIL import Image
+
+    from sessions import images
+
+    rng = np.random.default_rng(channels)
+    top = 255 if dtype == np.uint8 else 65535
+    shape = (41, 67) if channels == 1 else (41, 67, channels)
+    img = rng.integers(0, top + 1, shape).astype(dtype)
+    img[:, :20] = img[:, :1]  # runs, as a dark background gives
+    fast = images.encode_image(img, "png", 3)
+    assert _png_row_filters(fast) == {1}
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(fast, np.uint8), cv2.IMREAD_UNCHANGED), img)
+    monkeypatch.setattr(images, "_isal_zlib", None)  # the fallback: OpenCV's libpng + zlib
+    slow = images.encode_image(img, "png", 3)
+    assert slow != fast
+    for data in (fast, slow):
+        with Image.open(io.BytesIO(data)) as pil:
+            pil.load()
+            mode = pil.mode
+            got = np.array(pil)
+        if dtype == np.uint16 and channels > 1:
+            continue  # Pillow opens 16-bit colour PNGs as 8 bits: compared by OpenCV above
+        want = img if channels == 1 else cv2.cvtColor(
+            img, cv2.COLOR_BGR2RGB if channels == 3 else cv2.COLOR_BGRA2RGBA)
+        np.testing.assert_array_equal(got.astype(dtype), want, err_msg=mode)
+
+
+def test_truncated_fast_png_is_a_clear_error(tmp_path):
+    from rigcore.errors import SessionError
+    from sessions.images import read_image_file, write_image_file
+
+    img = np.random.default_rng(0).integers(0, 256, (30, 40, 3)).astype(np.uint8)
+    path = tmp_path / "frame.png"
+    write_image_file(path, img)
+    np.testing.assert_array_equal(read_image_file(path), img)
+    path.write_bytes(path.read_bytes()[:-40])  # the IDAT's end and IEND lost
+    with pytest.raises(SessionError, match="corrupt or truncated"):
+        read_image_file(path)
+
+
 def test_standard_streams_and_meta_round_trip(make_session):
     path = make_session(n=4)
     s = open_session(path)
