@@ -165,6 +165,12 @@ class SessionMeta:
                 setattr(self, k, "" if v is None else str(v))
 
 
+#: libyaml's safe loader where PyYAML has it: the same data, parsed about ten times faster
+#: than PyYAML's pure-Python one (a session's meta holds its whole rig configuration, and a
+#: live worker rereads it as the session grows)
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def load_meta(root: Path) -> tuple[SessionMeta, dict[str, int]]:
     """Read ``root/session.yaml``: the meta and the line of each top-level key.
 
@@ -189,8 +195,8 @@ def load_meta_raw(root: Path) -> tuple[dict[str, Any], dict[str, int]]:
     except (OSError, UnicodeDecodeError) as e:
         raise SessionError(f"cannot read {p}: {e}") from None
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
+        node = yaml.compose(text, Loader=_YAML_LOADER)
+        data = yaml.load(text, Loader=_YAML_LOADER)  # noqa: S506 - a safe loader
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark else ""
