@@ -427,3 +427,38 @@ def test_results_camera_is_the_one_the_results_were_made_with(sweep, tmp_path):
     P.process_session(s, "camera_probe", executor="serial", progress=False, calibration=cal,
                       force=True)
     assert P.results_camera(open_session(s), "camera_probe") == fixed
+
+
+def test_a_growing_session_is_reread_once_per_new_frame_for_all_methods(tmp_path, monkeypatch):
+    # a live helper runs every method of a frame of a session still being recorded: its
+    # new rows are read once for the frame (the first method's state rereads it, the others
+    # get the frame's image), not once per method (each method has its own state)
+    from labrig.process import worker
+
+    P.register_method("markers2", "processkit:make_marker_initializer")
+    d = make_sweep_session(tmp_path / "s", n=2, step_deg=90.0, close="interrupted")
+    more = make_sweep_session(tmp_path / "more", n=4, step_deg=90.0)
+    opts = {**OPTS, "markers2": OPTS["markers"]}
+    job = P.Processing(d.path, "markers,markers2", options=opts)
+    worker._STATES.clear()
+    opened: list[str] = []
+    real = worker.open_session
+    monkeypatch.setattr(worker, "open_session", lambda p: (opened.append(str(p)), real(p))[1])
+    rows = P.run_frame_tasks([job.task(m, 1) for m in ("markers", "markers2")])
+    assert len(rows) == 2 and len(opened) == 2  # the two states built: each opens it once
+    w = SessionWriter.resume(d.path)
+    src = open_session(more.path)
+    for k in (2, 3):
+        row = src.frames[src.frames["index"] == k].iloc[0].to_dict()
+        row["image"] = w.write_image(k, src.image(k))
+        w.append_frame(row)
+        opened.clear()
+        rows = P.run_frame_tasks([job.task(m, k) for m in ("markers", "markers2")])
+        assert [r["index"] for r in rows] == [k, k]
+        assert all("error" not in r for r in rows), rows
+        assert len(opened) == 1  # one reread of the grown session for both methods
+    w.close()
+    opened.clear()
+    P.run_frame_tasks([job.task(m, 2) for m in ("markers", "markers2")])
+    assert opened == []  # a frame the sessions held already: nothing reread
+    worker._STATES.clear()
