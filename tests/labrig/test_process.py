@@ -47,6 +47,13 @@ def _digest(root: Path) -> dict[str, str]:
             if p.is_file() and "results" not in p.parts and "logs" not in p.parts}
 
 
+def _append_copied_frame(w: SessionWriter, src, k: int) -> None:
+    """Append frame ``k`` of the open session ``src`` (its row and image) to writer ``w``."""
+    row = src.frames[src.frames["index"] == k].iloc[0].to_dict()
+    row["image"] = w.write_image(k, src.image(k))
+    w.append_frame(row)
+
+
 def _table(path: Path, method: str = "markers"):
     """The results without the timings, in frame order (an interrupted run may leave the
     frames it had finished out of order rather than lose them)."""
@@ -148,9 +155,7 @@ def test_a_session_resumed_with_more_frames_gets_only_the_new_ones(tmp_path):
     w = SessionWriter.resume(d.path)
     src = open_session(more.path)
     for k in (4, 5):
-        row = src.frames[src.frames["index"] == k].iloc[0].to_dict()
-        row["image"] = w.write_image(k, src.image(k))
-        w.append_frame(row)
+        _append_copied_frame(w, src, k)
     w.close()
     runs = P.process_session(d.path, "markers", executor="serial", options=OPTS, progress=False)
     assert (runs["markers"].skipped, runs["markers"].processed) == (4, 2)
@@ -449,9 +454,7 @@ def test_a_growing_session_is_reread_once_per_new_frame_for_all_methods(tmp_path
     w = SessionWriter.resume(d.path)
     src = open_session(more.path)
     for k in (2, 3):
-        row = src.frames[src.frames["index"] == k].iloc[0].to_dict()
-        row["image"] = w.write_image(k, src.image(k))
-        w.append_frame(row)
+        _append_copied_frame(w, src, k)
         opened.clear()
         rows = P.run_frame_tasks([job.task(m, k) for m in ("markers", "markers2")])
         assert [r["index"] for r in rows] == [k, k]
