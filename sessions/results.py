@@ -358,9 +358,18 @@ def read_results_table(session_path: str | Path, method: str) -> tuple[dict[str,
 
 
 def read_results(session_path: str | Path, method: str) -> Results:
-    """The results of ``method`` in the session (lenient, like :func:`sessions.open_session`)."""
+    """The results of ``method`` in the session (lenient, like :func:`sessions.open_session`).
+
+    One row per frame: ``estimates.csv`` is only ever appended to, so a frame retried (its
+    image could not be read, and a later run read it) has a row for each try; the last is
+    the frame's result, and the earlier ones are left out here (the raw file keeps them,
+    :func:`read_results_table`)."""
     run, t = read_results_table(session_path, method)
-    return Results(method, run, t.df, t.lines, list(t.problems))
+    df, lines = t.df, t.lines
+    if "index" in df.columns and df["index"].duplicated().any():
+        last = ~df["index"].duplicated(keep="last").to_numpy()
+        df, lines = df[last].reset_index(drop=True), np.asarray(lines)[last]
+    return Results(method, run, df, lines, list(t.problems))
 
 
 def poses_from_table(df: pd.DataFrame, prefix: str, valid_col: str | None = None) -> tuple[NDArray, NDArray]:

@@ -465,3 +465,30 @@ def test_a_growing_session_is_reread_once_per_new_frame_for_all_methods(tmp_path
     P.run_frame_tasks([job.task(m, 2) for m in ("markers", "markers2")])
     assert opened == []  # a frame the sessions held already: nothing reread
     worker._STATES.clear()
+
+
+def test_a_frame_retried_once_its_image_is_back_has_one_result(sweep, tmp_path):
+    # estimates.csv is only appended to: the failed try and the retry are both in the file,
+    # and the results read hold the retry alone
+    from sessions.results import read_results_table
+
+    path = _copy(sweep, tmp_path)
+    img = path / open_session(path).frames.set_index("index").loc[2, "image"]
+    data = img.read_bytes()
+    img.unlink()
+    P.process_session(path, "markers", executor="serial", options=OPTS, progress=False)
+    first = _table(path).set_index("index")
+    assert first.loc[2, "reason"].startswith("image: ") and not first.loc[2, "success"]
+    img.write_bytes(data)
+    runs = P.process_session(path, "markers", executor="serial", options=OPTS, progress=False)
+    assert (runs["markers"].processed, runs["markers"].skipped) == (1, N - 1)
+    _, raw = read_results_table(path, "markers")
+    assert (raw.df["index"] == 2).sum() == 2  # both tries kept on disk
+    est = read_results(path, "markers").estimates
+    assert sorted(est["index"]) == list(range(N))
+    again = est.set_index("index").loc[2]
+    assert not str(again["reason"]).startswith("image: ")
+    ref = _copy(sweep, tmp_path / "ref")  # the same session processed in one go
+    P.process_session(ref, "markers", executor="serial", options=OPTS, progress=False)
+    want = _table(ref).set_index("index").loc[2]
+    assert bool(again["success"]) == bool(want["success"]) and again["reason"] == want["reason"]
