@@ -47,8 +47,14 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 def _png_chunk(tag: bytes, data: bytes | memoryview) -> bytes:
     """One PNG chunk: length, type, data, CRC-32 of type and data (PNG spec, Sec. 5.3)."""
-    return (struct.pack(">I", len(data)) + tag + bytes(data)
-            + struct.pack(">I", zlib.crc32(data, zlib.crc32(tag))))
+    return b"".join((struct.pack(">I", len(data)), tag, data,
+                     struct.pack(">I", zlib.crc32(data, zlib.crc32(tag)))))
+
+
+#: the compressed stream is split into IDAT chunks of at most this many bytes: libpng
+#: refuses an IDAT longer than about the uncompressed rows (or 8 MB), and a frame of noise
+#: deflates to slightly more than its rows
+_IDAT_BYTES = 1 << 20
 
 
 def png_sub_filtered(a: NDArray) -> NDArray[np.uint8]:
@@ -73,26 +79,29 @@ def png_sub_filtered(a: NDArray) -> NDArray[np.uint8]:
     return out
 
 
-def _encode_png_fast(a: NDArray, level: int) -> bytes:
-    """A PNG of a checked image: SUB-filtered rows deflated by ISA-L (:mod:`isal.isal_zlib`,
-    levels 0-3) in one IDAT chunk. Several times faster than libpng + zlib on camera images
+def _encode_png_fast(a: NDArray) -> bytes:
+    """A PNG of a checked image: SUB-filtered rows deflated by ISA-L at its level 1
+    (:mod:`isal.isal_zlib`; its levels 2-3 gave no smaller camera images), in IDAT chunks of
+    at most 1 MiB. About 2.5 times faster than libpng + zlib on camera images
     (``bench/session_io.py``); any PNG decoder reads it (a standard zlib stream)."""
     channels = 1 if a.ndim == 2 else a.shape[2]
     H, W = a.shape[:2]
     ihdr = struct.pack(">IIBBBBB", W, H, 8 * a.dtype.itemsize, _PNG_COLOUR_TYPE[channels], 0, 0, 0)
-    idat = _isal_zlib.compress(png_sub_filtered(a), level)
-    return (_PNG_SIGNATURE + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", idat)
-            + _png_chunk(b"IEND", b""))
+    z = memoryview(_isal_zlib.compress(png_sub_filtered(a), 1))
+    idat = [_png_chunk(b"IDAT", z[k:k + _IDAT_BYTES]) for k in range(0, len(z), _IDAT_BYTES)]
+    return b"".join([_PNG_SIGNATURE, _png_chunk(b"IHDR", ihdr), *idat, _png_chunk(b"IEND", b"")])
 
 
 def encode_image(image: NDArray, image_format: str = "png", png_compression: int = 3) -> bytes:
     """The file bytes of ``image`` in ``image_format`` (lossless).
 
-    PNG levels (``png_compression``): 0 stores the rows (no filter, no compression); 1-3
-    (the default 3) is the fast encoder: one fixed row filter (SUB) and ISA-L's deflate
+    PNG levels (``png_compression``), three settings in effect: 0 stores the rows (no
+    compression; no filter with OpenCV >= 4.11); 1-3 (the default 3, the level itself not
+    used) is the fast encoder, one fixed row filter (SUB) and ISA-L's deflate
     (:func:`_encode_png_fast`); 4-9 is libpng with the same filter and zlib's RLE strategy
-    (about 8 % smaller files on camera images for about three times the time,
-    ``bench/session_io.py``), as are 1-3 without the ``isal`` package.
+    (the level not used either: RLE ignores it), about 8 % smaller files on the simulated
+    rig's frames for about 2.5 times the time (``bench/session_io.py``). Without the
+    ``isal`` package, 1-3 are encoded as 4-9 are.
     """
     a = check_image(image)
     ext = IMAGE_FORMATS[image_format]
@@ -101,14 +110,15 @@ def encode_image(image: NDArray, image_format: str = "png", png_compression: int
     if image_format == "png":
         if 1 <= level <= 3 and _isal_zlib is not None:
             # the acquisition encodes every frame on the CPU that the live pose estimation
-            # also needs: ISA-L at level 1 (its levels 2-3 gave no smaller camera images)
-            return _encode_png_fast(a, 1)
+            # also needs
+            return _encode_png_fast(a)
         # RLE + PNG row filters: on camera images (sensor noise defeats LZ77 matching) about
         # 2x faster than zlib's default strategy for a smaller file (bench/session_io.py).
         # One fixed row filter (SUB) instead of libpng's adaptive choice, which tries all
-        # five filters on every row: on a 1080p frame of the simulated rig the encode takes
-        # about half the time (158 -> 85 ms) for a 5 % larger file (2.97 -> 3.13 MB); the
-        # pixels are the same (lossless either way). Stored images (level 0) get no filter.
+        # five filters on every row: on a 1080p frame of the simulated rig the encode took
+        # about half the time (158 -> 85 ms, an earlier machine) for a 5 % larger file
+        # (2.97 -> 3.13 MB); the pixels are the same (lossless either way). Stored images
+        # (level 0) get no filter.
         params = [cv2.IMWRITE_PNG_COMPRESSION, level,
                   cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
         png_filter = getattr(cv2, "IMWRITE_PNG_FILTER", None)  # OpenCV >= 4.11

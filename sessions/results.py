@@ -366,7 +366,8 @@ def read_results(session_path: str | Path, method: str) -> Results:
     :func:`read_results_table`)."""
     run, t = read_results_table(session_path, method)
     df, lines = t.df, t.lines
-    if "index" in df.columns and df["index"].duplicated().any():
+    # (a header without `index` leaves the column filled with its default: not frames)
+    if "index" in (t.header or ()) and df["index"].duplicated().any():
         last = ~df["index"].duplicated(keep="last").to_numpy()
         df, lines = df[last].reset_index(drop=True), np.asarray(lines)[last]
     return Results(method, run, df, lines, list(t.problems))

@@ -172,8 +172,8 @@ class SessionWriter(ClosesOnExit):
             ``rig``, ``camera``, ``target``, ``devices``, ``image_format``, ``metadata``);
             ``rig`` may be a ``RigConfig``, ``camera`` a ``CameraModel``.
         durable : fsync every row, image and YAML file (survive power loss, slower).
-        png_compression : PNG level 0-9 (lossless at every level; 0 stores, 1-3 is the fast
-            encoder, 4-9 about 8 % smaller and slower: :func:`sessions.images.encode_image`).
+        png_compression : PNG level 0-9, lossless at every level: 0 stores, 1-3 is the fast
+            encoder, 4-9 about 8 % smaller and slower (:func:`sessions.images.encode_image`).
 
         The new writer holds the session's one-writer lock (``.writer.lock``) from before
         the folder appears at ``path`` until it is closed.

@@ -73,15 +73,17 @@ class RangeOptions:
         window search does not run. A prior that is too long leaves, at times, a wrong
         pose at its range (the model too small for the target's outline, fitted to the
         panels' lines), and that lies farther from the edges. Chosen on the tuning labs
-        only (seeds 0-4). Every 16th frame of all ten labs, each with the exact range, with
-        it 20 % long and 20 % short as the prior (810 frames, the window search always run
-        to compare): every wrong first-search pose lay at 0.0039 or above (all with a long
-        prior; the window search made 37 of the 46 right), and at 0.0035 the window search
-        is skipped on 132 of the 243 first-search successes with the outcome of every frame
-        unchanged (at 0.0025: 53); with the exact prior the window search changed no
-        frame's outcome but one (right to wrong). An earlier set (every 8th frame, 9 lab and
-        prior pairs) agrees: the poses the window search rescued lay at 0.0039-0.0078. A
-        prior 20 % short gave no wrong first-search pose. 0 turns it off.
+        only (seeds 0-4): every 16th frame of all ten labs, each with the exact range, with
+        it 20 % long and with it 20 % short as the prior (810 frames, the window search
+        always run to compare). There, every wrong first-search pose lay at 0.0039 or above
+        (46, all with a long prior; the window search made 37 of them right), and at 0.0035
+        the window search is skipped on 132 of the 243 first-search successes (53 at the
+        former 0.0025) with every frame's outcome the same as at 0.0025. With the exact
+        prior the window search changed one frame's outcome in 186 (right to wrong); a
+        prior 20 % short gave no first-search success. An earlier set (every 8th frame, 9
+        lab and prior pairs) had wrong first-search poses from 0.0027 (long prior) and
+        below 0.0025 (exact prior), none of which the window search made right; the ones it
+        made right lay at 0.0039-0.0078. 0 turns it off.
     """
 
     tolerance: float = field(default=0.25, metadata=limits(gt=0, lt=1))

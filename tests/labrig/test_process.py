@@ -446,25 +446,28 @@ def test_a_growing_session_is_reread_once_per_new_frame_for_all_methods(tmp_path
     opts = {**OPTS, "markers2": OPTS["markers"]}
     job = P.Processing(d.path, "markers,markers2", options=opts)
     worker._STATES.clear()
-    opened: list[str] = []
-    real = worker.open_session
-    monkeypatch.setattr(worker, "open_session", lambda p: (opened.append(str(p)), real(p))[1])
-    rows = P.run_frame_tasks([job.task(m, 1) for m in ("markers", "markers2")])
-    assert len(rows) == 2 and len(opened) == 2  # the two states built: each opens it once
-    w = SessionWriter.resume(d.path)
-    src = open_session(more.path)
-    for k in (2, 3):
-        _append_copied_frame(w, src, k)
+    try:
+        opened: list[str] = []
+        real = worker.open_session
+        monkeypatch.setattr(worker, "open_session", lambda p: (opened.append(str(p)), real(p))[1])
+        rows = P.run_frame_tasks([job.task(m, 1) for m in ("markers", "markers2")])
+        assert len(rows) == 2 and len(opened) == 2  # the two states built: each opens it once
+        w = SessionWriter.resume(d.path)
+        src = open_session(more.path)
+        for k in (2, 3):
+            _append_copied_frame(w, src, k)
+            opened.clear()
+            rows = P.run_frame_tasks([job.task(m, k) for m in ("markers", "markers2")])
+            assert [r["index"] for r in rows] == [k, k]
+            assert all("error" not in r for r in rows), rows
+            assert len(opened) == 1  # one reread of the grown session for both methods
+        w.close()
         opened.clear()
-        rows = P.run_frame_tasks([job.task(m, k) for m in ("markers", "markers2")])
-        assert [r["index"] for r in rows] == [k, k]
-        assert all("error" not in r for r in rows), rows
-        assert len(opened) == 1  # one reread of the grown session for both methods
-    w.close()
-    opened.clear()
-    P.run_frame_tasks([job.task(m, 2) for m in ("markers", "markers2")])
-    assert opened == []  # a frame the sessions held already: nothing reread
-    worker._STATES.clear()
+        P.run_frame_tasks([job.task(m, 2) for m in ("markers", "markers2")])
+        assert opened == []  # a frame the sessions held already: nothing reread
+    finally:
+        worker._STATES.clear()
+        job.close("interrupted", "test")
 
 
 def test_a_frame_retried_once_its_image_is_back_has_one_result(sweep, tmp_path):

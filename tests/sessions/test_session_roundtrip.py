@@ -188,10 +188,12 @@ def test_fast_png_is_read_by_other_decoders_and_matches_opencvs(dtype, channels,
     import io
 
     import cv2
-    from PIL import Image
 
     from sessions import images
 
+    Image = pytest.importorskip("PIL.Image")  # Pillow: matplotlib's dependency
+    if images._isal_zlib is None:
+        pytest.skip("no isal: the fast encoder is not used")
     rng = np.random.default_rng(channels)
     top = 255 if dtype == np.uint8 else 65535
     shape = (41, 67) if channels == 1 else (41, 67, channels)
@@ -215,14 +217,48 @@ def test_fast_png_is_read_by_other_decoders_and_matches_opencvs(dtype, channels,
         np.testing.assert_array_equal(got.astype(dtype), want, err_msg=mode)
 
 
+def _png_chunks(data: bytes) -> list[tuple[bytes, int]]:
+    """``(type, length)`` of each chunk of a PNG file."""
+    import struct
+
+    pos, out = 8, []
+    while pos < len(data):
+        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        out.append((kind, n))
+        pos += 12 + n
+    return out
+
+
+def test_fast_png_of_noise_splits_its_stream_into_small_idat_chunks():
+    # sensor noise deflates to slightly more than its rows: one IDAT that long is beyond
+    # what some decoders accept (libpng's chunk limit), chunks of at most 1 MiB are not
+    import cv2
+
+    from sessions import images
+
+    if images._isal_zlib is None:
+        pytest.skip("no isal: the fast encoder is not used")
+    img = np.random.default_rng(5).integers(0, 65536, (600, 1000, 3)).astype(np.uint16)
+    data = images.encode_image(img, "png", 3)
+    chunks = _png_chunks(data)
+    idat = [n for kind, n in chunks if kind == b"IDAT"]
+    assert [k for k, _ in chunks] == [b"IHDR"] + [b"IDAT"] * len(idat) + [b"IEND"]
+    assert len(idat) > 3 and max(idat) <= 1 << 20 and sum(idat) > img.nbytes
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED), img)
+
+
 def test_truncated_fast_png_is_a_clear_error(tmp_path):
     from rigcore.errors import SessionError
+    from sessions import images
     from sessions.images import read_image_file, write_image_file
 
+    if images._isal_zlib is None:
+        pytest.skip("no isal: the fast encoder is not used")
     img = np.random.default_rng(0).integers(0, 256, (30, 40, 3)).astype(np.uint8)
     path = tmp_path / "frame.png"
     write_image_file(path, img)
     np.testing.assert_array_equal(read_image_file(path), img)
+    assert [k for k, _ in _png_chunks(path.read_bytes())] == [b"IHDR", b"IDAT", b"IEND"]
     path.write_bytes(path.read_bytes()[:-40])  # the IDAT's end and IEND lost
     with pytest.raises(SessionError, match="corrupt or truncated"):
         read_image_file(path)

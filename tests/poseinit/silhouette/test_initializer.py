@@ -275,7 +275,7 @@ def test_the_window_search_confirms_a_success_in_its_region(init, scene, camera,
         assert window[0] == fixed[0] and len(window) == 2
 
 
-@pytest.mark.parametrize("settled", [0.0, 0.0035, 0.5])
+@pytest.mark.parametrize("settled", [0.0, RangeOptions().settled_chamfer_rel, 0.5])
 def test_a_settled_fit_at_the_prior_is_not_searched_again(init, scene, settled):
     """With a prior, a first search's success whose wireframe lies on the edges within
     ``RangeOptions.settled_chamfer_rel`` of its image size is the answer: the window search
