@@ -90,9 +90,10 @@ THORLABS_DRIVER_FIX = (
 USB2_USABLE_MBPS = 280.0
 USB3_LINK_MBPS = 5000.0
 
-#: PNG of a 1920 x 1080 colour camera frame is about 2.5 MB (sensor noise defeats most
-#: compression): 0.40 of the raw bytes. TIFF: counted uncompressed (an upper bound).
-NOMINAL_COMPRESSION = {"png": 0.40, "tiff": 1.0}
+#: PNG of a 1920 x 1080 colour camera frame is about 3.4 MB (sensor noise defeats most
+#: compression; the fast encoder's size on the simulated rig's frames, sessions.images):
+#: 0.55 of the raw bytes. TIFF: counted uncompressed (an upper bound).
+NOMINAL_COMPRESSION = {"png": 0.55, "tiff": 1.0}
 #: bytes of one row of the mocap stream (per body per NatNet frame), of the stage
 #: stream and of frames.csv (session-format.md), rounded up
 MOCAP_ROW_BYTES = 200

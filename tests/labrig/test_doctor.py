@@ -532,7 +532,7 @@ def test_mocap_clock_verdicts():
 def test_sweep_bytes_from_the_configuration():
     total, per_image, frames = C.sweep_bytes(REAL)
     assert frames == 429  # 360 / 0.84, rounded up
-    assert per_image == int(1920 * 1080 * 3 * 0.40)  # ~2.5 MB per PNG
+    assert per_image == int(1920 * 1080 * 3 * 0.55)  # ~3.4 MB per PNG
     assert 429 * per_image < total < 429 * per_image * 1.05  # plus the streams
     tiff = dataclasses.replace(REAL, camera=dataclasses.replace(REAL.camera, image_format="tiff"))
     assert C.sweep_bytes(tiff)[1] == 1920 * 1080 * 3
