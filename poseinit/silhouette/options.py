@@ -73,17 +73,19 @@ class RangeOptions:
         window search does not run. A prior that is too long leaves, at times, a wrong
         pose at its range (the model too small for the target's outline, fitted to the
         panels' lines), and that lies farther from the edges. Chosen on the tuning labs
-        only (seeds 0-4): every 16th frame of all ten labs, each with the exact range, with
-        it 20 % long and with it 20 % short as the prior (810 frames, the window search
-        always run to compare). There, every wrong first-search pose lay at 0.0039 or above
-        (46, all with a long prior; the window search made 37 of them right), and at 0.0035
-        the window search is skipped on 132 of the 243 first-search successes (53 at the
-        former 0.0025) with every frame's outcome the same as at 0.0025. With the exact
-        prior the window search changed one frame's outcome in 186 (right to wrong); a
-        prior 20 % short gave no first-search success. An earlier set (every 8th frame, 9
-        lab and prior pairs) had wrong first-search poses from 0.0027 (long prior) and
-        below 0.0025 (exact prior), none of which the window search made right; the ones it
-        made right lay at 0.0039-0.0078. 0 turns it off.
+        (seeds 0-4, every 8th frame; labs 5 and 9 with their priors, 20 % long; labs 1,
+        3, 5, 7 and 10 with the exact range, labs 1, 4, 6 and 7 with it 20 % long as
+        the prior): none of the 71 wrong first-search poses with a long prior lay below
+        0.0027; 5 of the 13 wrong ones with an exact prior lay below 0.0025, and the
+        window search left them wrong too; 40 of the 143 right ones lay below 0.0025 (15
+        of 44 on seed 0). A prior 20 % short gave no first-search success on labs 3, 7
+        and 8 (every 16th frame). 0.0035 was tried (f2a3d4c) and reverted: on the tuning
+        labs (all ten, each with the exact, a 20 % long and a 20 % short prior, every 16th
+        frame) it changed no frame's outcome, but the held-out report (seeds 100-109,
+        every 16th frame) showed that a right pose settled at a long prior's range keeps
+        that range's error, which the window search removes: mean E_T of the successes in
+        cell 6 (1.2 m, +20 %) 0.71 -> 2.72 cm and in cell 3 (1.63 m, +20 %) 3.00 -> 5.87
+        cm, every frame's outcome the same. 0 turns it off.
     """
 
     tolerance: float = field(default=0.25, metadata=limits(gt=0, lt=1))
@@ -94,7 +96,7 @@ class RangeOptions:
     search_span: float = 0.2
     prior_modes: str = "both"
     confirm_in_region: bool = True
-    settled_chamfer_rel: float = field(default=0.0035, metadata=limits(ge=0, lt=1))
+    settled_chamfer_rel: float = field(default=0.0025, metadata=limits(ge=0, lt=1))
 
     def __post_init__(self) -> None:
         check_limits(self)
