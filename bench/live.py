@@ -11,9 +11,14 @@ live figures against the mocap ground truth, and the peak memory of both process
 The evaluation's calibration here is the simulator's hidden ``T_support_cam`` (written to
 a calibration file for the judging only; the initializers never see it, and
 ``labrig demo`` uses an estimated one). The lab is seed 0 (a tuning seed) unless
-``--seed`` says otherwise.
+``--seed`` says otherwise. The initializers get the rig configuration's range prior
+(``acquisition.range_prior_mm``, 1630 mm), which is the simulated lab's own distance
+(``simulation.target_distance_mm``): an exact prior, as a tape-measured rig would give
+within a few per cent. ``--range-prior-mm none`` runs them without one (they estimate the
+range from the images), ``--range-prior-mm 1956`` with one 20 % long.
 
-    nice -n 10 python bench/live.py [--frames 429] [--time-scale 1] [--seed 0] [--out DIR]
+    nice -n 10 python bench/live.py [--frames 429] [--time-scale 1] [--seed 0]
+        [--range-prior-mm MM|none] [--out DIR]
 """
 
 from __future__ import annotations
@@ -89,6 +94,12 @@ def main() -> None:
         help="live helper processes at SCHED_IDLE (default: the rig configuration's "
         "live.idle_helpers, 1; 0 for the worker alone)",
     )
+    ap.add_argument(
+        "--range-prior-mm",
+        default=None,
+        help="the initializers' range prior, mm, or 'none' (default: the rig configuration's, "
+        "1630 mm, the simulated lab's own distance)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="keep the sessions here")
     args = ap.parse_args()
 
@@ -97,6 +108,17 @@ def main() -> None:
         cfg,
         simulation=dataclasses.replace(cfg.simulation, time_scale=args.time_scale, seed=args.seed),
     )
+    if args.range_prior_mm is not None:
+        text = args.range_prior_mm.strip().lower()
+        try:
+            prior = None if text == "none" else float(text)
+        except ValueError:
+            prior = float("nan")
+        if prior is not None and not (np.isfinite(prior) and prior > 0):
+            ap.error(f"--range-prior-mm must be a positive distance in mm or 'none', got {args.range_prior_mm!r}")
+        cfg = dataclasses.replace(
+            cfg, acquisition=dataclasses.replace(cfg.acquisition, range_prior_mm=prior)
+        )
     expected = frame_count(cfg.acquisition.sweep_deg, cfg.acquisition.step_deg)
     if args.frames is not None:
         expected = min(expected, args.frames)
@@ -117,7 +139,9 @@ def main() -> None:
         f"simulated sweep of {expected} frames ({cfg.acquisition.step_deg} deg at "
         f"{cfg.acquisition.speed_deg_s} deg/s: a frame every "
         f"{cfg.acquisition.step_deg / cfg.acquisition.speed_deg_s:.2f} s simulated), time scale "
-        f"{args.time_scale:g}, seed {args.seed}; live worker niceness +"
+        f"{args.time_scale:g}, seed {args.seed}; range prior "
+        f"{'none' if cfg.acquisition.range_prior_mm is None else f'{cfg.acquisition.range_prior_mm:g} mm'}"
+        f" (the simulated lab's distance: {cfg.simulation.target_distance_mm:g} mm); live worker niceness +"
         f"{cfg.live.nice if args.live_nice is None else args.live_nice}",
         flush=True,
     )
