@@ -163,8 +163,8 @@ def evaluate_session(
         if m not in have:
             raise SessionError(f"session {session.path} has no results of {m!r}: run "
                                f"'labrig process {session.path} --method {m}' first")
-        res = read_results(session.path, m)
-        est = res.estimates.drop_duplicates("index", keep="last")
+        res = read_results(session.path, m)  # one row per frame: a retry's, the last
+        est = res.estimates
         est = est[est["index"].isin(list(pos))].sort_values("index").reset_index(drop=True)
         k = np.array([pos[int(i)] for i in est["index"]], dtype=int)
         T_est, ok = _poses(est)
