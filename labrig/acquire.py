@@ -868,15 +868,22 @@ class Acquisition:
         min_advance_deg = 0.25 * a.speed_deg_s * timeout_s
         last_pos, last_pos_t = None, t_go
         self.progress.message = "sweeping"
+        last_sample_s = time.monotonic()
         while not det.done or pending:
             if self.stop.is_set():
                 return
             s = stream.get(timeout_s=timeout_s)
             if s is None:
+                # the driver wakes the stream when it finds a fault (a lost connection):
+                # that fault, in the driver's words, comes before any silence
+                stage.raise_pending()
+                if time.monotonic() - last_sample_s < timeout_s:
+                    continue
                 raise DeviceTimeout(
                     f"the stage sent no status for {timeout_s} s during the sweep: check its "
                     "cable and power; the session keeps every frame recorded so far"
                 )
+            last_sample_s = time.monotonic()
             rec.stage_sample(s)
             # a fault the driver found off this thread (lost connection, garbled
             # message, a stall its watchdog saw) ends the sweep now, in its own words

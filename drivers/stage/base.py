@@ -41,12 +41,14 @@ for a fault the controller reports (stall, motion error).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import queue
 import threading
 import time
 import warnings
+import weakref
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -198,16 +200,21 @@ def quantize_step(step_deg: float, counts_per_deg: float, *, warn: bool = True,
     return step
 
 
+_WAKE = object()  # queued by :meth:`StatusStream.wake`: a fault, not a sample
+
+
 class StatusStream:
     """A bounded queue of :class:`StageStatus` fed by the driver's receive thread.
 
     Iterate it (ends when closed) or :meth:`get` with a real-time timeout. When
     full, the oldest sample is dropped and counted in :attr:`dropped`, so a slow
-    consumer never stalls the driver.
+    consumer never stalls the driver. The driver wakes a waiting :meth:`get` when it
+    finds a fault off the caller's thread (a lost connection): the caller then learns
+    of it from :meth:`Stage.raise_pending` at once, not after its timeout.
     """
 
     def __init__(self, unsubscribe: Callable[[], None] | None = None, maxsize: int = 100_000) -> None:
-        self._q: queue.Queue[StageStatus | None] = queue.Queue(maxsize=max(1, maxsize))
+        self._q: queue.Queue[Any] = queue.Queue(maxsize=max(1, maxsize))
         self._unsubscribe = unsubscribe
         self.dropped = 0
         self.closed = False
@@ -225,13 +232,21 @@ class StatusStream:
                     pass
 
     def get(self, timeout_s: float | None = None) -> StageStatus | None:
-        """Next sample, or None after ``timeout_s`` real seconds or once closed and drained."""
+        """Next sample, or None after ``timeout_s`` real seconds, once closed and drained, or
+        when the driver found a fault (ask :meth:`Stage.raise_pending` before calling a None
+        a silence)."""
         if self.closed and self._q.empty():
             return None
         try:
-            return self._q.get(timeout=timeout_s)
+            s = self._q.get(timeout=timeout_s)
         except queue.Empty:
             return None
+        return None if s is _WAKE else s
+
+    def wake(self) -> None:
+        """Return a waiting :meth:`get` now (with None): the driver has a fault to raise."""
+        with contextlib.suppress(queue.Full):
+            self._q.put_nowait(_WAKE)
 
     def drain(self) -> list[StageStatus]:
         """All samples queued now."""
@@ -241,7 +256,7 @@ class StatusStream:
                 s = self._q.get_nowait()
             except queue.Empty:
                 return out
-            if s is not None:
+            if s is not None and s is not _WAKE:
                 out.append(s)
 
     def close(self) -> None:
@@ -259,7 +274,8 @@ class StatusStream:
             s = self._q.get()
             if s is None:
                 return
-            yield s
+            if s is not _WAKE:
+                yield s
 
     def __enter__(self) -> StatusStream:
         return self
@@ -309,6 +325,7 @@ class Stage(ABC):
         self._latest: StageStatus | None = None
         self._status_seq = 0
         self._subscribers: dict[int, Callable[[StageStatus], None]] = {}
+        self._streams: weakref.WeakSet[StatusStream] = weakref.WeakSet()
         self._next_sub = 0
         self._pending_error: DeviceError | None = None
         self._velocity_deg_s: float | None = None
@@ -379,6 +396,9 @@ class Stage(ABC):
             if self._pending_error is None:
                 self._pending_error = exc
             self._cond.notify_all()
+            streams = list(self._streams)
+        for stream in streams:
+            stream.wake()
 
     def _raise_pending(self) -> None:
         with self._cond:
@@ -460,6 +480,8 @@ class Stage(ABC):
         """A queue of every status sample from now on; close it when done."""
         stream = StatusStream(maxsize=maxsize)
         stream._unsubscribe = self.subscribe(stream.put)
+        with self._cond:
+            self._streams.add(stream)
         return stream
 
     # ------------------------------------------------------------------ commands

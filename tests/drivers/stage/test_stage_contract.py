@@ -279,6 +279,32 @@ class TestStageContract:
         assert stage.position().position_deg == pytest.approx(2.0, abs=rig.q_deg)
 
 
+def test_a_pulled_cable_wakes_a_status_stream_reader_with_the_drivers_words(rig: Rig) -> None:
+    # the sweep reads only the status stream while turning: a lost port must end its wait
+    # (a get with no timeout returns None once the samples sent before the cut are read)
+    # and raise_pending must then name the lost connection
+    _home_ready(rig)
+    stream = rig.stage.status_stream()
+    samples: list[object] = []
+
+    def read_until_woken() -> None:
+        while (s := stream.get(timeout_s=None)) is not None:
+            samples.append(s)
+
+    reader = threading.Thread(target=read_until_woken, daemon=True)
+    rig.stage.move_velocity(5.0)
+    reader.start()
+    while not samples:
+        time.sleep(0.01)
+    rig.sim.inject("disconnect")
+    reader.join(timeout=60.0)  # a bound for a broken driver only: it would wait for ever
+    assert not reader.is_alive(), "the stream reader was not woken by the lost connection"
+    with pytest.raises(DeviceError, match="connection was lost"):
+        rig.stage.raise_pending()
+    stream.close()
+    rig.sim.clear_faults()
+
+
 def test_homing_can_be_forbidden() -> None:
     r = Rig("apt", "K10CR1", allow_homing=False)
     try:
