@@ -258,8 +258,11 @@ class SerialLink:
                 self.bytes_out += len(data)
             except Exception as e:
                 self.connected = False
-                raise DeviceError(f"{self.name}: write failed ({e}); the controller is unplugged "
-                                  "or off") from None
+                # the same fault as the receive thread's lost port (whichever thread meets
+                # it first), in the same words
+                raise DeviceError(f"{self.name}: the connection was lost (write failed: {e}); "
+                                  "reconnect the controller: the next command reopens the "
+                                  "port") from None
         return t
 
     def request(self, data: bytes | None, match: Callable[[Any], bool], timeout_s: float,

@@ -578,7 +578,16 @@ class Stage(ABC):
         (a garbled message, a stall): that fault is raised after it, so that a caller
         stopping the stage because something went wrong does stop it."""
         self._check_not_closed()
-        self._do_stop(bool(immediate))
+        try:
+            self._do_stop(bool(immediate))
+        except DeviceError as e:
+            # a stop that fails because of the fault already found (a lost port that cannot
+            # be reopened) says that fault, not only what the reopening met
+            with self._cond:
+                pending, self._pending_error = self._pending_error, None
+            if pending is not None:
+                raise DeviceError(f"{pending}; the stop then failed: {e}") from e
+            raise
         self._raise_pending()
         barrier = self._do_request_status()
         if wait:

@@ -195,7 +195,7 @@ class PtyController:
         self._want_connected = on
         if self._thread is None:
             self._apply_connection()
-        elif not self._conn_changed.wait(2.0):
+        elif not self._conn_changed.wait(30.0):  # a bound for a broken simulator only
             raise RuntimeError("stage simulator did not apply the connection change")
 
     def _apply_connection(self) -> None:

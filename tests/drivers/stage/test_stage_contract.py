@@ -279,10 +279,13 @@ class TestStageContract:
         assert stage.position().position_deg == pytest.approx(2.0, abs=rig.q_deg)
 
 
-def test_a_pulled_cable_wakes_a_status_stream_reader_with_the_drivers_words(rig: Rig) -> None:
+@pytest.mark.parametrize("then", ["raise_pending", "stop"])
+def test_a_pulled_cable_wakes_a_status_stream_reader_with_the_drivers_words(
+        rig: Rig, then: str) -> None:
     # the sweep reads only the status stream while turning: a lost port must end its wait
     # (a get with no timeout returns None once the samples sent before the cut are read)
-    # and raise_pending must then name the lost connection
+    # and raise_pending must then name the lost connection; so must the stop that the
+    # acquisition sends next, although reopening the port fails first
     _home_ready(rig)
     stream = rig.stage.status_stream()
     samples: list[object] = []
@@ -300,7 +303,10 @@ def test_a_pulled_cable_wakes_a_status_stream_reader_with_the_drivers_words(rig:
     reader.join(timeout=60.0)  # a bound for a broken driver only: it would wait for ever
     assert not reader.is_alive(), "the stream reader was not woken by the lost connection"
     with pytest.raises(DeviceError, match="connection was lost"):
-        rig.stage.raise_pending()
+        if then == "stop":
+            rig.stage.stop(immediate=True)
+        else:
+            rig.stage.raise_pending()
     stream.close()
     rig.sim.clear_faults()
 
