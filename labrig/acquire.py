@@ -995,12 +995,17 @@ class Acquisition:
         # flagged after this long without a new sample, not after the whole bound (two bodies
         # a frame, and the camera's ring buffer holds a quarter of a second)
         stalled_s = max(0.1, 10.0 / self.cfg.mocap.rate_hz)
-        last_ext, progress_t = None, now
+        last_ext, progress_t, checked_t = None, now, now
         while True:
             p = rig.mocap.pose_at(body, t_exp)
             now = time.monotonic()
             if p.valid or now > deadline:
                 return p
+            if now - checked_t > 0.5 * stalled_s:
+                # this thread was not scheduled for a while (a loaded host): the stream's
+                # silence is measured from now, not charged to the mocap
+                progress_t = now
+            checked_t = now
             # the exposure is after the last tracked sample and no sample says tracking was
             # lost: the samples after it have not arrived yet (the clock being past it says
             # nothing of the samples: a host that holds the receiving thread back delays them)

@@ -6,8 +6,16 @@ import os
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# The property tests draw the same examples on every run ("ci", the default): a suite
+# that passes passes again, and a failure found once is found again. Exploring new
+# examples is asked for: HYPOTHESIS_PROFILE=explore python -m pytest
+settings.register_profile("ci", derandomize=True, deadline=None)
+settings.register_profile("explore", deadline=None)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -247,7 +247,11 @@ class SerialLink:
     def send(self, data: bytes) -> float:
         """Write ``data``; returns the host time just before writing."""
         port = self._port
-        if port is None or not self.connected:
+        if port is not None and not self.connected:
+            # the receive thread has just met the lost port: the same fault, the same words
+            raise DeviceError(f"{self.name}: the connection was lost; reconnect the controller: "
+                              "the next command reopens the port")
+        if port is None:
             raise DeviceError(f"{self.name}: not connected; the controller is unplugged or off")
         t = self._clock.now()
         if log.isEnabledFor(logging.DEBUG):

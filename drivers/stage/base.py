@@ -648,6 +648,7 @@ class Stage(ABC):
         deadline = self.clock.now() + timeout_s
         last_seq = -1
         last_fresh = time.monotonic()
+        asked_at_deadline = False
         while True:
             self._raise_pending()
             if abort is not None and abort():
@@ -664,6 +665,12 @@ class Stage(ABC):
                 if not st.moving and not st.homing:
                     self._check_arrival(st, _target_deg, _homing)
                     return st
+            if self.clock.now() > deadline and not asked_at_deadline:
+                # the status in hand may be old (this process was not scheduled for a
+                # while): the controller's answer now decides, not a sample from before
+                asked_at_deadline = True
+                self._do_request_status()
+                continue
             if self.clock.now() > deadline:
                 where = f" at {st.position_deg:.4f} deg" if st else ""
                 raise DeviceTimeout(f"the stage was still moving{where} after {timeout_s:.3g} s "

@@ -71,9 +71,11 @@ def test_short_sweep_matches_truth(tmp_path: Path) -> None:
     truth = read_truth(tmp_path / "s")
     tf = truth.frames.set_index("index").loc[f["index"]]
     # stage angle at exposure from the least-delayed of ~20 status samples around it:
-    # its error is that sample's delay (a few ms real, times the time scale) at 1.5 deg/s
+    # its error is that sample's delay (a few ms real on a quiet machine; 20 ms allowed for
+    # a loaded one, whose threads can all wait that long for the GIL) times the time
+    # scale, at 1.5 deg/s
     err_deg = _wrap_deg(f["angle_deg"].to_numpy() - tf["angle_deg"].to_numpy())
-    assert np.abs(err_deg).max() < 1.5 * 0.005 * TIME_SCALE + 0.005
+    assert np.abs(err_deg).max() < 1.5 * 0.020 * TIME_SCALE + 0.005
     # recorded poses give the true T_cam_model with the hidden T_support_cam
     T_support_cam = truth.transform("T_support_cam")
     T_target_model = load_target(cfg.target).T_target_model

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 import types
 
@@ -74,11 +75,12 @@ def test_a_channel_disabled_after_power_up_is_named_and_nothing_is_lost(rig) -> 
     stage.home()
     stage.move_to(10.0)
     assert stage.position().position_deg == pytest.approx(10.0, abs=rig.q)
-    got = []
-    unsub = stage.subscribe(got.append)
-    rig.axis.clock.sleep(1.0)
+    update = threading.Event()
+    unsub = stage.subscribe(lambda s: update.set() if s.source == "update" else None)
+    # the status stream was restarted: an unrequested update comes (waited for, not slept
+    # for: a loaded machine may hold the threads for longer than a simulated second)
+    assert update.wait(timeout=20.0)
     unsub()
-    assert any(s.source == "update" for s in got)  # the status stream was restarted
 
 
 @pytest.mark.timeout(60)

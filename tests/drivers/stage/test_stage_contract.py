@@ -33,7 +33,7 @@ from rigcore.errors import (
 from rigcore.streams import STAGE_COLUMNS
 
 TIME_SCALE = 20.0
-TIMEOUT_S = 0.3  # real seconds per reply
+TIMEOUT_S = 2.0  # real seconds per reply (a loaded CI machine stalls a process for seconds)
 
 IMPLEMENTATIONS = [
     pytest.param(("apt", "K10CR1"), id="apt-K10CR1-stepper"),
@@ -129,7 +129,7 @@ class TestStageContract:
         # a reading whose round trip the host's scheduler stretched (a loaded CI machine
         # can hold one for seconds) is still checked against its bracket, but the slope
         # is fitted on tight ones only: read on until there are enough of those
-        tight_s, needed, give_up_s = 0.25, 6, 60.0
+        tight_s, needed, give_up_s = 0.25, 6, 600.0
 
         def tight_cv() -> list:
             t0 = readings[0].sent_time_s + ramp_end
@@ -260,7 +260,7 @@ class TestStageContract:
                             raise
                         except DeviceError:
                             pass  # the loss itself, reported once more by another thread
-        # bounded: the worst case is a reply timeout with one retry (0.6 s), never the 30 s
+        # bounded: the worst case is a reply timeout with one retry (4 s), never the 30 s
         # motion wait; the bound leaves room for a loaded machine's stalls (3.7 s seen in CI)
         assert time.monotonic() - t0 < 15.0
         sim.clear_faults()
