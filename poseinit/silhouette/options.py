@@ -64,7 +64,7 @@ class RangeOptions:
         round included), not at every cluster from the best one on: it can only replace
         that pose with a success closer to the image edges, and trying the other clusters
         was the costly part of a second search that fails. Measured on the tuning labs
-        (seeds 0-4, every 16th frame, 270 frames): the same 147 right and 6 wrong poses, each
+        (seeds 0-4, every 16th frame, 270 frames): the same 147 poses within 30 cm and 6 beyond, each
         the same pose; dropping the exhaustive round too lost 3 right poses to wrong ones
         (labs 5 and 9, priors 20 % long).
     settled_chamfer_rel : with ``"both"``, a first search's success whose wireframe lies
