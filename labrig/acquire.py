@@ -869,6 +869,7 @@ class Acquisition:
         last_pos, last_pos_t = None, t_go
         self.progress.message = "sweeping"
         last_sample_s = time.monotonic()
+        last_asked_s = -math.inf
         while not det.done or pending:
             if self.stop.is_set():
                 return
@@ -879,10 +880,24 @@ class Acquisition:
                 stage.raise_pending()
                 if time.monotonic() - last_sample_s < timeout_s:
                     continue
-                raise DeviceTimeout(
-                    f"the stage sent no status for {timeout_s} s during the sweep: check its "
-                    "cable and power; the session keeps every frame recorded so far"
-                )
+                # a silent stream is asked once before it is called a silence: a host that
+                # held this process back can leave a live stage's samples unread (once in a
+                # while only: a stage that answers but streams nothing is still a fault)
+                silence = (f"the stage sent no status for {timeout_s} s during the sweep")
+                keeps = "; the session keeps every frame recorded so far"
+                if time.monotonic() - last_asked_s < 10.0 * timeout_s:
+                    raise DeviceTimeout(
+                        f"{silence}, again: it answers requests but its status stream "
+                        f"stopped; check its controller's settings and cable{keeps}")
+                last_asked_s = time.monotonic()
+                try:
+                    stage.status()
+                except DeviceError as e:
+                    raise DeviceTimeout(
+                        f"{silence} and did not answer a status request ({type(e).__name__}: "
+                        f"{e}): check its cable and power{keeps}") from e
+                last_sample_s = time.monotonic()  # it answered: its reply is in the stream
+                continue
             last_sample_s = time.monotonic()
             rec.stage_sample(s)
             # a fault the driver found off this thread (lost connection, garbled

@@ -66,6 +66,28 @@ def test_a_lost_connection_is_reported_in_the_drivers_words_with_the_failed_stop
     assert validate_session(tmp_path / "s").ok
 
 
+def test_a_silence_shorter_than_the_status_request_is_asked_through(tmp_path: Path) -> None:
+    # the stream falls silent for 1.5 stage timeouts (a host that held the process back, a
+    # controller busy for a moment): the sweep asks for a status before calling it a
+    # silence, the request's retry is answered, and the sweep goes on to its end
+    cfg = rig_config()
+    timeout_s = cfg.stage.timeout_s
+
+    def on_progress(p) -> None:
+        if p.done == 3 and not hung:
+            hung.append(True)
+            sim = acq.rig.simulators["stage"]
+            sim.inject("no_reply")
+            threading.Timer(1.5 * timeout_s, sim.clear_faults).start()
+
+    hung: list[bool] = []
+    acq = Acquisition(cfg, tmp_path / "s", max_frames=12, on_progress=on_progress)
+    summary = acq.run()
+    assert hung
+    assert summary.status == "complete", summary.reason
+    assert validate_session(tmp_path / "s").ok
+
+
 def test_ctrl_c_during_homing_stops_the_stage_before_it_is_homed(tmp_path: Path) -> None:
     # at the real speed a homing may take a whole turn at the homing speed: Ctrl-C must
     # not wait for it (the stage is stopped where it is, never homed, and nothing recorded)
