@@ -873,7 +873,9 @@ class Acquisition:
         while not det.done or pending:
             if self.stop.is_set():
                 return
-            s = stream.get(timeout_s=timeout_s)
+            # what is left of timeout_s since the last sample (a wake-up without a fault
+            # must not start the wait over)
+            s = stream.get(timeout_s=max(0.05, timeout_s - (time.monotonic() - last_sample_s)))
             if s is None:
                 # the driver wakes the stream when it finds a fault (a lost connection):
                 # that fault, in the driver's words, comes before any silence
