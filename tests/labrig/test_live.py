@@ -118,14 +118,14 @@ def test_a_worker_behind_the_sweep_is_a_warning(tmp_path, methods, caplog):
     # 0.5 s per frame against 0.19 s between frames: about 3 frames arrive while one runs,
     # so a queue of 6 that the worker drains (newest_first) never fills, but the backlog
     # outgrows it; the warning says so once
-    # the sweep waits (up to 120 s) at frame 1 for the worker's first frame: a worker still
+    # the sweep waits (up to 120 s) at frame 3 for the worker's first frame: a worker still
     # starting (its imports, at +10 on a loaded machine) would let the queue fill instead
     out = tmp_path / "s"
     acq: Acquisition | None = None
 
     def progress(p) -> None:
         deadline = time.monotonic() + 120.0
-        while (p.done == 1 and acq.live is not None and acq.live.alive
+        while (p.done == 3 and acq.live is not None and acq.live.alive
                and acq.live.done_frames < 1 and time.monotonic() < deadline):
             time.sleep(0.05)
             acq.live.poll()
@@ -139,10 +139,12 @@ def test_a_worker_behind_the_sweep_is_a_warning(tmp_path, methods, caplog):
     assert len(behind) == 1, behind
     # once it is running, a host stall of more than six frames' time can still fill the
     # queue: then the one warning says that instead (the frames go to the backlog all the same)
+    # (whichever of the two comes first: the warning is said once)
     if summary.live.skipped == 0:
         assert "more than the queue's 6" in behind[0], behind
     else:
-        assert "queue of 6 frames full" in behind[0], behind
+        assert ("queue of 6 frames full" in behind[0]
+                or "more than the queue's 6" in behind[0]), behind
     assert sorted(read_results(out, "slow").estimates["index"]) == list(range(14))
 
 
