@@ -1,0 +1,253 @@
+"""Where the pose initializers lose the frames they miss: a stage-by-stage attribution.
+
+``bench/generalization.py`` says how often each method misses in each scenario cell; this
+says at which stage, so that the next change goes where the frames are lost. For every
+frame a method gets wrong (a wrong pose returned, or no pose), the truth of the simulated
+lab is asked, stage by stage, what the method could not have known:
+
+1. **roi**: the target's centre (the model projected at the true ``T_cam_model``) lies in
+   none of the ROI candidates the method searches (the WGE clusters it tries, in its own
+   order, up to its own limit: ``SvdOptions.max_roi_candidates``,
+   ``RegionOptions.max_candidates``). The fit never saw the target.
+2. **silhouette** (silhouette method only): the region that holds the target was
+   searched, but the silhouette extracted there overlaps the true one (the nominal model
+   rendered at the true pose, as the view database renders it) with an IoU below
+   ``--iou`` (0.6). ``merged``: the measured silhouette is more than 1.3 times the true
+   area (clutter filled in with the target); ``partial``: less than 0.7 times (a dark face
+   lost); ``misshapen`` otherwise.
+3. **fit**: the target's region (and a good silhouette) were there; the pose search or the
+   quality gates lost it. ``rejected``: no pose returned; ``rotation``: a pose returned
+   within 30 cm but rotated (``flip``: by 150 deg or more, a symmetric pose of the box);
+   ``position``: a pose 30 cm or more off.
+
+The truth is read only here, to score; the methods get what ``bench/generalization.py``
+gives them (the raw image and the cell's prior) through the same factories. The cells are
+that bench's: ``--tuning`` the ten tuning labs (seeds 0-4), else the held-out cells (seeds
+100-109). Per cell and method it prints the counts per stage, then the totals, the time
+and the peak memory.
+
+Run: ``python bench/diagnose.py --tuning --step 16 --jobs 2`` (about 3 min),
+``python bench/diagnose.py --step 16 --jobs 2`` (held out, about 8 min), ``--cells 7,15``,
+``--methods silhouette``, ``--csv out.csv`` for the per-frame rows.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import importlib.util  # noqa: E402
+import math  # noqa: E402
+import multiprocessing  # noqa: E402
+import resource  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections import Counter  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+_HERE = Path(__file__).resolve().parent
+if "generalization" not in sys.modules:  # the cells and factories of the held-out bench
+    _spec = importlib.util.spec_from_file_location("generalization", _HERE / "generalization.py")
+    _gen = importlib.util.module_from_spec(_spec)
+    sys.modules["generalization"] = _gen
+    _spec.loader.exec_module(_gen)
+gen = sys.modules["generalization"]
+
+from poseinit.base import parse_range_prior  # noqa: E402
+from poseinit.roi import to_gray  # noqa: E402
+from poseinit.silhouette.refine import render_contour  # noqa: E402
+from poseinit.silhouette.regions import region_of_interest, silhouette_and_matches  # noqa: E402
+from poseinit.svd.preprocess import preprocess  # noqa: E402
+from rigcore import geometry as g  # noqa: E402
+from rigcore.evaluate import pose_errors  # noqa: E402
+
+STAGES = ("right", "roi", "silhouette merged", "silhouette partial", "silhouette misshapen",
+          "fit rejected", "fit flip", "fit rotation", "fit position")
+
+
+def target_centre_px(model, camera, T_cam_model: np.ndarray, distort: bool) -> np.ndarray:
+    """The centre (u, v) of the box of the model's vertices projected at ``T_cam_model``
+    (raw pixels when ``distort``, else the undistorted image's)."""
+    uv = camera.project(g.transform_points(T_cam_model, model.vertices), distort=distort)
+    return 0.5 * (uv.min(axis=0) + uv.max(axis=0))
+
+
+def _holds(box, uv) -> bool:
+    u, v, w, h = box
+    return bool(u <= uv[0] <= u + w and v <= uv[1] <= v + h)
+
+
+def searched_boxes(method: str, init, image: np.ndarray, prior_m: float | None) -> list:
+    """The ROI candidate boxes (raw pixels) ``init`` searches on ``image``, in its order,
+    up to its limit (the method's own ROI step, re-run here)."""
+    if method == "svd":
+        hint, _ = parse_range_prior(prior_m, init.prior_tolerance)
+        pre = preprocess(image, init.camera, init.model.size_per_range, hint,
+                         init.options.preprocess)
+        if not pre.ok:
+            return []
+        roi, parents = init._with_windows(pre.roi)
+        order = init._candidate_order(roi, parents)
+        return [roi.candidates[i] for i in order[: int(init.options.max_roi_candidates)]]
+    roi = region_of_interest(init.context, to_gray(image), prior_m)
+    if not roi.ok:
+        return []
+    n = int(init.options.regions.max_candidates)
+    return [roi.box] + [init._candidate_roi(roi, i).box for i in range(1, min(n, len(roi.candidates)))]
+
+
+def silhouette_overlap(init, image: np.ndarray, prior_m: float | None, box_index: int,
+                       T_true: np.ndarray) -> tuple[float, float]:
+    """(IoU, measured / true area) of the silhouette the method extracts in its ROI
+    candidate ``box_index`` against the nominal model's rendered at the true pose."""
+    ctx = init.context
+    gray = to_gray(image)
+    roi = region_of_interest(ctx, gray, prior_m)
+    roi_i = roi if box_index == 0 else init._candidate_roi(roi, box_index)
+    st = silhouette_and_matches(ctx, image, prior_m, {}, roi=roi_i, gray=gray,
+                                with_matches=False)
+    rc = render_contour(ctx.render_model, T_true, ctx.pinhole, init.database.options.closing_px)
+    if st.silhouette is None or not st.silhouette.ok or rc is None:
+        return 0.0, 0.0
+    W, H = ctx.pinhole.size
+    meas = np.zeros((H, W), bool)
+    u, v, w, h = st.silhouette.box
+    meas[v:v + h, u:u + w] = st.silhouette.mask
+    true = np.zeros((H, W), bool)
+    u, v, w, h = rc.box
+    true[v:v + h, u:u + w] = rc.mask
+    inter, union = np.logical_and(meas, true).sum(), np.logical_or(meas, true).sum()
+    return float(inter / max(union, 1)), float(meas.sum() / max(true.sum(), 1))
+
+
+def attribute(method: str, init, sweep, frame, prior_m: float | None, res,
+              iou_min: float) -> tuple[str, dict]:
+    """The stage (one of :data:`STAGES`) where ``res``, the method's result on ``frame``
+    of ``sweep``, was lost, and the measurements behind it."""
+    T_true = frame.T_cam_model_true
+    info: dict[str, float] = {}
+    returned = bool(res.success and res.T_cam_model is not None)
+    if returned:
+        et, er, _ = pose_errors(res.T_cam_model, T_true)
+        info.update(e_t=float(et[0]), e_r_deg=math.degrees(float(er[0])))
+        if gen.RULE.is_success(et, er)[0]:
+            return "right", info
+    boxes = searched_boxes(method, init, frame.image, prior_m)
+    centre = target_centre_px(sweep.model, sweep.camera, T_true, distort=True)
+    k = next((i for i, b in enumerate(boxes) if _holds(b, centre)), None)
+    info["roi_index"] = float(-1 if k is None else k)
+    if k is None:
+        return "roi", info
+    if method == "silhouette":
+        iou, ratio = silhouette_overlap(init, frame.image, prior_m, k, T_true)
+        info.update(iou=iou, area_ratio=ratio)
+        if iou < iou_min:
+            return ("silhouette merged" if ratio > 1.3 else "silhouette partial" if ratio < 0.7
+                    else "silhouette misshapen"), info
+    if not returned:
+        return "fit rejected", info
+    if info["e_t"] < gen.RULE.max_position_error_m:
+        return ("fit flip" if info["e_r_deg"] >= 150.0 else "fit rotation"), info
+    return "fit position", info
+
+
+def run_cell(kind: str, cell, methods: tuple[str, ...], step: int, iou_min: float) -> dict[str, Any]:
+    """Every ``step``-th frame of one cell's sweep, each method's stage per frame."""
+    cv2.setNumThreads(1)
+    sweep = gen.SimSweep(simulation=cell.simulation())
+    inits = {m: gen.FACTORIES[m](sweep.model, sweep.camera) for m in methods}
+    priors = {m: cell.prior_m(gen.accepts_no_prior(inits[m])) for m in methods}
+    rows = []
+    for frame in sweep.frames(gen.frame_indices(sweep.n_frames, step, 0)):
+        for m in methods:
+            res = inits[m].estimate(frame.image, priors[m])
+            stage, info = attribute(m, inits[m], sweep, frame, priors[m], res, iou_min)
+            rows.append({"kind": kind, "cell": cell.number, "seed": cell.seed, "method": m,
+                         "index": frame.index, "stage": stage, **info})
+        del frame
+    return {"kind": kind, "cell": cell.number, "describe": cell.describe(), "prior": cell.prior,
+            "rows": rows}
+
+
+def _job(args: tuple) -> dict[str, Any]:
+    return run_cell(*args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tuning", action="store_true", help="the tuning labs (seeds 0-4)")
+    ap.add_argument("--cells", default="", help="comma-separated cell numbers (default all)")
+    ap.add_argument("--methods", default="svd,silhouette")
+    ap.add_argument("--step", type=int, default=16, help="every step-th frame of the 429")
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--iou", type=float, default=0.6, help="silhouette IoU below which it is lost")
+    ap.add_argument("--csv", type=Path, help="write the per-frame rows here")
+    args = ap.parse_args(argv)
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    if not methods or set(methods) - set(gen.FACTORIES):
+        ap.error(f"--methods takes {','.join(gen.FACTORIES)}, got {args.methods!r}")
+    if args.step < 1:
+        ap.error("--step must be >= 1")
+    pool_cells = gen.TRAIN if args.tuning else gen.CELLS
+    kind = "tuning" if args.tuning else "held-out"
+    if args.cells:
+        try:
+            wanted = {int(c) for c in args.cells.split(",") if c.strip()}
+        except ValueError:
+            ap.error(f"--cells takes comma-separated numbers, got {args.cells!r}")
+        if not wanted <= {c.number for c in pool_cells}:
+            ap.error(f"--cells: the {kind} cells are numbered 1-{len(pool_cells)}")
+        pool_cells = [c for c in pool_cells if c.number in wanted]
+    seeds = sorted({c.seed for c in pool_cells})
+    print(f"stage attribution on {len(pool_cells)} {kind} cells, world seeds {seeds}, every "
+          f"{args.step}th frame, methods {', '.join(methods)}", flush=True)
+    t0 = time.perf_counter()
+    jobs = [(kind, c, methods, args.step, args.iou) for c in pool_cells]
+    results = []
+    if args.jobs > 1:
+        with multiprocessing.get_context("fork").Pool(args.jobs, maxtasksperchild=1) as pool:
+            for r in pool.imap(_job, jobs):
+                results.append(r)
+                print(f"  cell {r['cell']} done, {time.perf_counter() - t0:.0f} s", flush=True)
+    else:
+        for j in jobs:
+            results.append(_job(j))
+            print(f"  cell {results[-1]['cell']} done, {time.perf_counter() - t0:.0f} s", flush=True)
+    short = {s: s.replace("silhouette ", "sil ") for s in STAGES}
+    head = f"{'cell':>4} {'scene':46s} {'prior':>5} {'method':10s} " + " ".join(
+        f"{short[s]:>13s}" for s in STAGES)
+    print(head)
+    totals = {m: Counter() for m in methods}
+    all_rows = []
+    for r in results:
+        for m in methods:
+            c = Counter(x["stage"] for x in r["rows"] if x["method"] == m)
+            totals[m].update(c)
+            print(f"{r['cell']:>4} {r['describe']:46s} {r['prior']:>5} {m:10s} "
+                  + " ".join(f"{c.get(s, 0):>13d}" for s in STAGES))
+        all_rows += r["rows"]
+    for m in methods:
+        n = sum(totals[m].values())
+        lost = n - totals[m]["right"]
+        print(f"total {m:10s} {n} frames, {totals[m]['right']} right; of the {lost} lost: "
+              + ", ".join(f"{s} {totals[m][s]} ({totals[m][s] / max(lost, 1):.0%})"
+                          for s in STAGES[1:] if totals[m][s]))
+    if args.csv:
+        import pandas as pd
+        pd.DataFrame(all_rows).to_csv(args.csv, index=False)
+        print(f"per-frame rows: {args.csv}")
+    rss = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+              resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
+    print(f"wall time {time.perf_counter() - t0:.0f} s; peak RSS {rss:.0f} MiB (largest process)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

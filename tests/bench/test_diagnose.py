@@ -1,0 +1,93 @@
+"""The stage attribution of ``bench/diagnose.py`` names the stage a frame was lost at.
+
+Known outcomes on one frame of the built-in simulated sweep (world seed 0, 1.63 m): the
+true pose is "right"; the true pose moved 50 cm along the optical axis is a wrong position
+in the target's own region; the true pose turned 180 deg about the model's z axis is a
+symmetric flip; no pose with the truth where the image shows the target is a rejected fit;
+and no pose with a "truth" 60 cm to the side, where no ROI candidate is, is lost at the
+ROI. The silhouette overlap is high at the true pose and nil 30 cm beside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from poseinit.result import PoseInitResult
+from rigcore import geometry as g
+
+BENCH = Path(__file__).resolve().parents[2] / "bench" / "diagnose.py"
+
+
+@pytest.fixture(scope="module")
+def diag():
+    spec = importlib.util.spec_from_file_location("bench_diagnose", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["bench_diagnose"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def sweep(diag):
+    return diag.gen.SimSweep()
+
+
+@pytest.fixture(scope="module")
+def frame(sweep):
+    return sweep.frame(0)
+
+
+def _moved(T: np.ndarray, dx_m: float = 0.0, dz_m: float = 0.0) -> np.ndarray:
+    out = T.copy()
+    out[0, 3] += dx_m
+    out[2, 3] += dz_m
+    return out
+
+
+def test_known_outcomes_are_attributed_to_their_stage(diag, sweep, frame):
+    from labrig.process import svd_initializer
+
+    init = svd_initializer(sweep.model, sweep.camera)
+    T = frame.T_cam_model_true
+    prior = sweep.nominal_range_m
+
+    def stage(res, fr=frame):
+        return diag.attribute("svd", init, sweep, fr, prior, res, 0.6)
+
+    def pose(T_est):
+        return PoseInitResult(method="svd", success=True, T_cam_model=T_est)
+
+    assert stage(pose(T))[0] == "right"
+    s, info = stage(pose(_moved(T, dz_m=0.5)))
+    assert s == "fit position" and info["e_t"] == pytest.approx(0.5)
+    flip = T @ g.rot_z(np.pi)
+    s, info = stage(pose(flip))
+    assert s == "fit flip" and info["e_r_deg"] == pytest.approx(180.0, abs=1e-6)
+    failed = PoseInitResult.failure("svd", "no fit")
+    s, info = stage(failed)
+    assert s == "fit rejected" and info["roi_index"] >= 0
+    elsewhere = dataclasses.replace(frame, T_cam_model_true=_moved(T, dx_m=0.6))
+    s, info = stage(failed, elsewhere)
+    assert s == "roi" and info["roi_index"] == -1
+
+
+def test_silhouette_overlap_is_high_at_the_truth_and_nil_beside_it(diag, sweep, frame, tmp_path):
+    from labrig.process import silhouette_initializer
+
+    # a coarse view grid: the overlap needs the ROI and the extraction, not the matching
+    init = silhouette_initializer(sweep.model, sweep.camera,
+                                  grid={"ranges_mm": [1630.0], "elevations_deg": [-30, 0, 30],
+                                        "azimuth_step_deg": 30.0},
+                                  cache_dir=str(tmp_path))
+    T = frame.T_cam_model_true
+    iou, ratio = diag.silhouette_overlap(init, frame.image, sweep.nominal_range_m, 0, T)
+    assert iou > 0.7 and 0.8 < ratio < 1.25
+    iou, _ = diag.silhouette_overlap(init, frame.image, sweep.nominal_range_m, 0,
+                                     _moved(T, dx_m=0.3))
+    assert iou < 0.05
