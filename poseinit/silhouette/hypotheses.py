@@ -260,11 +260,12 @@ def edge_ranked(ctx: SilhouetteContext, descs: list, dc: DirectionalChamfer,
 
 
 def exhaustive(ctx: SilhouetteContext, T_ref: NDArray, dc: DirectionalChamfer,
-               window: RangeWindow) -> list[Hypothesis]:
+               window: RangeWindow) -> tuple[list[Hypothesis], float]:
     """Hypotheses from every view at every roll with the model origin where ``T_ref``
     projects it, at T_ref's range (brought into the window): the best
     ``edge_ranking.n_exhaustive`` by the directional chamfer of their contours over small
-    shifts. For an image whose silhouette misled the view and roll search."""
+    shifts, and the best one's mean capped chamfer (px). For an image whose silhouette
+    misled the view and roll search."""
     o = ctx.options.edge_ranking
     db = ctx.database
     rng = float(window.clamp(np.linalg.norm(T_ref[:3, 3])))
@@ -277,7 +278,8 @@ def exhaustive(ctx: SilhouetteContext, T_ref: NDArray, dc: DirectionalChamfer,
     best = sc.min(axis=-1).reshape(-1)  # (V * R)
     gi = sc.reshape(len(best), -1).argmin(axis=1)
     out = []
-    for m in np.argsort(best)[: int(o.n_exhaustive)]:
+    order = np.argsort(best)[: int(o.n_exhaustive)]
+    for m in order:
         vi, ri = divmod(int(m), len(rolls))
         v = int(V[vi])
         mt = _unmatched(v, float(rolls[ri]), float(db.params[v, 0] / rng), rng)
@@ -287,4 +289,28 @@ def exhaustive(ctx: SilhouetteContext, T_ref: NDArray, dc: DirectionalChamfer,
                             (0.0, 0.0))[0]
         T = similarity_pose(db, mt, o_ref + grid[gi[m]] - off, ctx.pinhole, rng)
         out.append(Hypothesis.placed(mt, T))
-    return out
+    return out, (float(best[order[0]]) if len(order) else float("inf"))
+
+
+def exhaustive_references(ctx: SilhouetteContext, best: Hypothesis,
+                          hyps: list[Hypothesis]) -> list[NDArray]:
+    """The placements (``T_cam_model``, metres) the exhaustive round searches around, in
+    turn (``edge_ranking.exhaustive_refs``, ``exhaustive_range_steps``): the best verified
+    pose; the verified hypotheses nearest the image edges after their local search whose
+    model origins lie more than 3 % of their range from those taken (a silhouette merged
+    with clutter puts the best pose's origin, or its range, off; another hypothesis may
+    have it right); then the best pose at its range times ``1 + step``."""
+    o = ctx.options.edge_ranking
+    refs = [best.T]
+    for h in sorted(hyps, key=lambda h: h.search_score):
+        if len(refs) >= int(o.exhaustive_refs):
+            break
+        t = h.T[:3, 3]
+        if np.isfinite(h.search_score) and all(
+                np.linalg.norm(t - r[:3, 3]) > 0.03 * np.linalg.norm(t) for r in refs):
+            refs.append(h.T)
+    for f in o.exhaustive_range_steps:
+        T2 = best.T.copy()
+        T2[:3, 3] = best.T[:3, 3] * (1.0 + float(f))
+        refs.append(T2)
+    return refs

@@ -75,6 +75,7 @@ from poseinit.silhouette.hypotheses import (
     Hypothesis,
     edge_ranked,
     exhaustive,
+    exhaustive_references,
     resect,
     similarity_pose,
 )
@@ -426,13 +427,18 @@ class SilhouetteInitializer(InitializerBase):
                                       window, st.match_options or o.matching, st.pairs)
             best = verify(ctx, hyps, meas, dc, window)
             if o.edge_ranking.n_exhaustive > 0 and not passes(ctx, best):
-                # every view at every roll, placed where the best pose put the target
-                alt = exhaustive(ctx, best.T, dc, window)
-                if alt:
-                    b2 = verify(ctx, alt, meas, dc, window)
-                    hyps += alt
-                    if passes(ctx, b2) or b2.explained > best.explained:
-                        best = b2
+                # every view at every roll, placed where the best pose put the target,
+                # then where other hypotheses put it, and at the best one's range +- a
+                # step (EdgeRankOptions.exhaustive_refs): the first that passes is kept
+                for T_ref in exhaustive_references(ctx, best, hyps):
+                    alt, _ = exhaustive(ctx, T_ref, dc, window)
+                    if alt:
+                        b2 = verify(ctx, alt, meas, dc, window)
+                        hyps += alt
+                        if passes(ctx, b2) or b2.explained > best.explained:
+                            best = b2
+                    if passes(ctx, best):
+                        break
         else:
             best = hyps[0]
         T = best.T

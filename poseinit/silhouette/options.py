@@ -189,6 +189,23 @@ class EdgeRankOptions:
         many of the best are verified in turn (0: no second round). A silhouette merged
         with clutter misleads the roll and view search, the image edges around the located
         target do not.
+    exhaustive_refs, exhaustive_range_steps : where the exhaustive round places the
+        views, in turn until a verified pose passes the gates: where the best pose put
+        the model origin; then where up to ``exhaustive_refs - 1`` other verified
+        hypotheses put it (the nearest to the image edges after their local search first,
+        each more than 3 % of its range from those taken); then at the best pose's range
+        times ``1 + step`` for each step. A silhouette merged with clutter, or missing a
+        dark face, puts the best pose's origin or range off by more than the exhaustive
+        round's shifts (+-6 px) and the verification's range steps correct: with the true
+        position and any rotation, the round finds 6 of 8 such frames (tuning lab 7,
+        seed 1), with the range 5 % off and 1.4 cm aside 3 of 8. Chosen on the tuning labs
+        (seeds 0-4, every 16th frame, 270 frames; ``bench/generalization.py --tuning-only
+        --methods silhouette --train-step 16``): one reference (before) 132 right / 21
+        wrong, four 144 / 24, four and the steps +-7 % 147 / 24 (CPU 168 -> 272 s), six
+        and the steps 151 / 25 (295 s); ranking all placements' views together and
+        verifying the best ten once found none more (131 / 19), and verifying only the
+        references whose best view lies best on the edges found fewer (139 / 23 for
+        three of eight).
     """
 
     n_hypotheses: int = field(default=14, metadata=limits(ge=0))
@@ -197,9 +214,16 @@ class EdgeRankOptions:
     shift_px: int = field(default=20, metadata=limits(ge=0, unit='px'))
     n_exhaustive: int = field(default=10, metadata=limits(ge=0))
     exhaustive_roll_deg: float = field(default=10.0, metadata=limits(gt=0, unit='deg'))
+    exhaustive_refs: int = field(default=4, metadata=limits(ge=1))
+    exhaustive_range_steps: tuple[float, ...] = (-0.07, 0.07)
 
     def __post_init__(self) -> None:
         check_limits(self)
+        steps = tuple(float(x) for x in np.atleast_1d(self.exhaustive_range_steps))
+        if any(not (-1.0 < x < 1.0) or x == 0.0 for x in steps):
+            raise ValueError("exhaustive_range_steps must be relative range changes in "
+                             f"(-1, 1) other than 0, got {self.exhaustive_range_steps}")
+        object.__setattr__(self, "exhaustive_range_steps", steps)
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ from silkit import TEST_GRID
 
 from poseinit.silhouette.hypotheses import exhaustive
 from poseinit.silhouette.initializer import SilhouetteInitializer, SilhouetteOptions
-from poseinit.silhouette.options import RangeOptions, RangeWindow, ResectionOptions
+from poseinit.silhouette.options import EdgeRankOptions, RangeOptions, RangeWindow, ResectionOptions
 from poseinit.silhouette.regions import complete_matches, silhouette_and_matches
 from rigcore import geometry as g
 
@@ -148,8 +148,10 @@ def test_second_round_finds_the_view_where_the_target_is(init, scene):
     assert st.chamfer is not None
     T_off = g.make_transform(g.from_rotvec([0.9, -0.6, 0.4])[:3, :3] @ T[:3, :3], T[:3, 3])
     assert _sym_error_deg(init, T_off, T) > 30
-    hyps = exhaustive(init.context, T_off, st.chamfer, RangeWindow.fixed(1.63))
+    hyps, score = exhaustive(init.context, T_off, st.chamfer, RangeWindow.fixed(1.63))
     assert len(hyps) == init.options.edge_ranking.n_exhaustive
+    # the best view's mean capped chamfer: a few pixels at the right place
+    assert 0.0 <= score < init.options.verify.body_fit.cap_px + 2.0
     assert min(_sym_error_deg(init, h.T, T) for h in hyps) < 12.0
     # every hypothesis is at the range and where T_off put the target
     o_ref = init.pinhole.project(T_off[:3, 3][None], distort=False)[0]
@@ -426,3 +428,37 @@ def test_a_search_far_from_the_edges_stops_before_the_alignments(init, nominal, 
     assert res.quality["search_score"] > gate
     with pytest.raises(ValueError, match="max_search_px"):
         replace(o.verify, max_search_px=0.0)
+
+
+def test_the_exhaustive_round_tries_other_placements_in_turn(init):
+    # the best pose first; then the other hypotheses nearest the image edges whose model
+    # origin is more than 3 % of the range from those taken; then the best at its range
+    # times 1 +- the steps
+    from poseinit.silhouette.hypotheses import Hypothesis, _unmatched, exhaustive_references
+
+    def hyp(x_m, z_m, score):
+        h = Hypothesis.placed(_unmatched(0, 0.0, 1.0, z_m), g.make_transform(None, [x_m, 0, z_m]))
+        h.search_score = score
+        return h
+
+    best = hyp(0.0, 1.63, 2.5)
+    near = hyp(0.02, 1.63, 1.0)  # 2 cm from the best: the same placement
+    other = hyp(0.2, 1.63, 3.0)
+    far = hyp(0.0, 2.0, 2.8)
+    unverified = hyp(-0.3, 1.63, float("inf"))
+    refs = exhaustive_references(init.context, best, [best, near, other, far, unverified])
+    o = init.options.edge_ranking
+    assert o.exhaustive_refs == 4 and o.exhaustive_range_steps == (-0.07, 0.07)
+    t = [r[:3, 3] for r in refs]
+    assert len(refs) == 3 + 2
+    np.testing.assert_allclose(t[0], [0, 0, 1.63])
+    np.testing.assert_allclose(t[1], [0, 0, 2.0])  # nearer the edges than `other`
+    np.testing.assert_allclose(t[2], [0.2, 0, 1.63])
+    np.testing.assert_allclose(t[3], [0, 0, 1.63 * 0.93])
+    np.testing.assert_allclose(t[4], [0, 0, 1.63 * 1.07])
+    # the rotation of each reference is its hypothesis's
+    assert all(np.allclose(r[:3, :3], np.eye(3)) for r in refs)
+    with pytest.raises(ValueError, match="exhaustive_range_steps"):
+        EdgeRankOptions(exhaustive_range_steps=(0.0,))
+    with pytest.raises(ValueError, match="exhaustive_range_steps"):
+        EdgeRankOptions(exhaustive_range_steps=(-1.0,))

@@ -26,12 +26,12 @@ def lab(request, built, camera):
 
 
 @pytest.mark.parametrize("prior_off", [None, -0.2, 0.2], ids=["none", "-20%", "+20%"])
-def test_pose_with_no_prior_or_one_20_percent_off(init, lab, prior_off, request):
+def test_pose_with_no_prior_or_one_20_percent_off(init, lab, prior_off):
+    # without a prior the range window comes from the ROI size alone (+-60 %); at 1.25 m
+    # the best first fit is wrong, and the exhaustive round placed where another
+    # hypothesis put the target finds the right one (EdgeRankOptions.exhaustive_refs: with
+    # one reference this case fails the gates)
     rng_m, T, img = lab
-    if prior_off is None and rng_m < 1.5:
-        # known miss (issue 17): without a prior the range window comes from the ROI size
-        # alone (+-60 %), and at 1.25 m the fit settles at a wrong range
-        request.applymarker(pytest.mark.xfail(strict=True, reason="no prior at 1.25 m"))
     prior = None if prior_off is None else rng_m * (1.0 + prior_off)
     res = init.estimate(img, range_prior_m=prior)
     assert res.success, res.reason
