@@ -22,7 +22,8 @@ def test_no_bench_script_is_named_like_a_package():
     assert not clash, f"bench scripts shadow packages when run as scripts: {clash}"
 
 
-@pytest.mark.parametrize("script", ["camera.py", "silhouette.py", "make_sim_pictures.py"])
+@pytest.mark.parametrize("script", ["camera.py", "silhouette.py", "make_sim_pictures.py",
+                                    "diagnose.py"])
 def test_a_bench_that_opens_the_simulated_camera_starts(script):
     # --help parses the arguments after the imports: an import the script's folder shadows
     # fails here as it would on a researcher's machine
