@@ -195,16 +195,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--methods takes {','.join(gen.FACTORIES)}, got {args.methods!r}")
     if args.step < 1:
         ap.error("--step must be >= 1")
-    pool_cells = gen.TRAIN if args.tuning else gen.CELLS
     kind = "tuning" if args.tuning else "held-out"
-    if args.cells:
-        try:
-            wanted = {int(c) for c in args.cells.split(",") if c.strip()}
-        except ValueError:
-            ap.error(f"--cells takes comma-separated numbers, got {args.cells!r}")
-        if not wanted <= {c.number for c in pool_cells}:
-            ap.error(f"--cells: the {kind} cells are numbered 1-{len(pool_cells)}")
-        pool_cells = [c for c in pool_cells if c.number in wanted]
+    try:
+        pool_cells = gen.select_cells(args.cells, gen.TRAIN if args.tuning else gen.CELLS)
+    except ValueError as e:
+        ap.error(f"{e} ({kind} cells)")
     seeds = sorted({c.seed for c in pool_cells})
     print(f"stage attribution on {len(pool_cells)} {kind} cells, world seeds {seeds}, every "
           f"{args.step}th frame, methods {', '.join(methods)}", flush=True)

@@ -175,6 +175,21 @@ TRAIN = _cells([
 ], TUNING_SEEDS)
 
 
+def select_cells(spec: str, pool: list[Cell]) -> list[Cell]:
+    """The cells of ``pool`` whose numbers ``spec`` lists (``"1,8"``; empty: all of them).
+    Raises ``ValueError`` saying what is wrong with ``spec``."""
+    if not spec:
+        return list(pool)
+    try:
+        wanted = {int(c) for c in spec.split(",") if c.strip()}
+    except ValueError:
+        raise ValueError(f"--cells takes comma-separated cell numbers 1-{len(pool)}, "
+                         f"got {spec!r}") from None
+    if not wanted <= {c.number for c in pool}:
+        raise ValueError(f"--cells: the cells are numbered 1-{len(pool)}, got {sorted(wanted)}")
+    return [c for c in pool if c.number in wanted]
+
+
 def accepts_no_prior(init: Any) -> bool:
     """Whether ``init.estimate`` takes ``range_prior_m=None`` (its default is None)."""
     p = inspect.signature(init.estimate).parameters.get("range_prior_m")
@@ -452,15 +467,10 @@ def main(argv: list[str] | None = None) -> int:
     bad = [m for m in methods if m not in FACTORIES]
     if bad or not methods:
         ap.error(f"unknown method {bad[0] if bad else '(none)'}; choose from {', '.join(FACTORIES)}")
-    cells = CELLS
-    if args.cells:
-        try:
-            wanted = {int(c) for c in args.cells.split(",") if c.strip()}
-        except ValueError:
-            ap.error(f"--cells takes comma-separated cell numbers 1-{len(CELLS)}, got {args.cells!r}")
-        if not wanted <= {c.number for c in CELLS}:
-            ap.error(f"--cells: the cells are numbered 1-{len(CELLS)}, got {sorted(wanted)}")
-        cells = [c for c in CELLS if c.number in wanted]
+    try:
+        cells = select_cells(args.cells, CELLS)
+    except ValueError as e:
+        ap.error(str(e))
     if args.quick < 0:
         ap.error(f"--quick takes a number of frames >= 1, got {args.quick}")
     quick = int(args.quick)

@@ -11,9 +11,6 @@ ROI. The silhouette overlap is high at the true pose and nil 30 cm beside it.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,16 +18,10 @@ import pytest
 from poseinit.result import PoseInitResult
 from rigcore import geometry as g
 
-BENCH = Path(__file__).resolve().parents[2] / "bench" / "diagnose.py"
-
 
 @pytest.fixture(scope="module")
-def diag():
-    spec = importlib.util.spec_from_file_location("bench_diagnose", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_diagnose"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+def diag(bench_script):
+    return bench_script("diagnose")
 
 
 @pytest.fixture(scope="module")

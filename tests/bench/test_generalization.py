@@ -10,24 +10,17 @@ prints), not the initializer.
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
-BENCH = Path(__file__).resolve().parents[2] / "bench" / "generalization.py"
+import pytest
 
 
-def load_bench():
-    spec = importlib.util.spec_from_file_location("bench_generalization", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_generalization"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+@pytest.fixture
+def gen(bench_script):
+    return bench_script("generalization")
 
 
-def test_matrix_is_held_out_and_covers_the_factors():
-    gen = load_bench()
+def test_matrix_is_held_out_and_covers_the_factors(gen):
     assert 12 <= len(gen.CELLS) <= 16
     assert {c.seed for c in gen.CELLS} <= set(range(100, 110))
     assert {c.seed for c in gen.TRAIN} <= {0, 1, 2, 3, 4}
@@ -42,8 +35,7 @@ def test_matrix_is_held_out_and_covers_the_factors():
     assert none.prior_m(True) is None and none.prior_m(False) == gen.RIG_PRIOR_M
 
 
-def test_quick_run_prints_cells_worst_cell_and_targets(tmp_path, capsys):
-    gen = load_bench()
+def test_quick_run_prints_cells_worst_cell_and_targets(gen, tmp_path, capsys):
     out = tmp_path / "figures.json"
     frames = tmp_path / "frames"
     assert gen.main(["--quick", "1", "--cells", "1,6", "--methods", "svd", "--json", str(out),
@@ -89,8 +81,16 @@ def test_quick_run_prints_cells_worst_cell_and_targets(tmp_path, capsys):
     assert "--save-frames" in capsys.readouterr().err
 
 
-def test_per_group_rule_in_the_bench_is_fitted_on_tuning_labs_only():
-    gen = load_bench()
+def test_per_group_rule_in_the_bench_is_fitted_on_tuning_labs_only(gen):
     assert len(gen.TRAIN) >= 5 and {c.seed for c in gen.TRAIN} <= set(gen.TUNING_SEEDS)
     # the tuning labs differ from every held-out cell in the world seed
     assert not {c.seed for c in gen.TRAIN} & {c.seed for c in gen.CELLS}
+
+
+def test_cells_are_chosen_by_number_with_a_clear_error(gen):
+    assert gen.select_cells("", gen.CELLS) == gen.CELLS
+    assert [c.number for c in gen.select_cells("8, 1", gen.CELLS)] == [1, 8]
+    with pytest.raises(ValueError, match="comma-separated cell numbers 1-16"):
+        gen.select_cells("1;8", gen.CELLS)
+    with pytest.raises(ValueError, match=r"numbered 1-10, got \[11\]"):
+        gen.select_cells("11", gen.TRAIN)
