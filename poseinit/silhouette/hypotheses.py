@@ -260,12 +260,11 @@ def edge_ranked(ctx: SilhouetteContext, descs: list, dc: DirectionalChamfer,
 
 
 def exhaustive(ctx: SilhouetteContext, T_ref: NDArray, dc: DirectionalChamfer,
-               window: RangeWindow) -> tuple[list[Hypothesis], float]:
+               window: RangeWindow) -> list[Hypothesis]:
     """Hypotheses from every view at every roll with the model origin where ``T_ref``
     projects it, at T_ref's range (brought into the window): the best
     ``edge_ranking.n_exhaustive`` by the directional chamfer of their contours over small
-    shifts, and the best one's mean capped chamfer (px). For an image whose silhouette
-    misled the view and roll search."""
+    shifts. For an image whose silhouette misled the view and roll search."""
     o = ctx.options.edge_ranking
     db = ctx.database
     rng = float(window.clamp(np.linalg.norm(T_ref[:3, 3])))
@@ -278,8 +277,7 @@ def exhaustive(ctx: SilhouetteContext, T_ref: NDArray, dc: DirectionalChamfer,
     best = sc.min(axis=-1).reshape(-1)  # (V * R)
     gi = sc.reshape(len(best), -1).argmin(axis=1)
     out = []
-    order = np.argsort(best)[: int(o.n_exhaustive)]
-    for m in order:
+    for m in np.argsort(best)[: int(o.n_exhaustive)]:
         vi, ri = divmod(int(m), len(rolls))
         v = int(V[vi])
         mt = _unmatched(v, float(rolls[ri]), float(db.params[v, 0] / rng), rng)
@@ -289,7 +287,7 @@ def exhaustive(ctx: SilhouetteContext, T_ref: NDArray, dc: DirectionalChamfer,
                             (0.0, 0.0))[0]
         T = similarity_pose(db, mt, o_ref + grid[gi[m]] - off, ctx.pinhole, rng)
         out.append(Hypothesis.placed(mt, T))
-    return out, (float(best[order[0]]) if len(order) else float("inf"))
+    return out
 
 
 def exhaustive_references(ctx: SilhouetteContext, best: Hypothesis,

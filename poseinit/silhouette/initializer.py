@@ -38,9 +38,12 @@ and runs them:
    and searches around it (one of them scoring each pose by what it shows) keep what
    explains more.
 5. **Second chances.** When the best pose fails the quality gates, every view at every
-   roll is placed where that pose put the target and the best of them are verified; if
-   that fails too, the ROI step's next clusters get their silhouettes, and the ones with
-   the best edge evidence go through stages 2 to 4.
+   roll is placed where that pose put the target and the best of them are verified; then,
+   until one passes, where other verified hypotheses put it and at the best pose's range
+   +-7 % (a silhouette merged with clutter, or missing a dark face, misplaces the best
+   pose; :func:`~poseinit.silhouette.hypotheses.exhaustive_references`); if that fails
+   too, the ROI step's next clusters get their silhouettes, and the ones with the best
+   edge evidence go through stages 2 to 4.
 6. **Result.** Accepted if the fit passes the quality gates (oriented chamfer distance,
    edge support, antenna and marker support); the quality signals (resection inliers and
    ratio, reprojection RMS, shape distance, overlap of the rendered and measured
@@ -431,7 +434,7 @@ class SilhouetteInitializer(InitializerBase):
                 # then where other hypotheses put it, and at the best one's range +- a
                 # step (EdgeRankOptions.exhaustive_refs): the first that passes is kept
                 for T_ref in exhaustive_references(ctx, best, hyps):
-                    alt, _ = exhaustive(ctx, T_ref, dc, window)
+                    alt = exhaustive(ctx, T_ref, dc, window)
                     if alt:
                         b2 = verify(ctx, alt, meas, dc, window)
                         hyps += alt

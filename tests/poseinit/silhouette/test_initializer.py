@@ -148,10 +148,8 @@ def test_second_round_finds_the_view_where_the_target_is(init, scene):
     assert st.chamfer is not None
     T_off = g.make_transform(g.from_rotvec([0.9, -0.6, 0.4])[:3, :3] @ T[:3, :3], T[:3, 3])
     assert _sym_error_deg(init, T_off, T) > 30
-    hyps, score = exhaustive(init.context, T_off, st.chamfer, RangeWindow.fixed(1.63))
+    hyps = exhaustive(init.context, T_off, st.chamfer, RangeWindow.fixed(1.63))
     assert len(hyps) == init.options.edge_ranking.n_exhaustive
-    # the best view's mean capped chamfer: a few pixels at the right place
-    assert 0.0 <= score < init.options.verify.body_fit.cap_px + 2.0
     assert min(_sym_error_deg(init, h.T, T) for h in hyps) < 12.0
     # every hypothesis is at the range and where T_off put the target
     o_ref = init.pinhole.project(T_off[:3, 3][None], distort=False)[0]
