@@ -5,10 +5,11 @@ says at which stage, so that the next change goes where the frames are lost. For
 frame a method gets wrong (a wrong pose returned, or no pose), the truth of the simulated
 lab is asked, stage by stage, what the method could not have known:
 
-1. **roi**: the target's centre (the model projected at the true ``T_cam_model``) lies in
-   none of the ROI candidates the method searches (the WGE clusters it tries, in its own
-   order, up to its own limit: ``SvdOptions.max_roi_candidates``,
-   ``RegionOptions.max_candidates``). The fit never saw the target.
+1. **roi**: none of the ROI candidates the method searches (the WGE clusters it tries, in
+   its own order, up to its own limit: ``SvdOptions.max_roi_candidates``,
+   ``RegionOptions.max_candidates``) holds at least ``--cover`` (half) of the target's
+   box (the model projected at the true ``T_cam_model``). The fit never saw the target
+   whole.
 2. **silhouette** (silhouette method only): the region that holds the target was
    searched, but the silhouette extracted there overlaps the true one (the nominal model
    rendered at the true pose, as the view database renders it) with an IoU below
@@ -72,16 +73,22 @@ STAGES = ("right", "roi", "silhouette merged", "silhouette partial", "silhouette
           "fit rejected", "fit flip", "fit rotation", "fit position")
 
 
-def target_centre_px(model, camera, T_cam_model: np.ndarray, distort: bool) -> np.ndarray:
-    """The centre (u, v) of the box of the model's vertices projected at ``T_cam_model``
-    (raw pixels when ``distort``, else the undistorted image's)."""
-    uv = camera.project(g.transform_points(T_cam_model, model.vertices), distort=distort)
-    return 0.5 * (uv.min(axis=0) + uv.max(axis=0))
+def target_box_px(model, camera, T_cam_model: np.ndarray) -> tuple[float, float, float, float]:
+    """The box ``(u0, v0, w, h)`` (raw pixels) of the model's vertices projected at
+    ``T_cam_model``."""
+    uv = camera.project(g.transform_points(T_cam_model, model.vertices), distort=True)
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    return float(lo[0]), float(lo[1]), float(hi[0] - lo[0]), float(hi[1] - lo[1])
 
 
-def _holds(box, uv) -> bool:
-    u, v, w, h = box
-    return bool(u <= uv[0] <= u + w and v <= uv[1] <= v + h)
+def box_cover(box, target) -> float:
+    """The fraction of the ``target`` box's area that lies inside ``box`` (both
+    ``(u0, v0, w, h)``)."""
+    u, v, w, h = (float(x) for x in box)
+    tu, tv, tw, th = target
+    iw = max(0.0, min(u + w, tu + tw) - max(u, tu))
+    ih = max(0.0, min(v + h, tv + th) - max(v, tv))
+    return iw * ih / max(tw * th, 1e-9)
 
 
 def searched_boxes(method: str, init, image: np.ndarray, prior_m: float | None) -> list:
@@ -128,7 +135,7 @@ def silhouette_overlap(init, image: np.ndarray, prior_m: float | None, box_index
 
 
 def attribute(method: str, init, sweep, frame, prior_m: float | None, res,
-              iou_min: float) -> tuple[str, dict]:
+              iou_min: float, cover_min: float = 0.5) -> tuple[str, dict]:
     """The stage (one of :data:`STAGES`) where ``res``, the method's result on ``frame``
     of ``sweep``, was lost, and the measurements behind it."""
     T_true = frame.T_cam_model_true
@@ -140,9 +147,11 @@ def attribute(method: str, init, sweep, frame, prior_m: float | None, res,
         if gen.RULE.is_success(et, er)[0]:
             return "right", info
     boxes = searched_boxes(method, init, frame.image, prior_m)
-    centre = target_centre_px(sweep.model, sweep.camera, T_true, distort=True)
-    k = next((i for i, b in enumerate(boxes) if _holds(b, centre)), None)
+    target = target_box_px(sweep.model, sweep.camera, T_true)
+    covers = [box_cover(b, target) for b in boxes]
+    k = next((i for i, c in enumerate(covers) if c >= cover_min), None)
     info["roi_index"] = float(-1 if k is None else k)
+    info["roi_cover"] = float(max(covers, default=0.0))
     if k is None:
         return "roi", info
     if method == "silhouette":
@@ -158,7 +167,8 @@ def attribute(method: str, init, sweep, frame, prior_m: float | None, res,
     return "fit position", info
 
 
-def run_cell(kind: str, cell, methods: tuple[str, ...], step: int, iou_min: float) -> dict[str, Any]:
+def run_cell(kind: str, cell, methods: tuple[str, ...], step: int, iou_min: float,
+             cover_min: float) -> dict[str, Any]:
     """Every ``step``-th frame of one cell's sweep, each method's stage per frame."""
     cv2.setNumThreads(1)
     sweep = gen.SimSweep(simulation=cell.simulation())
@@ -168,7 +178,8 @@ def run_cell(kind: str, cell, methods: tuple[str, ...], step: int, iou_min: floa
     for frame in sweep.frames(gen.frame_indices(sweep.n_frames, step, 0)):
         for m in methods:
             res = inits[m].estimate(frame.image, priors[m])
-            stage, info = attribute(m, inits[m], sweep, frame, priors[m], res, iou_min)
+            stage, info = attribute(m, inits[m], sweep, frame, priors[m], res, iou_min,
+                                    cover_min)
             rows.append({"kind": kind, "cell": cell.number, "seed": cell.seed, "method": m,
                          "index": frame.index, "stage": stage, **info})
         del frame
@@ -188,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--step", type=int, default=16, help="every step-th frame of the 429")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--iou", type=float, default=0.6, help="silhouette IoU below which it is lost")
+    ap.add_argument("--cover", type=float, default=0.5,
+                    help="fraction of the target's box a searched ROI must hold")
     ap.add_argument("--csv", type=Path, help="write the per-frame rows here")
     args = ap.parse_args(argv)
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
@@ -204,7 +217,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"stage attribution on {len(pool_cells)} {kind} cells, world seeds {seeds}, every "
           f"{args.step}th frame, methods {', '.join(methods)}", flush=True)
     t0 = time.perf_counter()
-    jobs = [(kind, c, methods, args.step, args.iou) for c in pool_cells]
+    if not 0.0 < args.cover <= 1.0 or not 0.0 < args.iou <= 1.0:
+        ap.error("--cover and --iou are fractions in (0, 1]")
+    jobs = [(kind, c, methods, args.step, args.iou, args.cover) for c in pool_cells]
     results = []
     if args.jobs > 1:
         with multiprocessing.get_context("fork").Pool(args.jobs, maxtasksperchild=1) as pool:

@@ -65,7 +65,14 @@ def test_known_outcomes_are_attributed_to_their_stage(diag, sweep, frame):
     assert s == "fit rejected" and info["roi_index"] >= 0
     elsewhere = dataclasses.replace(frame, T_cam_model_true=_moved(T, dx_m=0.6))
     s, info = stage(failed, elsewhere)
-    assert s == "roi" and info["roi_index"] == -1
+    assert s == "roi" and info["roi_index"] == -1 and info["roi_cover"] == 0.0
+
+
+def test_a_roi_holds_the_target_when_it_covers_enough_of_its_box(diag):
+    target = (100.0, 200.0, 40.0, 20.0)
+    assert diag.box_cover((90, 190, 100, 100), target) == 1.0
+    assert diag.box_cover((120, 150, 100, 100), target) == pytest.approx(0.5)
+    assert diag.box_cover((0, 0, 50, 50), target) == 0.0
 
 
 def test_silhouette_overlap_is_high_at_the_truth_and_nil_beside_it(diag, sweep, frame, tmp_path):
