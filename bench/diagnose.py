@@ -21,6 +21,13 @@ lab is asked, stage by stage, what the method could not have known:
    within 30 cm but rotated (``flip``: by 150 deg or more, a symmetric pose of the box);
    ``position``: a pose 30 cm or more off.
 
+With ``--placement`` each silhouette miss whose region was searched is also asked whether
+the right placement would have been enough: the method's exhaustive round (every view at
+every roll, verified; :func:`poseinit.silhouette.hypotheses.exhaustive`) placed at the
+true model origin with no rotation known, and at it moved 5 % farther and 1 cm aside,
+passes the gates with a right pose or not. That is an experiment on the method, reading
+the truth: it says what a better placement would buy, never what the method finds.
+
 The truth is read only here, to score; the methods get what ``bench/generalization.py``
 gives them (the raw image and the cell's prior) through the same factories. The cells are
 that bench's: ``--tuning`` the ten tuning labs (seeds 0-4), else the held-out cells (seeds
@@ -63,8 +70,10 @@ gen = sys.modules["generalization"]
 
 from poseinit.base import parse_range_prior  # noqa: E402
 from poseinit.roi import to_gray  # noqa: E402
+from poseinit.silhouette.hypotheses import exhaustive  # noqa: E402
 from poseinit.silhouette.refine import render_contour  # noqa: E402
 from poseinit.silhouette.regions import region_of_interest, silhouette_and_matches  # noqa: E402
+from poseinit.silhouette.verify import passes, verify  # noqa: E402
 from poseinit.svd.preprocess import preprocess  # noqa: E402
 from rigcore import geometry as g  # noqa: E402
 from rigcore.evaluate import pose_errors  # noqa: E402
@@ -134,8 +143,36 @@ def silhouette_overlap(init, image: np.ndarray, prior_m: float | None, box_index
     return float(inter / max(union, 1)), float(meas.sum() / max(true.sum(), 1))
 
 
+def placement_probe(init, image: np.ndarray, prior_m: float | None, box_index: int,
+                    T_true: np.ndarray) -> dict[str, float]:
+    """Whether the silhouette method's exhaustive round, placed at the true model origin
+    (identity rotation: the attitude unknown) and at it moved 5 % farther and 1 cm aside
+    (x), gives a verified pose that passes the gates and is right (1.0) or not (0.0):
+    ``{"placed_true": ..., "placed_near": ...}``."""
+    ctx = init.context
+    gray = to_gray(image)
+    roi = region_of_interest(ctx, gray, prior_m)
+    roi_i = roi if box_index == 0 else init._candidate_roi(roi, box_index)
+    st = silhouette_and_matches(ctx, image, prior_m, {}, roi=roi_i, gray=gray,
+                                with_matches=False)
+    out = {"placed_true": 0.0, "placed_near": 0.0}
+    if st.reason or st.chamfer is None:
+        return out
+    for key, scale, dx in (("placed_true", 1.0, 0.0), ("placed_near", 1.05, 0.01)):
+        T_ref = np.eye(4)
+        T_ref[:3, 3] = T_true[:3, 3] * scale + np.array([dx, 0.0, 0.0])
+        alt = exhaustive(ctx, T_ref, st.chamfer, st.window)
+        if not alt:
+            continue
+        b = verify(ctx, alt, st.measured, st.chamfer, st.window)
+        et, er, _ = pose_errors(b.T, T_true)
+        out[key] = float(passes(ctx, b) and bool(gen.RULE.is_success(et, er)[0]))
+    return out
+
+
 def attribute(method: str, init, sweep, frame, prior_m: float | None, res,
-              iou_min: float, cover_min: float = 0.5) -> tuple[str, dict]:
+              iou_min: float, cover_min: float = 0.5,
+              placement: bool = False) -> tuple[str, dict]:
     """The stage (one of :data:`STAGES`) where ``res``, the method's result on ``frame``
     of ``sweep``, was lost, and the measurements behind it."""
     T_true = frame.T_cam_model_true
@@ -157,6 +194,8 @@ def attribute(method: str, init, sweep, frame, prior_m: float | None, res,
     if method == "silhouette":
         iou, ratio = silhouette_overlap(init, frame.image, prior_m, k, T_true)
         info.update(iou=iou, area_ratio=ratio)
+        if placement:
+            info.update(placement_probe(init, frame.image, prior_m, k, T_true))
         if iou < iou_min:
             return ("silhouette merged" if ratio > 1.3 else "silhouette partial" if ratio < 0.7
                     else "silhouette misshapen"), info
@@ -168,7 +207,7 @@ def attribute(method: str, init, sweep, frame, prior_m: float | None, res,
 
 
 def run_cell(kind: str, cell, methods: tuple[str, ...], step: int, iou_min: float,
-             cover_min: float) -> dict[str, Any]:
+             cover_min: float, placement: bool = False) -> dict[str, Any]:
     """Every ``step``-th frame of one cell's sweep, each method's stage per frame."""
     cv2.setNumThreads(1)
     sweep = gen.SimSweep(simulation=cell.simulation())
@@ -179,7 +218,7 @@ def run_cell(kind: str, cell, methods: tuple[str, ...], step: int, iou_min: floa
         for m in methods:
             res = inits[m].estimate(frame.image, priors[m])
             stage, info = attribute(m, inits[m], sweep, frame, priors[m], res, iou_min,
-                                    cover_min)
+                                    cover_min, placement)
             rows.append({"kind": kind, "cell": cell.number, "seed": cell.seed, "method": m,
                          "index": frame.index, "stage": stage, **info})
         del frame
@@ -202,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cover", type=float, default=0.5,
                     help="fraction of the target's box a searched ROI must hold")
     ap.add_argument("--csv", type=Path, help="write the per-frame rows here")
+    ap.add_argument("--placement", action="store_true",
+                    help="also ask whether the right placement would find each silhouette miss")
     args = ap.parse_args(argv)
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if not methods or set(methods) - set(gen.FACTORIES):
@@ -219,7 +260,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     if not 0.0 < args.cover <= 1.0 or not 0.0 < args.iou <= 1.0:
         ap.error("--cover and --iou are fractions in (0, 1]")
-    jobs = [(kind, c, methods, args.step, args.iou, args.cover) for c in pool_cells]
+    jobs = [(kind, c, methods, args.step, args.iou, args.cover, args.placement)
+            for c in pool_cells]
     results = []
     if args.jobs > 1:
         with multiprocessing.get_context("fork").Pool(args.jobs, maxtasksperchild=1) as pool:
@@ -249,6 +291,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"total {m:10s} {n} frames, {totals[m]['right']} right; of the {lost} lost: "
               + ", ".join(f"{s} {totals[m][s]} ({totals[m][s] / max(lost, 1):.0%})"
                           for s in STAGES[1:] if totals[m][s]))
+    if args.placement and "silhouette" in methods:
+        probed = [x for x in all_rows if x["method"] == "silhouette" and "placed_true" in x]
+        print(f"placement probe, silhouette: of {len(probed)} misses in a searched region, "
+              f"{sum(int(x['placed_true']) for x in probed)} found with the true placement, "
+              f"{sum(int(x['placed_near']) for x in probed)} with it 5 % farther and 1 cm "
+              "aside")
     if args.csv:
         import pandas as pd
         pd.DataFrame(all_rows).to_csv(args.csv, index=False)

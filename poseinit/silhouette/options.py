@@ -196,9 +196,11 @@ class EdgeRankOptions:
         each more than 3 % of its range from those taken); then at the best pose's range
         times ``1 + step`` for each step. A silhouette merged with clutter, or missing a
         dark face, puts the best pose's origin or range off by more than the exhaustive
-        round's shifts (+-6 px) and the verification's range steps correct: with the true
-        position and any rotation, the round finds 6 of 8 such frames (tuning lab 7,
-        seed 1), with the range 5 % off and 1.4 cm aside 3 of 8. Chosen on the tuning labs
+        round's shifts (+-6 px) and the verification's range steps correct: placed at the
+        true model origin with no rotation known, the round finds 8 of the 13 misses of
+        tuning lab 7 (seed 1, every 32nd frame, most with a merged silhouette), placed 5 %
+        farther and 1 cm aside 5 (``bench/diagnose.py --tuning --cells 7 --step 32
+        --methods silhouette --placement``, at this code). Chosen on the tuning labs
         (seeds 0-4, every 16th frame, 270 frames; ``bench/generalization.py --tuning-only
         --methods silhouette --train-step 16``): one reference (before) 132 right / 21
         wrong, four 144 / 24, four and the steps +-7 % 147 / 24 (CPU 168 -> 272 s), six

@@ -5,7 +5,8 @@ true pose is "right"; the true pose moved 50 cm along the optical axis is a wron
 in the target's own region; the true pose turned 180 deg about the model's z axis is a
 symmetric flip; no pose with the truth where the image shows the target is a rejected fit;
 and no pose with a "truth" 60 cm to the side, where no ROI candidate is, is lost at the
-ROI. The silhouette overlap is high at the true pose and nil 30 cm beside it.
+ROI. The silhouette overlap is high at the true pose and nil 30 cm beside it, and the
+placement probe finds a right pose from the true place and none from 30 cm beside it.
 """
 
 from __future__ import annotations
@@ -89,3 +90,21 @@ def test_silhouette_overlap_is_high_at_the_truth_and_nil_beside_it(diag, sweep, 
     iou, _ = diag.silhouette_overlap(init, frame.image, sweep.nominal_range_m, 0,
                                      _moved(T, dx_m=0.3))
     assert iou < 0.05
+
+
+def test_the_placement_probe_finds_a_view_at_the_true_place_only(diag, sweep, tmp_path):
+    from labrig.process import silhouette_initializer
+
+    # the tests' view grid (one range, elevations -30..30 deg, azimuth every 10 deg): the
+    # exhaustive round needs views near the true one, not the matching
+    init = silhouette_initializer(sweep.model, sweep.camera,
+                                  grid={"ranges_mm": [1630.0],
+                                        "elevations_deg": [-30, -20, -10, 0, 10, 20, 30],
+                                        "azimuth_step_deg": 10.0},
+                                  cache_dir=str(tmp_path))
+    fr = sweep.frame(50)
+    T = fr.T_cam_model_true
+    assert diag.placement_probe(init, fr.image, sweep.nominal_range_m, 0, T)["placed_true"] == 1.0
+    # placed 30 cm aside, no view lies on the target's edges there
+    assert diag.placement_probe(init, fr.image, sweep.nominal_range_m, 0,
+                                _moved(T, dx_m=0.3)) == {"placed_true": 0.0, "placed_near": 0.0}
