@@ -102,7 +102,8 @@ def box_cover(box, target) -> float:
 
 def searched_boxes(method: str, init, image: np.ndarray, prior_m: float | None) -> list:
     """The ROI candidate boxes (raw pixels) ``init`` searches on ``image``, in its order,
-    up to its limit (the method's own ROI step, re-run here)."""
+    up to its limit: the method's own ROI step re-run here, through the initializers'
+    own (private) ordering methods, so that this follows them when they change."""
     if method == "svd":
         hint, _ = parse_range_prior(prior_m, init.prior_tolerance)
         pre = preprocess(image, init.camera, init.model.size_per_range, hint,

@@ -885,7 +885,7 @@ class Acquisition:
                 # a silent stream is asked once before it is called a silence: a host that
                 # held this process back can leave a live stage's samples unread (once in a
                 # while only: a stage that answers but streams nothing is still a fault)
-                silence = (f"the stage sent no status for {timeout_s} s during the sweep")
+                silence = f"the stage sent no status for {timeout_s} s during the sweep"
                 keeps = "; the session keeps every frame recorded so far"
                 if time.monotonic() - last_asked_s < 10.0 * timeout_s:
                     raise DeviceTimeout(
