@@ -120,16 +120,23 @@ def searched_boxes(method: str, init, image: np.ndarray, prior_m: float | None) 
     return [roi.box] + [init._candidate_roi(roi, i).box for i in range(1, min(n, len(roi.candidates)))]
 
 
+def _region_stages(init, image: np.ndarray, prior_m: float | None, box_index: int):
+    """The silhouette method's stages 1-2 (its window search's) on its ROI candidate
+    ``box_index`` (0: the ROI itself), without the shape-context matches."""
+    ctx = init.context
+    gray = to_gray(image)
+    roi = region_of_interest(ctx, gray, prior_m)
+    roi_i = roi if box_index == 0 else init._candidate_roi(roi, box_index)
+    return silhouette_and_matches(ctx, image, prior_m, {}, roi=roi_i, gray=gray,
+                                  with_matches=False)
+
+
 def silhouette_overlap(init, image: np.ndarray, prior_m: float | None, box_index: int,
                        T_true: np.ndarray) -> tuple[float, float]:
     """(IoU, measured / true area) of the silhouette the method extracts in its ROI
     candidate ``box_index`` against the nominal model's rendered at the true pose."""
     ctx = init.context
-    gray = to_gray(image)
-    roi = region_of_interest(ctx, gray, prior_m)
-    roi_i = roi if box_index == 0 else init._candidate_roi(roi, box_index)
-    st = silhouette_and_matches(ctx, image, prior_m, {}, roi=roi_i, gray=gray,
-                                with_matches=False)
+    st = _region_stages(init, image, prior_m, box_index)
     rc = render_contour(ctx.render_model, T_true, ctx.pinhole, init.database.options.closing_px)
     if st.silhouette is None or not st.silhouette.ok or rc is None:
         return 0.0, 0.0
@@ -151,11 +158,7 @@ def placement_probe(init, image: np.ndarray, prior_m: float | None, box_index: i
     (x), gives a verified pose that passes the gates and is right (1.0) or not (0.0):
     ``{"placed_true": ..., "placed_near": ...}``."""
     ctx = init.context
-    gray = to_gray(image)
-    roi = region_of_interest(ctx, gray, prior_m)
-    roi_i = roi if box_index == 0 else init._candidate_roi(roi, box_index)
-    st = silhouette_and_matches(ctx, image, prior_m, {}, roi=roi_i, gray=gray,
-                                with_matches=False)
+    st = _region_stages(init, image, prior_m, box_index)
     out = {"placed_true": 0.0, "placed_near": 0.0}
     if st.reason or st.chamfer is None:
         return out
