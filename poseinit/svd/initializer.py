@@ -16,8 +16,10 @@ there is none. The chain (each step in its module):
    reprojection error, scored by edge support (:mod:`~poseinit.svd.scoring`); the best
    few of each seed kind are refined against the image edges (quick, wide search), the
    body's symmetric poses (a box looks the same turned by 90 or 180 deg) are told apart
-   by the antennas, and the best candidates get the final fine refinement; the best
-   refined one wins; the search stops early on a strong fit and is capped;
+   by the antennas and the marker spheres, and the best candidates get the final fine
+   refinement; the best refined one wins (edge support plus the markers' support, the
+   rank that told the symmetric poses apart); the search stops early on a strong fit and
+   is capped;
 6. the result with quality signals that need no ground truth and, on request, debug
    images (both streams' lines, the selected groups, the model at the estimate).
 
@@ -140,6 +142,14 @@ class SvdOptions:
         marker_support`) beside the edge support when the body's symmetric poses are told
         apart (0: the antennas alone). 0.6, chosen on the tuning labs (seeds 0-4, every
         16th frame): 244 right / 18 wrong at 0.3, 246 / 16 at 0.6, 246 / 17 at 1.0.
+    rank_by_markers : the same sum (edge support plus ``marker_weight`` times the markers'
+        support) also chooses which refined candidates get the final refinement and which
+        of them wins; off, the edge support alone does (as before). A pose fitted to a
+        rectangle of clutter, or to the end face of the body at a wrong range, can explain
+        the image edges as well as the right one, but not the marker spheres around the
+        body. On the tuning labs (seeds 0-4, every 16th frame, 270 frames): 246 right / 16
+        wrong without, 253 / 11 with (the winner alone by the sum: 250 / 12; also the
+        ROI candidates ranked by it: 249 / 13).
     core_range_below : without a prior, the plausible ranges of a dense-core ROI candidate
         (a part of the target, :attr:`poseinit.roi.RoiResult.kinds`) are ``[r /
         core_range_below, r * roi_range_below]``.
@@ -175,6 +185,7 @@ class SvdOptions:
     prior_margin: float = field(default=1.1, metadata=limits(ge=1))
     aspect_tolerance: float = field(default=1.6, metadata=limits(ge=1))
     marker_weight: float = 0.6
+    rank_by_markers: bool = True
     core_range_below: float = 2.5
     roi_consistency: float = field(default=1.8, metadata=limits(gt=1))
     max_chamfer_rel: float = field(default=0.013, metadata=limits(gt=0))
@@ -194,6 +205,8 @@ class _Refined:
     matched: float
     hyp: Hypothesis
     runner_up: float = 0.0
+    #: edge support plus ``marker_weight`` times the markers' support (``_disambiguate``)
+    rank: float = 0.0
 
 
 def _distinct(T: Array, others: list[Array], rot_deg: float = 10.0, pos_m: float = 0.02) -> bool:
@@ -433,14 +446,18 @@ class SvdInitializer(InitializerBase):
                     "no hypothesis of two or more matched groups at a plausible range "
                     f"({window[0]:.2f}-{window[1]:.2f} m): the groups do not match the model")
             return None, all_hyps, "no hypothesis survived the edge refinement"
-        cands.sort(key=lambda c: -c.support)
+        cands.sort(key=lambda c: -self._rank(c))
         # the final refinement of the best few, then the best wins
         final = [self._finish(c, cam, ev, window) for c in cands[: o.final_top]]
         final = [f for f in final if f is not None] or cands[:1]
-        best = max(final, key=lambda c: c.support)
+        best = max(final, key=self._rank)
         others = [c for c in cands + final if _distinct(c.T, [best.T])]
         best.runner_up = max((c.support for c in others), default=0.0)
         return best, all_hyps, ""
+
+    def _rank(self, c: _Refined) -> float:
+        """How refined candidates are ranked (``SvdOptions.rank_by_markers``)."""
+        return c.rank if self.options.rank_by_markers else c.support
 
     def _elongated(self, box: tuple[int, int, int, int]) -> bool:
         """Whether a box is more elongated than the target's image can be
@@ -569,10 +586,11 @@ class SvdInitializer(InitializerBase):
         return r / o.roi_range_below, r * o.roi_range_above
 
     def _disambiguate(self, R: Array, t: Array, cam: CameraModel,
-                      ev: EdgeEvidence) -> tuple[Array, Array, float, float]:
+                      ev: EdgeEvidence) -> tuple[Array, Array, float, float, float]:
         """The best of the body's symmetric poses ``T @ S`` (they differ only in the
-        antennas and the marker spheres): (R, t, support, chamfer). The edge support ranks
-        them, plus ``marker_weight`` times the markers' support where markers are seen."""
+        antennas and the marker spheres): (R, t, support, chamfer, rank). The edge support
+        ranks them, plus ``marker_weight`` times the markers' support where markers are
+        seen (the rank; the support alone without markers)."""
         T = make_transform(R, t)
         Ts = T[None] @ self.model.symmetries
         sup, cham, _ = score_poses(Ts[:, :3, :3], Ts[:, :3, 3], self.model, cam, ev,
@@ -583,7 +601,7 @@ class SvdInitializer(InitializerBase):
                                 self._markers[1], self.model, cam, ev)
             rank = sup + self.options.marker_weight * np.nan_to_num(ms, nan=0.0)
         j = int(np.argmax(rank))
-        return Ts[j, :3, :3], Ts[j, :3, 3], float(sup[j]), float(cham[j])
+        return Ts[j, :3, :3], Ts[j, :3, 3], float(sup[j]), float(cham[j]), float(rank[j])
 
     def _refine_top(self, hyps: list[Hypothesis], cam: CameraModel, ev: EdgeEvidence,
                     window: tuple[float, float], radii: tuple[float, ...],
@@ -602,10 +620,10 @@ class SvdInitializer(InitializerBase):
                                o.score, radii, coarse=o.quick_coarse, steps=o.quick_steps)
             if not (window[0] <= fit.t[2] <= window[1]):
                 continue
-            R, t, sup, cham = self._disambiguate(fit.R, fit.t, cam, ev)
+            R, t, sup, cham, rank = self._disambiguate(fit.R, fit.t, cam, ev)
             T = make_transform(R, t)
             taken.append(T)
-            out.append(_Refined(T, sup, cham, fit.rms_px, fit.matched_fraction, h))
+            out.append(_Refined(T, sup, cham, fit.rms_px, fit.matched_fraction, h, rank=rank))
         return out
 
     def _finish(self, c: _Refined, cam: CameraModel, ev: EdgeEvidence,
@@ -615,8 +633,9 @@ class SvdInitializer(InitializerBase):
         fit = refine_edges(c.T[:3, :3], c.T[:3, 3], self.model, cam, ev, o.score)
         if not (window[0] <= fit.t[2] <= window[1]):
             return None
-        R, t, sup, cham = self._disambiguate(fit.R, fit.t, cam, ev)
-        return _Refined(make_transform(R, t), sup, cham, fit.rms_px, fit.matched_fraction, c.hyp)
+        R, t, sup, cham, rank = self._disambiguate(fit.R, fit.t, cam, ev)
+        return _Refined(make_transform(R, t), sup, cham, fit.rms_px, fit.matched_fraction, c.hyp,
+                        rank=rank)
 
     # ------------------------------------------------------------------ debug images
     def _debug(self, pre: Preprocessed, feats: FeatureResult,

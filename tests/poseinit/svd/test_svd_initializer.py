@@ -26,7 +26,11 @@ def test_pose_of_rendered_targets(initializer, scenes, i):
     for key in ("edge_support", "chamfer_px", "edge_rms_px", "reprojection_rms_px",
                 "matched_groups", "hypotheses", "segments", "support_margin", "range_m"):
         assert key in q and np.isfinite(q[key]), key
-    assert q["matched_groups"] >= 2 and q["edge_support"] > 0.7
+    # the winner explains the model's edges as well as only the target does (the ROI loop's
+    # "good enough" support); the markers' support may have chosen it over a pose with a
+    # little more edge support (SvdOptions.rank_by_markers)
+    assert q["matched_groups"] >= 2
+    assert q["edge_support"] >= initializer.options.candidate_support
     assert 1.3 < q["range_m"] < 2.0
     assert res.timings_s["total"] > 0 and not res.debug
 

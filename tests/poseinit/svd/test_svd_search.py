@@ -208,3 +208,35 @@ def test_model_samples_keep_each_segment_together(svd_model):
     order = np.r_[np.arange(1, len(smp.segment)), 0]  # the first point moved to the end
     with pytest.raises(ValueError, match="non-decreasing"):
         Samples(smp.points[order], smp.segment[order], smp.weight[order], smp.antenna[order])
+
+
+def test_the_marker_spheres_rank_the_refined_candidates(frame, svd_model, camera, nominal):
+    """A pose that explains the image edges about as well as the right one but not the
+    marker spheres around the body (here the body's symmetric pose, whose edges are the
+    same and whose markers lie elsewhere, given a little more edge support, as a rectangle
+    of clutter or the body's end face at a wrong range can have) loses to the right pose
+    when the candidates are ranked by edge support plus the markers' support
+    (``SvdOptions.rank_by_markers``), and wins by edge support alone."""
+    from poseinit.svd.initializer import SvdInitializer, SvdOptions, _Refined
+
+    T, ev, _ = frame
+    cam = camera.without_distortion()
+    on = SvdInitializer(nominal, camera)
+    off = SvdInitializer(nominal, camera, SvdOptions(rank_by_markers=False))
+    # the disambiguation's own rank at the true pose: the support plus the markers' share
+    R, t, sup, _, rank = on._disambiguate(T[:3, :3], T[:3, 3], cam, ev)
+    assert pose_errors(g.make_transform(R, t), T)[1] < 1.0
+    assert rank > sup + 0.3 * on.options.marker_weight  # the markers are seen, and support it
+    # a symmetric pose: the same body edges, the markers elsewhere
+    S = next(S for S in svd_model.symmetries if not np.allclose(S, np.eye(4)))
+    Td = T @ S
+    sup_d, _, _ = score_poses(Td[None, :3, :3], Td[None, :3, 3], svd_model, cam, ev)
+    from poseinit.svd.scoring import marker_support
+    ms_d = marker_support(Td[None, :3, :3], Td[None, :3, 3], on._markers[0], on._markers[1],
+                          svd_model, cam, ev)[0]
+    decoy_sup = max(float(sup_d[0]), sup) + 0.03
+    decoy = _Refined(Td, decoy_sup, 1.0, 1.0, 1.0, None,
+                     rank=decoy_sup + on.options.marker_weight * float(np.nan_to_num(ms_d)))
+    right = _Refined(g.make_transform(R, t), sup, 1.0, 1.0, 1.0, None, rank=rank)
+    assert max([decoy, right], key=on._rank) is right
+    assert max([decoy, right], key=off._rank) is decoy
