@@ -43,7 +43,10 @@ and runs them:
    +-7 % (a silhouette merged with clutter, or missing a dark face, misplaces the best
    pose; :func:`~poseinit.silhouette.hypotheses.exhaustive_references`); if that fails
    too, the ROI step's next clusters get their silhouettes, and the ones with the best
-   edge evidence go through stages 2 to 4.
+   edge evidence go through stages 2 to 4; if none passes, the best cluster's silhouette
+   is extracted again at higher edge thresholds (``RegionOptions.fallback_edge_levels``:
+   an outline merged with clutter of fainter edges comes apart) and goes through them
+   once more.
 6. **Result.** Accepted if the fit passes the quality gates (oriented chamfer distance,
    edge support, antenna and marker support); the quality signals (resection inliers and
    ratio, reprojection RMS, shape distance, overlap of the rendered and measured
@@ -352,6 +355,27 @@ class SilhouetteInitializer(InitializerBase):
                         r.debug = {**dbg_imgs, **r.debug}
                     timings["total"] = time.perf_counter() - t_start
                     return r
+        # no region gave a pose: the best region's outline may have merged with clutter
+        # of fainter edges, which higher edge thresholds cut away (RegionOptions)
+        if not first.success and roi.ok and o.regions.fallback_edge_levels:
+            eo = replace(o.extraction, edge_levels=o.regions.fallback_edge_levels)
+            rt2: dict[str, float] = {}
+            st = silhouette_and_matches(self.context, image, range_prior_m, rt2, roi=roi,
+                                        gray=gray, fixed_range_m=fixed_range_m, extraction=eo)
+            r = (None if st.reason else
+                 self._attempt(image, gray, roi, range_prior_m, rt2, {}, False, failed,
+                               stages=st, fixed_range_m=fixed_range_m))
+            for k, v in rt2.items():
+                timings[k] = timings.get(k, 0.0) + v
+            # the same region again: not counted among the regions tried
+            if r is not None and r.success:
+                r.timings_s = timings
+                r.quality["regions_tried"] = float(tried)
+                r.quality["fallback_extraction"] = 1.0
+                if debug:
+                    r.debug = {**dbg_imgs, **r.debug}
+                timings["total"] = time.perf_counter() - t_start
+                return r
         first.quality["regions_tried"] = float(tried)
         timings["total"] = time.perf_counter() - t_start
         return first

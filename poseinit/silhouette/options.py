@@ -125,6 +125,18 @@ class RegionOptions:
         ``max_verified`` whose silhouettes have the target's edges around them best are
         verified in turn (``max_candidates`` 1: the best cluster only); the first
         cluster's reason is reported when none succeeds.
+    fallback_edge_levels : when no region gives a pose that passes the gates, the best
+        cluster's silhouette is extracted again with these edge thresholds (fractions of
+        the ROI's 99th-percentile gradient, :attr:`ExtractionOptions.edge_levels`) and
+        verified once more (empty: no fallback). A high threshold separates a silhouette
+        merged with clutter of fainter edges (a shelf behind the target), but offered
+        among the regular levels it is chosen wrongly where the low ones were right: on
+        the tuning labs (seeds 0-4, every 16th frame, 270 frames; ``bench/generalization.py
+        --tuning-only --methods silhouette --train-step 16``) the regular levels (0.15,
+        0.3, 0.5) gave 152 right / 34 wrong against 147 / 24 with (0.15, 0.3), losing
+        frames in five labs; as a fallback, (0.5,) gave 161 / 29 and (0.5, 0.7) 165 / 30,
+        no lab losing a frame (lab 7, 1.2 m in front of shelves: 3 -> 10), for about 40 %
+        more CPU time over the labs (the failed frames pay it).
     """
 
     max_silhouettes: int = field(default=4, metadata=limits(ge=1))
@@ -132,9 +144,15 @@ class RegionOptions:
     area_weight: float = 0.1
     max_candidates: int = field(default=6, metadata=limits(ge=1))
     max_verified: int = field(default=2, metadata=limits(ge=1))
+    fallback_edge_levels: tuple[float, ...] = (0.5, 0.7)
 
     def __post_init__(self) -> None:
         check_limits(self)
+        levels = tuple(float(x) for x in np.atleast_1d(self.fallback_edge_levels))
+        if any(not (0.0 < x < 1.0) for x in levels):
+            raise ValueError("fallback_edge_levels must be fractions in (0, 1), got "
+                             f"{self.fallback_edge_levels}")
+        object.__setattr__(self, "fallback_edge_levels", levels)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from poseinit.edges import shift_grid
 from poseinit.roi import RoiResult, to_gray, weak_gradient_roi
 from poseinit.silhouette.context import Box, SilhouetteContext
 from poseinit.silhouette.database import describe_contour
-from poseinit.silhouette.extract import Silhouette, extract_in_roi
+from poseinit.silhouette.extract import ExtractionOptions, Silhouette, extract_in_roi
 from poseinit.silhouette.hypotheses import placed_templates, view_scales
 from poseinit.silhouette.matching import MatchOptions, match_views
 from poseinit.silhouette.options import RangeWindow
@@ -138,7 +138,8 @@ def silhouette_and_matches(ctx: SilhouetteContext, image: NDArray,
                            range_prior_m: float | None, timings: dict[str, float],
                            roi: RoiResult | None = None, gray: NDArray | None = None,
                            fixed_range_m: float | None = None,
-                           with_matches: bool = True) -> RegionStages:
+                           with_matches: bool = True,
+                           extraction: ExtractionOptions | None = None) -> RegionStages:
     """Stages 1 and 2: ROI (or the given one), undistorted crop, silhouette, its
     description, matches. ``range_prior_m`` is the prior (m) or None;
     ``fixed_range_m`` takes the range as known (the first search of a prior). Stage
@@ -161,11 +162,12 @@ def silhouette_and_matches(ctx: SilhouetteContext, image: NDArray,
     # the two searches of a prior (its range, its window) extract the same region with
     # the same expected area: the second takes the first's silhouettes (one frame's)
     memo = ctx.frame_memo if ctx.frame_memo is not None else {}
-    key = (tuple(int(x) for x in box), float(exp_area))
+    eo = extraction or o.extraction
+    key = (tuple(int(x) for x in box), float(exp_area), eo.edge_levels)
     hit = key in memo
     if not hit:
         crop, valid = ctx.undistort_crop(gray, box)
-        sil = extract_in_roi(crop, box, ctx.camera.size, o.extraction, valid=valid,
+        sil = extract_in_roi(crop, box, ctx.camera.size, eo, valid=valid,
                              expected_area_px=exp_area, roi=roi)
         memo[key] = (crop, sil, choose_silhouette(ctx, sil, exp_area) if sil.ok else [])
     crop, sil, ranked = memo[key]

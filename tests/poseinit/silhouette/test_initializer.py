@@ -460,3 +460,49 @@ def test_the_exhaustive_round_tries_other_placements_in_turn(init):
         EdgeRankOptions(exhaustive_range_steps=(0.0,))
     with pytest.raises(ValueError, match="exhaustive_range_steps"):
         EdgeRankOptions(exhaustive_range_steps=(-1.0,))
+
+
+def test_the_fallback_extraction_is_tried_when_no_region_gives_a_pose(nominal, camera,
+                                                                     database, scene,
+                                                                     monkeypatch):
+    # every extraction at the regular edge levels finds no outline (as where the target's
+    # outline merges with clutter): the fallback levels are tried on the best region
+    import poseinit.silhouette.regions as regions
+    from poseinit.silhouette.extract import Silhouette
+
+    img, T = scene(16.0, 147.0, 18.0, seed=147)
+    o = SilhouetteOptions()
+    real = regions.extract_in_roi
+    levels_seen = []
+
+    def regular_fails(crop, box, size, options, **kw):
+        levels_seen.append(options.edge_levels)
+        if options.edge_levels == o.extraction.edge_levels:
+            return Silhouette(ok=False, reason="no closed silhouette (test)")
+        return real(crop, box, size, options, **kw)
+
+    monkeypatch.setattr(regions, "extract_in_roi", regular_fails)
+    none = replace(o, regions=replace(o.regions, fallback_edge_levels=()))
+    r0 = SilhouetteInitializer(nominal, camera, database, none).estimate(img, range_prior_m=1.63)
+    assert not r0.success and "fallback_extraction" not in r0.quality
+    assert set(levels_seen) == {o.extraction.edge_levels}
+    fb = SilhouetteInitializer(nominal, camera, database, replace(
+        o, regions=replace(o.regions, fallback_edge_levels=(0.2,))))
+    levels_seen.clear()
+    r1 = fb.estimate(img, range_prior_m=1.63)
+    assert r1.success, r1.reason
+    assert r1.quality["fallback_extraction"] == 1.0 and (0.2,) in levels_seen
+    assert g.position_error(r1.T_cam_model[:3, 3], T[:3, 3]) < 0.05
+    assert math.degrees(g.rotation_error_rad(r1.T_cam_model, T)) < 10.0
+    # a first extraction that gives a pose is kept: the fallback is not run
+    monkeypatch.setattr(regions, "extract_in_roi", real)
+    r2 = fb.estimate(img, range_prior_m=1.63)
+    assert r2.success and "fallback_extraction" not in r2.quality
+
+
+def test_fallback_edge_levels_are_checked():
+    from poseinit.silhouette.options import RegionOptions
+
+    assert RegionOptions(fallback_edge_levels=[0.5]).fallback_edge_levels == (0.5,)
+    with pytest.raises(ValueError, match="fallback_edge_levels"):
+        RegionOptions(fallback_edge_levels=(1.5,))
