@@ -134,9 +134,11 @@ class RegionOptions:
         the tuning labs (seeds 0-4, every 16th frame, 270 frames; ``bench/generalization.py
         --tuning-only --methods silhouette --train-step 16``) the regular levels (0.15,
         0.3, 0.5) gave 152 right / 34 wrong against 147 / 24 with (0.15, 0.3), losing
-        frames in five labs; as a fallback, (0.5,) gave 161 / 29 and (0.5, 0.7) 165 / 30,
-        no lab losing a frame (lab 7, 1.2 m in front of shelves: 3 -> 10), for about 40 %
-        more CPU time over the labs (the failed frames pay it).
+        frames in five labs; as a fallback, (0.5,) gave 161 / 29, (0.5, 0.7) 165 / 30 and
+        (0.4, 0.55, 0.7) 167 / 31, no lab losing a frame (lab 7, 1.2 m in front of
+        shelves: 3 -> 10), for about 40 % more CPU time over the labs (the failed frames
+        pay it); two edge ranking silhouettes instead (``EdgeRankOptions.n_silhouettes``
+        2) gave 148 / 27.
     """
 
     max_silhouettes: int = field(default=4, metadata=limits(ge=1))
