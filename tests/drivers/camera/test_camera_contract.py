@@ -46,6 +46,7 @@ class SimulatedZed:
                                   simulation=SimulationConfig(clutter=False, motion_blur=False))
         self.camera: Camera = self.opened.device
         self.clock: Clock = self.world.clock
+        self.t0 = self.clock.now()
 
     def starve(self) -> None:
         """No more frames reach the driver (a stalled USB stream)."""
@@ -67,6 +68,7 @@ class ScriptedZed:
                                         real_wait_grace_s=0.5,
                                         calibration=CameraModel(350, 350, 336, 188, 672, 376))
         self.clock: Clock = src.clock
+        self.t0 = self.clock.now()
 
     def starve(self) -> None:
         """The script is played: the gated reads wait, and no frame comes."""
@@ -89,8 +91,11 @@ def rig(request):
 
 
 def _first(rig) -> object:
-    """The first frame at or after the clock's present (the scripted clock starts at 0)."""
-    return rig.camera.frame_after(rig.clock.now(), timeout_s=2.0)
+    """The first frame after the rig was made, before ``start()`` (the scripted clock
+    starts at 0). Not after the clock's present: the scripted grabber moves the clock as
+    it reads, and on a loaded host it can read the whole script before the test asks,
+    leaving no frame after "now"."""
+    return rig.camera.frame_after(rig.t0, timeout_s=2.0)
 
 
 class TestCameraContract:
