@@ -60,6 +60,17 @@ class PreprocessOptions:
         then ranked clutter of the wrong size first: 67 % against 93 % success).
     core_pad_fraction : without a range hint, the padding of a dense-core candidate (a part
         of the target) as a fraction of its larger side.
+    hint_extent_margin : with a range hint, the candidate's extent is clipped to the
+        target's median image extent (``target_size_m``) anywhere in the hint's window
+        widened by this factor on each side: the image extent of a view is up to about a
+        third larger than the median, and a cluster merged with clutter is centred off the
+        target, so a crop cut to the median extent at the window's near end loses the
+        target's edges (and its pixel thresholds shrink with it). Chosen on the tuning
+        labs (seeds 0-4, every 16th frame) each with its prior 20 % short and 20 % long
+        (540 frames): 489 right / 30 wrong at 1.0 (the window itself), 500 / 20 at 1.1,
+        522 / 11 at 1.3, 515 / 14 at 1.5; at 1.0 the 2.5 m dim cluttered lab with the
+        prior 20 % long had 0 of 27 right, at 1.3 25. With the exact prior (270 frames):
+        254 / 11 at 1.0, 262 / 5 at 1.3.
     """
 
     # ranges declared with the fields, checked by rigcore.config.check_limits
@@ -71,6 +82,7 @@ class PreprocessOptions:
     max_scale: float = 3.0
     max_crop_px: int = field(default=720, metadata=limits(ge=32, unit="px"))
     core_pad_fraction: float = 0.6
+    hint_extent_margin: float = field(default=1.3, metadata=limits(ge=1))
     rank_by_prior: bool = False
 
     def __post_init__(self) -> None:
@@ -233,7 +245,7 @@ def crop_candidate(gray: NDArray[np.float32], roi: RoiResult, index: int, camera
     ext_i = float(max(tw, th))
     m = int(opts.max_crop_px)
     if hint is not None:
-        near, far = hint.window()
+        near, far = hint.window(opts.hint_extent_margin)
         e_max, e_min = f * target_size_m / near, f * target_size_m / far
         if e_max < _MIN_EXPECTED_EXTENT_PX:
             # a crop of a few pixels holds no line to group: say that the prior is the cause

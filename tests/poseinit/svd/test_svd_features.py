@@ -155,3 +155,33 @@ def test_crop_candidate_centres_on_each_roi_candidate(rng):
         assert p.crop.shape == (h, w) and p.wge_mask.shape == (h, w)
     with pytest.raises(ValueError, match="candidate"):
         crop_candidate(pre.gray, pre.roi, len(pre.roi.candidates), PINHOLE, 0.3, RangeHint(1.63))
+
+
+@pytest.mark.parametrize("prior_off", [-0.2, 0.2], ids=["-20%", "+20%"])
+def test_a_cluster_merged_with_clutter_keeps_the_target_in_its_crop(prior_off):
+    # the target at 2.5 m (its median image extent E), its cluster of strong gradients
+    # merged with clutter to its right (2E wide, centred E/2 off the target): with a
+    # prior 20 % off either way the crop, centred on the cluster and clipped to the
+    # target's size in the hint's window, still holds the whole target
+    from poseinit.roi import RoiResult
+    from poseinit.svd.preprocess import crop_candidate
+
+    r, size = 2.5, 0.3
+    E = PINHOLE.fx * size / r
+    cu, cv = 900.0, 540.0
+    target = (cu - E / 2, cv - E / 2, cu + E / 2, cv + E / 2)
+    cluster = (int(round(cu - E / 2)), int(round(cv - E / 2)), int(round(2 * E)), int(round(E)))
+    roi = RoiResult(ok=True, box=cluster, tight_box=cluster, candidates=[cluster],
+                    kinds=["cluster"], extent_px=2 * E, scale=1)
+    gray = np.zeros((1080, 1920), np.float32)
+    hint = RangeHint(r * (1.0 + prior_off))
+    p = crop_candidate(gray, roi, 0, PINHOLE, size, hint)
+    u0, v0, w, h = p.box
+    assert u0 <= target[0] and u0 + w >= target[2], (p.box, target)
+    assert v0 <= target[1] and v0 + h >= target[3], (p.box, target)
+    # cut to the median extent at the window's near end, the crop loses the target's
+    # far side when the prior is long
+    tight = crop_candidate(gray, roi, 0, PINHOLE, size, hint,
+                           PreprocessOptions(hint_extent_margin=1.0))
+    if prior_off > 0:
+        assert tight.box[0] > target[0] or tight.box[0] + tight.box[2] < target[2]
