@@ -23,7 +23,7 @@ def test_no_bench_script_is_named_like_a_package():
 
 
 @pytest.mark.parametrize("script", ["camera.py", "silhouette.py", "make_sim_pictures.py",
-                                    "diagnose.py"])
+                                    "diagnose.py", "priors.py"])
 def test_a_bench_that_opens_the_simulated_camera_starts(script):
     # --help parses the arguments after the imports: an import the script's folder shadows
     # fails here as it would on a researcher's machine
