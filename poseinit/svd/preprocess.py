@@ -67,7 +67,7 @@ class PreprocessOptions:
         target, so a crop cut to the median extent at the window's near end loses the
         target's edges (and its pixel thresholds shrink with it). Chosen on the tuning
         labs (seeds 0-4, every 16th frame) each with its prior 20 % short and 20 % long
-        (540 frames): 489 right / 30 wrong at 1.0 (the window itself), 500 / 20 at 1.1,
+        (540 frames; ``bench/priors.py --methods svd --factors 0.8,1.2``): 489 right / 30 wrong at 1.0 (the window itself), 500 / 20 at 1.1,
         522 / 11 at 1.3, 515 / 14 at 1.5; at 1.0 the 2.5 m dim cluttered lab with the
         prior 20 % long had 0 of 27 right, at 1.3 25. With the exact prior (270 frames):
         254 / 11 at 1.0, 262 / 5 at 1.3.
