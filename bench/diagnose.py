@@ -50,7 +50,6 @@ import argparse  # noqa: E402
 import importlib.util  # noqa: E402
 import math  # noqa: E402
 import multiprocessing  # noqa: E402
-import resource  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from collections import Counter  # noqa: E402
@@ -305,9 +304,8 @@ def main(argv: list[str] | None = None) -> int:
         import pandas as pd
         pd.DataFrame(all_rows).to_csv(args.csv, index=False)
         print(f"per-frame rows: {args.csv}")
-    rss = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-              resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
-    print(f"wall time {time.perf_counter() - t0:.0f} s; peak RSS {rss:.0f} MiB (largest process)")
+    print(f"wall time {time.perf_counter() - t0:.0f} s; peak RSS {gen.peak_rss_mib():.0f} MiB "
+          "(largest process)")
     return 0
 
 

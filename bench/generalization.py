@@ -411,6 +411,13 @@ def prior_label(cell: Cell, prior_m: float | None) -> str:
     return f"{cell.prior}%"
 
 
+def peak_rss_mib() -> float:
+    """The peak resident memory (MiB) of the largest process: this one or a finished child
+    (the cell workers)."""
+    return max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+               resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
+
+
 def run_all(jobs: list[tuple], n_jobs: int, what: str, done=None) -> list[dict]:
     """Run cell jobs (in ``n_jobs`` processes when > 1), in order; ``done(result)`` is called
     as each cell finishes (default: a progress line)."""
@@ -643,9 +650,7 @@ def main(argv: list[str] | None = None) -> int:
     print("peak memory of one estimate (tracemalloc): "
           + (", ".join(f"{m} {v:.1f} MB" for m, v in peaks.items() if v is not None)
              or "not measured (frames read from --from-frames; times are those saved)"))
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    if args.jobs > 1:  # the cells ran in child processes
-        rss = max(rss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
+    rss = peak_rss_mib()
     print(f"peak RSS of a benchmark process: {rss:.0f} MB (renderer, silhouette database and "
           "one frame at a time" + (f"; {args.jobs} such processes ran at once" if args.jobs > 1 else "")
           + ")")

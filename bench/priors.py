@@ -28,7 +28,6 @@ import dataclasses  # noqa: E402
 import importlib.util  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
-import resource  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -147,9 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     for (m, prior), (right, wrong, n, cpu) in sorted(totals.items()):
         print(f"total {m:10s} prior {prior:>6}: {right} right / {wrong} wrong of {n} frames, "
               f"{cpu:.1f} CPU-s")
-    rss = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-              resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
-    print(f"wall time {time.perf_counter() - t0:.0f} s; peak RSS {rss:.0f} MiB (largest process)")
+    print(f"wall time {time.perf_counter() - t0:.0f} s; peak RSS {gen.peak_rss_mib():.0f} MiB "
+          "(largest process)")
     return 0
 
 
