@@ -92,11 +92,16 @@ from rigcore.config import check_limits, limits
 from rigcore.optics import CameraModel
 
 __all__ = ["PoseInitializer", "InitializerBase", "RangeHint", "DEFAULT_PRIOR_TOLERANCE",
-           "QUALITY_KEYS", "focal_px", "check_image", "parse_range_prior", "model_problem",
+           "RANGE_LIMITS_M", "QUALITY_KEYS", "focal_px", "check_image", "parse_range_prior", "model_problem",
            "try_candidates", "pose_quality"]
 
 #: default tolerance of a range prior: within +-25 % of the true range
 DEFAULT_PRIOR_TOLERANCE = 0.25
+
+#: the ranges (m) the initializers search at all: the rig's 1-4 m and a margin. A range
+#: estimated from the size of a cluster of strong gradients is brought into them (a
+#: cluster merged with clutter can be four times the target's size)
+RANGE_LIMITS_M = (0.8, 5.0)
 
 Box = tuple[int, int, int, int]
 

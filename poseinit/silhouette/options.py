@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from poseinit.base import RANGE_LIMITS_M
 from poseinit.silhouette.extract import ExtractionOptions
 from poseinit.silhouette.matching import MatchOptions
 from poseinit.silhouette.wireframe import WireframeOptions
@@ -90,7 +91,7 @@ class RangeOptions:
 
     tolerance: float = field(default=0.25, metadata=limits(gt=0, lt=1))
     roi_spread: float = field(default=1.6, metadata=limits(ge=1))
-    limits_m: tuple[float, float] = (0.8, 5.0)
+    limits_m: tuple[float, float] = RANGE_LIMITS_M
     roi_tolerance: float = 0.6
     step: float = 0.05
     search_span: float = 0.2

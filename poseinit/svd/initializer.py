@@ -76,6 +76,7 @@ from numpy.typing import NDArray
 
 from poseinit.base import (
     DEFAULT_PRIOR_TOLERANCE,
+    RANGE_LIMITS_M,
     InitializerBase,
     RangeHint,
     pose_quality,
@@ -153,6 +154,15 @@ class SvdOptions:
     core_range_below : without a prior, the plausible ranges of a dense-core ROI candidate
         (a part of the target, :attr:`poseinit.roi.RoiResult.kinds`) are ``[r /
         core_range_below, r * roi_range_below]``.
+    range_limits_m : without a prior, the cluster's range estimate ``r`` is first brought
+        into these ranges (m; :data:`poseinit.base.RANGE_LIMITS_M`, as the silhouette
+        method's ``RangeOptions.limits_m``): a cluster merged with clutter can be four times
+        the target's size, and the window around its range (0.6 m for a target at 2.5 m)
+        then ends short of the target. On the tuning labs without a prior (seeds 0-4, every
+        16th frame; ``bench/priors.py --methods svd --factors 0``): 234 right / 20 wrong
+        without the limits, 248 / 12 with them, no lab losing a frame (the three at 2.5 m
+        48 / 17 -> 62 / 9, the dim cluttered one 12 -> 25); a lower limit of 1.0 m gave the
+        same on the 2.5 m labs.
     roi_consistency : without a prior, a pose whose range exceeds this many times its
         cluster's range estimate explains only a part of the cluster: it ranks below
         consistent fits, and the search is repeated in a crop of the pose's size around
@@ -187,6 +197,7 @@ class SvdOptions:
     marker_weight: float = 0.6
     rank_by_markers: bool = True
     core_range_below: float = 2.5
+    range_limits_m: tuple[float, float] = RANGE_LIMITS_M
     roi_consistency: float = field(default=1.8, metadata=limits(gt=1))
     max_chamfer_rel: float = field(default=0.013, metadata=limits(gt=0))
 
@@ -194,6 +205,11 @@ class SvdOptions:
         check_limits(self)
         if not (0 < self.min_support <= self.strong_support <= 1):
             raise ValueError("need 0 < min_support <= strong_support <= 1")
+        lim = tuple(float(x) for x in np.atleast_1d(self.range_limits_m))
+        if len(lim) != 2 or not (0 < lim[0] < lim[1]):
+            raise ValueError(f"range_limits_m must be (lo, hi) metres with 0 < lo < hi, got "
+                             f"{self.range_limits_m}")
+        object.__setattr__(self, "range_limits_m", lim)
 
 
 @dataclass
@@ -573,13 +589,16 @@ class SvdInitializer(InitializerBase):
 
     def _window(self, pre: Preprocessed, hint: RangeHint | None) -> tuple[float, float]:
         """Plausible ranges (m) of a pose: the hint's window widened by ``prior_margin``
-        (never tighter than the hint's tolerance), else around the ROI's range estimate."""
+        (never tighter than the hint's tolerance), else around the ROI's range estimate
+        brought into ``range_limits_m``."""
         o = self.options
         if hint is not None:
             return hint.window(o.prior_margin)
         r = pre.range_roi_m
         if not r:
             return 0.0, float("inf")
+        # a cluster four times the target's size (merged with clutter) says 0.6 m for 2.5 m
+        r = min(max(r, o.range_limits_m[0]), o.range_limits_m[1])
         if pre.kind == "core":
             # a dense core is a part of the target: the target is nearer than its size says
             return r / o.core_range_below, r * o.roi_range_below

@@ -199,3 +199,28 @@ def test_a_pose_far_from_the_edges_for_its_size_is_not_returned(initializer, sce
     assert res.quality["q_chamfer_rel"] > 0.5 * c
     with pytest.raises(ValueError, match="max_chamfer_rel"):
         SvdOptions(max_chamfer_rel=0.0)
+
+
+def test_without_a_prior_the_window_of_a_merged_cluster_reaches_the_target(initializer):
+    # a cluster four times the target's size (merged with clutter) estimates 0.6 m for a
+    # target at 2.5 m: brought into the rig's ranges first, its window reaches 2.5 m
+    from types import SimpleNamespace
+
+    o = initializer.options
+    merged = SimpleNamespace(range_roi_m=0.6, kind="cluster")
+    lo, hi = initializer._window(merged, None)
+    assert lo <= 2.5 <= hi
+    assert hi == pytest.approx(o.range_limits_m[0] * o.roi_range_above)
+    # an estimate inside the limits is used as it is
+    lo, hi = initializer._window(SimpleNamespace(range_roi_m=1.63, kind="cluster"), None)
+    assert (lo, hi) == pytest.approx((1.63 / o.roi_range_below, 1.63 * o.roi_range_above))
+    # and a far one is brought down to the far limit
+    lo, _ = initializer._window(SimpleNamespace(range_roi_m=40.0, kind="cluster"), None)
+    assert lo == pytest.approx(o.range_limits_m[1] / o.roi_range_below)
+
+
+@pytest.mark.parametrize("bad", [(1.0,), (2.0, 1.0), (0.0, 3.0)])
+def test_range_limits_are_checked(bad):
+    with pytest.raises(ValueError, match="range_limits_m"):
+        SvdOptions(range_limits_m=bad)
+    assert SvdOptions(range_limits_m=[0.5, 6]).range_limits_m == (0.5, 6.0)
