@@ -192,7 +192,11 @@ def silhouette_and_matches(ctx: SilhouetteContext, image: NDArray,
     ie = sil.image_edges
     me = MeasuredEdges(points=ie.points, normals=ie.normals, mask=sil.mask, box=sil.box,
                        contour=sil.edges)
-    dc = (ctx.memo(("chamfer",) + key,
+    # the thin image edges do not depend on the silhouette's edge levels: the fallback
+    # extraction (RegionOptions.fallback_edge_levels) reuses the region's chamfer maps
+    edge_key = ("chamfer", key[0], eo.edge_sigma_px, eo.edge_noise_k, eo.min_edge_gradient,
+                eo.image_edge_level)
+    dc = (ctx.memo(edge_key,
                    lambda: DirectionalChamfer(me, cap_px=o.verify.body_fit.cap_px + 2.0))
           if len(ie) >= 20 else None)
     # the candidate whose best views lie best on the image edges is the target: a
