@@ -43,8 +43,10 @@ gen = sys.modules["generalization"]
 
 
 def prior_cells(factors: list[float], labs: list[Any]) -> list[Any]:
-    """Each tuning lab once per factor, numbered in turn: the prior ``"none"`` for a
-    factor of 0, else the per cent the factor is off the set-up range (``"+20"``)."""
+    """Each tuning lab once per factor, numbered in turn (lab ``i`` of ``labs`` with factor
+    ``j`` is cell ``i * len(factors) + j + 1``): the prior ``"none"`` for a factor of 0,
+    else the per cent the factor is off the set-up range (``"+20"``; ``"+0"`` is the
+    simulator's own distance, a tuning scenario only)."""
     out = []
     for lab in labs:
         for f in factors:
@@ -130,9 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     totals: dict[tuple[str, str], list[float]] = {}
     for r in results:
         c = gen.Cell(**r["cell"])
-        lab = next(x.number for x in labs if x.seed == c.seed and x.range_m == c.range_m
-                   and x.lighting == c.lighting and x.background == c.background
-                   and x.extra == c.extra)
+        lab = labs[(c.number - 1) // len(factors)].number  # prior_cells' numbering
         for m in methods:
             rows = r["methods"][m]["rows"]
             right, wrong, cpu = tally(rows)

@@ -92,8 +92,8 @@ from rigcore.config import check_limits, limits
 from rigcore.optics import CameraModel
 
 __all__ = ["PoseInitializer", "InitializerBase", "RangeHint", "DEFAULT_PRIOR_TOLERANCE",
-           "RANGE_LIMITS_M", "QUALITY_KEYS", "focal_px", "check_image", "parse_range_prior", "model_problem",
-           "try_candidates", "pose_quality"]
+           "RANGE_LIMITS_M", "QUALITY_KEYS", "focal_px", "check_image", "parse_range_prior",
+           "model_problem", "try_candidates", "pose_quality"]
 
 #: default tolerance of a range prior: within +-25 % of the true range
 DEFAULT_PRIOR_TOLERANCE = 0.25

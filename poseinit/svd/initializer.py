@@ -562,6 +562,8 @@ class SvdInitializer(InitializerBase):
         (without a hint; with one the crop is of the target's size anyway)."""
         if hint is not None or a.best is None or not a.pre.range_roi_m:
             return True
+        # the cluster's own estimate, not brought into range_limits_m as the window's is: a
+        # pose far beyond a merged cluster's size is searched again in a crop of its own size
         return float(a.best.T[2, 3]) <= self.options.roi_consistency * a.pre.range_roi_m
 
     def _attempt_at_pose(self, pre: Preprocessed, T: Array,

@@ -65,8 +65,9 @@ class PreprocessOptions:
         widened by this factor on each side: the image extent of a view is up to 1.22 times
         the median (over 2000 random orientations of the 2U model), the cluster of strong
         gradients holds the markers' and edges' blur beside it, and a cluster merged with
-        clutter is centred off the target, so a crop cut to the median extent at the window's near end loses the
-        target's edges (and its pixel thresholds shrink with it). Chosen on the tuning labs
+        clutter is centred off the target, so a crop cut to the median extent at the
+        window's near end loses the target's edges (and its pixel thresholds shrink with
+        it). Chosen on the tuning labs
         (seeds 0-4, every 16th frame) each with its prior 20 % short and 20 % long (540
         frames; ``bench/priors.py --methods svd --factors 0.8,1.2``): 489 right / 30 wrong
         at 1.0 (the window itself), 500 / 20 at 1.1, 522 / 11 at 1.3, 515 / 14 at 1.5; at
