@@ -73,6 +73,20 @@ def parse_options(items: list[str], methods: tuple[str, ...]) -> dict[str, dict]
     return out
 
 
+def check_options(options: dict[str, dict]) -> None:
+    """Raise ConfigError (naming the option) for options a method's factory would refuse,
+    before any sweep is rendered (the factories' own keys, the silhouette's ``grid``,
+    ``database`` and ``cache_dir``, are left to them)."""
+    from labrig.process.methods import dataclass_options
+    from poseinit.silhouette.options import SilhouetteOptions
+    from poseinit.svd.initializer import SvdOptions
+
+    kinds = {"svd": SvdOptions, "silhouette": SilhouetteOptions}
+    for name, opts in options.items():
+        own = {k: v for k, v in opts.items() if k not in ("grid", "database", "cache_dir")}
+        dataclass_options(kinds[name], own, name)
+
+
 def tally(rows: list[dict]) -> tuple[int, int, float]:
     """(right, wrong poses returned, CPU seconds) of one cell's rows for one method."""
     right = wrong = 0
@@ -111,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         labs = gen.select_cells(args.cells, gen.TRAIN)
         options = parse_options(args.options, methods)
-    except ValueError as e:
+        check_options(options)
+    except ValueError as e:  # ConfigError is a ValueError
         ap.error(str(e))
     for name, opts in options.items():
         # the runner builds each method through gen.FACTORIES; forked workers inherit these

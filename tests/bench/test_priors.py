@@ -49,7 +49,10 @@ def test_bad_arguments_are_refused_with_the_reason(priors, capsys):
                         (["--factors", "-1"], ">= 0"),
                         (["--methods", "foo"], "--methods"),
                         (["--cells", "11"], "numbered"),
-                        (["--options", "svd"], "METHOD=JSON")]:
+                        (["--options", "svd"], "METHOD=JSON"),
+                        (["--options", 'svd={"nope": 1}'], "unknown option 'nope'"),
+                        (["--options", 'silhouette={"regions": {"fallback_edge_levels": [2]}}'],
+                         "fallback_edge_levels")]:
         with pytest.raises(SystemExit):
             priors.main(argv)
         assert match in capsys.readouterr().err
